@@ -1,0 +1,25 @@
+from setuptools import find_packages, setup
+
+package_name = "yaw_retuner"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="Giulia Ferrante",
+    maintainer_email="giulia.ferrante@yawretuner.dev",
+    description="Learned run-time re-tuning of a car's yaw-rate PI controller (ROS 2 Jazzy).",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [
+            "yaw-retuner = yaw_retuner.cli:main",
+        ],
+    },
+)

@@ -1,0 +1,206 @@
+"""`yaw-retuner`: the command line (DESIGN.md §9). Argparse wiring only; the work lives in the library.
+
+Exit codes: 0 success, 1 a well-formed request with no answer (an infeasible tuning target),
+2 bad input (arguments, files), 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .core import (DEFAULT_SPEC, NOMINAL, E1Spec, LoopShapingSpec, discrete_matrices, generate_e1,
+                   loop_margins, tune)
+from .core.datasets import DatasetError, check_writable, load_npz, save_npz
+
+PROG = "yaw-retuner"
+EXPERIMENTS = ("e1",)
+
+
+class CliError(Exception):
+    """Bad input: reported as one line on stderr with exit code 2."""
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _vehicle(speed: float):
+    if speed <= 0:
+        raise CliError(f"--speed must be > 0 m/s, got {speed}")
+    return NOMINAL.with_speed(speed)
+
+
+def _spec(args) -> LoopShapingSpec:
+    try:
+        return LoopShapingSpec(crossover_hz=args.crossover_hz, phase_margin_deg=args.phase_margin)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+
+
+def _none_if_nan(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def cmd_rule(args) -> int:
+    params, spec = _vehicle(args.speed), _spec(args)
+    try:
+        res = tune(args.mu, args.mass_delta, params, spec)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    out = {"mu": args.mu, "mass_delta": args.mass_delta, "speed": params.speed_mps, "ts": params.ts_s,
+           "target_crossover_hz": spec.crossover_hz, "target_phase_margin_deg": spec.phase_margin_deg,
+           "feasible": bool(res.feasible), "kp": _none_if_nan(res.kp), "ti": _none_if_nan(res.ti),
+           "controller_phase_deg": _none_if_nan(res.controller_phase_deg),
+           "phase_margin_deg": None, "crossover_hz": None, "closed_loop_stable": None}
+    if res.feasible:
+        a, b = discrete_matrices(args.mu, args.mass_delta, params)
+        m = loop_margins(res.kp, res.ti, a, b, params.ts_s)
+        out.update(phase_margin_deg=_none_if_nan(m.phase_margin_deg), crossover_hz=_none_if_nan(m.crossover_hz),
+                   closed_loop_stable=bool(m.stable))
+    print(json.dumps(out, indent=None if args.compact else 2))
+    if not res.feasible:
+        print(f"{PROG} rule: infeasible: a PI cannot give {spec.phase_margin_deg} deg at {spec.crossover_hz} Hz "
+              f"for this plant (needed controller phase {res.controller_phase_deg:.1f} deg, outside (-90, 0))",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _progress(total: int, desc: str):
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, unit="scn", unit_scale=True, delay=1.0, file=sys.stderr, leave=False)
+
+
+def cmd_dataset(args) -> int:
+    params = _vehicle(args.speed)
+    out = Path(args.out)
+    try:
+        check_writable(out)
+    except DatasetError as e:
+        raise CliError(f"--out: {e}") from None
+    t0 = time.perf_counter()
+    spec = E1Spec(vehicle=params)
+    with _progress(args.scenarios, f"E1 {args.scenarios} scenarios") as bar:
+        data = generate_e1(args.scenarios, args.seed, spec, progress=bar.update)
+    data.pop("y_clean")   # derivable from u and Θ; keeps the file at the documented size
+    meta = {"spec": spec.to_dict(), "seed": args.seed, "scenarios": args.scenarios,
+            "generator": f"{PROG} {__version__}", "units": {"u": "rad", "y": "rad/s", "ti": "s",
+                                                            "mass_delta": "kg"}}
+    try:
+        save_npz(out, data, meta)
+    except (DatasetError, OSError) as e:
+        raise CliError(f"--out: cannot write {out}: {e}") from None
+    dt = time.perf_counter() - t0
+    print(f"wrote {out}: experiment {spec.experiment}, {args.scenarios} windows x {spec.window} samples, "
+          f"seed {args.seed}, {out.stat().st_size / 1e6:.1f} MB in {dt:.2f} s")
+    print(f"  labels: kp in [{data['kp'].min():.4f}, {data['kp'].max():.4f}], "
+          f"Ti in [{data['ti'].min():.4f}, {data['ti'].max():.4f}] s")
+    return 0
+
+
+def cmd_inspect(args) -> int:
+    try:
+        arrays, meta = load_npz(args.file)
+    except DatasetError as e:
+        raise CliError(str(e)) from None
+    summary = {"file": str(args.file), "arrays": {k: list(v.shape) for k, v in arrays.items()}}
+    for key in ("kp", "ti", "mu", "mass_delta"):
+        if key in arrays and arrays[key].size:
+            v = arrays[key].astype(float)
+            summary[key] = {"min": float(np.min(v)), "median": float(np.median(v)), "max": float(np.max(v))}
+    if "y" in arrays and arrays["y"].ndim == 2:
+        summary["y_rms_median"] = float(np.median(np.sqrt(np.mean(arrays["y"] ** 2, axis=1))))
+    summary["meta"] = meta
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments give one line on stderr (and exit 2), not the usage block."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="Learned run-time re-tuning of a yaw-rate PI controller.")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
+
+    r = sub.add_parser("rule", help="PI gains of the loop-shaping rule R for one car (JSON on stdout)",
+                       description="Closed-form loop-shaping PI (DESIGN.md §4). Exit 1 if the target is "
+                                   "infeasible for a PI, 2 on bad input.")
+    r.add_argument("--mu", type=_finite, required=True, help="tyre-road friction scale (> 0; E1 range 0.3-1.1)")
+    r.add_argument("--mass-delta", type=_finite, required=True, help="extra mass [kg] (>= 0; E1 range 0-300)")
+    r.add_argument("--speed", type=_finite, default=NOMINAL.speed_mps, help="longitudinal speed [m/s] (default 20)")
+    r.add_argument("--crossover-hz", type=_finite, default=DEFAULT_SPEC.crossover_hz, help="target crossover [Hz]")
+    r.add_argument("--phase-margin", type=_finite, default=DEFAULT_SPEC.phase_margin_deg,
+                   help="target phase margin [deg]")
+    r.add_argument("--compact", action="store_true", help="one-line JSON")
+    r.set_defaults(func=cmd_rule)
+
+    d = sub.add_parser("dataset", help="generate a dataset of (steer, yaw rate) windows and rule gains",
+                       description="E1: open-loop PRBS windows of the perturbed twin, labelled R(Θ true). "
+                                   "Same seed, same file.")
+    d.add_argument("--experiment", choices=EXPERIMENTS, required=True, help="experiment (DESIGN.md §3)")
+    d.add_argument("--scenarios", type=_positive_int, required=True, help="number of windows M")
+    d.add_argument("--seed", type=_nonneg_int, required=True, help="seed of the random generator")
+    d.add_argument("--out", required=True, help="output .npz file (written atomically)")
+    d.add_argument("--speed", type=_finite, default=NOMINAL.speed_mps, help="longitudinal speed [m/s]")
+    d.set_defaults(func=cmd_dataset)
+
+    i = sub.add_parser("inspect", help="summarise a dataset or prediction .npz file")
+    i.add_argument("file")
+    i.set_defaults(func=cmd_inspect)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except CliError as e:
+        print(f"{PROG} {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG} {args.command}: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""Experiment E1 of DESIGN.md §3: open-loop PRBS windows of the perturbed twin, labelled by R(Θ true).
+
+Draw order from one `np.random.Generator(seed)` (fixed, so a seed reproduces a file exactly, whatever the
+chunk size): mu (M), mass_delta (M), PRBS offsets (M), then N(0, 1) noise (M, N) row by row.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .rule import DEFAULT_SPEC, LoopShapingSpec, tune
+from .signals import PRBS_BITS, PRBS_PERIOD, PRBS_TAPS, add_snr_noise, prbs_windows
+from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams, discrete_matrices, simulate_open_loop
+
+__all__ = ["E1Spec", "generate_e1"]
+
+
+@dataclass(frozen=True)
+class E1Spec:
+    """Every constant of E1; stored in each dataset's metadata."""
+
+    experiment: str = "e1"
+    spec_version: int = 1
+    window: int = 250
+    amplitude_rad: float = math.radians(1.0)
+    snr_db: float = 30.0
+    prbs_bits: int = PRBS_BITS
+    prbs_taps: tuple[int, ...] = PRBS_TAPS
+    prbs_period: int = PRBS_PERIOD
+    mu_range: tuple[float, float] = MU_RANGE
+    mass_delta_range: tuple[float, float] = MASS_DELTA_RANGE
+    vehicle: VehicleParams = field(default_factory=lambda: NOMINAL)
+    rule: LoopShapingSpec = DEFAULT_SPEC
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["prbs_taps"] = list(self.prbs_taps)
+        d["mu_range"] = list(self.mu_range)
+        d["mass_delta_range"] = list(self.mass_delta_range)
+        return d
+
+
+def generate_e1(scenarios: int, seed: int, spec: E1Spec = E1Spec(), chunk: int = 8192,
+                progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    """Arrays u, y (M, N) [rad, rad/s], y_clean, kp, ti, mu, mass_delta, prbs_offset (M).
+
+    `progress(n)` is called with the number of scenarios finished in each chunk.
+    """
+    if not (isinstance(scenarios, (int, np.integer)) and scenarios > 0):
+        raise ValueError(f"scenarios must be a positive integer, got {scenarios!r}")
+    if chunk <= 0:
+        raise ValueError(f"chunk must be > 0, got {chunk}")
+    rng = np.random.default_rng(seed)
+    m, n = int(scenarios), spec.window
+    mu = rng.uniform(*spec.mu_range, m)
+    mass_delta = rng.uniform(*spec.mass_delta_range, m)
+    offset = rng.integers(0, spec.prbs_period, m)
+    gains = tune(mu, mass_delta, spec.vehicle, spec.rule)
+    if not np.all(gains.feasible):
+        bad = np.flatnonzero(~gains.feasible)[0]
+        raise ValueError(f"rule infeasible for mu={mu[bad]:.4g}, mass_delta={mass_delta[bad]:.4g}")
+    u = prbs_windows(offset, n, spec.amplitude_rad)
+    y_clean = np.empty((m, n))
+    y = np.empty((m, n))
+    for start in range(0, m, chunk):
+        sl = slice(start, min(start + chunk, m))
+        a, b = discrete_matrices(mu[sl], mass_delta[sl], spec.vehicle)
+        y_clean[sl] = simulate_open_loop(a, b, u[sl])
+        y[sl] = add_snr_noise(y_clean[sl], spec.snr_db, rng.standard_normal((sl.stop - sl.start, n)))
+        if progress is not None:
+            progress(sl.stop - sl.start)
+    return {"u": u, "y": y, "y_clean": y_clean, "kp": np.asarray(gains.kp), "ti": np.asarray(gains.ti),
+            "mu": mu, "mass_delta": mass_delta, "prbs_offset": offset}

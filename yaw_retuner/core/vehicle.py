@@ -1,0 +1,171 @@
+"""Single-track (bicycle) model of the car: the digital twin of DESIGN.md §2.
+
+State x = [beta, r] (side-slip angle [rad], yaw rate [rad/s]), input u = front road-wheel steer [rad],
+output y = r. Forward-Euler discretisation A = I + Ts*Ac, B = Ts*Bc, as in the paper.
+
+Everything broadcasts over arrays of Θ = (mu, mass_delta): a scalar Θ gives matrices of shape (2, 2) and
+(2,), an array of shape S gives (*S, 2, 2) and (*S, 2). The per-step `Twin` (plant node) and the batch
+simulators (datasets) call the same `discrete_matrices` and `advance`, so offline and online cannot drift.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "VehicleParams", "NOMINAL", "MU_RANGE", "MASS_DELTA_RANGE", "NOMINAL_MU", "NOMINAL_MASS_DELTA",
+    "validate_theta", "continuous_matrices", "discrete_matrices", "advance", "frequency_response",
+    "steady_state_gain", "Twin", "simulate_open_loop",
+]
+
+MU_RANGE = (0.3, 1.1)
+MASS_DELTA_RANGE = (0.0, 300.0)   # kg
+NOMINAL_MU = 1.0                  # dry road, the car of the paper's table
+NOMINAL_MASS_DELTA = 0.0
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Physical constants of the two-seat sports car of the paper (SI units)."""
+
+    mass_kg: float = 1729.0
+    lf_m: float = 1.49
+    lr_m: float = 1.16
+    jz_kgm2: float = 2483.0
+    cf_n_per_rad: float = 1.42e5
+    cr_n_per_rad: float = 2.93e5
+    speed_mps: float = 20.0
+    ts_s: float = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ("mass_kg", "lf_m", "lr_m", "jz_kgm2", "cf_n_per_rad", "cr_n_per_rad", "speed_mps",
+                     "ts_s"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+    def with_speed(self, speed_mps: float) -> "VehicleParams":
+        from dataclasses import replace
+        return replace(self, speed_mps=float(speed_mps))
+
+
+NOMINAL = VehicleParams()
+
+
+def validate_theta(mu, mass_delta) -> tuple[np.ndarray, np.ndarray]:
+    """Return (mu, mass_delta) as float arrays, or raise ValueError saying what is wrong."""
+    mu = np.asarray(mu, dtype=float)
+    mass_delta = np.asarray(mass_delta, dtype=float)
+    if not np.all(np.isfinite(mu)) or np.any(mu <= 0):
+        raise ValueError(f"mu (friction scale) must be finite and > 0, got {_worst(mu, mu <= 0)}")
+    if not np.all(np.isfinite(mass_delta)) or np.any(mass_delta < 0):
+        raise ValueError(f"mass_delta must be finite and >= 0 kg, got {_worst(mass_delta, mass_delta < 0)}")
+    try:
+        np.broadcast_shapes(mu.shape, mass_delta.shape)
+    except ValueError as e:
+        raise ValueError(f"mu of shape {mu.shape} and mass_delta of shape {mass_delta.shape} do not broadcast") from e
+    return mu, mass_delta
+
+
+def _worst(a: np.ndarray, bad: np.ndarray):
+    flat = a.ravel()
+    idx = np.flatnonzero(~np.isfinite(flat) | bad.ravel())
+    return flat[idx[0]] if idx.size else flat[0]
+
+
+def continuous_matrices(mu, mass_delta, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
+    """Ac of shape (..., 2, 2) and Bc of shape (..., 2) of the linear single-track model."""
+    mu, mass_delta = validate_theta(mu, mass_delta)
+    mu, mass_delta = np.broadcast_arrays(mu, mass_delta)
+    p = params
+    cf = mu * p.cf_n_per_rad
+    cr = mu * p.cr_n_per_rad
+    m = p.mass_kg + mass_delta
+    v = p.speed_mps
+    ac = np.empty(mu.shape + (2, 2))
+    ac[..., 0, 0] = -(cf + cr) / (m * v)
+    ac[..., 0, 1] = (p.lr_m * cr - p.lf_m * cf) / (m * v * v) - 1.0
+    ac[..., 1, 0] = (p.lr_m * cr - p.lf_m * cf) / p.jz_kgm2
+    ac[..., 1, 1] = -(p.lf_m ** 2 * cf + p.lr_m ** 2 * cr) / (p.jz_kgm2 * v)
+    bc = np.empty(mu.shape + (2,))
+    bc[..., 0] = cf / (m * v)
+    bc[..., 1] = cf * p.lf_m / p.jz_kgm2
+    return ac, bc
+
+
+def discrete_matrices(mu, mass_delta, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
+    """Forward-Euler A = I + Ts*Ac, B = Ts*Bc (the paper's discretisation); C = [0, 1], D = 0."""
+    ac, bc = continuous_matrices(mu, mass_delta, params)
+    return np.eye(2) + params.ts_s * ac, params.ts_s * bc
+
+
+def advance(a: np.ndarray, b: np.ndarray, x: np.ndarray, u) -> np.ndarray:
+    """x_{k+1} = A x_k + B u_k, element-wise over any leading batch shape (x: (..., 2), u: (...))."""
+    x_next = np.empty(np.broadcast_shapes(x.shape, a.shape[:-1]))
+    x_next[..., 0] = a[..., 0, 0] * x[..., 0] + a[..., 0, 1] * x[..., 1] + b[..., 0] * u
+    x_next[..., 1] = a[..., 1, 0] * x[..., 0] + a[..., 1, 1] * x[..., 1] + b[..., 1] * u
+    return x_next
+
+
+def frequency_response(a: np.ndarray, b: np.ndarray, omega, ts_s: float) -> np.ndarray:
+    """P(e^{j omega Ts}) = C (zI - A)^{-1} B of the discrete model; omega in rad/s, broadcasts.
+
+    For the 2x2 case C (zI - A)^{-1} B = (A21 B1 + (z - A11) B2) / ((z - A11)(z - A22) - A12 A21).
+    """
+    z = np.exp(1j * np.asarray(omega, dtype=float) * ts_s)
+    a11, a12, a21, a22 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 0], a[..., 1, 1]
+    b1, b2 = b[..., 0], b[..., 1]
+    return (a21 * b1 + (z - a11) * b2) / ((z - a11) * (z - a22) - a12 * a21)
+
+
+def steady_state_gain(mu, mass_delta, params: VehicleParams = NOMINAL):
+    """DC gain yaw rate / steer [1/s] of the discrete model (equal to the continuous one)."""
+    a, b = discrete_matrices(mu, mass_delta, params)
+    return np.real(frequency_response(a, b, 0.0, params.ts_s))[()]
+
+
+class Twin:
+    """The digital twin stepped one sample at a time (the plant node's API).
+
+    y_k = C x_k is available before u_k is applied; `step(u_k)` moves to x_{k+1}. Changing Θ keeps the
+    state, as a friction drop on a moving car does.
+    """
+
+    def __init__(self, mu: float = NOMINAL_MU, mass_delta: float = NOMINAL_MASS_DELTA,
+                 params: VehicleParams = NOMINAL) -> None:
+        self.params = params
+        self.x = np.zeros(2)
+        self.set_theta(mu, mass_delta)
+
+    def set_theta(self, mu: float, mass_delta: float) -> None:
+        self._a, self._b = discrete_matrices(float(mu), float(mass_delta), self.params)
+        self.mu, self.mass_delta = float(mu), float(mass_delta)
+
+    @property
+    def yaw_rate(self) -> float:
+        return float(self.x[1])
+
+    def step(self, steer_rad: float) -> float:
+        """Apply u_k, advance to x_{k+1} and return y_{k+1}."""
+        if not np.isfinite(steer_rad):
+            raise ValueError(f"steer must be finite, got {steer_rad!r}")
+        self.x = advance(self._a, self._b, self.x, float(steer_rad))
+        return self.yaw_rate
+
+    def reset(self) -> None:
+        self.x = np.zeros(2)
+
+
+def simulate_open_loop(a: np.ndarray, b: np.ndarray, u: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
+    """Clean output y (M, N) for inputs u (M, N) from x0 (default 0): y_k = C x_k, so y_0 = C x0."""
+    u = np.asarray(u, dtype=float)
+    if u.ndim != 2 or a.shape[:-2] != u.shape[:1]:
+        raise ValueError(f"u must be (M, N) with M = {a.shape[:-2]}, got {u.shape}")
+    m, n = u.shape
+    x = np.zeros((m, 2)) if x0 is None else np.array(x0, dtype=float).reshape(m, 2)
+    y = np.empty((m, n))
+    for k in range(n):
+        y[:, k] = x[:, 1]
+        x = advance(a, b, x, u[:, k])
+    return y
