@@ -16,7 +16,6 @@ setup(
     maintainer_email="giulia.ferrante@yawretuner.dev",
     description="Learned run-time re-tuning of a car's yaw-rate PI controller (ROS 2 Jazzy).",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [
             "yaw-retuner = yaw_retuner.cli:main",
