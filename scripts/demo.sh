@@ -11,4 +11,4 @@ echo "== loop-shaping rule R for the nominal car (mu = 1.0, mass_delta = 0 kg, 2
 "$bin" rule --mu 1.0 --mass-delta 0
 echo "== a small E1 dataset (2,000 PRBS windows, seed 1)"
 "$bin" dataset --experiment e1 --scenarios 2000 --seed 1 --out "$out/e1_small.npz"
-"$bin" inspect "$out/e1_small.npz" | head -40
+"$bin" inspect "$out/e1_small.npz"

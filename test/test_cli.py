@@ -134,6 +134,8 @@ def test_inspect(tmp_path):
     f = tmp_path / "d.npz"
     run("dataset", "--experiment", "e1", "--scenarios", 20, "--seed", 2, "--out", f)
     proc = run("inspect", f)
+    assert proc.returncode == 0 and "kp" in proc.stdout and "seed 2" in proc.stdout
+    proc = run("inspect", f, "--json")
     assert proc.returncode == 0
     s = json.loads(proc.stdout)
     assert s["arrays"]["u"] == [20, 250] and s["meta"]["seed"] == 2

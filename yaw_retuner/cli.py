@@ -146,7 +146,21 @@ def cmd_inspect(args) -> int:
     if "y" in arrays and arrays["y"].ndim == 2:
         summary["y_rms_median"] = float(np.median(np.sqrt(np.mean(arrays["y"] ** 2, axis=1))))
     summary["meta"] = meta
-    print(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"{args.file}")
+    print("  arrays: " + ", ".join(f"{k} {'x'.join(map(str, v))}" for k, v in summary["arrays"].items()))
+    for key, unit in (("kp", ""), ("ti", " s"), ("mu", ""), ("mass_delta", " kg")):
+        if key in summary:
+            s = summary[key]
+            print(f"  {key:<10} min {s['min']:.4g}  median {s['median']:.4g}  max {s['max']:.4g}{unit}")
+    if "y_rms_median" in summary:
+        print(f"  median rms of y: {summary['y_rms_median']:.4g} rad/s")
+    spec = meta.get("spec", {})
+    if spec:
+        print(f"  experiment {spec.get('experiment')} v{spec.get('spec_version')}, seed {meta.get('seed')}, "
+              f"N = {spec.get('window')}, SNR {spec.get('snr_db')} dB, speed {spec.get('vehicle', {}).get('speed_mps')} m/s")
     return 0
 
 
@@ -186,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     i = sub.add_parser("inspect", help="summarise a dataset or prediction .npz file")
     i.add_argument("file")
+    i.add_argument("--json", action="store_true", help="the full summary, metadata included, as JSON")
     i.set_defaults(func=cmd_inspect)
     return p
 
