@@ -171,6 +171,61 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def cmd_train(args) -> int:
+    from .learning.checkpoint import CheckpointError
+    from .learning.models import CNNConfig, WaveNetConfig
+    from .learning.train import TrainConfig, TrainingError, train
+    out = Path(args.out)
+    try:
+        check_writable(out)
+    except DatasetError as e:
+        raise CliError(f"--out: {e}") from None
+    if args.arch == "wavenet":
+        model_cfg = WaveNetConfig(channels=args.channels or 4, interleave=not args.two_channel,
+                                  readout=args.readout)
+    else:
+        model_cfg = CNNConfig()
+    cfg = TrainConfig(epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
+                      schedule=args.schedule, fresh_windows=args.fresh_windows, threads=args.threads)
+    try:
+        metrics = train(args.data, str(out), model_cfg, cfg, resume=args.resume, progress=not args.quiet,
+                        stop_after=args.stop_after)
+    except (DatasetError, TrainingError, CheckpointError) as e:
+        raise CliError(str(e)) from None
+    print(json.dumps({"model": str(out), **metrics}, indent=2))
+    return 0
+
+
+def cmd_predict(args) -> int:
+    from .learning.normalise import NormalisationError
+    from .learning.predictor import CheckpointError, Predictor
+    try:
+        check_writable(args.out)
+        arrays, _ = load_npz(args.windows, required=("u", "y"))
+        predictor = Predictor(args.model)
+    except (DatasetError, CheckpointError) as e:
+        raise CliError(str(e)) from None
+    import torch
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    try:
+        kp, ti = predictor.predict(arrays["u"], arrays["y"])
+    except NormalisationError as e:
+        raise CliError(f"{args.windows}: {e}") from None
+    dt = time.perf_counter() - t0
+    out = {"kp": kp, "ti": ti}
+    save_npz(args.out, out, {"model": str(args.model), "windows": str(args.windows),
+                             "experiment": predictor.experiment})
+    summary = {"out": str(args.out), "windows": int(len(kp)), "seconds": dt,
+               "ms_per_window": dt / len(kp) * 1e3}
+    if "kp" in arrays and "ti" in arrays and arrays["kp"].shape == kp.shape:
+        from .learning.train import relative_rms_pct
+        summary["kp_rms_pct"] = relative_rms_pct(arrays["kp"], kp)
+        summary["ti_rms_pct"] = relative_rms_pct(arrays["ti"], ti)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="Learned run-time re-tuning of a yaw-rate PI controller.")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -197,6 +252,37 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", required=True, help="output .npz file (written atomically)")
     d.add_argument("--speed", type=_finite, default=NOMINAL.speed_mps, help="longitudinal speed [m/s]")
     d.set_defaults(func=cmd_dataset)
+
+    t = sub.add_parser("train", help="train a WaveNet or CNN on an E1 dataset (90/10 split)",
+                       description="Adam, checkpoint every epoch to OUT and OUT.ckpt; --resume continues.")
+    t.add_argument("--arch", choices=("wavenet", "cnn"), required=True)
+    t.add_argument("--data", required=True, help="dataset .npz from `yaw-retuner dataset`")
+    t.add_argument("--out", required=True, help="model file to write (e.g. models/e1_wavenet.pt)")
+    t.add_argument("--epochs", type=_positive_int, default=50)
+    t.add_argument("--batch", type=_positive_int, default=128)
+    t.add_argument("--lr", type=_finite, default=1e-3)
+    t.add_argument("--schedule", choices=("cosine", "constant"), default="cosine")
+    t.add_argument("--seed", type=_nonneg_int, default=0)
+    t.add_argument("--threads", type=_positive_int, default=2)
+    t.add_argument("--channels", type=_positive_int, help="WaveNet channels (paper: 4)")
+    t.add_argument("--two-channel", action="store_true",
+                   help="WaveNet input as 2 channels of length N instead of the paper's interleaved 2N")
+    t.add_argument("--readout", choices=("last", "mean"), default="last",
+                   help="WaveNet readout: last entry (paper) or mean of the output sequence")
+    t.add_argument("--fresh-windows", action="store_true",
+                   help="draw new training windows from the twin every epoch (validation stays fixed)")
+    t.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
+    t.add_argument("--stop-after", type=_positive_int, help="stop after this many epochs of this run (resume later)")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_train)
+
+    pr = sub.add_parser("predict", help="gains for windows with a trained model",
+                        description="Reads u, y (M x N, rad and rad/s) and writes kp, ti (M).")
+    pr.add_argument("--model", required=True)
+    pr.add_argument("--windows", required=True)
+    pr.add_argument("--out", required=True)
+    pr.add_argument("--threads", type=_positive_int, default=1)
+    pr.set_defaults(func=cmd_predict)
 
     i = sub.add_parser("inspect", help="summarise a dataset or prediction .npz file")
     i.add_argument("file")

@@ -15,7 +15,7 @@ from .rule import DEFAULT_SPEC, LoopShapingSpec, tune
 from .signals import PRBS_BITS, PRBS_PERIOD, PRBS_TAPS, add_snr_noise, prbs_windows
 from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams, discrete_matrices, simulate_open_loop
 
-__all__ = ["E1Spec", "generate_e1"]
+__all__ = ["E1Spec", "generate_e1", "spec_from_dict", "generator_for"]
 
 
 @dataclass(frozen=True)
@@ -34,6 +34,15 @@ class E1Spec:
     mass_delta_range: tuple[float, float] = MASS_DELTA_RANGE
     vehicle: VehicleParams = field(default_factory=lambda: NOMINAL)
     rule: LoopShapingSpec = DEFAULT_SPEC
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "E1Spec":
+        d = dict(d)
+        d["vehicle"] = VehicleParams(**d["vehicle"])
+        d["rule"] = LoopShapingSpec(**d["rule"])
+        for k in ("prbs_taps", "mu_range", "mass_delta_range"):
+            d[k] = tuple(d[k])
+        return cls(**d)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -74,3 +83,18 @@ def generate_e1(scenarios: int, seed: int, spec: E1Spec = E1Spec(), chunk: int =
             progress(sl.stop - sl.start)
     return {"u": u, "y": y, "y_clean": y_clean, "kp": np.asarray(gains.kp), "ti": np.asarray(gains.ti),
             "mu": mu, "mass_delta": mass_delta, "prbs_offset": offset}
+
+
+def spec_from_dict(d: dict) -> E1Spec:
+    """The experiment spec stored in a dataset's or a model's metadata."""
+    if d.get("experiment") == "e1":
+        if d.get("spec_version") != E1Spec.spec_version:
+            raise ValueError(f"E1 spec version {d.get('spec_version')} is not {E1Spec.spec_version}")
+        return E1Spec.from_dict(d)
+    raise ValueError(f"unknown experiment {d.get('experiment')!r}")
+
+
+def generator_for(d: dict) -> Callable[[int, int], dict[str, np.ndarray]]:
+    """A function (scenarios, seed) → windows of the experiment described by the metadata `d`."""
+    spec = spec_from_dict(d)
+    return lambda m, seed: generate_e1(m, seed, spec)

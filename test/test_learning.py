@@ -1,0 +1,192 @@
+"""The learning layer: shapes, causality, normalisation, checkpoints, a training run that learns, resume."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from yaw_retuner.core import generate_e1
+from yaw_retuner.core.datasets import save_npz
+from yaw_retuner.core.experiments import E1Spec
+from yaw_retuner.learning.checkpoint import CheckpointError, load_checkpoint, resume_path, save_checkpoint
+from yaw_retuner.learning.models import CNN, CNNConfig, WaveNet, WaveNetConfig, build_model, config_from_dict
+from yaw_retuner.learning.normalise import NormalisationError, Normaliser
+from yaw_retuner.learning.predictor import Predictor
+from yaw_retuner.learning.train import TrainConfig, TrainingError, relative_rms_pct, train
+
+torch.set_num_threads(1)
+
+
+def test_paper_wavenet_size_and_receptive_field():
+    m = WaveNet(WaveNetConfig())
+    n_params = sum(p.numel() for p in m.parameters())
+    assert 2000 < n_params < 2200                           # "4 channels, ~2.1k parameters"
+    assert m.receptive_field == 1 + 4 * 1024 >= 2 * 250     # sees the whole interleaved window
+    x = torch.randn(3, 2, 250)
+    assert m(x).shape == (3, 2) and m.sequence(x).shape == (3, 2, 500)
+
+
+@pytest.mark.parametrize("cfg", [WaveNetConfig(), WaveNetConfig(interleave=False, channels=6, readout="mean")])
+def test_wavenet_is_causal(cfg):
+    torch.manual_seed(0)
+    m = WaveNet(cfg).eval()
+    x = torch.randn(1, 2, 250)
+    x2 = x.clone()
+    x2[0, :, 200:] += 1.0                                    # change the future from sample 200 on
+    t_cut = 400 if cfg.interleave else 200
+    with torch.no_grad():
+        a, b = m.sequence(x), m.sequence(x2)
+    assert torch.equal(a[..., :t_cut], b[..., :t_cut])
+    assert not torch.allclose(a[..., t_cut:], b[..., t_cut:])
+
+
+def test_wavenet_interleaves_u_and_y():
+    # With interleave, the first sequence entry sees u1 only, the second u1 and y1.
+    m = WaveNet(WaveNetConfig()).eval()
+    x = torch.zeros(1, 2, 250)
+    x2 = x.clone()
+    x2[0, 1, 0] = 1.0                                        # y1
+    with torch.no_grad():
+        a, b = m.sequence(x), m.sequence(x2)
+    assert torch.equal(a[..., 0], b[..., 0]) and not torch.equal(a[..., 1], b[..., 1])
+
+
+def test_cnn_layers_as_in_the_paper():
+    m = CNN(CNNConfig())
+    convs = [l for l in m.features if isinstance(l, torch.nn.Conv2d)]
+    assert [c.out_channels for c in convs] == [96, 48, 96]
+    assert [tuple(c.kernel_size) for c in convs] == [(2, 2), (120, 1), (20, 1)]
+    assert sum(isinstance(l, torch.nn.BatchNorm2d) for l in m.features) == 3
+    assert m.fc.in_features == 96 * (250 - 1 - 119 - 19)
+    assert m(torch.randn(4, 2, 250)).shape == (4, 2)
+
+
+def test_config_round_trip_and_rejection():
+    for cfg in (WaveNetConfig(channels=7), CNNConfig(dropout=0.3)):
+        from yaw_retuner.learning.models import config_to_dict
+        assert config_from_dict(config_to_dict(cfg)) == cfg
+    with pytest.raises(ValueError, match="unknown architecture"):
+        config_from_dict({"arch": "lstm"})
+    with pytest.raises(ValueError, match="unknown wavenet config"):
+        config_from_dict({"arch": "wavenet", "depth": 3})
+
+
+def test_normaliser_is_amplitude_invariant_and_round_trips():
+    d = generate_e1(50, seed=3)
+    norm = Normaliser.fit(d["kp"], d["ti"])
+    x1 = norm.inputs(d["u"], d["y"], 250)
+    x2 = norm.inputs(3.7 * d["u"], 3.7 * d["y"], 250)      # a linear plant: same gains at any amplitude
+    np.testing.assert_allclose(x1, x2, rtol=1e-6)
+    assert abs(float(np.median(np.sqrt(np.mean(x1[:, 1] ** 2, axis=1)))) - 1.0) < 0.1
+    kp, ti = norm.gains(norm.targets(d["kp"], d["ti"]))
+    np.testing.assert_allclose(kp, d["kp"], rtol=1e-6)
+    np.testing.assert_allclose(ti, d["ti"], rtol=1e-6)
+    t = norm.targets(d["kp"], d["ti"])
+    assert abs(t.mean()) < 1e-5 and abs(t.std() - 1) < 1e-4
+
+
+@pytest.mark.parametrize("u,y,match", [
+    (np.zeros((2, 249)), np.zeros((2, 249)), "250 samples"),
+    (np.zeros((2, 250)), np.zeros((3, 250)), "must both be"),
+    (np.full((1, 250), np.nan), np.zeros((1, 250)), "NaN"),
+    (np.ones((1, 250)), np.full((1, 250), np.inf), "NaN or inf"),
+    (np.zeros((1, 250)), np.zeros((1, 250)), "no excitation"),
+])
+def test_normaliser_rejects_bad_windows(u, y, match):
+    with pytest.raises(NormalisationError, match=match):
+        Normaliser(0, 1, 0, 1).inputs(u, y, 250)
+
+
+def test_overfits_one_batch():
+    torch.manual_seed(0)
+    d = generate_e1(64, seed=4)
+    norm = Normaliser.fit(d["kp"], d["ti"])
+    x = torch.from_numpy(norm.inputs(d["u"], d["y"], 250))
+    t = torch.from_numpy(norm.targets(d["kp"], d["ti"]))
+    for cfg, lr in ((WaveNetConfig(interleave=False, readout="mean", channels=8), 3e-3), (WaveNetConfig(), 1e-2)):
+        torch.manual_seed(0)
+        m = build_model(cfg)
+        opt = torch.optim.Adam(m.parameters(), lr=lr)
+        first = None
+        for _ in range(150):
+            loss = torch.nn.functional.mse_loss(m(x), t)
+            first = first if first is not None else loss.item()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        assert loss.item() < 0.05 * first, (cfg, first, loss.item())
+
+
+def test_relative_rms_is_the_papers_metric():
+    assert relative_rms_pct(np.array([1.0, 1.0]), np.array([1.0, 0.5])) == pytest.approx(100 / math.sqrt(2))
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    p = tmp_path_factory.mktemp("d") / "tiny.npz"
+    d = generate_e1(300, seed=5)
+    d.pop("y_clean")
+    save_npz(p, d, {"spec": E1Spec().to_dict(), "seed": 5})
+    return p
+
+
+SMALL = WaveNetConfig(interleave=False, readout="mean", channels=4, layers=6)
+
+
+def test_train_writes_a_loadable_model_and_resumes_identically(tiny_data, tmp_path):
+    cfg = TrainConfig(epochs=2, batch=64, threads=1, fresh_windows=True)
+    full = tmp_path / "full.pt"
+    train(str(tiny_data), str(full), SMALL, cfg, progress=False, log=lambda s: None)
+    part = tmp_path / "part.pt"
+    train(str(tiny_data), str(part), SMALL, cfg, progress=False, log=lambda s: None, stop_after=1)  # "interrupted"
+    assert len(torch.load(resume_path(part), weights_only=True)["log"]) == 1
+    assert resume_path(part).exists()
+    train(str(tiny_data), str(part), SMALL, cfg, resume=True, progress=False, log=lambda s: None)
+    a = torch.load(resume_path(full), weights_only=True)
+    b = torch.load(resume_path(part), weights_only=True)
+    assert len(b["log"]) == 2 and b["epoch"] == 2
+    for k in a["last_model"]:
+        assert torch.equal(a["last_model"][k], b["last_model"][k]), k    # resumed == uninterrupted
+    ck = load_checkpoint(full)
+    assert set(ck) >= {"model", "config", "normalisation", "experiment", "log", "metrics", "label_bounds", "train"}
+    assert ck["experiment"]["experiment"] == "e1" and ck["metrics"]["epochs"] == 2
+    assert "optimizer" not in ck                                            # the shipped file stays small
+    p = Predictor(full, experiment="e1", ts_s=0.02, window=250)
+    d = generate_e1(20, seed=6)
+    kp, ti = p.predict(d["u"], d["y"])
+    assert kp.shape == (20,) and np.all(kp > 0) and np.all(ti > 0)
+
+
+def test_resume_without_checkpoint_and_mismatched_window(tiny_data, tmp_path):
+    with pytest.raises(TrainingError, match="no checkpoint"):
+        train(str(tiny_data), str(tmp_path / "m.pt"), SMALL, TrainConfig(epochs=1), resume=True)
+    with pytest.raises(TrainingError, match="window"):
+        train(str(tiny_data), str(tmp_path / "m.pt"), WaveNetConfig(window=100), TrainConfig(epochs=1))
+
+
+def test_checkpoint_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="no such"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(CheckpointError, match="not a readable"):
+        load_checkpoint(bad)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, other)
+    with pytest.raises(CheckpointError, match="not a yaw_retuner model"):
+        load_checkpoint(other)
+    partial = tmp_path / "partial.pt"
+    save_checkpoint(partial, {"model": {}})
+    with pytest.raises(CheckpointError, match="lacks"):
+        load_checkpoint(partial)
+
+
+def test_predictor_refuses_a_mismatched_model(tiny_data, tmp_path):
+    m = tmp_path / "m.pt"
+    train(str(tiny_data), str(m), SMALL, TrainConfig(epochs=1, threads=1), progress=False, log=lambda s: None)
+    with pytest.raises(CheckpointError, match="experiment"):
+        Predictor(m, experiment="e2")
+    with pytest.raises(CheckpointError, match="Ts"):
+        Predictor(m, ts_s=0.01)
+    with pytest.raises(CheckpointError, match="samples"):
+        Predictor(m, window=500)

@@ -1,0 +1,61 @@
+"""Model files: a dict of primitives and tensors that loads with `torch.load(weights_only=True)`.
+
+Keys of a model file: format, version, model (state_dict), config (architecture), normalisation,
+experiment (the spec of the data it was trained on), train (training settings), log (one dict per epoch),
+metrics, label_bounds. The resume checkpoint `<model>.ckpt` adds the optimiser, scheduler and RNG state.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import tempfile
+import zipfile
+from pathlib import Path
+
+import torch
+
+__all__ = ["FORMAT", "VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "resume_path"]
+
+FORMAT = "yaw_retuner-model"
+VERSION = 1
+REQUIRED = ("model", "config", "normalisation", "experiment", "metrics", "label_bounds")
+
+
+class CheckpointError(ValueError):
+    """A model file that is missing, corrupt or not a yaw_retuner model."""
+
+
+def resume_path(model_path: str | os.PathLike) -> Path:
+    return Path(str(model_path) + ".ckpt")
+
+
+def save_checkpoint(path: str | os.PathLike, obj: dict) -> None:
+    """Atomic write: a crash mid-save leaves the previous file intact."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save({"format": FORMAT, "version": VERSION, **obj}, tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike, required: tuple[str, ...] = REQUIRED) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such model file")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, ValueError, OSError) as e:
+        raise CheckpointError(f"{path}: not a readable model file ({type(e).__name__}: {str(e)[:200]})") from e
+    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a yaw_retuner model file")
+    if obj.get("version") != VERSION:
+        raise CheckpointError(f"{path}: model file version {obj.get('version')}, this program reads {VERSION}")
+    missing = [k for k in required if k not in obj]
+    if missing:
+        raise CheckpointError(f"{path}: model file lacks {', '.join(missing)}")
+    return obj

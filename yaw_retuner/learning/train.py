@@ -1,0 +1,194 @@
+"""Training of the WaveNet and CNN on an E1 dataset: 90/10 split, Adam, checkpoint every epoch, resume.
+
+The model file keeps the weights of the best validation epoch; `<model>.ckpt` keeps everything needed to
+resume after an interruption (last weights, optimiser, scheduler, RNG states, log).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..core.datasets import load_npz
+from .checkpoint import CheckpointError, load_checkpoint, resume_path, save_checkpoint
+from .models import build_model, config_from_dict, config_to_dict
+from .normalise import Normaliser
+
+__all__ = ["TrainConfig", "TrainingError", "train", "relative_rms_pct"]
+
+
+class TrainingError(ValueError):
+    """Bad training input: a dataset that is not suitable, a resume that does not match."""
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 50
+    batch: int = 128
+    lr: float = 1e-3
+    beta1: float = 0.9
+    beta2: float = 0.999
+    schedule: str = "cosine"          # "cosine" decay to 0 over the epochs, or "constant"
+    seed: int = 0
+    val_fraction: float = 0.1
+    fresh_windows: bool = False       # draw new training windows from the twin every epoch
+    threads: int = 2
+
+
+def relative_rms_pct(true: np.ndarray, est: np.ndarray) -> float:
+    """The paper's metric: rms(1 − k/k̂)·100."""
+    return float(np.sqrt(np.mean((1.0 - np.asarray(true) / np.asarray(est)) ** 2)) * 100.0)
+
+
+def _split(m: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    perm = np.random.default_rng(seed).permutation(m)
+    n_val = max(1, int(round(m * val_fraction)))
+    return perm[n_val:], perm[:n_val]
+
+
+def _fresh_seed(seed: int, epoch: int) -> int:
+    return int(np.random.SeedSequence([seed, epoch, 0x5EED]).generate_state(1)[0])
+
+
+def _load_data(path: str) -> tuple[dict, dict]:
+    arrays, meta = load_npz(path, required=("u", "y", "kp", "ti"))
+    u, y = arrays["u"], arrays["y"]
+    if u.ndim != 2 or u.shape != y.shape or arrays["kp"].shape != (u.shape[0],) or arrays["ti"].shape != (u.shape[0],):
+        raise TrainingError(f"{path}: expected u, y (M, N) and kp, ti (M), got {u.shape}, {y.shape}, "
+                            f"{arrays['kp'].shape}, {arrays['ti'].shape}")
+    if "spec" not in meta:
+        raise TrainingError(f"{path}: no experiment metadata; make datasets with `yaw-retuner dataset`")
+    if u.shape[1] != meta["spec"]["window"]:
+        raise TrainingError(f"{path}: windows have {u.shape[1]} samples, metadata says {meta['spec']['window']}")
+    return arrays, meta
+
+
+def _evaluate(model: nn.Module, x: torch.Tensor, kp: np.ndarray, ti: np.ndarray, norm: Normaliser,
+              batch: int = 2048) -> tuple[float, float]:
+    model.eval()
+    with torch.no_grad():
+        z = torch.cat([model(x[i:i + batch]) for i in range(0, len(x), batch)]).numpy()
+    kp_hat, ti_hat = norm.gains(z)
+    return relative_rms_pct(kp, kp_hat), relative_rms_pct(ti, ti_hat)
+
+
+def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False,
+          log: Callable[[str], None] = lambda s: print(s, file=sys.stderr), progress: bool = True,
+          stop_after: int | None = None) -> dict:
+    """Train and write `out` (best weights) and `out.ckpt` (resume state). Returns the metrics.
+
+    `stop_after` ends this run after that many epochs (time-boxed sessions); `resume` continues it.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    ckpt_path = resume_path(out)
+    torch.set_num_threads(cfg.threads)
+    arrays, meta = _load_data(data)
+    spec = meta["spec"]
+    state = None
+    if resume:
+        if not ckpt_path.exists():
+            raise TrainingError(f"--resume: no checkpoint {ckpt_path}")
+        try:
+            state = load_checkpoint(ckpt_path, required=("last_model", "optimizer", "epoch", "train"))
+        except CheckpointError as e:
+            raise TrainingError(f"--resume: {e}") from e
+        if state["experiment"] != spec:
+            raise TrainingError(f"--resume: {ckpt_path} was trained on another experiment spec than {data}")
+        model_cfg = config_from_dict(state["config"])
+        cfg = TrainConfig(**{**state["train"], "epochs": cfg.epochs, "threads": cfg.threads})
+    if model_cfg.window != spec["window"]:
+        raise TrainingError(f"model window {model_cfg.window} != dataset window {spec['window']}")
+
+    tr_idx, va_idx = _split(len(arrays["kp"]), cfg.val_fraction, cfg.seed)
+    norm = Normaliser.fit(arrays["kp"][tr_idx], arrays["ti"][tr_idx]) if state is None else \
+        Normaliser.from_dict(state["normalisation"])
+    x_all = torch.from_numpy(norm.inputs(arrays["u"], arrays["y"], spec["window"]))
+    t_all = torch.from_numpy(norm.targets(arrays["kp"], arrays["ti"]))
+    x_va, kp_va, ti_va = x_all[va_idx], arrays["kp"][va_idx], arrays["ti"][va_idx]
+    x_tr, t_tr = x_all[tr_idx], t_all[tr_idx]
+    bounds = {"kp": [float(arrays["kp"].min()), float(arrays["kp"].max())],
+              "ti": [float(arrays["ti"].min()), float(arrays["ti"].max())]}
+
+    torch.manual_seed(cfg.seed)
+    model = build_model(model_cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
+    if cfg.schedule not in ("cosine", "constant"):
+        raise TrainingError(f"schedule must be 'cosine' or 'constant', got {cfg.schedule!r}")
+    sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs) if cfg.schedule == "cosine"
+             else torch.optim.lr_scheduler.ConstantLR(opt, factor=1.0, total_iters=0))
+    history: list[dict] = []
+    start_epoch, best, best_weights, elapsed = 0, math.inf, None, 0.0
+    if state is not None:
+        model.load_state_dict(state["last_model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        history, start_epoch = list(state["log"]), int(state["epoch"])
+        best, best_weights, elapsed = float(state["best_val"]), state["model"], float(state["train_seconds"])
+        log(f"resuming {out} at epoch {start_epoch}/{cfg.epochs} (best val {best:.3f})")
+    if start_epoch >= cfg.epochs:
+        log(f"{out}: already trained for {start_epoch} epochs")
+
+    loss_fn = nn.MSELoss()
+    gen_fresh = None
+    if cfg.fresh_windows:
+        from ..core.experiments import generator_for
+        gen_fresh = generator_for(spec)
+    last_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
+    for epoch in range(start_epoch, last_epoch):
+        t0 = time.perf_counter()
+        if gen_fresh is not None and epoch > 0:
+            d = gen_fresh(len(tr_idx), _fresh_seed(cfg.seed, epoch))
+            x_tr = torch.from_numpy(norm.inputs(d["u"], d["y"], spec["window"]))
+            t_tr = torch.from_numpy(norm.targets(d["kp"], d["ti"]))
+        model.train()
+        order = torch.randperm(len(x_tr))
+        total, count = 0.0, 0
+        bar = tqdm(range(0, len(order), cfg.batch), desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
+                   file=sys.stderr, disable=not progress, unit="batch")
+        for i in bar:
+            idx = order[i:i + cfg.batch]
+            loss = loss_fn(model(x_tr[idx]), t_tr[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(idx)
+            count += len(idx)
+            if (i // cfg.batch) % 20 == 0:
+                bar.set_postfix(loss=f"{total / count:.4f}")
+        bar.close()
+        sched.step()
+        kp_pct, ti_pct = _evaluate(model, x_va, kp_va, ti_va, norm)
+        dt = time.perf_counter() - t0
+        elapsed += dt
+        history.append({"epoch": epoch + 1, "train_loss": total / count, "val_kp_pct": kp_pct,
+                        "val_ti_pct": ti_pct, "lr": opt.param_groups[0]["lr"], "seconds": dt})
+        score = kp_pct + ti_pct
+        if score < best:
+            best = score
+            best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        log(f"epoch {epoch + 1}/{cfg.epochs}  train loss {total / count:.5f}  val rms kp {kp_pct:.3f} %  "
+            f"Ti {ti_pct:.3f} %  ({dt:.0f} s)")
+        best_entry = min(history, key=lambda h: h["val_kp_pct"] + h["val_ti_pct"])
+        common = {"model": best_weights, "config": config_to_dict(model_cfg), "normalisation": norm.to_dict(),
+                  "experiment": spec, "train": asdict(cfg), "log": history, "label_bounds": bounds,
+                  "dataset": {"path": str(data), "seed": meta.get("seed"), "scenarios": len(arrays["kp"])},
+                  "metrics": {"val_kp_rms_pct": best_entry["val_kp_pct"], "val_ti_rms_pct": best_entry["val_ti_pct"],
+                              "best_epoch": best_entry["epoch"], "epochs": epoch + 1, "train_seconds": elapsed,
+                              "parameters": sum(p.numel() for p in model.parameters())}}
+        save_checkpoint(ckpt_path, {**common, "last_model": model.state_dict(), "optimizer": opt.state_dict(),
+                                    "scheduler": sched.state_dict(),
+                                    "epoch": epoch + 1, "torch_rng": torch.get_rng_state(),
+                                    "best_val": best, "train_seconds": elapsed})
+        save_checkpoint(out, common)
+    final = load_checkpoint(out)
+    return final["metrics"]
