@@ -201,8 +201,11 @@ def cmd_predict(args) -> int:
     from .learning.predictor import CheckpointError, Predictor
     try:
         check_writable(args.out)
-        arrays, _ = load_npz(args.windows, required=("u", "y"))
-        predictor = Predictor(args.model)
+        arrays, meta = load_npz(args.windows, required=("u", "y"))
+        spec = meta.get("spec", {})
+        # Windows made by `yaw-retuner dataset` say what they are: the model must match them.
+        predictor = Predictor(args.model, experiment=spec.get("experiment"),
+                              ts_s=spec.get("vehicle", {}).get("ts_s"), window=spec.get("window"))
     except (DatasetError, CheckpointError) as e:
         raise CliError(str(e)) from None
     import torch
@@ -223,6 +226,50 @@ def cmd_predict(args) -> int:
         summary["kp_rms_pct"] = relative_rms_pct(arrays["kp"], kp)
         summary["ti_rms_pct"] = relative_rms_pct(arrays["ti"], ti)
     print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .core.experiments import spec_from_dict
+    from .evaluation import evaluate, write_results
+    from .learning.checkpoint import CheckpointError
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out: {out} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise CliError(f"--out: cannot write to {out}: {e}") from None
+    models = {}
+    for name, path in (("CNN", args.cnn), ("WN", args.wavenet), ("WN-paper", args.wavenet_paper)):
+        if path:
+            if not Path(path).is_file():
+                raise CliError(f"no such model file: {path}")
+            models[name] = path
+    baselines = tuple(b for b in ("GB", "BB", "VRFT") if b.lower() not in args.skip)
+    if args.test:
+        try:
+            test, meta = load_npz(args.test, required=("u", "y", "kp", "ti", "mu", "mass_delta"))
+            spec = spec_from_dict(meta["spec"])
+        except (DatasetError, KeyError, ValueError) as e:
+            raise CliError(f"--test: {e}") from None
+        seed = int(meta.get("seed", args.seed))
+    else:
+        spec, seed = E1Spec(), args.seed
+        test = generate_e1(args.scenarios, seed, spec)
+    if args.limit:
+        test = {k: v[:args.limit] for k, v in test.items()}
+    t0 = time.perf_counter()
+    try:
+        res = evaluate(test, spec, models, baselines, seed)
+    except CheckpointError as e:
+        raise CliError(str(e)) from None
+    files = write_results(res, out)
+    print((out / "table.md").read_text(), end="")
+    print(f"{len(test['kp'])} test windows, {time.perf_counter() - t0:.0f} s; wrote {', '.join(files)} to {out}")
     return 0
 
 
@@ -283,6 +330,20 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--out", required=True)
     pr.add_argument("--threads", type=_positive_int, default=1)
     pr.set_defaults(func=cmd_predict)
+
+    ev = sub.add_parser("evaluate", help="the paper's Table II and Figs. 5-7 on an E1 test set",
+                        description="GB, BB, VRFT and the given models on the same test windows; writes a "
+                                    "results folder (table.md, PNG figures, JSON).")
+    ev.add_argument("--out", default="results/e1", help="results folder (default results/e1)")
+    ev.add_argument("--test", help="test set .npz (default: generate --scenarios windows with --seed)")
+    ev.add_argument("--scenarios", type=_positive_int, default=1000)
+    ev.add_argument("--seed", type=_nonneg_int, default=2, help="test-set seed (default 2; training uses 1)")
+    ev.add_argument("--wavenet", help="WaveNet model file (row WN)")
+    ev.add_argument("--wavenet-paper", help="paper-size WaveNet model file (row WN-paper)")
+    ev.add_argument("--cnn", help="CNN model file (row CNN)")
+    ev.add_argument("--skip", nargs="*", default=[], choices=("gb", "bb", "vrft"), help="baselines to leave out")
+    ev.add_argument("--limit", type=_positive_int, help="use only the first N test windows")
+    ev.set_defaults(func=cmd_evaluate)
 
     i = sub.add_parser("inspect", help="summarise a dataset or prediction .npz file")
     i.add_argument("file")

@@ -15,7 +15,7 @@ from .rule import DEFAULT_SPEC, LoopShapingSpec, tune
 from .signals import PRBS_BITS, PRBS_PERIOD, PRBS_TAPS, add_snr_noise, prbs_windows
 from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams, discrete_matrices, simulate_open_loop
 
-__all__ = ["E1Spec", "generate_e1", "spec_from_dict", "generator_for"]
+__all__ = ["E1Spec", "generate_e1", "e1_windows", "spec_from_dict", "generator_for"]
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,13 @@ def generate_e1(scenarios: int, seed: int, spec: E1Spec = E1Spec(), chunk: int =
     if not np.all(gains.feasible):
         bad = np.flatnonzero(~gains.feasible)[0]
         raise ValueError(f"rule infeasible for mu={mu[bad]:.4g}, mass_delta={mass_delta[bad]:.4g}")
+    u, y, y_clean = _windows(mu, mass_delta, offset, rng, spec, chunk, progress)
+    return {"u": u, "y": y, "y_clean": y_clean, "kp": np.asarray(gains.kp), "ti": np.asarray(gains.ti),
+            "mu": mu, "mass_delta": mass_delta, "prbs_offset": offset}
+
+
+def _windows(mu, mass_delta, offset, rng, spec: E1Spec, chunk: int = 8192, progress=None):
+    m, n = len(mu), spec.window
     u = prbs_windows(offset, n, spec.amplitude_rad)
     y_clean = np.empty((m, n))
     y = np.empty((m, n))
@@ -81,8 +88,17 @@ def generate_e1(scenarios: int, seed: int, spec: E1Spec = E1Spec(), chunk: int =
         y[sl] = add_snr_noise(y_clean[sl], spec.snr_db, rng.standard_normal((sl.stop - sl.start, n)))
         if progress is not None:
             progress(sl.stop - sl.start)
-    return {"u": u, "y": y, "y_clean": y_clean, "kp": np.asarray(gains.kp), "ti": np.asarray(gains.ti),
-            "mu": mu, "mass_delta": mass_delta, "prbs_offset": offset}
+    return u, y, y_clean
+
+
+def e1_windows(mu, mass_delta, seed: int, spec: E1Spec = E1Spec()) -> tuple[np.ndarray, np.ndarray]:
+    """New E1 windows (u, y) of given plants: another PRBS offset and fresh noise — e.g. the separate
+    validation experiment the black-box workflow selects its model on."""
+    mu, mass_delta = np.atleast_1d(np.asarray(mu, float)), np.atleast_1d(np.asarray(mass_delta, float))
+    rng = np.random.default_rng(seed)
+    offset = rng.integers(0, spec.prbs_period, len(mu))
+    u, y, _ = _windows(mu, mass_delta, offset, rng, spec)
+    return u, y
 
 
 def spec_from_dict(d: dict) -> E1Spec:
