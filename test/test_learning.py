@@ -51,6 +51,14 @@ def test_wavenet_interleaves_u_and_y():
     assert torch.equal(a[..., 0], b[..., 0]) and not torch.equal(a[..., 1], b[..., 1])
 
 
+def test_parallel_wavenets_are_two_single_output_nets():
+    m = build_model(WaveNetConfig(separate=True))
+    assert len(m.nets) == 2 and all(n.cfg.outputs == 1 for n in m.nets)
+    assert m(torch.randn(2, 2, 250)).shape == (2, 2)
+    assert sum(p.numel() for p in m.parameters()) == 2 * sum(p.numel() for p in WaveNet(
+        WaveNetConfig(outputs=1)).parameters())
+
+
 def test_cnn_layers_as_in_the_paper():
     m = CNN(CNNConfig())
     convs = [l for l in m.features if isinstance(l, torch.nn.Conv2d)]
@@ -190,3 +198,17 @@ def test_predictor_refuses_a_mismatched_model(tiny_data, tmp_path):
         Predictor(m, ts_s=0.01)
     with pytest.raises(CheckpointError, match="samples"):
         Predictor(m, window=500)
+
+
+@pytest.mark.parametrize("cfg", [WaveNetConfig(), WaveNetConfig(interleave=False, readout="mean", channels=6),
+                                 CNNConfig(filters=(8, 4, 8))])
+def test_optimised_predictor_equals_the_eager_model(tiny_data, tmp_path, cfg):
+    m = tmp_path / "m.pt"
+    train(str(tiny_data), str(m), cfg, TrainConfig(epochs=1, threads=1), progress=False, log=lambda s: None)
+    fast, eager = Predictor(m), Predictor(m, optimise=False)
+    assert fast._forward is not fast.model                     # the traced path is in use
+    d = generate_e1(70, seed=8)
+    for n in (1, 3, 70):
+        a, b = fast.predict(d["u"][:n], d["y"][:n]), eager.predict(d["u"][:n], d["y"][:n])
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-5)
+        np.testing.assert_allclose(a[1], b[1], rtol=1e-5)

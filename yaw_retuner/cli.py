@@ -133,7 +133,31 @@ def cmd_dataset(args) -> int:
     return 0
 
 
+def _inspect_model(args) -> int:
+    from .learning.checkpoint import CheckpointError, load_checkpoint
+    try:
+        ck = load_checkpoint(args.file)
+    except CheckpointError as e:
+        raise CliError(str(e)) from None
+    info = {"file": str(args.file), "config": ck["config"], "metrics": ck["metrics"],
+            "experiment": ck["experiment"].get("experiment"), "train": ck.get("train"),
+            "dataset": ck.get("dataset"), "label_bounds": ck["label_bounds"]}
+    if args.json:
+        info["log"] = ck.get("log")
+        print(json.dumps(info, indent=2))
+        return 0
+    m, c = ck["metrics"], ck["config"]
+    print(f"{args.file}: {c['arch']} ({m['parameters']:,} parameters), trained on {info['experiment']}")
+    print("  config: " + ", ".join(f"{k}={v}" for k, v in c.items() if k != "arch"))
+    print(f"  validation rms(1 - k/k^): kp {m['val_kp_rms_pct']:.3f} %, Ti {m['val_ti_rms_pct']:.3f} % "
+          f"(best epoch {m['best_epoch']} of {m['epochs']})")
+    print(f"  training time {m['train_seconds'] / 60:.1f} min")
+    return 0
+
+
 def cmd_inspect(args) -> int:
+    if str(args.file).endswith((".pt", ".ckpt")):
+        return _inspect_model(args)
     try:
         arrays, meta = load_npz(args.file)
     except DatasetError as e:
@@ -182,7 +206,7 @@ def cmd_train(args) -> int:
         raise CliError(f"--out: {e}") from None
     if args.arch == "wavenet":
         model_cfg = WaveNetConfig(channels=args.channels or 4, interleave=not args.two_channel,
-                                  readout=args.readout)
+                                  readout=args.readout, separate=args.separate)
     else:
         model_cfg = CNNConfig()
     cfg = TrainConfig(epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
@@ -316,6 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="WaveNet input as 2 channels of length N instead of the paper's interleaved 2N")
     t.add_argument("--readout", choices=("last", "mean"), default="last",
                    help="WaveNet readout: last entry (paper) or mean of the output sequence")
+    t.add_argument("--separate", action="store_true",
+                   help="two single-output WaveNets, one per gain, as in the paper (default: one net, two outputs)")
     t.add_argument("--fresh-windows", action="store_true",
                    help="draw new training windows from the twin every epoch (validation stays fixed)")
     t.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
@@ -345,7 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--limit", type=_positive_int, help="use only the first N test windows")
     ev.set_defaults(func=cmd_evaluate)
 
-    i = sub.add_parser("inspect", help="summarise a dataset or prediction .npz file")
+    i = sub.add_parser("inspect", help="summarise a dataset or prediction .npz file, or a model .pt file")
     i.add_argument("file")
     i.add_argument("--json", action="store_true", help="the full summary, metadata included, as JSON")
     i.set_defaults(func=cmd_inspect)

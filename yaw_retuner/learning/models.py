@@ -11,7 +11,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["WaveNetConfig", "CNNConfig", "WaveNet", "CNN", "build_model", "config_from_dict"]
+__all__ = ["WaveNetConfig", "CNNConfig", "WaveNet", "ParallelWaveNets", "CNN", "build_model", "config_from_dict",
+           "config_to_dict"]
 
 
 @dataclass
@@ -27,6 +28,7 @@ class WaveNetConfig:
     outputs: int = 2
     interleave: bool = True      # paper: one sequence of length 2N; False: u and y as 2 channels of length N
     readout: str = "last"        # paper: "last"; "mean": average of the output sequence over time
+    separate: bool = False       # paper: two WaveNets in parallel, one per gain; False: one with two outputs
 
 
 @dataclass
@@ -120,6 +122,20 @@ class CNN(nn.Module):
         return self.fc(self.dropout(z.flatten(1)))
 
 
+class ParallelWaveNets(nn.Module):
+    """The paper's arrangement: one single-output WaveNet per gain, trained together."""
+
+    def __init__(self, cfg: WaveNetConfig):
+        super().__init__()
+        from dataclasses import replace
+        self.cfg = cfg
+        one = replace(cfg, outputs=1, separate=False)
+        self.nets = nn.ModuleList(WaveNet(one) for _ in range(cfg.outputs))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([net(x) for net in self.nets], dim=1)
+
+
 def config_from_dict(d: dict):
     d = dict(d)
     arch = d.get("arch")
@@ -137,7 +153,9 @@ def config_from_dict(d: dict):
 
 
 def build_model(cfg) -> nn.Module:
-    return WaveNet(cfg) if cfg.arch == "wavenet" else CNN(cfg)
+    if cfg.arch == "cnn":
+        return CNN(cfg)
+    return ParallelWaveNets(cfg) if cfg.separate else WaveNet(cfg)
 
 
 def config_to_dict(cfg) -> dict:

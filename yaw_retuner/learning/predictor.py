@@ -19,7 +19,7 @@ __all__ = ["Predictor", "CheckpointError"]
 
 class Predictor:
     def __init__(self, path: str | os.PathLike, experiment: str | None = None, ts_s: float | None = None,
-                 window: int | None = None) -> None:
+                 window: int | None = None, optimise: bool = True) -> None:
         ck = load_checkpoint(path)
         try:
             self.config = config_from_dict(ck["config"])
@@ -29,6 +29,9 @@ class Predictor:
         except (ValueError, KeyError, TypeError, RuntimeError) as e:
             raise CheckpointError(f"{path}: inconsistent model file ({str(e)[:200]})") from e
         self.model.eval()
+        self._forward = self.model
+        if optimise:
+            self._forward = self._traced()
         self.path = str(path)
         self.spec = ck["experiment"]
         self.metrics = ck["metrics"]
@@ -43,9 +46,26 @@ class Predictor:
         if window is not None and window != self.window:
             raise CheckpointError(f"{path}: trained on windows of {self.window} samples, expected {window}")
 
+    def _traced(self):
+        # TorchScript trace + freeze: ~30 % less per-call overhead for the tuner's one-window calls.
+        # The eager model stays the reference; a test checks both agree for several batch sizes.
+        import warnings
+        example = torch.zeros(1, 2, self.model.cfg.window)
+        try:
+            with warnings.catch_warnings(), torch.inference_mode():
+                warnings.simplefilter("ignore")
+                traced = torch.jit.optimize_for_inference(torch.jit.trace(self.model, example))
+                traced(example)
+            return traced
+        except (RuntimeError, TypeError):
+            return self.model
+
     def predict(self, u: np.ndarray, y: np.ndarray, batch: int = 4096) -> tuple[np.ndarray, np.ndarray]:
         """kp, Ti (M,) for u, y of shape (M, N) or (N,) in rad and rad/s; raises NormalisationError."""
         x = torch.from_numpy(self.normaliser.inputs(u, y, self.window))
-        with torch.no_grad():
-            z = torch.cat([self.model(x[i:i + batch]) for i in range(0, len(x), batch)]).numpy()
+        with torch.inference_mode():
+            if len(x) <= batch:
+                z = self._forward(x).numpy()
+            else:
+                z = torch.cat([self._forward(x[i:i + batch]) for i in range(0, len(x), batch)]).numpy()
         return self.normaliser.gains(z)

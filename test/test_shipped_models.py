@@ -1,0 +1,40 @@
+"""The models shipped in models/ still meet the metrics recorded in them, on fresh windows.
+
+Fresh seed (neither the training seed 1 nor the test seed 2), so this checks generalisation over PRBS
+phases and noise, not memory. Tolerance: the rms of 2,000 windows has a sampling spread of a few %;
+1.15 x the recorded validation figure leaves room for that and for heavy tails, while any broken
+normalisation, weights or architecture gives many times the figure.
+"""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from yaw_retuner.core import generate_e1
+from yaw_retuner.learning.predictor import Predictor
+from yaw_retuner.learning.train import relative_rms_pct
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+SHIPPED = ["e1_wavenet.pt", "e1_wavenet_paper.pt", "e1_cnn.pt"]
+
+
+@pytest.fixture(scope="module")
+def fresh():
+    return generate_e1(2000, seed=424_242)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_model_meets_its_recorded_metric(name, fresh):
+    import torch
+    torch.set_num_threads(2)
+    path = MODELS / name
+    assert path.is_file(), f"{path} is not in the repository"
+    p = Predictor(path, experiment="e1", ts_s=0.02, window=250)
+    kp, ti = p.predict(fresh["u"], fresh["y"])
+    rec = p.metrics
+    assert rec["epochs"] >= 1 and rec["train_seconds"] > 0
+    assert relative_rms_pct(fresh["kp"], kp) <= 1.15 * rec["val_kp_rms_pct"]
+    assert relative_rms_pct(fresh["ti"], ti) <= 1.15 * rec["val_ti_rms_pct"]
+    # Estimates stay inside the range of the training labels (give or take the error).
+    lo, hi = rec_bounds = p.label_bounds["kp"]
+    assert np.all(kp > 0.9 * lo) and np.all(kp < 1.1 * hi), rec_bounds
