@@ -27,6 +27,22 @@ def test_core_sources_import_neither_rclpy_nor_torch():
         assert not bad, f"{f.relative_to(PKG)} imports {bad}"
 
 
+def test_identification_is_torch_and_ros_free_and_torch_stays_in_learning():
+    for f in sorted((PKG / "identification").rglob("*.py")):
+        assert not _imports(f) & FORBIDDEN_IN_CORE, f
+    for f in sorted(PKG.rglob("*.py")):
+        rel = f.relative_to(PKG)
+        if rel.parts[0] in ("learning", "nodes") or rel.name in ("evaluation.py", "cli.py"):
+            continue
+        assert "torch" not in _imports(f), f"{rel} imports torch"
+
+
+def test_every_subpackage_is_a_regular_package():
+    # find_packages() in setup.py skips folders without __init__.py: colcon would install without them.
+    for d in (p for p in PKG.rglob("*") if p.is_dir() and p.name != "__pycache__"):
+        assert (d / "__init__.py").is_file(), d
+
+
 def test_importing_core_and_cli_loads_neither_rclpy_nor_torch():
     code = ("import sys, yaw_retuner.core, yaw_retuner.cli; "
             "print(','.join(m for m in ('rclpy', 'torch') if m in sys.modules))")

@@ -1,0 +1,1 @@
+"""Learning layer: the only place that imports torch. WaveNet and CNN, normalisation, training, inference."""
