@@ -21,7 +21,7 @@ from .core import (DEFAULT_SPEC, NOMINAL, E1Spec, LoopShapingSpec, discrete_matr
 from .core.datasets import DatasetError, check_writable, load_npz, save_npz
 
 PROG = "yaw-retuner"
-EXPERIMENTS = ("e1",)
+EXPERIMENTS = ("e1", "e2")
 
 
 class CliError(Exception):
@@ -108,16 +108,25 @@ def _progress(total: int, desc: str):
 
 def cmd_dataset(args) -> int:
     params = _vehicle(args.speed)
+    if not 0.0 <= args.dither_deg <= 5.0:
+        raise CliError(f"--dither-deg must lie in [0, 5], got {args.dither_deg}")
+    if args.dither_deg and args.experiment != "e2":
+        raise CliError("--dither-deg applies to the closed-loop experiment e2 only")
     out = Path(args.out)
     try:
         check_writable(out)
     except DatasetError as e:
         raise CliError(f"--out: {e}") from None
     t0 = time.perf_counter()
-    spec = E1Spec(vehicle=params)
-    with _progress(args.scenarios, f"E1 {args.scenarios} scenarios") as bar:
-        data = generate_e1(args.scenarios, args.seed, spec, progress=bar.update)
-    data.pop("y_clean")   # derivable from u and Θ; keeps the file at the documented size
+    if args.experiment == "e1":
+        spec, gen = E1Spec(vehicle=params), generate_e1
+    else:
+        from .core.e2 import E2Spec, generate_e2
+        spec, gen = E2Spec(vehicle=params, dither_amplitude_rad=math.radians(args.dither_deg)), generate_e2
+    with _progress(args.scenarios, f"{args.experiment.upper()} {args.scenarios} scenarios") as bar:
+        data = gen(args.scenarios, args.seed, spec, progress=bar.update)
+    for derivable in ("y_clean", "reference"):   # from u, Θ and the seed; keeps files at the documented size
+        data.pop(derivable, None)
     meta = {"spec": spec.to_dict(), "seed": args.seed, "scenarios": args.scenarios,
             "generator": f"{PROG} {__version__}", "units": {"u": "rad", "y": "rad/s", "ti": "s",
                                                             "mass_delta": "kg"}}
@@ -183,8 +192,9 @@ def cmd_inspect(args) -> int:
         print(f"  median rms of y: {summary['y_rms_median']:.4g} rad/s")
     spec = meta.get("spec", {})
     if spec:
+        noise = f"SNR {spec['snr_db']} dB" if "snr_db" in spec else f"noise σ {spec.get('noise_std')} rad/s"
         print(f"  experiment {spec.get('experiment')} v{spec.get('spec_version')}, seed {meta.get('seed')}, "
-              f"N = {spec.get('window')}, SNR {spec.get('snr_db')} dB, speed {spec.get('vehicle', {}).get('speed_mps')} m/s")
+              f"N = {spec.get('window')}, {noise}, speed {spec.get('vehicle', {}).get('speed_mps')} m/s")
     return 0
 
 
@@ -315,13 +325,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_rule)
 
     d = sub.add_parser("dataset", help="generate a dataset of (steer, yaw rate) windows and rule gains",
-                       description="E1: open-loop PRBS windows of the perturbed twin, labelled R(Θ true). "
-                                   "Same seed, same file.")
+                       description="E1: open-loop PRBS windows of the perturbed twin; E2: closed-loop windows "
+                                   "of the loop the nodes run. Labels R(Θ true). Same seed, same file.")
     d.add_argument("--experiment", choices=EXPERIMENTS, required=True, help="experiment (DESIGN.md §3)")
     d.add_argument("--scenarios", type=_positive_int, required=True, help="number of windows M")
     d.add_argument("--seed", type=_nonneg_int, required=True, help="seed of the random generator")
     d.add_argument("--out", required=True, help="output .npz file (written atomically)")
     d.add_argument("--speed", type=_finite, default=NOMINAL.speed_mps, help="longitudinal speed [m/s]")
+    d.add_argument("--dither-deg", type=_finite, default=0.0,
+                   help="E2 only: amplitude of a PRBS dither added to the steer [deg] (default 0: none)")
     d.set_defaults(func=cmd_dataset)
 
     t = sub.add_parser("train", help="train a WaveNet or CNN on an E1 dataset (90/10 split)",

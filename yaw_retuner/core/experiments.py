@@ -101,16 +101,21 @@ def e1_windows(mu, mass_delta, seed: int, spec: E1Spec = E1Spec()) -> tuple[np.n
     return u, y
 
 
-def spec_from_dict(d: dict) -> E1Spec:
-    """The experiment spec stored in a dataset's or a model's metadata."""
-    if d.get("experiment") == "e1":
-        if d.get("spec_version") != E1Spec.spec_version:
-            raise ValueError(f"E1 spec version {d.get('spec_version')} is not {E1Spec.spec_version}")
-        return E1Spec.from_dict(d)
-    raise ValueError(f"unknown experiment {d.get('experiment')!r}")
+def spec_from_dict(d: dict):
+    """The experiment spec (E1Spec or E2Spec) stored in a dataset's or a model's metadata."""
+    from .e2 import E2Spec
+    cls = {"e1": E1Spec, "e2": E2Spec}.get(d.get("experiment"))
+    if cls is None:
+        raise ValueError(f"unknown experiment {d.get('experiment')!r}")
+    if d.get("spec_version") != cls.spec_version:
+        raise ValueError(f"{cls.experiment} spec version {d.get('spec_version')} is not {cls.spec_version}")
+    return cls.from_dict(d)
 
 
 def generator_for(d: dict) -> Callable[[int, int], dict[str, np.ndarray]]:
     """A function (scenarios, seed) → windows of the experiment described by the metadata `d`."""
+    from .e2 import E2Spec, generate_e2
     spec = spec_from_dict(d)
+    if isinstance(spec, E2Spec):
+        return lambda m, seed: generate_e2(m, seed, spec)
     return lambda m, seed: generate_e1(m, seed, spec)

@@ -36,9 +36,18 @@ class Normaliser:
     mode: str = "per-window-steer-rms"
 
     @classmethod
-    def fit(cls, kp: np.ndarray, ti: np.ndarray) -> "Normaliser":
+    def fit(cls, kp: np.ndarray, ti: np.ndarray, u: np.ndarray | None = None,
+            y: np.ndarray | None = None) -> "Normaliser":
+        """Target statistics from the labels; with windows, also the yaw-rate/steer rms ratio G (closed-loop
+        data have a larger one than E1's PRBS)."""
         lk, lt = np.log(np.asarray(kp, float)), np.log(np.asarray(ti, float))
-        return cls(float(lk.mean()), float(lk.std()), float(lt.mean()), float(lt.std()))
+        extra = {}
+        if u is not None and y is not None:
+            su = np.sqrt(np.mean(np.square(u), axis=1))
+            sy = np.sqrt(np.mean(np.square(y), axis=1))
+            ok = su > MIN_STEER_RMS
+            extra["y_per_u"] = float(np.median(sy[ok] / su[ok]))
+        return cls(float(lk.mean()), float(lk.std()), float(lt.mean()), float(lt.std()), **extra)
 
     @classmethod
     def from_dict(cls, d: dict) -> "Normaliser":

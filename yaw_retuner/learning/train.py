@@ -109,7 +109,8 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         raise TrainingError(f"model window {model_cfg.window} != dataset window {spec['window']}")
 
     tr_idx, va_idx = _split(len(arrays["kp"]), cfg.val_fraction, cfg.seed)
-    norm = Normaliser.fit(arrays["kp"][tr_idx], arrays["ti"][tr_idx]) if state is None else \
+    norm = Normaliser.fit(arrays["kp"][tr_idx], arrays["ti"][tr_idx], arrays["u"][tr_idx], arrays["y"][tr_idx]) \
+        if state is None else \
         Normaliser.from_dict(state["normalisation"])
     x_all = torch.from_numpy(norm.inputs(arrays["u"], arrays["y"], spec["window"]))
     t_all = torch.from_numpy(norm.targets(arrays["kp"], arrays["ti"]))
