@@ -136,3 +136,14 @@ def test_vrft_on_the_twin_is_biased_like_the_paper(e1):
         et.append(1 - e1["ti"][i] / f.ti)
     rk, rt = np.sqrt(np.mean(np.square(ek))) * 100, np.sqrt(np.mean(np.square(et))) * 100
     assert 1 < rk < 8 and 12 < rt < 35                        # paper: 3.80 % and 22.79 %
+
+
+def test_graybox_with_initial_state_on_closed_loop_windows():
+    from yaw_retuner.core.e2 import generate_e2
+    d = generate_e2(4, seed=2)
+    for i in range(4):
+        f = graybox_fit(d["u"][i], d["y_clean"][i], estimate_x0=True)     # a running loop: x0 != 0
+        assert f.mu == pytest.approx(d["mu"][i], rel=1e-6)
+        assert f.mass_delta == pytest.approx(d["mass_delta"][i], rel=1e-4, abs=1e-2)
+        assert f.rms_residual < 1e-9
+        assert graybox_fit(d["u"][i], d["y_clean"][i]).rms_residual > 1e-4   # x0 = 0 cannot explain it

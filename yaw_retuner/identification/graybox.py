@@ -38,15 +38,28 @@ def twin_transfer_function(mu: float, mass_delta: float, params: VehicleParams =
 
 
 def graybox_fit(u: np.ndarray, y: np.ndarray, theta0: tuple[float, float] = THETA0,
-                params: VehicleParams = NOMINAL) -> GrayBoxFit:
+                params: VehicleParams = NOMINAL, estimate_x0: bool = False) -> GrayBoxFit:
     """Minimise sum (y − ŷ(Θ))² over Θ (trust-region reflective least squares), bounded to the twin's
-    domain: 0.02 ≤ mu ≤ 5, 0 ≤ mass_delta ≤ 5000 kg."""
+    domain: 0.02 ≤ mu ≤ 5, 0 ≤ mass_delta ≤ 5000 kg.
+
+    E1 windows start from rest (x0 = 0). Closed-loop windows cut from a running loop do not: with
+    `estimate_x0` the initial state is estimated too, by variable projection — for each Θ the free
+    response (spanned by two solutions of the homogeneous difference equation) is fitted linearly.
+    """
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
+    n = len(y)
+    impulses = np.zeros((2, n))
+    impulses[0, 0] = impulses[1, 1] = 1.0
 
     def residual(th: np.ndarray) -> np.ndarray:
         b, a = twin_transfer_function(th[0], th[1], params)
-        return y - lfilter(b, a, u)
+        r = y - lfilter(b, a, u)
+        if estimate_x0:
+            free = lfilter([1.0], a, impulses, axis=1).T           # (N, 2)
+            coef, *_ = np.linalg.lstsq(free, r, rcond=None)
+            r = r - free @ coef
+        return r
 
     lower = [0.02, 0.0]
     upper = [5.0, 5000.0]
