@@ -1,11 +1,9 @@
 """The `yaw-retuner` command as a user runs it: a subprocess, its stdout, stderr and exit code."""
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest

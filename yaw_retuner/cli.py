@@ -18,44 +18,12 @@ import numpy as np
 from . import __version__
 from .core import (DEFAULT_SPEC, NOMINAL, E1Spec, LoopShapingSpec, discrete_matrices, generate_e1,
                    loop_margins, tune)
+from .cli_common import CliError, _finite, _nonneg_int, _positive_int
+from .cli_learning import _inspect_model, cmd_evaluate, cmd_predict, cmd_train
 from .core.datasets import DatasetError, check_writable, load_npz, save_npz
 
 PROG = "yaw-retuner"
 EXPERIMENTS = ("e1", "e2")
-
-
-class CliError(Exception):
-    """Bad input: reported as one line on stderr with exit code 2."""
-
-
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
 
 
 def _vehicle(speed: float):
@@ -142,28 +110,6 @@ def cmd_dataset(args) -> int:
     return 0
 
 
-def _inspect_model(args) -> int:
-    from .learning.checkpoint import CheckpointError, load_checkpoint
-    try:
-        ck = load_checkpoint(args.file)
-    except CheckpointError as e:
-        raise CliError(str(e)) from None
-    info = {"file": str(args.file), "config": ck["config"], "metrics": ck["metrics"],
-            "experiment": ck["experiment"].get("experiment"), "train": ck.get("train"),
-            "dataset": ck.get("dataset"), "label_bounds": ck["label_bounds"]}
-    if args.json:
-        info["log"] = ck.get("log")
-        print(json.dumps(info, indent=2))
-        return 0
-    m, c = ck["metrics"], ck["config"]
-    print(f"{args.file}: {c['arch']} ({m['parameters']:,} parameters), trained on {info['experiment']}")
-    print("  config: " + ", ".join(f"{k}={v}" for k, v in c.items() if k != "arch"))
-    print(f"  validation rms(1 - k/k^): kp {m['val_kp_rms_pct']:.3f} %, Ti {m['val_ti_rms_pct']:.3f} % "
-          f"(best epoch {m['best_epoch']} of {m['epochs']})")
-    print(f"  training time {m['train_seconds'] / 60:.1f} min")
-    return 0
-
-
 def cmd_inspect(args) -> int:
     if str(args.file).endswith((".pt", ".ckpt")):
         return _inspect_model(args)
@@ -203,108 +149,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
-def cmd_train(args) -> int:
-    from .learning.checkpoint import CheckpointError
-    from .learning.models import CNNConfig, WaveNetConfig
-    from .learning.train import TrainConfig, TrainingError, train
-    out = Path(args.out)
-    try:
-        check_writable(out)
-    except DatasetError as e:
-        raise CliError(f"--out: {e}") from None
-    if args.arch == "wavenet":
-        model_cfg = WaveNetConfig(channels=args.channels or 4, interleave=not args.two_channel,
-                                  readout=args.readout, separate=args.separate)
-    else:
-        model_cfg = CNNConfig()
-    cfg = TrainConfig(epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
-                      schedule=args.schedule, fresh_windows=args.fresh_windows, threads=args.threads)
-    try:
-        metrics = train(args.data, str(out), model_cfg, cfg, resume=args.resume, progress=not args.quiet,
-                        stop_after=args.stop_after)
-    except (DatasetError, TrainingError, CheckpointError) as e:
-        raise CliError(str(e)) from None
-    print(json.dumps({"model": str(out), **metrics}, indent=2))
-    return 0
-
-
-def cmd_predict(args) -> int:
-    from .learning.normalise import NormalisationError
-    from .learning.predictor import CheckpointError, Predictor
-    try:
-        check_writable(args.out)
-        arrays, meta = load_npz(args.windows, required=("u", "y"))
-        spec = meta.get("spec", {})
-        # Windows made by `yaw-retuner dataset` say what they are: the model must match them.
-        predictor = Predictor(args.model, experiment=spec.get("experiment"),
-                              ts_s=spec.get("vehicle", {}).get("ts_s"), window=spec.get("window"))
-    except (DatasetError, CheckpointError) as e:
-        raise CliError(str(e)) from None
-    import torch
-    torch.set_num_threads(args.threads)
-    t0 = time.perf_counter()
-    try:
-        kp, ti = predictor.predict(arrays["u"], arrays["y"])
-    except NormalisationError as e:
-        raise CliError(f"{args.windows}: {e}") from None
-    dt = time.perf_counter() - t0
-    out = {"kp": kp, "ti": ti}
-    save_npz(args.out, out, {"model": str(args.model), "windows": str(args.windows),
-                             "experiment": predictor.experiment})
-    summary = {"out": str(args.out), "windows": int(len(kp)), "seconds": dt,
-               "ms_per_window": dt / len(kp) * 1e3}
-    if "kp" in arrays and "ti" in arrays and arrays["kp"].shape == kp.shape:
-        from .learning.train import relative_rms_pct
-        summary["kp_rms_pct"] = relative_rms_pct(arrays["kp"], kp)
-        summary["ti_rms_pct"] = relative_rms_pct(arrays["ti"], ti)
-    print(json.dumps(summary, indent=2))
-    return 0
-
-
-def cmd_evaluate(args) -> int:
-    from .core.experiments import spec_from_dict
-    from .evaluation import evaluate, write_results
-    from .learning.checkpoint import CheckpointError
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out: {out} exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise CliError(f"--out: cannot write to {out}: {e}") from None
-    models = {}
-    for name, path in (("CNN", args.cnn), ("WN", args.wavenet), ("WN-paper", args.wavenet_paper)):
-        if path:
-            if not Path(path).is_file():
-                raise CliError(f"no such model file: {path}")
-            models[name] = path
-    baselines = tuple(b for b in ("GB", "BB", "VRFT") if b.lower() not in args.skip)
-    if args.test:
-        try:
-            test, meta = load_npz(args.test, required=("u", "y", "kp", "ti", "mu", "mass_delta"))
-            spec = spec_from_dict(meta["spec"])
-        except (DatasetError, KeyError, ValueError) as e:
-            raise CliError(f"--test: {e}") from None
-        seed = int(meta.get("seed", args.seed))
-    else:
-        spec, seed = E1Spec(), args.seed
-        test = generate_e1(args.scenarios, seed, spec)
-    if args.limit:
-        test = {k: v[:args.limit] for k, v in test.items()}
-    t0 = time.perf_counter()
-    try:
-        res = evaluate(test, spec, models, baselines, seed)
-    except CheckpointError as e:
-        raise CliError(str(e)) from None
-    files = write_results(res, out)
-    print((out / "table.md").read_text(), end="")
-    print(f"{len(test['kp'])} test windows, {time.perf_counter() - t0:.0f} s; wrote {', '.join(files)} to {out}")
-    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:

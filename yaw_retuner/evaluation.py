@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .core import discrete_matrices, loop_margins, tune, tune_from_response
-from .core.experiments import E1Spec, e1_windows, spec_from_dict
+from .core.experiments import E1Spec, e1_windows
 
 __all__ = ["PAPER_TABLE", "MethodResult", "run_baseline", "run_model", "evaluate", "write_results"]
 

@@ -11,7 +11,6 @@ so a seed reproduces a file exactly.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 

@@ -63,7 +63,7 @@ def generate_e1(scenarios: int, seed: int, spec: E1Spec = E1Spec(), chunk: int =
     if chunk <= 0:
         raise ValueError(f"chunk must be > 0, got {chunk}")
     rng = np.random.default_rng(seed)
-    m, n = int(scenarios), spec.window
+    m = int(scenarios)
     mu = rng.uniform(*spec.mu_range, m)
     mass_delta = rng.uniform(*spec.mass_delta_range, m)
     offset = rng.integers(0, spec.prbs_period, m)
