@@ -51,30 +51,30 @@ def _bar(total: int, desc: str):
     return tqdm(total=total, desc=desc, unit="win", file=sys.stderr, leave=False, delay=1.0)
 
 
-def run_baseline(name: str, u: np.ndarray, y: np.ndarray, u_val: np.ndarray | None = None,
-                 y_val: np.ndarray | None = None, ts_s: float = 0.02) -> MethodResult:
-    """GB, BB or VRFT over windows (M, N), one at a time, timed."""
+def run_baseline(name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec = E1Spec(), u_val: np.ndarray | None = None,
+                 y_val: np.ndarray | None = None) -> MethodResult:
+    """GB, BB or VRFT over windows (M, N), one at a time, timed; the twin and the rule of `spec`."""
     from .identification.blackbox import blackbox_fit
     from .identification.graybox import graybox_fit
     from .identification.vrft import vrft_pi
     m = len(u)
     kp, ti, secs = np.full(m, np.nan), np.full(m, np.nan), np.empty(m)
     structures: dict[str, int] = {}
-    omega_c = 2 * math.pi * 3.5
+    params, rule, ts_s = spec.vehicle, spec.rule, spec.vehicle.ts_s
     with _bar(m, name) as bar:
         for i in range(m):
             t0 = time.perf_counter()
             if name == "GB":
-                f = graybox_fit(u[i], y[i])
-                g = tune(f.mu, f.mass_delta)
+                f = graybox_fit(u[i], y[i], params=params)
+                g = tune(f.mu, f.mass_delta, params, rule)
                 k, t = float(g.kp), float(g.ti)
             elif name == "BB":
                 f = blackbox_fit(u[i], y[i], u_val[i], y_val[i])
-                g = tune_from_response(f.model.frequency_response(omega_c, ts_s), ts_s)
+                g = tune_from_response(f.model.frequency_response(rule.omega_c, ts_s), ts_s, rule)
                 k, t = float(g.kp), float(g.ti)
                 structures[f"{f.model.structure}{f.order}"] = structures.get(f"{f.model.structure}{f.order}", 0) + 1
             elif name == "VRFT":
-                f = vrft_pi(u[i], y[i], ts_s)
+                f = vrft_pi(u[i], y[i], ts_s, rule)
                 k, t = f.kp, f.ti
             else:
                 raise ValueError(f"unknown baseline {name!r}")
@@ -114,10 +114,12 @@ def evaluate(test: dict, spec: E1Spec, models: dict[str, str], baselines: tuple[
     results: list[MethodResult] = []
     if "BB" in baselines:
         u_val, y_val = e1_windows(test["mu"], test["mass_delta"], seed + VALIDATION_SEED_OFFSET, spec)
-    for b in ("GB", "BB", "VRFT"):
-        if b in baselines:
-            results.append(run_baseline(b, u, y, *(((u_val, y_val)) if b == "BB" else ()),
-                                        ts_s=spec.vehicle.ts_s))
+    if "GB" in baselines:
+        results.append(run_baseline("GB", u, y, spec))
+    if "BB" in baselines:
+        results.append(run_baseline("BB", u, y, spec, u_val, y_val))
+    if "VRFT" in baselines:
+        results.append(run_baseline("VRFT", u, y, spec))
     for name, path in models.items():
         results.append(run_model(name, path, u, y))
     a, b = discrete_matrices(test["mu"], test["mass_delta"], spec.vehicle)
@@ -128,7 +130,7 @@ def evaluate(test: dict, spec: E1Spec, models: dict[str, str], baselines: tuple[
         pm = np.full(len(u), np.nan)
         if ok.any():
             pm[ok] = loop_margins(r.kp[ok], r.ti[ok], a[ok], b[ok], spec.vehicle.ts_s).phase_margin_deg
-        paper = PAPER_TABLE.get(r.name.split("-")[0].upper() if r.name != "WN-paper" else "WN")
+        paper = PAPER_TABLE.get(r.name.split("-")[0])          # "WN-paper" is compared with the paper's WN
         out["methods"][r.name] = {
             "kp_rms_pct": _rms_pct(ek), "ti_rms_pct": _rms_pct(et), "failed": int((~ok).sum()),
             "paper_kp_rms_pct": paper[0] if paper else None, "paper_ti_rms_pct": paper[1] if paper else None,
