@@ -14,6 +14,6 @@ case "$which" in
   cnn)           out=models/e1_cnn.pt; args=(--arch cnn) ;;
   *) echo "usage: $0 wavenet|wavenet-paper|cnn [train flags]" >&2; exit 2 ;;
 esac
-resume=()
+resume=(--force)                       # no checkpoint: start over (replaces a shipped model)
 [ -f "$out.ckpt" ] && resume=(--resume)
 exec $Y train "${args[@]}" --data data/e1_train.npz --out "$out" --seed 0 "${resume[@]}" "$@"

@@ -95,6 +95,10 @@ def test_train_bad_input(ws, tmp_path):
     assert_clean_error(run("train", "--arch", "cnn", "--data", ws / "train.npz", "--out", tmp_path / "new.pt",
                            "--resume"), "no checkpoint")
     assert_clean_error(run("train", "--arch", "rnn", "--data", ws / "train.npz", "--out", tmp_path / "m.pt"), "--arch")
+    before = (ws / "m.pt").read_bytes()
+    assert_clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", ws / "m.pt"),
+                       "exists")
+    assert (ws / "m.pt").read_bytes() == before                  # nothing recorded is lost
 
 
 def test_evaluate_writes_the_table_figures_and_json(ws, tmp_path):

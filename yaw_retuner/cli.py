@@ -201,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--fresh-windows", action="store_true",
                    help="draw new training windows from the twin every epoch (validation stays fixed)")
     t.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
+    t.add_argument("--force", action="store_true", help="start over even if OUT or OUT.ckpt exists")
     t.add_argument("--stop-after", type=_positive_int, help="stop after this many epochs of this run (resume later)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)

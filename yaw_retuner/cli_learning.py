@@ -21,6 +21,9 @@ def cmd_train(args) -> int:
         check_writable(out)
     except DatasetError as e:
         raise CliError(f"--out: {e}") from None
+    from .learning.checkpoint import resume_path
+    if not (args.resume or args.force) and (out.exists() or resume_path(out).exists()):
+        raise CliError(f"--out: {out} (or its checkpoint) exists; --resume continues it, --force starts over")
     if args.arch == "wavenet":
         model_cfg = WaveNetConfig(channels=args.channels or 4, interleave=not args.two_channel,
                                   readout=args.readout, separate=args.separate)
