@@ -90,9 +90,9 @@ def run_model(name: str, path: str, u: np.ndarray, y: np.ndarray) -> MethodResul
     import torch
     from .learning.predictor import Predictor
     p = Predictor(path, experiment="e1", window=u.shape[1])
-    kp, ti = p.predict(u, y)                                      # batched, for the estimates
+    p.predict(u[:1], y[:1])                                        # warm-up outside the timing
     t0 = time.perf_counter()
-    p.predict(u, y)
+    kp, ti = p.predict(u, y)                                      # batched: the estimates and their cost
     batched = (time.perf_counter() - t0) / len(u)
     secs = np.empty(len(u))
     with torch.inference_mode():
