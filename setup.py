@@ -22,6 +22,10 @@ setup(
     entry_points={
         "console_scripts": [
             "yaw-retuner = yaw_retuner.cli:main",
+            "plant = yaw_retuner.nodes.plant:main",
+            "reference = yaw_retuner.nodes.reference:main",
+            "controller = yaw_retuner.nodes.controller:main",
+            "tuner = yaw_retuner.nodes.tuner:main",
         ],
     },
 )

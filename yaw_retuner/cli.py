@@ -20,6 +20,7 @@ from .core import (DEFAULT_SPEC, NOMINAL, E1Spec, LoopShapingSpec, discrete_matr
                    loop_margins, tune)
 from .cli_common import CliError, _finite, _nonneg_int, _positive_int
 from .cli_learning import _inspect_model, cmd_evaluate, cmd_predict, cmd_train
+from .cli_runtime import add_parsers as add_runtime_parsers
 from .core.datasets import DatasetError, check_writable, load_npz, save_npz
 
 PROG = "yaw-retuner"
@@ -227,6 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--skip", nargs="*", default=[], choices=("gb", "bb", "vrft"), help="baselines to leave out")
     ev.add_argument("--limit", type=_positive_int, help="use only the first N test windows")
     ev.set_defaults(func=cmd_evaluate)
+
+    add_runtime_parsers(sub)
 
     i = sub.add_parser("inspect", help="summarise a dataset or prediction .npz file, or a model .pt file")
     i.add_argument("file")

@@ -35,3 +35,23 @@ def _positive_int(text: str) -> int:
 
 def _nonneg_int(text: str) -> int:
     return _int_at_least(text, 0)
+
+
+def ensure_output_dir(path: str) -> "Path":
+    """Create `path` if needed and prove it writable with a probe file, before any work starts."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise CliError(f"{p} exists and is not a directory")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=p, prefix=".probe-") as f:
+            f.write(b"\0" * 65536)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        raise CliError(f"output directory {p} is not writable: {e.strerror or e}") from None
+    return p

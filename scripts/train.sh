@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Train the shipped models (resumable: run it again after an interruption).
+# Usage: scripts/train.sh e1|e2 wavenet|wavenet-paper|cnn [extra train flags]
+#   e1: open-loop PRBS windows (the paper's Table II); e2: closed-loop windows (the run-time tuner).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+Y=.venv/bin/yaw-retuner
+usage() { echo "usage: $0 e1|e2 wavenet|wavenet-paper|cnn [train flags]" >&2; exit 2; }
+[ $# -ge 2 ] || usage
+exp="$1"; which="$2"; shift 2
+case "$exp" in
+  e1) seed=1 ;;
+  e2) seed=11 ;;
+  *) usage ;;
+esac
+mkdir -p data models
+data="data/${exp}_train.npz"
+[ -f "$data" ] || $Y dataset --experiment "$exp" --scenarios 40000 --seed "$seed" --out "$data"
+case "$which" in
+  wavenet-paper) out="models/${exp}_wavenet_paper.pt"; args=(--arch wavenet --channels 4 --readout last) ;;
+  wavenet)       out="models/${exp}_wavenet.pt"; args=(--arch wavenet --channels 12 --two-channel --readout mean --fresh-windows) ;;
+  cnn)           out="models/${exp}_cnn.pt"; args=(--arch cnn) ;;
+  *) usage ;;
+esac
+resume=(--force)                       # no checkpoint: start over (replaces a shipped model)
+[ -f "$out.ckpt" ] && resume=(--resume)
+exec $Y train "${args[@]}" --data "$data" --out "$out" --seed 0 "${resume[@]}" "$@"

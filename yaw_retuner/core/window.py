@@ -1,0 +1,156 @@
+"""The run-time tuner's bookkeeping without ROS: pairing of steer and yaw rate by stamp, the ring buffer of
+the last N samples, the checks a window and an estimate must pass, and the hysteresis of applying gains.
+
+Stamps are integer nanoseconds (a ROS `builtin_interfaces/Time` as sec·1e9 + nanosec): pairing and gap
+checks are exact in lock-step. The tuner node is a thin ROS layer over these classes, and the bag replay
+(issue 5) will run the same ones, so online and offline windows are identical.
+"""
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from .pi import DEFAULT_STEER_LIMIT_RAD
+
+__all__ = ["WindowChecks", "SamplePairer", "SampleBuffer", "check_window", "check_estimate", "relative_change",
+           "should_apply"]
+
+
+@dataclass(frozen=True)
+class WindowChecks:
+    """What a window must satisfy before the network sees it (SI units)."""
+
+    window: int = 250
+    ts_s: float = 0.02
+    gap_tolerance: float = 0.25                    # a stamp step may deviate from Ts by this fraction
+    min_steer_rms_rad: float = math.radians(0.1)   # excitation: rms of the steer about its mean
+    steer_limit_rad: float = DEFAULT_STEER_LIMIT_RAD
+    max_saturated_fraction: float = 0.0            # share of samples at the steer limit
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.window, int) and self.window >= 2):
+            raise ValueError(f"window must be an integer >= 2, got {self.window!r}")
+        for name in ("ts_s", "gap_tolerance", "steer_limit_rad"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        if not (math.isfinite(self.min_steer_rms_rad) and self.min_steer_rms_rad >= 0):
+            raise ValueError(f"min_steer_rms_rad must be finite and >= 0, got {self.min_steer_rms_rad!r}")
+        if not (0.0 <= self.max_saturated_fraction <= 1.0):
+            raise ValueError(f"max_saturated_fraction must lie in [0, 1], got {self.max_saturated_fraction!r}")
+
+
+class SamplePairer:
+    """Joins steer u_k and yaw rate y_k that carry the same stamp; emits pairs in stamp order.
+
+    The controller stamps its steer with the stamp of the yaw rate it answered, so both halves of a sample
+    share one stamp. A half whose partner never comes (a dropped message) is discarded once `horizon` newer
+    stamps are pending; the buffer then sees a stamp gap.
+    """
+
+    def __init__(self, horizon: int = 16) -> None:
+        self.horizon = int(horizon)
+        self._pending: OrderedDict[int, dict[str, float]] = OrderedDict()
+        self.last_emitted: int | None = None
+        self.dropped = 0
+
+    def add(self, stamp_ns: int, name: str, value: float) -> tuple[int, float, float] | None:
+        """Add half a sample ("u" or "y"); return (stamp_ns, u, y) when it completes one, else None."""
+        if self.last_emitted is not None and stamp_ns <= self.last_emitted:
+            return None                                  # a repeat (watchdog re-send) or a stale message
+        entry = self._pending.setdefault(stamp_ns, {})
+        entry[name] = float(value)
+        if "u" in entry and "y" in entry:
+            # Everything older than a completed sample can no longer complete in order: drop it.
+            for old in [s for s in self._pending if s < stamp_ns]:
+                del self._pending[old]
+                self.dropped += 1
+            del self._pending[stamp_ns]
+            self.last_emitted = stamp_ns
+            return stamp_ns, entry["u"], entry["y"]
+        while len(self._pending) > self.horizon:
+            self._pending.popitem(last=False)
+            self.dropped += 1
+        return None
+
+
+class SampleBuffer:
+    """Ring buffer of the last `size` (stamp, u, y) samples; `due(hop)` says when a new window is ready."""
+
+    def __init__(self, size: int) -> None:
+        self.size = int(size)
+        self._stamps = np.zeros(self.size, dtype=np.int64)
+        self._u = np.zeros(self.size)
+        self._y = np.zeros(self.size)
+        self._next = 0
+        self.count = 0                 # samples pushed in total
+        self.since_window = 0          # samples pushed since the last window was taken
+
+    def push(self, stamp_ns: int, u: float, y: float) -> None:
+        i = self._next
+        self._stamps[i], self._u[i], self._y[i] = stamp_ns, u, y
+        self._next = (i + 1) % self.size
+        self.count += 1
+        self.since_window += 1
+
+    @property
+    def full(self) -> bool:
+        return self.count >= self.size
+
+    def due(self, hop: int) -> bool:
+        return self.full and (self.count == self.size or self.since_window >= hop)
+
+    def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(stamps_ns, u, y) of the last `size` samples in time order (copies); restarts the hop count."""
+        order = np.roll(np.arange(self.size), -self._next)
+        self.since_window = 0
+        return self._stamps[order].copy(), self._u[order].copy(), self._y[order].copy()
+
+    def clear(self) -> None:
+        self.count = self.since_window = self._next = 0
+
+
+def check_window(stamps_ns: np.ndarray, u: np.ndarray, y: np.ndarray, checks: WindowChecks) -> str | None:
+    """None if the window may be used, else the reason it is rejected (one line)."""
+    if u.shape != (checks.window,) or y.shape != (checks.window,) or stamps_ns.shape != (checks.window,):
+        return f"window has {u.shape} samples, expected {checks.window}"
+    bad_y, bad_u = int(np.count_nonzero(~np.isfinite(y))), int(np.count_nonzero(~np.isfinite(u)))
+    if bad_y or bad_u:
+        return f"non-finite samples: {bad_y} yaw rate, {bad_u} steer"
+    steps = np.diff(stamps_ns) * 1e-9
+    off = np.abs(steps - checks.ts_s) > checks.gap_tolerance * checks.ts_s
+    if np.any(off):
+        k = int(np.argmax(off))
+        return (f"stamp gap: {np.count_nonzero(off)} step(s) off Ts = {checks.ts_s:g} s, first {steps[k]:.4g} s "
+                f"after sample {k}")
+    rms = float(np.std(u))
+    if rms < checks.min_steer_rms_rad:
+        return f"too little excitation: steer rms {math.degrees(rms):.3g} deg < {math.degrees(checks.min_steer_rms_rad):.3g} deg"
+    sat = float(np.mean(np.abs(u) >= checks.steer_limit_rad * (1 - 1e-9)))
+    if sat > checks.max_saturated_fraction:
+        return f"steer saturated in {sat * 100:.1f} % of the window (limit {math.degrees(checks.steer_limit_rad):.3g} deg)"
+    return None
+
+
+def check_estimate(kp: float, ti: float, bounds: dict, tolerance: float = 0.0) -> str | None:
+    """None if (kp, Ti) are finite and within the training labels' bounds (widened by `tolerance`, relative)."""
+    if not (math.isfinite(kp) and math.isfinite(ti)):
+        return f"non-finite estimate kp = {kp!r}, Ti = {ti!r}"
+    for name, v in (("kp", kp), ("ti", ti)):
+        lo, hi = bounds[name]
+        if not (lo * (1 - tolerance) <= v <= hi * (1 + tolerance)):
+            return f"estimate {name} = {v:.4g} outside the training labels [{lo:.4g}, {hi:.4g}]"
+    return None
+
+
+def relative_change(current: tuple[float, float], proposed: tuple[float, float]) -> float:
+    """max(|kp'/kp − 1|, |Ti'/Ti − 1|)."""
+    return max(abs(proposed[0] / current[0] - 1.0), abs(proposed[1] / current[1] - 1.0))
+
+
+def should_apply(current: tuple[float, float], proposed: tuple[float, float], hysteresis: float) -> bool:
+    """Apply only changes larger than the hysteresis (relative), so noise does not keep swapping gains."""
+    return relative_change(current, proposed) > hysteresis

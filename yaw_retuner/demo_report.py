@@ -1,0 +1,136 @@
+"""What a run of the loop did: per-window gains against the rule for the true Θ, a summary and a figure.
+
+Input is the monitor's arrays (nodes.monitor.COLUMNS); no ROS here, so the bag replay can reuse it.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .core.rule import tune
+from .core.vehicle import NOMINAL
+
+__all__ = ["theta_at", "window_table", "summarise", "human_summary", "plot_run"]
+
+
+def theta_at(theta: dict, stamp_ns) -> tuple[np.ndarray, np.ndarray]:
+    """(mu, mass_delta) in force at each stamp (the last /plant/theta at or before it)."""
+    i = np.searchsorted(theta["stamp_ns"], np.asarray(stamp_ns), side="right") - 1
+    if np.any(i < 0):
+        raise ValueError("a stamp precedes the first /plant/theta message")
+    return theta["mu"][i], theta["mass_delta"][i]
+
+
+def window_table(arrays: dict) -> list[dict]:
+    """One row per published estimate: stamps, gains, applied, true Θ, R(Θ true) and relative errors [%]."""
+    g, th = arrays["gains"], arrays["theta"]
+    rows = []
+    if len(g["stamp_ns"]) == 0:
+        return rows
+    start_ns = np.round(g["window_start_s"] * 1e9).astype(np.int64)
+    mu, md = theta_at(th, g["stamp_ns"])
+    mu0, md0 = theta_at(th, start_ns)
+    rule = tune(mu, md, NOMINAL)
+    y, r = arrays["yaw_rate"], arrays["reference"]
+    for i in range(len(g["stamp_ns"])):
+        inside = (th["stamp_ns"] > start_ns[i]) & (th["stamp_ns"] <= g["stamp_ns"][i])
+        sel_y = (y["stamp_ns"] >= start_ns[i]) & (y["stamp_ns"] <= g["stamp_ns"][i])
+        r_at = np.interp(y["stamp_ns"][sel_y], r["stamp_ns"], r["reference"]) if len(r["stamp_ns"]) else np.nan
+        rows.append({
+            "stamp_s": g["stamp_ns"][i] * 1e-9, "window_start_s": start_ns[i] * 1e-9,
+            "kp": float(g["kp"][i]), "ti": float(g["ti"][i]), "applied": bool(g["applied"][i] == 1.0),
+            "apply_at_s": float(g["apply_at_s"][i]),
+            "mu": float(mu[i]), "mass_delta": float(md[i]),
+            "theta_constant": bool(not inside.any() and mu0[i] == mu[i] and md0[i] == md[i]),
+            "kp_rule": float(rule.kp[i]), "ti_rule": float(rule.ti[i]),
+            "kp_error_pct": float((g["kp"][i] / rule.kp[i] - 1) * 100),
+            "ti_error_pct": float((g["ti"][i] / rule.ti[i] - 1) * 100),
+            "tracking_rms_rad_s": float(np.sqrt(np.mean((r_at - y["yaw_rate"][sel_y]) ** 2))) if sel_y.any() else math.nan,
+        })
+    return rows
+
+
+def summarise(arrays: dict, tuner_counts: dict | None = None, tolerance_pct: float = 2.0, **extra) -> dict:
+    """summary.json: the windows, each Θ change with the first window fully after it, and counts."""
+    windows = window_table(arrays)
+    th = arrays["theta"]
+    changes = []
+    for j in range(1, len(th["stamp_ns"])):
+        t = th["stamp_ns"][j] * 1e-9
+        first = next((w for w in windows if w["window_start_s"] >= t - 1e-9 and w["theta_constant"]), None)
+        entry = {"time_s": t, "mu": float(th["mu"][j]), "mass_delta": float(th["mass_delta"][j]),
+                 "first_window": first}
+        if first is not None:
+            entry["within_tolerance"] = bool(max(abs(first["kp_error_pct"]), abs(first["ti_error_pct"])) <= tolerance_pct)
+        changes.append(entry)
+    steady = [w for w in windows if w["theta_constant"]]
+    return {
+        "windows": windows,
+        "changes": changes,
+        "tolerance_pct": tolerance_pct,
+        "windows_theta_constant_within_tolerance": sum(
+            max(abs(w["kp_error_pct"]), abs(w["ti_error_pct"])) <= tolerance_pct for w in steady),
+        "windows_theta_constant": len(steady),
+        "gains_applied": [{"stamp_s": s * 1e-9, "kp": kp, "ti": ti} for s, kp, ti in zip(
+            arrays["gains_applied"]["stamp_ns"], arrays["gains_applied"]["kp"], arrays["gains_applied"]["ti"])],
+        "tuner": tuner_counts or {},
+        **extra,
+    }
+
+
+def human_summary(summary: dict) -> str:
+    lines = []
+    w = summary["windows"]
+    lines.append(f"{len(w)} windows estimated, {sum(x['applied'] for x in w)} applied; tuner counts: "
+                 + ", ".join(f"{k} {v}" for k, v in summary["tuner"].items()))
+    for c in summary["changes"]:
+        f = c["first_window"]
+        head = f"t = {c['time_s']:5.1f} s  mu {c['mu']:.3g}, mass_delta {c['mass_delta']:.4g} kg:"
+        if f is None:
+            lines.append(f"{head} no window fully after the change")
+        else:
+            lines.append(f"{head} first window {f['window_start_s']:.2f}-{f['stamp_s']:.2f} s gives kp {f['kp']:.4f} "
+                         f"(rule {f['kp_rule']:.4f}, {f['kp_error_pct']:+.2f} %), Ti {f['ti']:.4f} s (rule "
+                         f"{f['ti_rule']:.4f} s, {f['ti_error_pct']:+.2f} %) -> "
+                         f"{'within' if c['within_tolerance'] else 'OUTSIDE'} {summary['tolerance_pct']:g} %")
+    lines.append(f"windows with constant Θ within {summary['tolerance_pct']:g} % of R(Θ true): "
+                 f"{summary['windows_theta_constant_within_tolerance']}/{summary['windows_theta_constant']}")
+    return "\n".join(lines)
+
+
+def plot_run(arrays: dict, summary: dict, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    y, r, u, ga = arrays["yaw_rate"], arrays["reference"], arrays["steer"], arrays["gains_applied"]
+    fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
+    deg = math.degrees(1.0)
+    ax[0].plot(y["stamp_ns"] * 1e-9, y["yaw_rate"] * deg, lw=0.7, label="yaw rate (measured)")
+    ax[0].plot(r["stamp_ns"] * 1e-9, r["reference"] * deg, lw=0.7, label="request")
+    ax[0].set_ylabel("yaw rate [deg/s]")
+    ax[1].plot(u["stamp_ns"] * 1e-9, u["steer"] * deg, lw=0.7, color="C2")
+    ax[1].set_ylabel("steer [deg]")
+    w = summary["windows"]
+    t_end = (y["stamp_ns"][-1] * 1e-9) if len(y["stamp_ns"]) else 0.0
+    th = arrays["theta"]
+    t_th = np.append(th["stamp_ns"] * 1e-9, t_end)
+    rule = tune(th["mu"], th["mass_delta"], NOMINAL)
+    for a, key, label in ((ax[2], "kp", "kp"), (ax[3], "ti", "Ti [s]")):
+        a.step(np.append(ga["stamp_ns"] * 1e-9, t_end), np.append(ga[key], ga[key][-1:]), where="post",
+               label="in the controller")
+        a.step(t_th, np.append(getattr(rule, key), getattr(rule, key)[-1:]), where="post", ls="--", color="k",
+               label="R(Θ true)")
+        a.plot([x["stamp_s"] for x in w], [x[key] for x in w], "o", ms=4, color="C3", label="tuner estimate")
+        a.set_ylabel(label)
+    for a in ax:
+        for t in t_th[1:-1]:
+            a.axvline(t, color="0.6", lw=0.8, ls=":")
+        a.grid(alpha=0.3)
+    ax[0].legend(loc="upper right", fontsize=8)
+    ax[2].legend(loc="upper left", fontsize=8)
+    ax[3].set_xlabel("time [s]")
+    fig.suptitle("yaw_retuner demo: friction and load change, learned re-tuning")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

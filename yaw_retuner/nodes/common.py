@@ -1,0 +1,106 @@
+"""What the nodes share: topic names, QoS, stamps, the named-vector message helpers and parameter helpers.
+
+Messages are standard interfaces only (an ament_python package cannot generate its own). A "named vector"
+is a `sensor_msgs/JointState` whose `name` labels each entry of `position`: self-describing in
+`ros2 topic echo` and in a bag, and stamped.
+"""
+from __future__ import annotations
+
+import math
+from typing import Iterable
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+from sensor_msgs.msg import JointState
+
+__all__ = ["TOPICS", "QOS_SENSOR", "QOS_COMMAND", "QOS_LATCHED", "QOS_CLOCK", "MODES", "stamp_ns", "ns_to_time",
+           "named_vector", "read_named", "float_param", "int_param", "string_param", "param_or",
+           "accept", "reject"]
+
+TOPICS = {
+    "clock": "/clock",                       # rosgraph_msgs/Clock, lock-step only
+    "yaw_rate": "/yaw_rate",                 # sensor_msgs/Imu, angular_velocity.z [rad/s]
+    "theta": "/plant/theta",                 # JointState [mu, mass_delta kg, speed m/s, noise_std rad/s]
+    "reference": "/yaw_rate_ref",            # geometry_msgs/TwistStamped, twist.angular.z [rad/s]
+    "steer": "/steer",                       # JointState [steer rad]
+    "gains_applied": "/controller/gains",    # JointState [kp, ti s]
+    "gains": "/tuner/gains",                 # JointState [kp, ti, applied, window_start_s, apply_at_s]
+    "tuner_status": "/tuner/status",         # diagnostic_msgs/DiagnosticArray
+}
+MODES = ("lockstep", "realtime")
+
+QOS_SENSOR = qos_profile_sensor_data                       # best effort, keep last 5
+QOS_COMMAND = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+QOS_CLOCK = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
+
+
+def stamp_ns(t) -> int:
+    """builtin_interfaces/Time → integer nanoseconds."""
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def ns_to_time(ns: int, msg_time) -> None:
+    """Fill a builtin_interfaces/Time in place from integer nanoseconds."""
+    msg_time.sec, msg_time.nanosec = divmod(int(ns), 1_000_000_000)
+
+
+def named_vector(ns: int, names: Iterable[str], values: Iterable[float], frame_id: str = "") -> JointState:
+    msg = JointState()
+    ns_to_time(ns, msg.header.stamp)
+    msg.header.frame_id = frame_id
+    msg.name = list(names)
+    msg.position = [float(v) for v in values]
+    return msg
+
+
+def read_named(msg: JointState, names: Iterable[str]) -> dict[str, float]:
+    """The labelled entries of a named vector; raises ValueError if one is missing."""
+    table = dict(zip(msg.name, msg.position))
+    missing = [n for n in names if n not in table]
+    if missing:
+        raise ValueError(f"message lacks {', '.join(missing)} (has {', '.join(msg.name) or 'nothing'})")
+    return {n: float(table[n]) for n in names}
+
+
+def float_param(node: Node, name: str, default: float, lo: float, hi: float, text: str, step: float = 0.0):
+    d = ParameterDescriptor(description=text, floating_point_range=[FloatingPointRange(
+        from_value=float(lo), to_value=float(hi), step=float(step))])
+    return node.declare_parameter(name, float(default), d).value
+
+
+def int_param(node: Node, name: str, default: int, lo: int, hi: int, text: str):
+    d = ParameterDescriptor(description=text, integer_range=[IntegerRange(from_value=lo, to_value=hi, step=1)])
+    return node.declare_parameter(name, int(default), d).value
+
+
+def string_param(node: Node, name: str, default: str, text: str, choices: tuple[str, ...] | None = None):
+    value = node.declare_parameter(name, default, ParameterDescriptor(
+        description=text + (f" (one of {', '.join(choices)})" if choices else ""))).value
+    if choices and value not in choices:
+        raise ValueError(f"parameter {name} must be one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def param_or(node: Node, name: str, default):
+    """Value of a parameter declared without a default (e.g. a string array), or `default`."""
+    try:
+        return node.get_parameter(name).value
+    except ParameterUninitializedException:
+        return default
+
+
+def accept() -> SetParametersResult:
+    return SetParametersResult(successful=True)
+
+
+def reject(reason: str) -> SetParametersResult:
+    return SetParametersResult(successful=False, reason=reason)
+
+
+def finite(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)

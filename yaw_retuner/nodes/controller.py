@@ -1,0 +1,173 @@
+"""`controller`: the yaw-rate PI with hot-swappable gains.
+
+Each yaw-rate sample y_k is answered with the steer u_k = PI(r_k − y_k), stamped with y_k's stamp. In
+lock-step the request r_k with the same stamp is awaited (a re-sent y_k gets the same u_k again, the PI is
+not stepped twice); in real time the latest request is used. New gains come from the tuner's topic (only
+those marked applied, at the sample their `apply_at_s` names) or from `ros2 param set` (next sample); both
+are validated, a bad one is logged and the last good gains stay. The swap is bumpless in kp and Ti
+(core.pi.PIController). The controller never waits for the tuner: if the tuner dies, the loop goes on.
+"""
+from __future__ import annotations
+
+import math
+import sys
+
+from geometry_msgs.msg import TwistStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu, JointState
+
+from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
+from ..core.rule import tune
+from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU
+from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, named_vector, \
+    read_named, reject, stamp_ns, string_param
+from .runner import run_node
+
+KP_RANGE = (1e-3, 10.0)
+TI_RANGE = (1e-3, 10.0)     # s
+
+
+def gains_problem(kp: float, ti: float) -> str | None:
+    """None if (kp, Ti) may reach the PI, else the reason (finite, > 0, inside the declared ranges)."""
+    for name, v, (lo, hi) in (("kp", kp, KP_RANGE), ("ti", ti, TI_RANGE)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v)):
+            return f"{name} = {v!r} is not finite"
+        if not lo <= v <= hi:
+            return f"{name} = {v:.6g} outside [{lo:g}, {hi:g}]"
+    return None
+
+
+class Controller(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__("controller", **kwargs)
+        nominal = tune(NOMINAL_MU, NOMINAL_MASS_DELTA, NOMINAL)
+        self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES)
+        kp = float_param(self, "kp", float(nominal.kp), *KP_RANGE, "proportional gain [rad/(rad/s)]")
+        ti = float_param(self, "ti", float(nominal.ti), *TI_RANGE, "integral time [s]")
+        limit = float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
+                            "steer saturation [deg]")
+        self.pi = PIController(kp, ti, NOMINAL.ts_s, math.radians(limit))
+        self.scheduled: list[tuple[int, float, float, str]] = []    # (apply_at_ns, kp, ti, source)
+        self.applied: list[tuple[int, float, float, str]] = [(0, kp, ti, "initial")]
+        self.rejected = 0
+        self._requests: dict[int, float] = {}
+        self._waiting: dict[int, float] = {}
+        self._latest_r, self._answered = 0.0, None         # (stamp, u) of the last sample answered
+        self._mirroring = False
+        self.pub_steer = self.create_publisher(JointState, TOPICS["steer"], QOS_COMMAND)
+        self.pub_gains = self.create_publisher(JointState, TOPICS["gains_applied"], QOS_LATCHED)
+        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR)
+        self.create_subscription(TwistStamped, TOPICS["reference"], self._on_reference, QOS_COMMAND)
+        self.create_subscription(JointState, TOPICS["gains"], self._on_gains, QOS_COMMAND)
+        self.add_on_set_parameters_callback(self._validate)
+        self.add_post_set_parameters_callback(self._param_set)
+        self.pub_gains.publish(named_vector(0, ("kp", "ti"), (kp, ti), "initial"))
+
+    # -- gains ----------------------------------------------------------------------------------------------
+    def _validate(self, params: list[Parameter]):
+        new = {p.name: p.value for p in params}
+        if "mode" in new and new["mode"] != self.mode:
+            return reject("mode is fixed at start-up")
+        if "steer_limit_deg" in new and new["steer_limit_deg"] != math.degrees(self.pi.steer_limit_rad):
+            return reject("steer_limit_deg is fixed at start-up")
+        kp, ti = self.pi.gains
+        problem = gains_problem(new.get("kp", kp), new.get("ti", ti))
+        return reject(problem) if problem else accept()
+
+    def _param_set(self, params: list[Parameter]) -> None:
+        if self._mirroring or not any(p.name in ("kp", "ti") for p in params):
+            return
+        kp, ti = self.get_parameter("kp").value, self.get_parameter("ti").value
+        self.scheduled.append((-1, kp, ti, "parameter"))       # next sample
+        self.scheduled.sort(key=lambda s: s[0])
+
+    def _on_gains(self, msg: JointState) -> None:
+        try:
+            g = read_named(msg, ("kp", "ti", "applied", "apply_at_s"))
+        except ValueError as e:
+            self.rejected += 1
+            self.get_logger().error(f"gains message rejected: {e}")
+            return
+        if g["applied"] != 1.0:
+            return                                              # a log-only proposal
+        problem = gains_problem(g["kp"], g["ti"])
+        if problem is None and not math.isfinite(g["apply_at_s"]):
+            problem = f"apply_at_s = {g['apply_at_s']!r} is not finite"
+        if problem:
+            self.rejected += 1
+            kp, ti = self.pi.gains
+            self.get_logger().error(f"gains from the tuner rejected: {problem}; keeping kp = {kp:.5g}, Ti = {ti:.5g} s")
+            return
+        self.scheduled.append((round(g["apply_at_s"] * 1e9), g["kp"], g["ti"], "tuner"))
+        self.scheduled.sort(key=lambda s: s[0])
+
+    def _take_scheduled(self, stamp: int) -> None:
+        while self.scheduled and self.scheduled[0][0] <= stamp:
+            at, kp, ti, source = self.scheduled.pop(0)
+            if 0 <= at and stamp - at >= round(self.pi.ts_s * 1e9):
+                self.get_logger().warning(f"gains arrived {(stamp - at) * 1e-9:.3f} s after their apply time")
+            self.pi.set_gains(kp, ti)
+            self.applied.append((stamp, kp, ti, source))
+            self.pub_gains.publish(named_vector(stamp, ("kp", "ti"), (kp, ti), source))
+            if source != "parameter":
+                self._mirroring = True
+                try:
+                    self.set_parameters([Parameter("kp", value=kp), Parameter("ti", value=ti)])
+                finally:
+                    self._mirroring = False
+            self.get_logger().info(f"gains from {source}: kp = {kp:.5g}, Ti = {ti:.5g} s")
+
+    # -- control --------------------------------------------------------------------------------------------
+    def _on_reference(self, msg: TwistStamped) -> None:
+        r = float(msg.twist.angular.z)
+        if not math.isfinite(r):
+            self.get_logger().error("reference rejected: not finite", throttle_duration_sec=1.0)
+            return
+        stamp = stamp_ns(msg.header.stamp)
+        self._latest_r = r
+        if self.mode == "lockstep":
+            self._requests[stamp] = r
+            if stamp in self._waiting:
+                self._answer(stamp, self._waiting.pop(stamp), r)
+
+    def _on_yaw_rate(self, msg: Imu) -> None:
+        stamp, y = stamp_ns(msg.header.stamp), float(msg.angular_velocity.z)
+        if self._answered is not None and stamp <= self._answered[0]:
+            if stamp == self._answered[0]:
+                self._publish(stamp, self._answered[1])         # a re-sent sample: same answer
+            return
+        if not math.isfinite(y):
+            self.get_logger().error(f"yaw rate not finite at {stamp * 1e-9:.3f} s: holding the steer",
+                                    throttle_duration_sec=1.0)
+            self._answer(stamp, None, self._latest_r)
+            return
+        if self.mode != "lockstep":
+            self._answer(stamp, y, self._latest_r)
+        elif stamp in self._requests:
+            self._answer(stamp, y, self._requests[stamp])
+        else:
+            self._waiting[stamp] = y
+
+    def _answer(self, stamp: int, y: float | None, r: float) -> None:
+        self._take_scheduled(stamp)
+        if y is None:                                           # no measurement: hold, do not integrate
+            u = self._answered[1] if self._answered else 0.0
+        else:
+            u = self.pi.step(r - y)
+        self._answered = (stamp, u)
+        for d in (self._requests, self._waiting):
+            for s in [s for s in d if s <= stamp]:
+                del d[s]
+        self._publish(stamp, u)
+
+    def _publish(self, stamp: int, u: float) -> None:
+        self.pub_steer.publish(named_vector(stamp, ("steer",), (u,), "base_link"))
+
+
+def main(args=None) -> int:
+    return run_node(Controller, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""All four nodes (+ a monitor) in one process and one executor: the demo, the integration test, the benchmark.
+
+Lock-step: the plant drives the loop, the other nodes run on sim time from its /clock. The graph has its
+own rclpy context, so it can run beside other ROS code in the same process.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from .controller import Controller
+from .monitor import Monitor
+from .plant import Plant
+from .reference import Reference
+from .tuner import Tuner
+
+__all__ = ["GraphConfig", "Graph"]
+
+EXECUTORS = ("events", "single")
+
+
+@dataclass
+class GraphConfig:
+    duration_s: float = 60.0
+    mode: str = "lockstep"
+    plant: dict = field(default_factory=dict)          # parameter overrides per node
+    reference: dict = field(default_factory=dict)
+    controller: dict = field(default_factory=dict)
+    tuner: dict | None = field(default_factory=dict)   # None: no tuner in the graph
+    monitor: bool = True
+    executor: str = "events"
+
+
+def _overrides(values: dict, sim_time: bool) -> list[Parameter]:
+    params = [Parameter(k, value=v) for k, v in values.items()]
+    if sim_time:
+        params.append(Parameter("use_sim_time", value=True))
+    return params
+
+
+class Graph:
+    """Context manager: builds the nodes on enter, destroys them and the context on exit."""
+
+    def __init__(self, cfg: GraphConfig) -> None:
+        if cfg.executor not in EXECUTORS:
+            raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {cfg.executor!r}")
+        self.cfg = cfg
+        self.nodes: dict = {}
+        self.wall_s = 0.0
+
+    def __enter__(self) -> "Graph":
+        cfg = self.cfg
+        self.context = Context()
+        rclpy.init(context=self.context, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        try:
+            sim = cfg.mode == "lockstep"
+            kw = {"context": self.context}
+            self.nodes["plant"] = Plant(parameter_overrides=_overrides(
+                {"mode": cfg.mode, "duration_s": float(cfg.duration_s), **cfg.plant}, False), **kw)
+            self.nodes["reference"] = Reference(parameter_overrides=_overrides(
+                {"mode": cfg.mode, **cfg.reference}, sim), **kw)
+            self.nodes["controller"] = Controller(parameter_overrides=_overrides(
+                {"mode": cfg.mode, **cfg.controller}, sim), **kw)
+            if cfg.tuner is not None:
+                self.nodes["tuner"] = Tuner(parameter_overrides=_overrides(dict(cfg.tuner), sim), **kw)
+            if cfg.monitor:
+                self.nodes["monitor"] = Monitor(parameter_overrides=_overrides({}, sim), **kw)
+            if cfg.executor == "events":
+                from rclpy.experimental import EventsExecutor
+                self.executor = EventsExecutor(context=self.context)
+            else:
+                self.executor = SingleThreadedExecutor(context=self.context)
+            for n in self.nodes.values():
+                self.executor.add_node(n)
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def run(self, wall_timeout_s: float | None = None) -> float:
+        """Spin until the plant has run `duration_s` of (sim) time; returns the wall time taken."""
+        plant = self.nodes["plant"]
+        t0 = time.perf_counter()
+        while not plant.finished:
+            self.executor.spin_once(timeout_sec=0.05)
+            if wall_timeout_s is not None and time.perf_counter() - t0 > wall_timeout_s:
+                raise TimeoutError(f"the loop did not reach {self.cfg.duration_s} s within {wall_timeout_s} s "
+                                   f"of wall time (at sample {plant.k})")
+        self.wall_s = time.perf_counter() - t0
+        return self.wall_s
+
+    def spin_for(self, wall_s: float) -> None:
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < wall_s:
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def __exit__(self, *exc) -> None:
+        ex = getattr(self, "executor", None)
+        for n in self.nodes.values():
+            if ex is not None:
+                ex.remove_node(n)
+            n.destroy_node()
+        if ex is not None:
+            ex.shutdown()
+        rclpy.try_shutdown(context=self.context)

@@ -1,0 +1,105 @@
+"""`reference`: the driver's demand — a steer profile turned into a yaw-rate request.
+
+The request is the nominal car's steady-state yaw gain times the steer profile (DESIGN.md §7), so a
+friction or load change shows up as a tracking error the controller must remove. Lock-step: the request
+for sample k answers /clock at k·Ts (a repeated /clock gets the same request again, not a new draw);
+real time: a 50 Hz timer.
+"""
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+from geometry_msgs.msg import TwistStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from ..core.driver import PROFILES, Driver, DriverProfile, nominal_yaw_gain
+from ..core.vehicle import NOMINAL
+from .common import MODES, QOS_CLOCK, QOS_COMMAND, TOPICS, accept, float_param, int_param, ns_to_time, reject, \
+    stamp_ns, string_param
+from .runner import run_node
+
+_PROFILE_PARAMS = ("profile", "amplitude_deg", "frequency_hz", "period_s")
+
+
+class Reference(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__("reference", **kwargs)
+        self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES)
+        string_param(self, "profile", "random", "steer profile", PROFILES)
+        float_param(self, "amplitude_deg", 2.0, 0.0, 30.0, "steer amplitude (rms for random) [deg]")
+        float_param(self, "frequency_hz", 0.5, 0.01, 10.0, "sine frequency / random-steer bandwidth [Hz]")
+        float_param(self, "period_s", 10.0, 0.1, 1e4, "step and double-lane-change period [s]")
+        self.seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the random steer")
+        self.ts_ns = round(NOMINAL.ts_s * 1e9)
+        self.gain = nominal_yaw_gain(NOMINAL)
+        self.driver = Driver(self._profile({}), NOMINAL.ts_s, np.random.default_rng(self.seed))
+        self.next_k, self.last = 0, None
+        self.pub = self.create_publisher(TwistStamped, TOPICS["reference"], QOS_COMMAND)
+        self.add_on_set_parameters_callback(self._validate)
+        self.add_post_set_parameters_callback(self._applied)
+        if self.mode == "lockstep":
+            self.create_subscription(ClockMsg, TOPICS["clock"], self._on_clock, QOS_CLOCK)
+        else:
+            self.create_timer(NOMINAL.ts_s, self._tick)
+
+    def _profile(self, new: dict) -> DriverProfile:
+        v = {n: new.get(n, self.get_parameter(n).value) for n in _PROFILE_PARAMS}
+        return DriverProfile(kind=v["profile"], amplitude_rad=math.radians(v["amplitude_deg"]),
+                             frequency_hz=v["frequency_hz"], period_s=v["period_s"])
+
+    def _validate(self, params: list[Parameter]):
+        new = {p.name: p.value for p in params}
+        if "mode" in new and new["mode"] != self.mode:
+            return reject("mode is fixed at start-up")
+        if "seed" in new and new["seed"] != self.seed:
+            return reject("seed is fixed at start-up")
+        try:
+            self._profile(new)
+        except ValueError as e:
+            return reject(str(e))
+        return accept()
+
+    def _applied(self, params: list[Parameter]) -> None:
+        if any(p.name in _PROFILE_PARAMS for p in params):
+            k = self.driver.k                  # keep time and the random stream: only the shape changes
+            rng = self.driver.rng if hasattr(self.driver, "rng") else np.random.default_rng(self.seed)
+            self.driver = Driver(self._profile({}), NOMINAL.ts_s, rng)
+            self.driver.k = k
+
+    def _request(self, stamp: int, value: float) -> None:
+        msg = TwistStamped()
+        ns_to_time(stamp, msg.header.stamp)
+        msg.header.frame_id = "base_link"
+        msg.twist.angular.z = value
+        self.pub.publish(msg)
+
+    def _on_clock(self, msg: ClockMsg) -> None:
+        t = stamp_ns(msg.clock)
+        k = round(t / self.ts_ns)
+        if k * self.ts_ns != t:
+            return                                  # not a sample instant
+        if self.last is not None and k == self.last[0]:
+            self._request(t, self.last[1])          # a re-sent sample: the same request
+            return
+        if k < self.next_k:
+            return
+        while self.driver.k < k:                    # clocks skipped (best effort): keep the profile in time
+            self.driver.step()
+        value = self.gain * float(self.driver.step())
+        self.next_k, self.last = k + 1, (k, value)
+        self._request(t, value)
+
+    def _tick(self) -> None:
+        self._request(self.get_clock().now().nanoseconds, self.gain * float(self.driver.step()))
+
+
+def main(args=None) -> int:
+    return run_node(Reference, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,155 @@
+"""`tuner`: the learned re-tuner — 250 (steer, yaw rate) samples in, PI gains out.
+
+Steer and yaw rate are paired by stamp into a ring buffer; every `hop` samples the window is checked
+(core.window: finite, no stamp gaps, excitation, saturation), the network estimates (kp, Ti), the estimate
+is checked against the training labels' bounds, and the gains are published on /tuner/gains with the
+window's stamps. In `live` mode, gains that differ from those in force by more than the hysteresis are
+marked applied, for the sample `apply_delay` steps after the window; in `log_only` nothing is applied.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu, JointState
+
+from ..core.pi import DEFAULT_STEER_LIMIT_RAD
+from ..core.vehicle import NOMINAL
+from ..core.window import SampleBuffer, SamplePairer, WindowChecks, check_estimate, check_window, should_apply
+from ..learning.predictor import Predictor
+from ..resources import shipped_model
+from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, int_param, named_vector, \
+    read_named, reject, stamp_ns, string_param
+from .runner import StartupError, run_node
+
+APPLY_MODES = ("live", "log_only")
+GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")
+_FIXED = ("model", "experiment", "window", "threads")
+
+
+class Tuner(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__("tuner", **kwargs)
+        path = string_param(self, "model", "", "model file (empty: the shipped closed-loop WaveNet)")
+        experiment = string_param(self, "experiment", "e2", "experiment the model must have been trained on")
+        window = int_param(self, "window", 250, 2, 100_000, "samples per window")
+        self.hop = int_param(self, "hop", 250, 1, 100_000, "samples between two windows")
+        self.apply_mode = string_param(self, "apply_mode", "live", "apply the gains or only publish them",
+                                       APPLY_MODES)
+        self.hysteresis = float_param(self, "hysteresis", 0.01, 0.0, 1.0, "relative change needed to apply")
+        self.bound_tolerance = float_param(self, "bound_tolerance", 0.02, 0.0, 1.0,
+                                           "relative margin around the training labels' range")
+        self.apply_delay = int_param(self, "apply_delay", 5, 1, 10_000, "samples from window end to swap")
+        excitation = float_param(self, "min_steer_rms_deg", 0.1, 0.0, 30.0, "least steer rms of a window [deg]")
+        limit = float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
+                            "the controller's steer limit [deg]")
+        saturated = float_param(self, "max_saturated_fraction", 0.0, 0.0, 1.0, "share of samples at the limit")
+        threads = int_param(self, "threads", 1, 1, 64, "torch threads")
+        torch.set_num_threads(threads)
+        try:
+            self.predictor = Predictor(path or shipped_model(), experiment=experiment, ts_s=NOMINAL.ts_s,
+                                       window=window)
+        except (ValueError, OSError) as e:
+            raise StartupError(f"cannot use the model: {e}") from e
+        self.checks = WindowChecks(window=window, ts_s=NOMINAL.ts_s, min_steer_rms_rad=math.radians(excitation),
+                                   steer_limit_rad=math.radians(limit), max_saturated_fraction=saturated)
+        self.pairer, self.buffer = SamplePairer(), SampleBuffer(window)
+        self.current: tuple[float, float] | None = None         # gains in force, from /controller/gains
+        self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0}
+        self.inference_s: list[float] = []
+        self.last_reason = "no window yet"
+        self.pub_gains = self.create_publisher(JointState, TOPICS["gains"], QOS_COMMAND)
+        self.pub_status = self.create_publisher(DiagnosticArray, TOPICS["tuner_status"], QOS_COMMAND)
+        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR)
+        self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND)
+        self.create_subscription(JointState, TOPICS["gains_applied"], self._on_applied, QOS_LATCHED)
+        self.add_on_set_parameters_callback(self._validate)
+        self.add_post_set_parameters_callback(self._param_set)
+        self.get_logger().info(f"model {self.predictor.path} ({self.predictor.experiment}, "
+                               f"{self.predictor.config.__class__.__name__}), {self.apply_mode}, hop {self.hop}")
+
+    def _validate(self, params: list[Parameter]):
+        for p in params:
+            if p.name in _FIXED and p.value != self.get_parameter(p.name).value:
+                return reject(f"{p.name} is fixed at start-up")
+            if p.name == "apply_mode" and p.value not in APPLY_MODES:
+                return reject(f"apply_mode must be one of {', '.join(APPLY_MODES)}")
+        return accept()
+
+    def _param_set(self, params: list[Parameter]) -> None:
+        for p in params:
+            if p.name in ("hop", "apply_mode", "hysteresis", "bound_tolerance", "apply_delay"):
+                setattr(self, p.name, p.value)
+
+    def _on_applied(self, msg: JointState) -> None:
+        try:
+            g = read_named(msg, ("kp", "ti"))
+            self.current = (g["kp"], g["ti"])
+        except ValueError:
+            pass
+
+    def _on_yaw_rate(self, msg: Imu) -> None:
+        self._add(stamp_ns(msg.header.stamp), "y", msg.angular_velocity.z)
+
+    def _on_steer(self, msg: JointState) -> None:
+        try:
+            u = read_named(msg, ("steer",))["steer"]
+        except ValueError:
+            return
+        self._add(stamp_ns(msg.header.stamp), "u", u)
+
+    def _add(self, stamp: int, name: str, value: float) -> None:
+        sample = self.pairer.add(stamp, name, value)
+        if sample is None:
+            return
+        self.buffer.push(*sample)
+        if self.buffer.due(self.hop):
+            self._window(*self.buffer.take())
+
+    def _window(self, stamps, u, y) -> None:
+        self.counts["windows"] += 1
+        reason = check_window(stamps, u, y, self.checks)
+        kp = ti = math.nan
+        if reason is None:
+            t0 = time.perf_counter()
+            kp_a, ti_a = self.predictor.predict(u, y)
+            self.inference_s.append(time.perf_counter() - t0)
+            kp, ti = float(kp_a[0]), float(ti_a[0])
+            reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
+        if reason is not None:
+            self.counts["rejected"] += 1
+            self.get_logger().warning(f"window ending {stamps[-1] * 1e-9:.3f} s rejected: {reason}")
+            self._status(DiagnosticStatus.WARN, f"rejected: {reason}", kp, ti)
+            return
+        apply = self.apply_mode == "live" and (self.current is None or
+                                               should_apply(self.current, (kp, ti), self.hysteresis))
+        apply_at = int(stamps[-1]) + self.apply_delay * round(self.checks.ts_s * 1e9)
+        self.pub_gains.publish(named_vector(int(stamps[-1]), GAIN_NAMES, (
+            kp, ti, 1.0 if apply else 0.0, stamps[0] * 1e-9, apply_at * 1e-9), "tuner"))
+        self.counts["published"] += 1
+        self.counts["applied"] += int(apply)
+        why = "applied" if apply else ("log only" if self.apply_mode != "live" else "within hysteresis")
+        self._status(DiagnosticStatus.OK, why, kp, ti)
+
+    def _status(self, level: bytes, message: str, kp: float, ti: float) -> None:
+        self.last_reason = message
+        st = DiagnosticStatus(level=level, name="yaw_retuner/tuner", message=message[:200],
+                              hardware_id=self.predictor.path)
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
+        st.values += [KeyValue(key="kp", value=repr(kp)), KeyValue(key="ti", value=repr(ti))]
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.pub_status.publish(arr)
+
+
+def main(args=None) -> int:
+    return run_node(Tuner, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

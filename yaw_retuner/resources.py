@@ -1,0 +1,27 @@
+"""Where the shipped model files are: the source checkout (editable install) or the installed share folder."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+__all__ = ["DEFAULT_TUNER_MODEL", "shipped_model"]
+
+DEFAULT_TUNER_MODEL = "e2_wavenet.pt"      # the closed-loop WaveNet (DESIGN.md §6)
+
+
+def shipped_model(name: str = DEFAULT_TUNER_MODEL) -> Path:
+    """Path of a shipped model; FileNotFoundError naming the places looked in."""
+    places = [Path(__file__).resolve().parents[1] / "models"]
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+        try:
+            places.append(Path(get_package_share_directory("yaw_retuner")) / "models")
+        except PackageNotFoundError:
+            pass
+    except ImportError:
+        pass
+    places.append(Path(sys.prefix) / "share" / "yaw_retuner" / "models")
+    for p in places:
+        if (p / name).is_file():
+            return p / name
+    raise FileNotFoundError(f"shipped model {name} not found in {', '.join(map(str, places))}")
