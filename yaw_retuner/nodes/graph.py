@@ -92,6 +92,7 @@ class Graph:
                 raise TimeoutError(f"the loop did not reach {self.cfg.duration_s} s within {wall_timeout_s} s "
                                    f"of wall time (at sample {plant.k})")
         self.wall_s = time.perf_counter() - t0
+        self.spin_for(0.1)                   # deliver what is in flight (the last steer, gains, status)
         return self.wall_s
 
     def spin_for(self, wall_s: float) -> None:
