@@ -69,3 +69,138 @@ def test_venv_entry_point():
         pytest.skip("not running from the project's .venv")
     out = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.startswith("yaw-retuner ")
+
+
+# -- `ros2 run yaw_retuner <node>`: each node executable, started as ros2 run would, publishes and stops on SIGINT --
+
+NODES = ("plant", "reference", "controller", "tuner")
+
+
+def _prefix(install: Path) -> Path:
+    proc = _sourced(install, "python -c 'from ament_index_python.packages import get_package_prefix as g; "
+                             "print(g(\"yaw_retuner\"))'")
+    assert proc.returncode == 0, proc.stderr
+    return Path(proc.stdout.strip())
+
+
+def _start(install: Path, exe: Path, ros_args: str) -> subprocess.Popen:
+    env = dict(os.environ, PATH=f"{VENV_BIN}:{os.environ['PATH']}", PYTHONUNBUFFERED="1")
+    script = f'source "{install}/setup.bash" && exec "{exe}" --ros-args {ros_args}'
+    return subprocess.Popen(["bash", "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd="/", env=env)
+
+
+def _stop(proc: subprocess.Popen) -> tuple[int, str]:
+    import signal
+    proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        pytest.fail(f"did not stop on SIGINT:\n{out}")
+    return proc.returncode, out
+
+
+class _Listener:
+    """A node in this test process that waits for one message on a topic."""
+
+    def __init__(self):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("ros2_run_test", context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+
+    def wait(self, msg_type, topic, qos, proc, timeout=60.0, feed=None):
+        import time
+        got = []
+        sub = self.node.create_subscription(msg_type, topic, got.append, qos)
+        t0 = time.monotonic()
+        fed = False
+        while not got:
+            self.ex.spin_once(timeout_sec=0.05)
+            if feed is not None and not fed and self.node.count_subscribers("/steer") >= 1 and time.monotonic() - t0 > 1:
+                feed(self)
+                fed = True
+            if proc.poll() is not None:
+                pytest.fail(f"exited early with {proc.returncode}:\n{proc.stdout.read()}")
+            if time.monotonic() - t0 > timeout:
+                return None
+        self.node.destroy_subscription(sub)
+        return got[0]
+
+    def close(self):
+        import rclpy
+        self.ex.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def _feed_tuner(listener):
+    """250 closed-loop samples (steer and yaw rate, stamped) as the controller and plant would send them."""
+    import time
+    from sensor_msgs.msg import Imu, JointState
+    from yaw_retuner.core.e2 import generate_e2
+    from yaw_retuner.nodes.common import QOS_COMMAND, QOS_SENSOR, named_vector, ns_to_time
+    data = generate_e2(1, seed=4)
+    pu = listener.node.create_publisher(JointState, "/steer", QOS_COMMAND)
+    py = listener.node.create_publisher(Imu, "/yaw_rate", QOS_SENSOR)
+    time.sleep(0.5)
+    for k in range(250):
+        m = Imu()
+        ns_to_time(k * 20_000_000, m.header.stamp)
+        m.angular_velocity.z = float(data["y"][0, k])
+        py.publish(m)
+        pu.publish(named_vector(k * 20_000_000, ("steer",), (data["u"][0, k],)))
+        time.sleep(0.002)
+
+
+@pytest.mark.parametrize("name", NODES)
+def test_every_node_starts_through_ros2_run_resolution_publishes_and_stops_on_sigint(colcon_install, name):
+    from geometry_msgs.msg import TwistStamped
+    from sensor_msgs.msg import Imu, JointState
+    from yaw_retuner.nodes.common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR
+    exe = _prefix(colcon_install) / "lib" / "yaw_retuner" / name
+    assert exe.is_file() and os.access(exe, os.X_OK), exe
+    case = {
+        "plant": ("-p mode:=lockstep -p mu:=0.8", JointState, "/plant/theta", QOS_LATCHED, None),
+        "reference": ("-p mode:=realtime -p profile:=sine", TwistStamped, "/yaw_rate_ref", QOS_COMMAND, None),
+        "controller": ("-p kp:=0.3 -p ti:=0.11", JointState, "/controller/gains", QOS_LATCHED, None),
+        "tuner": ("-p hop:=250 -p apply_mode:=log_only", JointState, "/tuner/gains", QOS_COMMAND, _feed_tuner),
+    }[name]
+    listener = _Listener()
+    proc = _start(colcon_install, exe, case[0])
+    try:
+        msg = listener.wait(case[1], case[2], case[3], proc, feed=case[4])
+        assert msg is not None, f"{name} published nothing on {case[2]}"
+        if name == "plant":
+            assert dict(zip(msg.name, msg.position))["mu"] == 0.8
+            assert listener.wait(Imu, "/yaw_rate", QOS_SENSOR, proc) is not None
+        elif name == "controller":
+            assert dict(zip(msg.name, msg.position)) == {"kp": 0.3, "ti": 0.11}
+        elif name == "tuner":
+            g = dict(zip(msg.name, msg.position))
+            assert g["applied"] == 0.0 and 0.1 < g["kp"] < 1.0
+    finally:
+        rc, out = _stop(proc)
+        listener.close()
+    assert rc == 0, out
+    assert "Traceback" not in out, out
+
+
+@pytest.mark.parametrize("name, ros_args, message", [
+    ("tuner", "-p model:=/nonexistent.pt", "cannot use the model"),
+    ("plant", "-p speed:=2.0", "unstable"),
+    ("reference", "-p profile:=zigzag", "profile must be one of"),
+    ("controller", "-p kp:=-1.0", "kp"),
+])
+def test_a_node_with_bad_parameters_exits_2_before_spinning(colcon_install, name, ros_args, message):
+    exe = _prefix(colcon_install) / "lib" / "yaw_retuner" / name
+    proc = _start(colcon_install, exe, ros_args)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2, out
+    assert message in out and "Traceback" not in out, out
