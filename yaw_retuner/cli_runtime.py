@@ -27,6 +27,7 @@ def add_parsers(sub) -> None:
                    help="a plant change instead of the default two (repeatable), e.g. --event '20 mu 0.4'")
     d.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     d.add_argument("--executor", choices=("events", "single"), default="events")
+    d.add_argument("--verbose", action="store_true", help="show the nodes' info messages (default: warnings)")
     d.set_defaults(func=cmd_demo)
 
 
@@ -53,6 +54,7 @@ def cmd_demo(args) -> int:
     from .nodes.runner import StartupError
 
     cfg = GraphConfig(duration_s=args.duration, mode=args.mode, executor=args.executor,
+                      log_level="info" if args.verbose else "warn",
                       plant={"events": events, "seed": args.seed},
                       reference={"profile": "random", "seed": args.seed},
                       tuner={"model": args.model, "apply_mode": args.apply_mode, "hop": args.hop})

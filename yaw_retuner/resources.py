@@ -16,7 +16,7 @@ def shipped_model(name: str = DEFAULT_TUNER_MODEL) -> Path:
         from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
         try:
             places.append(Path(get_package_share_directory("yaw_retuner")) / "models")
-        except PackageNotFoundError:
+        except (PackageNotFoundError, OSError):      # not in an ament index, or none set up
             pass
     except ImportError:
         pass

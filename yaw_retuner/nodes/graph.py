@@ -34,6 +34,7 @@ class GraphConfig:
     tuner: dict | None = field(default_factory=dict)   # None: no tuner in the graph
     monitor: bool = True
     executor: str = "events"
+    log_level: str = "info"                            # of the nodes' loggers: debug, info, warn, error
 
 
 def _overrides(values: dict, sim_time: bool) -> list[Parameter]:
@@ -47,6 +48,8 @@ class Graph:
     """Context manager: builds the nodes on enter, destroys them and the context on exit."""
 
     def __init__(self, cfg: GraphConfig) -> None:
+        if cfg.log_level not in ("debug", "info", "warn", "error", "fatal"):
+            raise ValueError(f"log_level must be debug, info, warn, error or fatal, got {cfg.log_level!r}")
         if cfg.executor not in EXECUTORS:
             raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {cfg.executor!r}")
         self.cfg = cfg
@@ -56,7 +59,8 @@ class Graph:
     def __enter__(self) -> "Graph":
         cfg = self.cfg
         self.context = Context()
-        rclpy.init(context=self.context, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        rclpy.init(args=["--ros-args", "--log-level", cfg.log_level], context=self.context,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         try:
             sim = cfg.mode == "lockstep"
             kw = {"context": self.context}

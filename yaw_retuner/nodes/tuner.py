@@ -61,7 +61,8 @@ class Tuner(Node):
         self.pairer, self.buffer = SamplePairer(), SampleBuffer(window)
         self.current: tuple[float, float] | None = None         # gains in force, from /controller/gains
         self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0}
-        self.inference_s: list[float] = []
+        self.inference_s: list[float] = []      # network only, per window
+        self.window_s: list[float] = []         # checks + network + publishing, per window
         self.last_reason = "no window yet"
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains"], QOS_COMMAND)
         self.pub_status = self.create_publisher(DiagnosticArray, TOPICS["tuner_status"], QOS_COMMAND)
@@ -112,6 +113,13 @@ class Tuner(Node):
             self._window(*self.buffer.take())
 
     def _window(self, stamps, u, y) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._estimate(stamps, u, y)
+        finally:
+            self.window_s.append(time.perf_counter() - t0)
+
+    def _estimate(self, stamps, u, y) -> None:
         self.counts["windows"] += 1
         reason = check_window(stamps, u, y, self.checks)
         kp = ti = math.nan

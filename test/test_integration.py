@@ -1,0 +1,113 @@
+"""Closed loop, all nodes in one executor, lock-step: the demo scenario re-tunes to the rule's gains.
+
+μ 1.0 → 0.4 at 20 s, ΔM 0 → 200 kg at 40 s, random steering, the shipped closed-loop WaveNet, live.
+"""
+import math
+
+import control
+import numpy as np
+import pytest
+
+from yaw_retuner.core import NOMINAL, PIController, Twin, discrete_matrices, tune
+from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
+from yaw_retuner.demo_report import summarise
+from yaw_retuner.nodes.controller import gains_problem
+from yaw_retuner.nodes.graph import Graph, GraphConfig
+
+EVENTS = ["20 mu 0.4", "40 mass_delta 200"]
+SEED = 0
+
+
+def _config(duration=60.0):
+    return GraphConfig(duration_s=duration, plant={"events": EVENTS, "seed": SEED},
+                       reference={"profile": "random", "seed": SEED}, tuner={"apply_mode": "live"})
+
+
+@pytest.fixture(scope="module")
+def run():
+    with Graph(_config()) as g:
+        g.run(wall_timeout_s=300)
+        arrays = g.nodes["monitor"].arrays()
+        out = {"arrays": arrays, "summary": summarise(arrays, dict(g.nodes["tuner"].counts)),
+               "applied": list(g.nodes["controller"].applied), "rejected": g.nodes["controller"].rejected,
+               "bounds": g.nodes["tuner"].predictor.label_bounds, "tol": g.nodes["tuner"].bound_tolerance}
+    return out
+
+
+def _margins(kp, ti, mu, md):
+    a, b = discrete_matrices(mu, md, NOMINAL)
+    plant = control.ss(a, b.reshape(2, 1), [[0.0, 1.0]], [[0.0]], NOMINAL.ts_s)
+    ts = NOMINAL.ts_s
+    pi = control.tf([kp * (1 + ts / (2 * ti)), kp * (ts / (2 * ti) - 1)], [1.0, -1.0], ts)
+    _, pm, _, wc = control.margin(control.series(pi, plant))
+    return pm, wc / (2 * math.pi)
+
+
+def test_first_window_after_the_friction_drop_gives_the_rules_gains(run):
+    change = run["summary"]["changes"][0]
+    assert (change["time_s"], change["mu"]) == (20.0, 0.4)
+    w = change["first_window"]
+    assert w is not None and w["window_start_s"] >= 20.0 and w["theta_constant"]
+    assert abs(w["kp_error_pct"]) <= 2.0, w
+    assert abs(w["ti_error_pct"]) <= 2.0, w
+    pm, fc = _margins(w["kp"], w["ti"], 0.4, 0.0)
+    assert 78.0 <= pm <= 82.0, pm
+    assert 3.4 <= fc <= 3.6, fc
+
+
+def test_no_invalid_gain_reaches_the_controller(run):
+    assert run["rejected"] == 0
+    assert len(run["applied"]) >= 3 and run["applied"][0][3] == "initial"
+    for stamp, kp, ti, source in run["applied"][1:]:
+        assert source == "tuner" and gains_problem(kp, ti) is None
+        for name, v in (("kp", kp), ("ti", ti)):
+            lo, hi = run["bounds"][name]
+            assert lo * (1 - run["tol"]) <= v <= hi * (1 + run["tol"])
+
+
+def _ideal_loop(reference: np.ndarray) -> np.ndarray:
+    """The same drive with a PI tuned by R(Θ true) throughout: measured yaw rate per sample."""
+    n = len(reference)
+    noise = DEFAULT_NOISE_STD * np.random.default_rng(SEED).standard_normal(n)
+    twin = Twin(1.0, 0.0, NOMINAL)
+    g = tune(1.0, 0.0)
+    pi = PIController(float(g.kp), float(g.ti), NOMINAL.ts_s)
+    y = np.empty(n)
+    for k in range(n):
+        t = k * NOMINAL.ts_s
+        theta = (0.4, 0.0) if 20.0 <= t + 1e-9 < 40.0 else (0.4, 200.0) if t + 1e-9 >= 40.0 else None
+        if theta and (twin.mu, twin.mass_delta) != theta:
+            twin.set_theta(*theta)
+            r = tune(*theta)
+            pi.set_gains(float(r.kp), float(r.ti))
+        y[k] = twin.yaw_rate + noise[k]
+        twin.step(pi.step(reference[k] - y[k]))
+    return y
+
+
+def test_tracking_after_retuning_is_within_5_percent_of_the_rules_pi(run):
+    a = run["arrays"]
+    r, y = a["reference"]["reference"], a["yaw_rate"]["yaw_rate"]
+    assert len(r) == len(y) == 3000
+    ideal = _ideal_loop(r)
+    t = a["yaw_rate"]["stamp_ns"] * 1e-9
+    retuned = [w["apply_at_s"] for w in run["summary"]["windows"] if w["applied"] and w["window_start_s"] >= 20.0]
+    start = retuned[0]                       # the first swap after the friction drop
+    for lo, hi in ((start, 40.0), (start + 20.0, 60.0)):
+        sel = (t >= lo) & (t < hi)
+        ours = float(np.sqrt(np.mean((r[sel] - y[sel]) ** 2)))
+        best = float(np.sqrt(np.mean((r[sel] - ideal[sel]) ** 2)))
+        assert ours <= 1.05 * best, (lo, hi, ours, best)
+
+
+def test_lockstep_is_deterministic(run):
+    with Graph(_config(duration=30.0)) as g:
+        g.run(wall_timeout_s=300)
+        again = g.nodes["monitor"].arrays()
+    first = run["arrays"]
+    n = len(again["yaw_rate"]["yaw_rate"])
+    np.testing.assert_array_equal(again["yaw_rate"]["yaw_rate"], first["yaw_rate"]["yaw_rate"][:n])
+    k = len(again["gains"]["kp"])
+    assert k >= 5
+    np.testing.assert_array_equal(again["gains"]["kp"], first["gains"]["kp"][:k])
+    np.testing.assert_array_equal(again["gains"]["ti"], first["gains"]["ti"][:k])
