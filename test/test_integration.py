@@ -87,8 +87,10 @@ def _ideal_loop(reference: np.ndarray) -> np.ndarray:
 
 def test_tracking_after_retuning_is_within_5_percent_of_the_rules_pi(run):
     a = run["arrays"]
-    r, y = a["reference"]["reference"], a["yaw_rate"]["yaw_rate"]
-    assert len(r) == len(y) == 3000
+    y = a["yaw_rate"]["yaw_rate"]
+    assert len(y) == 3000
+    np.testing.assert_array_equal(a["reference"]["stamp_ns"][:3000], a["yaw_rate"]["stamp_ns"])
+    r = a["reference"]["reference"][:3000]            # the reference runs ahead of the loop
     ideal = _ideal_loop(r)
     t = a["yaw_rate"]["stamp_ns"] * 1e-9
     retuned = [w["apply_at_s"] for w in run["summary"]["windows"] if w["applied"] and w["window_start_s"] >= 20.0]

@@ -42,7 +42,9 @@ def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample():
     np.testing.assert_array_equal(a["steer"]["stamp_ns"], np.arange(n) * TS_NS)
     # The request is the nominal gain times the driver profile of that seed.
     ref = nominal_yaw_gain() * Driver(DriverProfile("random"), 0.02, np.random.default_rng(ref_seed)).run(n)
-    np.testing.assert_allclose(a["reference"]["reference"], ref, rtol=0, atol=1e-15)
+    # The reference runs ahead of the loop (lookahead): compare the samples the loop used.
+    np.testing.assert_array_equal(a["reference"]["stamp_ns"][:n], np.arange(n) * TS_NS)
+    np.testing.assert_allclose(a["reference"]["reference"][:n], ref, rtol=0, atol=1e-15)
     nominal = tune(1.0, 0.0)
     am, bm = discrete_matrices(np.array([1.0]), np.array([0.0]))
     noise = DEFAULT_NOISE_STD * np.random.default_rng(plant_seed).standard_normal(n)

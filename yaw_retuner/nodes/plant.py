@@ -1,6 +1,7 @@
 """`plant`: the digital twin as a node — publishes the measured yaw rate and its true Θ, subscribes the steer.
 
-Lock-step: sample k (stamp k·Ts) is published with /clock; the twin advances when the steer stamped k
+Lock-step: sample k (stamp k·Ts) is published (and /clock every `clock_every` samples: the nodes' sim
+time then moves in steps of clock_every·Ts, while every message carries its exact sample stamp); the twin advances when the steer stamped k
 arrives, then sample k+1 follows — deterministic and as fast as the graph answers. A steady-clock watchdog
 re-sends sample k if no steer came (a dropped best-effort message must not stall the loop). Real time: a
 50 Hz timer advances with the latest steer (zero-order hold) and publishes with the wall-clock stamp.
@@ -42,6 +43,7 @@ class Plant(Node):
                     f"sets noise_std = {NOISE_RMS_REF} rad/s · 10^(−SNR/20)")
         seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the sensor noise")
         self.duration_s = float_param(self, "duration_s", 0.0, 0.0, 1e7, "stop after this sim time (0: never)")
+        self.clock_every = int_param(self, "clock_every", 5, 1, 1000, "lock-step: publish /clock every N samples")
         watchdog = float_param(self, "watchdog_s", 0.25, 0.01, 60.0, "lock-step: re-send after this wall time")
         self.declare_parameter("events", Parameter.Type.STRING_ARRAY)
         self.events: list[PlantEvent] = parse_events(param_or(self, "events", []))
@@ -74,6 +76,8 @@ class Plant(Node):
         new = {p.name: p.value for p in params}
         if "mode" in new and new["mode"] != self.mode:
             return reject("mode is fixed at start-up")
+        if "clock_every" in new:
+            return reject("clock_every is fixed at start-up")
         if "events" in new:
             try:
                 parse_events(new["events"] or [])
@@ -120,12 +124,13 @@ class Plant(Node):
         return self.get_clock().now().nanoseconds
 
     def _publish_sample(self, stamp: int | None = None) -> None:
+        repeat = stamp is not None
         if stamp is None:                                   # a new sample: changes first, then one noise draw
             stamp = self.k * self.ts_ns
             self._apply_changes(stamp * 1e-9)
             self._y_meas = self.twin.yaw_rate + self.noise_std * self.rng.standard_normal()
             self._stamp = stamp
-        if self.mode == "lockstep":
+        if self.mode == "lockstep" and (repeat or self.k % self.clock_every == 0):
             c = ClockMsg()
             ns_to_time(self._stamp, c.clock)
             self.pub_clock.publish(c)

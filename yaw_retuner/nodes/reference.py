@@ -1,9 +1,11 @@
 """`reference`: the driver's demand — a steer profile turned into a yaw-rate request.
 
 The request is the nominal car's steady-state yaw gain times the steer profile (DESIGN.md §7), so a
-friction or load change shows up as a tracking error the controller must remove. Lock-step: the request
-for sample k answers /clock at k·Ts (a repeated /clock gets the same request again, not a new draw);
-real time: a 50 Hz timer.
+friction or load change shows up as a tracking error the controller must remove. Lock-step: each /clock at
+t publishes the requests of all samples up to t + lookahead (the driver profile does not depend on the
+plant, and the controller picks the request whose stamp matches its sample), so the plant may publish
+/clock less often than every sample. A repeated /clock (the plant's watchdog: the loop is waiting) re-sends
+the pending requests and doubles the lookahead. Real time: a 50 Hz timer.
 """
 from __future__ import annotations
 
@@ -34,10 +36,12 @@ class Reference(Node):
         float_param(self, "frequency_hz", 0.5, 0.01, 10.0, "sine frequency / random-steer bandwidth [Hz]")
         float_param(self, "period_s", 10.0, 0.1, 1e4, "step and double-lane-change period [s]")
         self.seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the random steer")
+        self.lookahead = int_param(self, "lookahead", 10, 1, 100_000, "lock-step: samples published ahead of /clock")
         self.ts_ns = round(NOMINAL.ts_s * 1e9)
         self.gain = nominal_yaw_gain(NOMINAL)
         self.driver = Driver(self._profile({}), NOMINAL.ts_s, np.random.default_rng(self.seed))
-        self.next_k, self.last = 0, None
+        self.next_k, self.last_clock = 0, None
+        self.sent: dict[int, float] = {}                # recent requests by sample, for re-sending
         self.pub = self.create_publisher(TwistStamped, TOPICS["reference"], QOS_COMMAND)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._applied)
@@ -55,8 +59,9 @@ class Reference(Node):
         new = {p.name: p.value for p in params}
         if "mode" in new and new["mode"] != self.mode:
             return reject("mode is fixed at start-up")
-        if "seed" in new and new["seed"] != self.seed:
-            return reject("seed is fixed at start-up")
+        for name in ("seed", "lookahead"):
+            if name in new and new[name] != getattr(self, name):
+                return reject(f"{name} is fixed at start-up")
         try:
             self._profile(new)
         except ValueError as e:
@@ -79,19 +84,22 @@ class Reference(Node):
 
     def _on_clock(self, msg: ClockMsg) -> None:
         t = stamp_ns(msg.clock)
-        k = round(t / self.ts_ns)
-        if k * self.ts_ns != t:
-            return                                  # not a sample instant
-        if self.last is not None and k == self.last[0]:
-            self._request(t, self.last[1])          # a re-sent sample: the same request
-            return
-        if k < self.next_k:
-            return
-        while self.driver.k < k:                    # clocks skipped (best effort): keep the profile in time
-            self.driver.step()
-        value = self.gain * float(self.driver.step())
-        self.next_k, self.last = k + 1, (k, value)
-        self._request(t, value)
+        k = t // self.ts_ns
+        if t == self.last_clock:                        # the loop is waiting: re-send, and look further ahead
+            self.lookahead = min(2 * self.lookahead, 100_000)
+            for j in sorted(s for s in self.sent if s >= k):
+                self._request(j * self.ts_ns, self.sent[j])
+        self.last_clock = t
+        for old in [j for j in self.sent if j < k]:
+            del self.sent[old]
+        while self.next_k <= k + self.lookahead:
+            j = self.next_k
+            while self.driver.k < j:                    # keep the profile in time
+                self.driver.step()
+            value = self.gain * float(self.driver.step())
+            self.sent[j] = value
+            self.next_k = j + 1
+            self._request(j * self.ts_ns, value)
 
     def _tick(self) -> None:
         self._request(self.get_clock().now().nanoseconds, self.gain * float(self.driver.step()))
