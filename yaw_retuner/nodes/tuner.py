@@ -20,14 +20,14 @@ from sensor_msgs.msg import Imu, JointState
 
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD
 from ..core.vehicle import NOMINAL
-from ..core.window import SampleBuffer, SamplePairer, WindowChecks, check_estimate, check_window, should_apply
+from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
 from ..resources import shipped_model
+from ..tuning import APPLY_MODES, WindowTuner
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, int_param, named_vector, \
     read_named, reject, stamp_ns, string_param
 from .runner import StartupError, run_node
 
-APPLY_MODES = ("live", "log_only")
 GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")
 _FIXED = ("model", "experiment", "window", "threads")
 
@@ -38,13 +38,12 @@ class Tuner(Node):
         path = string_param(self, "model", "", "model file (empty: the shipped closed-loop WaveNet)")
         experiment = string_param(self, "experiment", "e2", "experiment the model must have been trained on")
         window = int_param(self, "window", 250, 2, 100_000, "samples per window")
-        self.hop = int_param(self, "hop", 250, 1, 100_000, "samples between two windows")
-        self.apply_mode = string_param(self, "apply_mode", "live", "apply the gains or only publish them",
-                                       APPLY_MODES)
-        self.hysteresis = float_param(self, "hysteresis", 0.01, 0.0, 1.0, "relative change needed to apply")
-        self.bound_tolerance = float_param(self, "bound_tolerance", 0.02, 0.0, 1.0,
-                                           "relative margin around the training labels' range")
-        self.apply_delay = int_param(self, "apply_delay", 5, 1, 10_000, "samples from window end to swap")
+        hop = int_param(self, "hop", 250, 1, 100_000, "samples between two windows")
+        apply_mode = string_param(self, "apply_mode", "live", "apply the gains or only publish them", APPLY_MODES)
+        hysteresis = float_param(self, "hysteresis", 0.01, 0.0, 1.0, "relative change needed to apply")
+        bound_tolerance = float_param(self, "bound_tolerance", 0.02, 0.0, 1.0,
+                                      "relative margin around the training labels' range")
+        apply_delay = int_param(self, "apply_delay", 5, 1, 10_000, "samples from window end to swap")
         excitation = float_param(self, "min_steer_rms_deg", 0.1, 0.0, 30.0, "least steer rms of a window [deg]")
         limit = float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
                             "the controller's steer limit [deg]")
@@ -56,11 +55,11 @@ class Tuner(Node):
                                        window=window)
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
-        self.checks = WindowChecks(window=window, ts_s=NOMINAL.ts_s, min_steer_rms_rad=math.radians(excitation),
-                                   steer_limit_rad=math.radians(limit), max_saturated_fraction=saturated)
-        self.pairer, self.buffer = SamplePairer(), SampleBuffer(window)
+        checks = WindowChecks(window=window, ts_s=NOMINAL.ts_s, min_steer_rms_rad=math.radians(excitation),
+                              steer_limit_rad=math.radians(limit), max_saturated_fraction=saturated)
+        self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay)
+        self.counts = self.core.counts
         self.current: tuple[float, float] | None = None         # gains in force, from /controller/gains
-        self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0}
         self.inference_s: list[float] = []      # network only, per window
         self.window_s: list[float] = []         # checks + network + publishing, per window
         self.last_reason = "no window yet"
@@ -72,7 +71,7 @@ class Tuner(Node):
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
         self.get_logger().info(f"model {self.predictor.path} ({self.predictor.experiment}, "
-                               f"{self.predictor.config.__class__.__name__}), {self.apply_mode}, hop {self.hop}")
+                               f"{self.predictor.config.__class__.__name__}), {apply_mode}, hop {hop}")
 
     def _validate(self, params: list[Parameter]):
         for p in params:
@@ -85,7 +84,7 @@ class Tuner(Node):
     def _param_set(self, params: list[Parameter]) -> None:
         for p in params:
             if p.name in ("hop", "apply_mode", "hysteresis", "bound_tolerance", "apply_delay"):
-                setattr(self, p.name, p.value)
+                setattr(self.core, p.name, p.value)
 
     def _on_applied(self, msg: JointState) -> None:
         try:
@@ -105,51 +104,28 @@ class Tuner(Node):
         self._add(stamp_ns(msg.header.stamp), "u", u)
 
     def _add(self, stamp: int, name: str, value: float) -> None:
-        sample = self.pairer.add(stamp, name, value)
-        if sample is None:
-            return
-        self.buffer.push(*sample)
-        if self.buffer.due(self.hop):
-            self._window(*self.buffer.take())
-
-    def _window(self, stamps, u, y) -> None:
         t0 = time.perf_counter()
-        try:
-            self._estimate(stamps, u, y)
-        finally:
-            self.window_s.append(time.perf_counter() - t0)
-
-    def _estimate(self, stamps, u, y) -> None:
-        self.counts["windows"] += 1
-        reason = check_window(stamps, u, y, self.checks)
-        kp = ti = math.nan
-        if reason is None:
-            t0 = time.perf_counter()
-            kp_a, ti_a = self.predictor.predict(u, y)
-            self.inference_s.append(time.perf_counter() - t0)
-            kp, ti = float(kp_a[0]), float(ti_a[0])
-            reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
-        if reason is not None:
-            self.counts["rejected"] += 1
-            self.get_logger().warning(f"window ending {stamps[-1] * 1e-9:.3f} s rejected: {reason}")
-            self._status(DiagnosticStatus.WARN, f"rejected: {reason}", kp, ti)
+        self.core.current = self.current
+        res = self.core.add(stamp, name, value)
+        if res is None:
             return
-        apply = self.apply_mode == "live" and (self.current is None or
-                                               should_apply(self.current, (kp, ti), self.hysteresis))
-        apply_at = int(stamps[-1]) + self.apply_delay * round(self.checks.ts_s * 1e9)
-        self.pub_gains.publish(named_vector(int(stamps[-1]), GAIN_NAMES, (
-            kp, ti, 1.0 if apply else 0.0, stamps[0] * 1e-9, apply_at * 1e-9), "tuner"))
-        self.counts["published"] += 1
-        self.counts["applied"] += int(apply)
-        why = "applied" if apply else ("log only" if self.apply_mode != "live" else "within hysteresis")
-        self._status(DiagnosticStatus.OK, why, kp, ti)
+        if res.reason is not None:
+            self.get_logger().warning(f"window ending {res.end_ns * 1e-9:.3f} s rejected: {res.reason}")
+            self._status(DiagnosticStatus.WARN, res.why, res.kp, res.ti)
+        else:
+            self.inference_s.append(res.network_s)
+            self.pub_gains.publish(named_vector(res.end_ns, GAIN_NAMES, (
+                res.kp, res.ti, 1.0 if res.applied else 0.0, res.start_ns * 1e-9, res.apply_at_ns * 1e-9), "tuner"))
+            self._status(DiagnosticStatus.OK, res.why, res.kp, res.ti)
+        self.window_s.append(time.perf_counter() - t0)
 
     def _status(self, level: bytes, message: str, kp: float, ti: float) -> None:
         self.last_reason = message
         st = DiagnosticStatus(level=level, name="yaw_retuner/tuner", message=message[:200],
                               hardware_id=self.predictor.path)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
-        st.values += [KeyValue(key="kp", value=repr(kp)), KeyValue(key="ti", value=repr(ti))]
+        st.values += [KeyValue(key="kp", value=repr(kp)), KeyValue(key="ti", value=repr(ti)),
+                      KeyValue(key="hop", value=str(self.core.hop)), KeyValue(key="apply_mode", value=self.core.apply_mode)]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_status.publish(arr)

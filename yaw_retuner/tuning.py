@@ -1,0 +1,80 @@
+"""The run-time tuner without ROS: samples in, checked windows through the network, decisions out.
+
+The tuner node and the bag replay both run this class, fed with the same (stamp, steer | yaw rate)
+halves in the same order, so a replay with the online model reproduces the online gains exactly.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .core.window import SampleBuffer, SamplePairer, WindowChecks, check_estimate, check_window, should_apply
+
+__all__ = ["WindowResult", "WindowTuner", "APPLY_MODES"]
+
+APPLY_MODES = ("live", "log_only")
+
+
+@dataclass(frozen=True)
+class WindowResult:
+    start_ns: int
+    end_ns: int
+    kp: float                 # NaN when the window was rejected before the network ran
+    ti: float
+    reason: str | None        # None: accepted; else why the window or its estimate was rejected
+    applied: bool
+    apply_at_ns: int
+    why: str                  # "applied", "within hysteresis", "log only" or "rejected: …"
+    network_s: float
+
+
+class WindowTuner:
+    def __init__(self, predictor, checks: WindowChecks, hop: int = 250, apply_mode: str = "live",
+                 hysteresis: float = 0.01, bound_tolerance: float = 0.02, apply_delay: int = 5) -> None:
+        if apply_mode not in APPLY_MODES:
+            raise ValueError(f"apply_mode must be one of {', '.join(APPLY_MODES)}, got {apply_mode!r}")
+        if checks.window != predictor.window:
+            raise ValueError(f"window {checks.window} differs from the model's {predictor.window}")
+        self.predictor, self.checks = predictor, checks
+        self.hop, self.apply_mode, self.hysteresis = int(hop), apply_mode, float(hysteresis)
+        self.bound_tolerance, self.apply_delay = float(bound_tolerance), int(apply_delay)
+        self.pairer, self.buffer = SamplePairer(), SampleBuffer(checks.window)
+        self.current: tuple[float, float] | None = None       # gains in force in the controller
+        self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0}
+
+    def add(self, stamp_ns: int, name: str, value: float) -> WindowResult | None:
+        """Half a sample ("u" steer or "y" yaw rate); a WindowResult when it completes a due window."""
+        sample = self.pairer.add(stamp_ns, name, value)
+        if sample is None:
+            return None
+        self.buffer.push(*sample)
+        if not self.buffer.due(self.hop):
+            return None
+        return self.evaluate(*self.buffer.take())
+
+    def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
+        self.counts["windows"] += 1
+        reason = check_window(stamps, u, y, self.checks)
+        kp = ti = math.nan
+        network_s = 0.0
+        if reason is None:
+            t0 = time.perf_counter()
+            kp_a, ti_a = self.predictor.predict(u, y)
+            network_s = time.perf_counter() - t0
+            kp, ti = float(kp_a[0]), float(ti_a[0])
+            reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
+        end = int(stamps[-1])
+        apply_at = end + self.apply_delay * round(self.checks.ts_s * 1e9)
+        if reason is not None:
+            self.counts["rejected"] += 1
+            return WindowResult(int(stamps[0]), end, kp, ti, reason, False, apply_at, f"rejected: {reason}",
+                                network_s)
+        apply = self.apply_mode == "live" and (self.current is None or
+                                               should_apply(self.current, (kp, ti), self.hysteresis))
+        self.counts["published"] += 1
+        self.counts["applied"] += int(apply)
+        why = "applied" if apply else ("log only" if self.apply_mode != "live" else "within hysteresis")
+        return WindowResult(int(stamps[0]), end, kp, ti, None, apply, apply_at, why, network_s)
