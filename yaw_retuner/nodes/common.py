@@ -16,7 +16,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
                        qos_profile_sensor_data)
 from sensor_msgs.msg import JointState
 
-__all__ = ["TOPICS", "QOS_SENSOR", "QOS_COMMAND", "QOS_LATCHED", "QOS_CLOCK", "MODES", "stamp_ns", "ns_to_time",
+__all__ = ["TOPICS", "TYPES", "QOS", "QOS_SENSOR", "QOS_COMMAND", "QOS_LATCHED", "QOS_CLOCK", "MODES", "stamp_ns", "ns_to_time",
            "named_vector", "read_named", "float_param", "int_param", "string_param", "param_or",
            "accept", "reject"]
 
@@ -31,12 +31,24 @@ TOPICS = {
     "tuner_status": "/tuner/status",         # diagnostic_msgs/DiagnosticArray
 }
 MODES = ("lockstep", "realtime")
+TYPES = {
+    "clock": "rosgraph_msgs/msg/Clock",
+    "yaw_rate": "sensor_msgs/msg/Imu",
+    "theta": "sensor_msgs/msg/JointState",
+    "reference": "geometry_msgs/msg/TwistStamped",
+    "steer": "sensor_msgs/msg/JointState",
+    "gains_applied": "sensor_msgs/msg/JointState",
+    "gains": "sensor_msgs/msg/JointState",
+    "tuner_status": "diagnostic_msgs/msg/DiagnosticArray",
+}
 
 QOS_SENSOR = qos_profile_sensor_data                       # best effort, keep last 5
 QOS_COMMAND = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 QOS_CLOCK = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
+QOS = {"clock": QOS_CLOCK, "yaw_rate": QOS_SENSOR, "theta": QOS_LATCHED, "reference": QOS_COMMAND,
+       "steer": QOS_COMMAND, "gains_applied": QOS_LATCHED, "gains": QOS_COMMAND, "tuner_status": QOS_COMMAND}
 
 
 def stamp_ns(t) -> int:

@@ -44,6 +44,10 @@ class Plant(Node):
         seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the sensor noise")
         self.duration_s = float_param(self, "duration_s", 0.0, 0.0, 1e7, "stop after this sim time (0: never)")
         self.clock_every = int_param(self, "clock_every", 5, 1, 1000, "lock-step: publish /clock every N samples")
+        self.wait_subscribers = int_param(self, "wait_subscribers", 1, 0, 100,
+                                          "lock-step: start once this many /yaw_rate subscriptions are matched")
+        self.wait_steer = int_param(self, "wait_steer_subscribers", 1, 0, 100,
+                                    "lock-step: ... and this many /steer subscriptions exist (this node's included)")
         watchdog = float_param(self, "watchdog_s", 0.25, 0.01, 60.0, "lock-step: re-send after this wall time")
         self.declare_parameter("events", Parameter.Type.STRING_ARRAY)
         self.events: list[PlantEvent] = parse_events(param_or(self, "events", []))
@@ -66,8 +70,9 @@ class Plant(Node):
         if self.mode == "lockstep":
             self.pub_clock = self.create_publisher(ClockMsg, TOPICS["clock"], QOS_CLOCK)
             self._progress = -1
-            self.create_timer(watchdog, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
-            self._publish_sample()
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            self.create_timer(watchdog, self._watchdog, clock=steady)
+            self._gate = self.create_timer(0.005, self._try_start, clock=steady)
         else:
             self.create_timer(NOMINAL.ts_s, self._tick)
 
@@ -162,6 +167,14 @@ class Plant(Node):
             self.finished = True
             return
         self._publish_sample()
+
+    def _try_start(self) -> None:
+        # Every node that must see sample 0 is matched first: windows then start at sample 0, deterministically.
+        if (self.pub_y.get_subscription_count() >= self.wait_subscribers
+                and self.count_subscribers(TOPICS["steer"]) >= self.wait_steer):
+            self._gate.cancel()
+            self.destroy_timer(self._gate)
+            self._publish_sample()
 
     def _watchdog(self) -> None:
         if not self.finished and self._progress == self.k and self._y_meas is not None:
