@@ -34,6 +34,7 @@ class GraphConfig:
     tuner: dict | None = field(default_factory=dict)   # None: no tuner in the graph
     monitor: bool = True
     executor: str = "events"
+    record: str | None = None                          # bag directory to record into (None: no recorder)
     log_level: str = "info"                            # of the nodes' loggers: debug, info, warn, error
 
 
@@ -64,16 +65,21 @@ class Graph:
         try:
             sim = cfg.mode == "lockstep"
             kw = {"context": self.context}
-            self.nodes["plant"] = Plant(parameter_overrides=_overrides(
-                {"mode": cfg.mode, "duration_s": float(cfg.duration_s), **cfg.plant}, False), **kw)
             self.nodes["reference"] = Reference(parameter_overrides=_overrides(
                 {"mode": cfg.mode, **cfg.reference}, sim), **kw)
             self.nodes["controller"] = Controller(parameter_overrides=_overrides(
                 {"mode": cfg.mode, **cfg.controller}, sim), **kw)
             if cfg.tuner is not None:
                 self.nodes["tuner"] = Tuner(parameter_overrides=_overrides(dict(cfg.tuner), sim), **kw)
+            if cfg.record is not None:
+                from .recorder import Recorder
+                self.nodes["recorder"] = Recorder(parameter_overrides=_overrides({"path": str(cfg.record)}, sim), **kw)
             if cfg.monitor:
                 self.nodes["monitor"] = Monitor(parameter_overrides=_overrides({}, sim), **kw)
+            listeners = 1 + (cfg.tuner is not None) + (cfg.record is not None) + cfg.monitor
+            self.nodes["plant"] = Plant(parameter_overrides=_overrides(
+                {"mode": cfg.mode, "duration_s": float(cfg.duration_s), "wait_subscribers": listeners,
+                 "wait_steer_subscribers": listeners, **cfg.plant}, False), **kw)
             if cfg.executor == "events":
                 from rclpy.experimental import EventsExecutor
                 self.executor = EventsExecutor(context=self.context)
