@@ -15,6 +15,7 @@ from sensor_msgs.msg import Imu, JointState
 from yaw_retuner.core import NOMINAL, discrete_matrices, simulate_closed_loop, tune
 from yaw_retuner.core.driver import Driver, DriverProfile, nominal_yaw_gain
 from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
+from yaw_retuner.core.signals import prbs_windows
 from yaw_retuner.nodes.common import QOS_COMMAND, QOS_SENSOR, TOPICS, named_vector, ns_to_time
 from yaw_retuner.nodes.graph import Graph, GraphConfig
 from yaw_retuner.nodes.runner import StartupError
@@ -32,9 +33,11 @@ def _spin_until(graph, cond, wall_s=10.0):
         assert time.perf_counter() - t0 < wall_s, "timed out"
 
 
-def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample():
+@pytest.mark.parametrize("dither_deg, offset", [(0.0, 0), (0.5, 123)])
+def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample(dither_deg, offset):
     n, plant_seed, ref_seed = 500, 3, 5
-    cfg = GraphConfig(duration_s=n * 0.02, tuner=None, plant={"seed": plant_seed}, reference={"seed": ref_seed})
+    cfg = GraphConfig(duration_s=n * 0.02, tuner=None, plant={"seed": plant_seed}, reference={"seed": ref_seed},
+                      controller={"dither_deg": dither_deg, "dither_offset": offset})
     with Graph(cfg) as g:
         g.run(wall_timeout_s=60)
         a = g.nodes["monitor"].arrays()
@@ -48,7 +51,8 @@ def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample():
     nominal = tune(1.0, 0.0)
     am, bm = discrete_matrices(np.array([1.0]), np.array([0.0]))
     noise = DEFAULT_NOISE_STD * np.random.default_rng(plant_seed).standard_normal(n)
-    run = simulate_closed_loop(am, bm, ref[None], nominal.kp, nominal.ti, 0.02, noise=noise[None])
+    dither = prbs_windows([offset], n, math.radians(dither_deg)) if dither_deg else None
+    run = simulate_closed_loop(am, bm, ref[None], nominal.kp, nominal.ti, 0.02, noise=noise[None], dither=dither)
     np.testing.assert_allclose(a["yaw_rate"]["yaw_rate"], run.y[0], rtol=0, atol=1e-14)
     np.testing.assert_allclose(a["steer"]["steer"], run.u[0], rtol=0, atol=1e-14)
 

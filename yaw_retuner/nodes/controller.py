@@ -19,9 +19,10 @@ from sensor_msgs.msg import Imu, JointState
 
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
 from ..core.rule import tune
+from ..core.signals import PRBS_PERIOD, prbs_sequence
 from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU
-from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, named_vector, \
-    read_named, reject, stamp_ns, string_param
+from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, int_param, \
+    named_vector, read_named, reject, stamp_ns, string_param
 from .runner import run_node
 
 KP_RANGE = (1e-3, 10.0)
@@ -47,7 +48,12 @@ class Controller(Node):
         ti = float_param(self, "ti", float(nominal.ti), *TI_RANGE, "integral time [s]")
         limit = float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
                             "steer saturation [deg]")
+        self.dither_rad = math.radians(float_param(self, "dither_deg", 0.0, 0.0, 5.0,
+                                                   "PRBS dither added to the steer [deg] (0: none)"))
+        self.dither_offset = int_param(self, "dither_offset", 0, 0, PRBS_PERIOD - 1, "PRBS phase at sample 0")
         self.pi = PIController(kp, ti, NOMINAL.ts_s, math.radians(limit))
+        self._prbs = prbs_sequence()
+        self._samples = 0
         self.scheduled: list[tuple[int, float, float, str]] = []    # (apply_at_ns, kp, ti, source)
         self.applied: list[tuple[int, float, float, str]] = [(0, kp, ti, "initial")]
         self.rejected = 0
@@ -69,8 +75,10 @@ class Controller(Node):
         new = {p.name: p.value for p in params}
         if "mode" in new and new["mode"] != self.mode:
             return reject("mode is fixed at start-up")
-        if "steer_limit_deg" in new and new["steer_limit_deg"] != math.degrees(self.pi.steer_limit_rad):
-            return reject("steer_limit_deg is fixed at start-up")
+        for name, now in (("steer_limit_deg", math.degrees(self.pi.steer_limit_rad)),
+                          ("dither_deg", math.degrees(self.dither_rad)), ("dither_offset", self.dither_offset)):
+            if name in new and new[name] != now:
+                return reject(f"{name} is fixed at start-up")
         kp, ti = self.pi.gains
         problem = gains_problem(new.get("kp", kp), new.get("ti", ti))
         return reject(problem) if problem else accept()
@@ -155,6 +163,10 @@ class Controller(Node):
             u = self._answered[1] if self._answered else 0.0
         else:
             u = self.pi.step(r - y)
+        if self.dither_rad > 0:                                 # as E2: after the PI and its saturation
+            k = stamp // round(self.pi.ts_s * 1e9) if self.mode == "lockstep" else self._samples
+            u += self.dither_rad if self._prbs[(self.dither_offset + k) % PRBS_PERIOD] == 1 else -self.dither_rad
+        self._samples += 1
         self._answered = (stamp, u)
         for d in (self._requests, self._waiting):
             for s in [s for s in d if s <= stamp]:
