@@ -26,6 +26,7 @@ setup(
             "reference = yaw_retuner.nodes.reference:main",
             "controller = yaw_retuner.nodes.controller:main",
             "tuner = yaw_retuner.nodes.tuner:main",
+            "recorder = yaw_retuner.nodes.recorder:main",
         ],
     },
 )

@@ -28,7 +28,20 @@ def add_parsers(sub) -> None:
     d.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     d.add_argument("--executor", choices=("events", "single"), default="events")
     d.add_argument("--verbose", action="store_true", help="show the nodes' info messages (default: warnings)")
+    d.add_argument("--no-record", action="store_true", help="do not record the session as a bag in DIR")
     d.set_defaults(func=cmd_demo)
+
+    r = sub.add_parser("replay", help="re-run the tuner offline over a recorded bag and score it",
+                       description="Feeds the recorded /steer and /yaw_rate into the tuner's window logic (the "
+                                   "online model by default, or --model) and reports per window the online gains, "
+                                   "the replayed gains, R(Θ true) from /plant/theta and the relative errors. "
+                                   "Writes OUT/replay.json and OUT/replay.png. Exit 0: done; 1: done, but the bag "
+                                   "had problems (listed); 2: nothing could be replayed.")
+    r.add_argument("bag", help="bag directory (metadata.yaml + .mcap) or a .mcap file")
+    r.add_argument("--model", help="model file to score instead of the one used online")
+    r.add_argument("--out", help="output directory (default: BAG_replay next to the bag)")
+    r.add_argument("--hop", type=_positive_int, help="samples between windows (default: the online tuner's)")
+    r.set_defaults(func=cmd_replay)
 
 
 def default_events(duration_s: float) -> list[str]:
@@ -53,7 +66,11 @@ def cmd_demo(args) -> int:
     from .nodes.graph import Graph, GraphConfig
     from .nodes.runner import StartupError
 
-    cfg = GraphConfig(duration_s=args.duration, mode=args.mode, executor=args.executor,
+    bag = None
+    if not args.no_record:
+        from .nodes.recorder import default_bag_name
+        bag = out / default_bag_name()
+    cfg = GraphConfig(duration_s=args.duration, mode=args.mode, executor=args.executor, record=bag,
                       log_level="info" if args.verbose else "warn",
                       plant={"events": events, "seed": args.seed},
                       reference={"profile": "random", "seed": args.seed},
@@ -68,7 +85,8 @@ def cmd_demo(args) -> int:
                                 "model": tuner.predictor.path, "apply_mode": args.apply_mode, "hop": args.hop,
                                 "mode": args.mode, "executor": args.executor},
                      "wall_s": wall, "steps": steps, "steps_per_s": steps / wall if wall > 0 else None,
-                     "controller_rejected_gains": g.nodes["controller"].rejected}
+                     "controller_rejected_gains": g.nodes["controller"].rejected,
+                     "bag": str(bag) if bag is not None else None}
             counts = dict(tuner.counts)
     except (StartupError, ValueError) as e:
         raise CliError(str(e)) from None
@@ -79,5 +97,49 @@ def cmd_demo(args) -> int:
     plot_run(arrays, summary, out / "demo.png")
     print(human_summary(summary))
     print(f"{steps} samples ({args.duration:g} s sim time) in {wall:.2f} s wall; wrote {out / 'summary.json'} "
-          f"and {out / 'demo.png'}")
+          f"and {out / 'demo.png'}" + (f"; recorded {bag}" if bag is not None else ""))
     return 0
+
+
+def cmd_replay(args) -> int:
+    from pathlib import Path
+    from .replay import ReplayError, replay_bag
+    bag = Path(args.bag)
+    if not bag.exists():
+        raise CliError(f"{bag} does not exist")
+    if args.model and not os.path.isfile(args.model):
+        raise CliError(f"model file {args.model} does not exist")
+    out = ensure_output_dir(args.out or str(bag.with_name(bag.name.removesuffix(".mcap") + "_replay")))
+
+    def predictor(path):
+        import torch
+        from .core.vehicle import NOMINAL
+        from .learning.predictor import Predictor
+        from .resources import shipped_model
+        torch.set_num_threads(1)                 # as the tuner node: identical arithmetic, identical gains
+        return Predictor(path or shipped_model(), ts_s=NOMINAL.ts_s)
+
+    try:
+        result = replay_bag(bag, predictor, model=args.model, hop=args.hop)
+    except (ReplayError, ValueError, OSError) as e:
+        raise CliError(str(e)) from None
+    tmp = out / ".replay.json.tmp"
+    tmp.write_text(json.dumps(result, indent=1) + "\n")
+    os.replace(tmp, out / "replay.json")
+    from .demo_report import plot_replay
+    plot_replay(result, out / "replay.png")
+    import sys
+    for p in result["problems"]:
+        print(f"yaw-retuner replay: warning: {p}", file=sys.stderr)
+    s = result["summary"]
+    print(f"{bag}: {s['windows']} windows replayed with {result['model']} ({s['rejected']} rejected); "
+          f"{s['matched_online']} match an online estimate" + (
+              f", identical: {'yes' if s['identical_to_online'] else 'NO'} (max |dkp| {s['max_abs_diff_kp']:.3g}, "
+              f"|dTi| {s['max_abs_diff_ti']:.3g})" if s["matched_online"] else ""))
+    if s["rms_kp_error_pct"] is not None:
+        print(f"rms error vs R(Θ true) over {s['windows_theta_constant']} windows of constant Θ: replayed kp "
+              f"{s['rms_kp_error_pct']:.2f} %, Ti {s['rms_ti_error_pct']:.2f} %" + (
+                  f"; online kp {s['online_rms_kp_error_pct']:.2f} %, Ti {s['online_rms_ti_error_pct']:.2f} %"
+                  if s["online_rms_kp_error_pct"] is not None else ""))
+    print(f"wrote {out / 'replay.json'} and {out / 'replay.png'}")
+    return 1 if result["problems"] else 0

@@ -134,3 +134,33 @@ def plot_run(arrays: dict, summary: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_replay(result: dict, path) -> None:
+    """Online gains, replayed gains and R(Θ true) per window, and the replayed errors."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    w = result["windows"]
+    t = [x["stamp_s"] for x in w]
+    fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    for a, key, label in ((ax[0], "kp", "kp"), (ax[1], "ti", "Ti [s]")):
+        a.plot(t, [x[key] for x in w], "o", ms=5, mfc="none", label=f"replayed ({result['model'].split('/')[-1]})")
+        a.plot(t, [x[f"online_{key}"] if x[f"online_{key}"] is not None else np.nan for x in w], "x", ms=5,
+               label="online")
+        a.plot(t, [x.get(f"{key}_rule", np.nan) for x in w], "_", ms=12, color="k", label="R(Θ true)")
+        a.set_ylabel(label)
+        a.grid(alpha=0.3)
+    ax[0].legend(fontsize=8)
+    for key in ("kp", "ti"):
+        ax[2].plot(t, [x.get(f"{key}_error_pct") if x.get(f"{key}_error_pct") is not None else np.nan for x in w],
+                   "o-", ms=3, lw=0.7, label=f"{key} replayed vs rule")
+    ax[2].axhline(0, color="k", lw=0.6)
+    ax[2].set_ylabel("error [%]")
+    ax[2].set_xlabel("window end [s]")
+    ax[2].legend(fontsize=8)
+    ax[2].grid(alpha=0.3)
+    fig.suptitle(f"replay of {result['bag']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -22,7 +22,7 @@ from ..core.rule import tune
 from ..core.signals import PRBS_PERIOD, prbs_sequence
 from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU
 from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, int_param, \
-    named_vector, read_named, reject, stamp_ns, string_param
+    named_vector, ns_to_time, read_named, reject, stamp_ns, string_param
 from .runner import run_node
 
 KP_RANGE = (1e-3, 10.0)
@@ -62,6 +62,7 @@ class Controller(Node):
         self._latest_r, self._answered = 0.0, None         # (stamp, u) of the last sample answered
         self._mirroring = False
         self.pub_steer = self.create_publisher(JointState, TOPICS["steer"], QOS_COMMAND)
+        self._steer_msg = named_vector(0, ("steer",), (0.0,), "base_link")
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains_applied"], QOS_LATCHED)
         self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR)
         self.create_subscription(TwistStamped, TOPICS["reference"], self._on_reference, QOS_COMMAND)
@@ -174,7 +175,10 @@ class Controller(Node):
         self._publish(stamp, u)
 
     def _publish(self, stamp: int, u: float) -> None:
-        self.pub_steer.publish(named_vector(stamp, ("steer",), (u,), "base_link"))
+        msg = self._steer_msg                              # one message object, refilled (publish copies it)
+        ns_to_time(stamp, msg.header.stamp)
+        msg.position = [u]
+        self.pub_steer.publish(msg)
 
 
 def main(args=None) -> int:

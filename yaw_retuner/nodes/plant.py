@@ -62,6 +62,10 @@ class Plant(Node):
         self._pending: dict[str, float] = {}
         self._last_u, self._y_meas = 0.0, None
         self.pub_y = self.create_publisher(Imu, TOPICS["yaw_rate"], QOS_SENSOR)
+        self._imu = Imu()
+        self._imu.header.frame_id = "base_link"
+        self._imu.orientation_covariance[0] = -1.0         # orientation and acceleration not provided
+        self._imu.linear_acceleration_covariance[0] = -1.0
         self.pub_theta = self.create_publisher(JointState, TOPICS["theta"], QOS_LATCHED)
         self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND)
         self.add_on_set_parameters_callback(self._validate)
@@ -139,11 +143,8 @@ class Plant(Node):
             c = ClockMsg()
             ns_to_time(self._stamp, c.clock)
             self.pub_clock.publish(c)
-        msg = Imu()
+        msg = self._imu                                    # one message object, refilled (publish copies it)
         ns_to_time(self._stamp, msg.header.stamp)
-        msg.header.frame_id = "base_link"
-        msg.orientation_covariance[0] = -1.0              # orientation and acceleration not provided
-        msg.linear_acceleration_covariance[0] = -1.0
         msg.angular_velocity.z = self._y_meas
         msg.angular_velocity_covariance[8] = self.noise_std ** 2
         self.pub_y.publish(msg)

@@ -43,6 +43,8 @@ class Reference(Node):
         self.next_k, self.last_clock = 0, None
         self.sent: dict[int, float] = {}                # recent requests by sample, for re-sending
         self.pub = self.create_publisher(TwistStamped, TOPICS["reference"], QOS_COMMAND)
+        self._msg = TwistStamped()
+        self._msg.header.frame_id = "base_link"
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._applied)
         if self.mode == "lockstep":
@@ -76,9 +78,8 @@ class Reference(Node):
             self.driver.k = k
 
     def _request(self, stamp: int, value: float) -> None:
-        msg = TwistStamped()
+        msg = self._msg                                    # one message object, refilled (publish copies it)
         ns_to_time(stamp, msg.header.stamp)
-        msg.header.frame_id = "base_link"
         msg.twist.angular.z = value
         self.pub.publish(msg)
 
