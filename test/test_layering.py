@@ -32,9 +32,14 @@ def test_identification_is_torch_and_ros_free_and_torch_stays_in_learning():
         assert not _imports(f) & FORBIDDEN_IN_CORE, f
     for f in sorted(PKG.rglob("*.py")):
         rel = f.relative_to(PKG)
-        if rel.parts[0] in ("learning", "nodes") or rel.name in ("evaluation.py", "cli_learning.py"):
+        if rel.parts[0] in ("learning", "nodes") or rel.name in ("evaluation.py", "cli_learning.py", "cli_runtime.py"):
             continue
         assert "torch" not in _imports(f), f"{rel} imports torch"
+
+
+def test_bags_stand_alone_without_rclpy_torch_or_other_bag_libraries():
+    for f in sorted((PKG / "bags").rglob("*.py")):
+        assert not _imports(f) & {"rclpy", "torch", "rosbags", "mcap_ros2"}, f"{f.relative_to(PKG)}"
 
 
 def test_every_subpackage_is_a_regular_package():

@@ -1,0 +1,138 @@
+"""Replay evaluation: re-run the tuner offline over a recorded drive and score it against R(Θ true).
+
+The recorded halves (steer on /steer, yaw rate on /yaw_rate) are fed in the order the recorder received
+them into the same `tuning.WindowTuner` the tuner node runs, with the gains in force taken from
+/controller/gains, so with the online model the replayed gains equal the online ones bit for bit. With
+another model it scores that model on the recorded drive.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .bags import BagError, read_bag, require_topics
+from .core.rule import tune
+from .core.vehicle import NOMINAL
+from .core.window import WindowChecks
+from .tuning import WindowTuner
+
+__all__ = ["replay_bag", "ReplayError"]
+
+NEEDED = ("/yaw_rate", "/steer")
+
+
+class ReplayError(ValueError):
+    """A bag that cannot be replayed at all (nothing readable, needed topics missing)."""
+
+
+def _tuner_config(bag) -> dict:
+    """hop, apply mode and model of the online tuner, from its last /tuner/status message."""
+    t = bag.topics.get("/tuner/status")
+    if t is None or not t.messages:
+        return {}
+    status = t.messages[-1]["status"][0]
+    values = {kv["key"]: kv["value"] for kv in status["values"]}
+    cfg = {"model": status["hardware_id"]}
+    if "hop" in values:
+        cfg["hop"] = int(values["hop"])
+    if "apply_mode" in values:
+        cfg["apply_mode"] = values["apply_mode"]
+    return cfg
+
+
+def _halves(bag) -> list[tuple[int, int, str, float]]:
+    """(log_time, stamp, "u"|"y", value) in the recorder's order of arrival."""
+    y, u = bag.topics["/yaw_rate"], bag.topics["/steer"]
+    ya, ua = y.arrays(), u.arrays()
+    if "position.steer" not in ua:
+        raise ReplayError("/steer messages carry no 'steer' entry")
+    rows = [(int(t), int(s), "y", float(v)) for t, s, v in zip(y.log_time_ns, ya["stamp_ns"], ya["angular_velocity.z"])]
+    rows += [(int(t), int(s), "u", float(v)) for t, s, v in zip(u.log_time_ns, ua["stamp_ns"], ua["position.steer"])]
+    rows.sort(key=lambda r: r[0])          # stable: ties keep topic order, as the executor delivered them
+    return rows
+
+
+def replay_bag(path, predictor_factory, model: str | None = None, hop: int | None = None) -> dict:
+    """Replay one bag; `predictor_factory(path_or_None)` builds the Predictor (None: the online model)."""
+    try:
+        bag = read_bag(path)
+        require_topics(bag, NEEDED)
+    except BagError as e:
+        raise ReplayError(str(e)) from e
+    cfg = _tuner_config(bag)
+    online_model = cfg.get("model")
+    use = model or (online_model if online_model and Path(online_model).is_file() else None)
+    predictor = predictor_factory(use)
+    tuner = WindowTuner(predictor, WindowChecks(window=predictor.window, ts_s=predictor.ts_s),
+                        hop=hop or cfg.get("hop", 250), apply_mode=cfg.get("apply_mode", "live"))
+    applied = bag.topics.get("/controller/gains")
+    ga = applied.arrays() if applied is not None and applied.count else None
+    gains = bag.topics.get("/tuner/gains")
+    online = {}
+    if gains is not None and gains.count:
+        g = gains.arrays()
+        online = {int(s): (kp, ti, ap) for s, kp, ti, ap in zip(g["stamp_ns"], g["position.kp"], g["position.ti"],
+                                                                 g["position.applied"])}
+    theta = bag.topics.get("/plant/theta")
+    th = theta.arrays() if theta is not None and theta.count else None
+    problems = list(bag.problems)
+    if th is None:
+        problems.append("no /plant/theta: errors against R(Θ true) cannot be computed")
+
+    rows = []
+    for _, stamp, name, value in _halves(bag):
+        if ga is not None:
+            i = np.searchsorted(ga["stamp_ns"], stamp, side="right") - 1
+            tuner.current = (float(ga["position.kp"][i]), float(ga["position.ti"][i])) if i >= 0 else None
+        res = tuner.add(stamp, name, value)
+        if res is not None:
+            rows.append(_row(res, online.get(res.end_ns), th))
+    if not rows:
+        raise ReplayError(f"{path}: no complete window of {predictor.window} samples in the bag")
+    return {"bag": str(path), "model": predictor.path, "online_model": online_model, "hop": tuner.hop,
+            "problems": problems, "windows": rows, "summary": _summary(rows, tuner.counts, len(online))}
+
+
+def _row(res, online, th) -> dict:
+    row = {"stamp_s": res.end_ns * 1e-9, "window_start_s": res.start_ns * 1e-9, "kp": res.kp, "ti": res.ti,
+           "rejected": res.reason, "online_kp": None, "online_ti": None, "online_applied": None}
+    if online is not None:
+        row.update(online_kp=float(online[0]), online_ti=float(online[1]), online_applied=bool(online[2] == 1.0))
+    if th is not None:
+        i0 = np.searchsorted(th["stamp_ns"], res.start_ns, side="right") - 1
+        i1 = np.searchsorted(th["stamp_ns"], res.end_ns, side="right") - 1
+        if i1 >= 0:
+            mu, md = float(th["position.mu"][i1]), float(th["position.mass_delta"][i1])
+            r = tune(mu, md, NOMINAL)
+            row.update(mu=mu, mass_delta=md, theta_constant=bool(i0 == i1), kp_rule=float(r.kp), ti_rule=float(r.ti))
+            for key, rule in (("kp", float(r.kp)), ("ti", float(r.ti))):
+                row[f"{key}_error_pct"] = (row[key] / rule - 1) * 100 if math.isfinite(row[key]) else None
+                if row[f"online_{key}"] is not None:
+                    row[f"online_{key}_error_pct"] = (row[f"online_{key}"] / rule - 1) * 100
+    return row
+
+
+def _rms(values) -> float | None:
+    v = [x for x in values if x is not None]
+    return float(np.sqrt(np.mean(np.square(v)))) if v else None
+
+
+def _summary(rows: list[dict], counts: dict, n_online: int) -> dict:
+    both = [r for r in rows if r["online_kp"] is not None and r["rejected"] is None]
+    steady = [r for r in rows if r.get("theta_constant")]
+    return {
+        **counts,
+        "matched_online": len(both),
+        "online_gains_messages": n_online,
+        "online_without_replay": n_online - len(both),
+        "identical_to_online": bool(both) and all(r["kp"] == r["online_kp"] and r["ti"] == r["online_ti"] for r in both),
+        "max_abs_diff_kp": max((abs(r["kp"] - r["online_kp"]) for r in both), default=None),
+        "max_abs_diff_ti": max((abs(r["ti"] - r["online_ti"]) for r in both), default=None),
+        "windows_theta_constant": len(steady),
+        "rms_kp_error_pct": _rms(r.get("kp_error_pct") for r in steady),
+        "rms_ti_error_pct": _rms(r.get("ti_error_pct") for r in steady),
+        "online_rms_kp_error_pct": _rms(r.get("online_kp_error_pct") for r in steady),
+        "online_rms_ti_error_pct": _rms(r.get("online_ti_error_pct") for r in steady),
+    }
