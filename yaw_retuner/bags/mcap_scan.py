@@ -6,6 +6,7 @@ has none. What could not be read is described in `problems`, in plain words.
 """
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -58,9 +59,9 @@ def _record_name(opcode: int) -> str:
 
 
 def _why_stopped(name: str, contents: McapContents, data_offset: int, size: int,
-                 exc: BaseException, fh: BinaryIO) -> str:
+                 exc: BaseException, fh: BinaryIO, n: int | None = None) -> str:
     """Plain words for a scan that stopped at `data_offset` (the end of the last good record)."""
-    n = len(contents.messages)
+    n = len(contents.messages) if n is None else n
     if contents.complete:
         return f"{name} is truncated inside its closing magic, after the footer: read everything"
     if contents.data_end:
@@ -119,5 +120,39 @@ def scan_mcap(path: Path) -> McapContents:
                     _add(contents, record)
                 good_end = fh.tell()
         except _READ_ERRORS as exc:
-            contents.problems.append(_why_stopped(name, contents, good_end, size, exc, fh))
+            before = len(contents.messages)
+            salvaged = _salvage_chunk(fh, good_end, contents)
+            problem = _why_stopped(name, contents, good_end, size, exc, fh, before)
+            if salvaged:
+                problem += f"; {salvaged} more messages recovered from the cut-off chunk"
+            contents.problems.append(problem)
     return contents
+
+
+def _salvage_chunk(fh: BinaryIO, offset: int, contents: McapContents) -> int:
+    """Messages of an uncompressed chunk cut off at the end of the file (a killed or cut-short copy).
+
+    Chunk layout: opcode, length, start/end time, uncompressed size, CRC, compression (string),
+    records length, records. The whole records that made it to disk are parsed one by one.
+    """
+    fh.seek(offset)
+    head = fh.read(9)
+    if len(head) < 9 or head[0] != Opcode.CHUNK:
+        return 0
+    body = fh.read()
+    try:
+        (clen,) = struct.unpack_from("<I", body, 28)
+        compression = body[32:32 + clen].decode()
+        start = 32 + clen + 8
+    except (struct.error, UnicodeDecodeError):
+        return 0
+    if compression != "" or start >= len(body):
+        return 0
+    n = 0
+    try:
+        for record in StreamReader(io.BytesIO(body[start:]), skip_magic=True).records:
+            _add(contents, record)
+            n += isinstance(record, Message)
+    except _READ_ERRORS:
+        pass
+    return n

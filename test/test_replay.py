@@ -1,0 +1,200 @@
+"""Sessions as bags (issue 5): the demo graph records a bag that rosbags and mcap_ros2 read like our reader;
+`yaw-retuner replay` reproduces the online gains exactly and survives damaged bags; the recorder leaves a
+complete bag on SIGINT/SIGTERM; an unwritable output stops the demo before any node starts."""
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from yaw_retuner.bags import read_bag
+from yaw_retuner.cli import main as cli
+from yaw_retuner.nodes.graph import Graph, GraphConfig
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    bag = tmp_path_factory.mktemp("session") / "bag"
+    cfg = GraphConfig(duration_s=30.0, record=str(bag), log_level="warn",
+                      plant={"events": ["10 mu 0.4", "20 mass_delta 200"], "seed": 3}, reference={"seed": 3})
+    with Graph(cfg) as g:
+        g.run(wall_timeout_s=300)
+        online = g.nodes["monitor"].arrays()["gains"]
+        counts = dict(g.nodes["tuner"].counts)
+    return bag, online, counts
+
+
+def test_demo_bag_is_read_by_rosbags_and_mcap_ros2_with_the_counts_our_reader_reports(session):
+    from mcap_ros2.reader import read_ros2_messages
+    from rosbags.highlevel import AnyReader
+    bag, _, _ = session
+    ours = read_bag(bag)
+    assert ours.problems == []
+    mine = {name: (t.type, t.count) for name, t in ours.topics.items()}
+    assert {"/yaw_rate", "/steer", "/yaw_rate_ref", "/plant/theta", "/tuner/gains", "/controller/gains",
+            "/tuner/status"} <= set(mine)
+    assert mine["/yaw_rate"][1] >= 1500 and mine["/steer"][1] >= 1500
+    with AnyReader([bag]) as reader:
+        theirs = {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
+        n = sum(1 for _ in reader.messages())
+    assert theirs == mine
+    assert n == sum(c for _, c in mine.values())
+    by_mcap = {}
+    for m in read_ros2_messages(str(next(bag.glob("*.mcap")))):
+        by_mcap[m.channel.topic] = by_mcap.get(m.channel.topic, 0) + 1
+    assert by_mcap == {k: v[1] for k, v in mine.items()}
+
+
+def test_replay_with_the_online_model_reproduces_the_online_gains_exactly(session, tmp_path):
+    bag, online, counts = session
+    assert cli(["replay", str(bag), "--out", str(tmp_path)]) == 0
+    r = json.loads((tmp_path / "replay.json").read_text())
+    assert (tmp_path / "replay.png").stat().st_size > 10_000
+    s = r["summary"]
+    assert s["windows"] == counts["windows"] and s["matched_online"] == len(online["kp"]) >= 5
+    assert s["identical_to_online"] and s["max_abs_diff_kp"] == 0.0 and s["max_abs_diff_ti"] == 0.0
+    replayed = [(w["kp"], w["ti"]) for w in r["windows"] if w["rejected"] is None]
+    assert replayed == list(zip(online["kp"].tolist(), online["ti"].tolist()))
+    w = r["windows"][2]                                   # the first window after the friction drop
+    assert w["window_start_s"] == 10.0 and w["mu"] == 0.4 and "kp_rule" in w and "kp_error_pct" in w
+
+
+def test_replay_with_another_model_scores_it_on_the_recorded_drive(session, tmp_path):
+    bag, _, _ = session
+    other = MODELS / "e2_cnn.pt"
+    assert cli(["replay", str(bag), "--model", str(other), "--out", str(tmp_path)]) == 0
+    r = json.loads((tmp_path / "replay.json").read_text())
+    assert r["model"] == str(other) and r["summary"]["rms_kp_error_pct"] is not None
+    assert not r["summary"]["identical_to_online"]
+
+
+def _copy(bag: Path, dest: Path) -> Path:
+    shutil.copytree(bag, dest)
+    return dest
+
+
+def test_replay_of_a_truncated_mcap_processes_what_is_readable_and_exits_1(session, tmp_path, capsys):
+    bag, _, _ = session
+    cut = _copy(bag, tmp_path / "cut")
+    mcap = next(cut.glob("*.mcap"))
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: len(data) * 6 // 10])
+    assert cli(["replay", str(cut), "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert "truncated" in err
+    r = json.loads((tmp_path / "out" / "replay.json").read_text())
+    assert 1 <= r["summary"]["windows"] < 6 and r["summary"]["identical_to_online"]
+
+
+def test_replay_without_metadata_yaml_reads_the_mcap_and_says_so(session, tmp_path, capsys):
+    bag, _, _ = session
+    b = _copy(bag, tmp_path / "nometa")
+    (b / "metadata.yaml").unlink()
+    assert cli(["replay", str(b), "--out", str(tmp_path / "out")]) == 1
+    assert "metadata.yaml" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda d: None, "does not exist"),
+    (lambda d: (d.mkdir(), (d / "x_0.mcap").write_bytes(b"not an mcap file at all")), "MCAP"),
+    (lambda d: d.mkdir(), "neither"),
+])
+def test_replay_of_unreadable_bags_exits_2_with_the_reason(tmp_path, capsys, make, message):
+    d = tmp_path / "bad"
+    make(d)
+    assert cli(["replay", str(d), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert message.lower() in err.lower() and "Traceback" not in err, err
+
+
+def test_replay_of_a_bag_without_the_needed_topics_names_them(tmp_path, capsys):
+    from yaw_retuner.bags import BagWriter
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    d = tmp_path / "theta_only"
+    with BagWriter(d) as w:
+        w.add_topic("/plant/theta", "sensor_msgs/msg/JointState")
+        m = JointState(name=["mu"], position=[1.0])
+        w.write("/plant/theta", serialize_message(m), 1)
+    assert cli(["replay", str(d), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "/yaw_rate" in err and "/steer" in err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_recorder_stopped_by_a_signal_leaves_a_complete_bag(tmp_path, sig):
+    import rclpy
+    from rclpy.context import Context
+    from sensor_msgs.msg import JointState
+    from yaw_retuner.nodes.common import QOS_COMMAND, named_vector
+    bag = tmp_path / "rec"
+    proc = subprocess.Popen([sys.executable, "-m", "yaw_retuner.nodes.recorder", "--ros-args", "-p", f"path:={bag}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    node = rclpy.create_node("pub", context=ctx)
+    pub = node.create_publisher(JointState, "/steer", QOS_COMMAND)
+    try:
+        t0 = time.monotonic()
+        while pub.get_subscription_count() < 1:
+            time.sleep(0.05)
+            assert time.monotonic() - t0 < 30 and proc.poll() is None, "recorder did not subscribe"
+        time.sleep(1.0)                                   # both ends matched (discovery is not symmetric)
+        for k in range(300):
+            pub.publish(named_vector(k * 20_000_000, ("steer",), (k * 1e-3,)))
+            time.sleep(0.001)
+        time.sleep(1.0)                                   # let the recorder take what is in flight
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    b = read_bag(bag)
+    assert b.problems == [], b.problems
+    steer = b.topics["/steer"]
+    assert steer.count == 300
+    assert steer.arrays()["position.steer"].tolist() == [k * 1e-3 for k in range(300)]
+
+
+def test_recorder_refuses_an_existing_bag(tmp_path):
+    bag = tmp_path / "exists"
+    bag.mkdir()
+    (bag / "keep.txt").write_text("recorded before")
+    proc = subprocess.run([sys.executable, "-m", "yaw_retuner.nodes.recorder", "--ros-args", "-p", f"path:={bag}"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "cannot record" in proc.stderr
+    assert (bag / "keep.txt").read_text() == "recorded before"
+
+
+def _read_only_place() -> Path | None:
+    for p in (Path("/proc/yaw_retuner_out"), Path("/sys/yaw_retuner_out")):
+        try:
+            p.mkdir()
+        except OSError:
+            return p
+        p.rmdir()
+    return None
+
+
+def test_demo_with_an_unwritable_output_fails_before_any_node_starts(tmp_path, capsys):
+    target = _read_only_place()
+    assert target is not None
+    t0 = time.perf_counter()
+    assert cli(["demo", "--out", str(target), "--duration", "5"]) == 2
+    assert time.perf_counter() - t0 < 5
+    err = capsys.readouterr().err
+    assert "not writable" in err and "Traceback" not in err
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    assert cli(["demo", "--out", str(f), "--duration", "5"]) == 2
+    assert "not a directory" in capsys.readouterr().err
