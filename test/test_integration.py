@@ -30,7 +30,7 @@ def run():
         arrays = g.nodes["monitor"].arrays()
         out = {"arrays": arrays, "summary": summarise(arrays, dict(g.nodes["tuner"].counts)),
                "applied": list(g.nodes["controller"].applied), "rejected": g.nodes["controller"].rejected,
-               "bounds": g.nodes["tuner"].predictor.label_bounds, "tol": g.nodes["tuner"].bound_tolerance}
+               "bounds": g.nodes["tuner"].predictor.label_bounds, "tol": g.nodes["tuner"].core.bound_tolerance}
     return out
 
 
