@@ -165,6 +165,25 @@ def test_train_writes_a_loadable_model_and_resumes_identically(tiny_data, tmp_pa
     assert kp.shape == (20,) and np.all(kp > 0) and np.all(ti > 0)
 
 
+def test_a_continued_run_starts_from_the_weights_and_numbers_its_epochs_after_them(tiny_data, tmp_path):
+    base = tmp_path / "base.pt"
+    train(str(tiny_data), str(base), SMALL, TrainConfig(epochs=1, batch=64, threads=1, fresh_windows=True),
+          progress=False, log=lambda s: None)
+    more = tmp_path / "more.pt"
+    cfg = TrainConfig(epochs=1, batch=64, threads=1, fresh_windows=True, lr=0.0, init_from=str(base))
+    train(str(tiny_data), str(more), WaveNetConfig(channels=7), cfg, progress=False, log=lambda s: None)
+    a, b = load_checkpoint(base), load_checkpoint(more)
+    assert b["config"] == a["config"]                          # the architecture comes from the init model
+    assert b["normalisation"] == a["normalisation"]
+    for k in a["model"]:                                       # lr 0: the weights are the init model's
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    assert b["metrics"]["epochs"] == 2 and b["log"][0]["epoch"] == 2 and len(b["previous_log"]) == 1
+    assert b["metrics"]["train_seconds"] > a["metrics"]["train_seconds"]
+    with pytest.raises(TrainingError, match="--init"):
+        train(str(tiny_data), str(tmp_path / "x.pt"), SMALL,
+              TrainConfig(epochs=1, init_from=str(tmp_path / "missing.pt")), progress=False, log=lambda s: None)
+
+
 def test_resume_without_checkpoint_and_mismatched_window(tiny_data, tmp_path):
     with pytest.raises(TrainingError, match="no checkpoint"):
         train(str(tiny_data), str(tmp_path / "m.pt"), SMALL, TrainConfig(epochs=1), resume=True)

@@ -201,6 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="two single-output WaveNets, one per gain, as in the paper (default: one net, two outputs)")
     t.add_argument("--fresh-windows", action="store_true",
                    help="draw new training windows from the twin every epoch (validation stays fixed)")
+    t.add_argument("--init", metavar="MODEL", help="continue training from this model file's weights and "
+                   "normalisation (same experiment); epochs are numbered after its own")
     t.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
     t.add_argument("--force", action="store_true", help="start over even if OUT or OUT.ckpt exists")
     t.add_argument("--stop-after", type=_positive_int, help="stop after this many epochs of this run (resume later)")

@@ -30,7 +30,10 @@ def cmd_train(args) -> int:
     else:
         model_cfg = CNNConfig()
     cfg = TrainConfig(epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
-                      schedule=args.schedule, fresh_windows=args.fresh_windows, threads=args.threads)
+                      schedule=args.schedule, fresh_windows=args.fresh_windows, threads=args.threads,
+                      init_from=args.init)
+    if args.init and args.resume:
+        raise CliError("--init starts a continued run; --resume continues one: use one of them")
     try:
         metrics = train(args.data, str(out), model_cfg, cfg, resume=args.resume, progress=not args.quiet,
                         stop_after=args.stop_after)

@@ -40,6 +40,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     fresh_windows: bool = False       # draw new training windows from the twin every epoch
     threads: int = 2
+    init_from: str | None = None      # continue from the weights (and normalisation) of this model file
 
 
 def relative_rms_pct(true: np.ndarray, est: np.ndarray) -> float:
@@ -105,13 +106,30 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
             raise TrainingError(f"--resume: {ckpt_path} was trained on another experiment spec than {data}")
         model_cfg = config_from_dict(state["config"])
         cfg = TrainConfig(**{**state["train"], "epochs": cfg.epochs, "threads": cfg.threads})
+    init = None
+    if state is None and cfg.init_from:
+        try:
+            init = load_checkpoint(cfg.init_from)
+        except CheckpointError as e:
+            raise TrainingError(f"--init: {e}") from e
+        if init["experiment"] != spec:
+            raise TrainingError(f"--init: {cfg.init_from} was trained on another experiment spec than {data}")
+        model_cfg = config_from_dict(init["config"])
+    prior = state if state is not None else init
+    # A continued run numbers its epochs after the earlier ones (and draws new fresh windows for them).
+    offset = 0 if prior is None else int(prior.get("epoch_offset", 0)) if state is not None else \
+        int(init["metrics"]["epochs"])
+    prev_seconds = 0.0 if prior is None else float(prior.get("previous_seconds", 0.0)) if state is not None else \
+        float(init["metrics"]["train_seconds"])
+    previous_log = [] if prior is None else list(prior.get("previous_log", [])) + ([] if state is not None else
+                                                                                  list(init["log"]))
     if model_cfg.window != spec["window"]:
         raise TrainingError(f"model window {model_cfg.window} != dataset window {spec['window']}")
 
     tr_idx, va_idx = _split(len(arrays["kp"]), cfg.val_fraction, cfg.seed)
     norm = Normaliser.fit(arrays["kp"][tr_idx], arrays["ti"][tr_idx], arrays["u"][tr_idx], arrays["y"][tr_idx]) \
-        if state is None else \
-        Normaliser.from_dict(state["normalisation"])
+        if prior is None else \
+        Normaliser.from_dict(prior["normalisation"])
     x_all = torch.from_numpy(norm.inputs(arrays["u"], arrays["y"], spec["window"]))
     t_all = torch.from_numpy(norm.targets(arrays["kp"], arrays["ti"]))
     x_va, kp_va, ti_va = x_all[va_idx], arrays["kp"][va_idx], arrays["ti"][va_idx]
@@ -121,6 +139,9 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
 
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg)
+    if init is not None:
+        model.load_state_dict(init["model"])
+        log(f"continuing from {cfg.init_from} (trained {offset} epochs)")
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
     if cfg.schedule not in ("cosine", "constant"):
         raise TrainingError(f"schedule must be 'cosine' or 'constant', got {cfg.schedule!r}")
@@ -148,7 +169,7 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
     for epoch in range(start_epoch, last_epoch):
         t0 = time.perf_counter()
         if gen_fresh is not None and epoch > 0:
-            d = gen_fresh(len(tr_idx), _fresh_seed(cfg.seed, epoch))
+            d = gen_fresh(len(tr_idx), _fresh_seed(cfg.seed, offset + epoch))
             x_tr = torch.from_numpy(norm.inputs(d["u"], d["y"], spec["window"]))
             t_tr = torch.from_numpy(norm.targets(d["kp"], d["ti"]))
         model.train()
@@ -171,20 +192,22 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         kp_pct, ti_pct = _evaluate(model, x_va, kp_va, ti_va, norm)
         dt = time.perf_counter() - t0
         elapsed += dt
-        history.append({"epoch": epoch + 1, "train_loss": total / count, "val_kp_pct": kp_pct,
+        history.append({"epoch": offset + epoch + 1, "train_loss": total / count, "val_kp_pct": kp_pct,
                         "val_ti_pct": ti_pct, "lr": opt.param_groups[0]["lr"], "seconds": dt})
         score = kp_pct + ti_pct
         if score < best:
             best = score
             best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        log(f"epoch {epoch + 1}/{cfg.epochs}  train loss {total / count:.5f}  val rms kp {kp_pct:.3f} %  "
+        log(f"epoch {offset + epoch + 1}/{offset + cfg.epochs}  train loss {total / count:.5f}  val rms kp {kp_pct:.3f} %  "
             f"Ti {ti_pct:.3f} %  ({dt:.0f} s)")
         best_entry = min(history, key=lambda h: h["val_kp_pct"] + h["val_ti_pct"])
         common = {"model": best_weights, "config": config_to_dict(model_cfg), "normalisation": norm.to_dict(),
                   "experiment": spec, "train": asdict(cfg), "log": history, "label_bounds": bounds,
                   "dataset": {"path": str(data), "seed": meta.get("seed"), "scenarios": len(arrays["kp"])},
+                  "epoch_offset": offset, "previous_log": previous_log, "previous_seconds": prev_seconds,
                   "metrics": {"val_kp_rms_pct": best_entry["val_kp_pct"], "val_ti_rms_pct": best_entry["val_ti_pct"],
-                              "best_epoch": best_entry["epoch"], "epochs": epoch + 1, "train_seconds": elapsed,
+                              "best_epoch": best_entry["epoch"], "epochs": offset + epoch + 1,
+                              "train_seconds": prev_seconds + elapsed,
                               "parameters": sum(p.numel() for p in model.parameters())}}
         save_checkpoint(ckpt_path, {**common, "last_model": model.state_dict(), "optimizer": opt.state_dict(),
                                     "scheduler": sched.state_dict(),
