@@ -22,7 +22,8 @@ from ..core.rule import tune
 from ..core.signals import PRBS_PERIOD, prbs_sequence
 from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU
 from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, int_param, \
-    named_vector, ns_to_time, read_named, reject, stamp_ns, string_param
+    named_vector, ns_to_time, read_named, reject, string_param
+from .fastcdr import imu_yaw_rate, twist_yaw_rate
 from .runner import run_node
 
 KP_RANGE = (1e-3, 10.0)
@@ -64,8 +65,8 @@ class Controller(Node):
         self.pub_steer = self.create_publisher(JointState, TOPICS["steer"], QOS_COMMAND)
         self._steer_msg = named_vector(0, ("steer",), (0.0,), "base_link")
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains_applied"], QOS_LATCHED)
-        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR)
-        self.create_subscription(TwistStamped, TOPICS["reference"], self._on_reference, QOS_COMMAND)
+        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR, raw=True)
+        self.create_subscription(TwistStamped, TOPICS["reference"], self._on_reference, QOS_COMMAND, raw=True)
         self.create_subscription(JointState, TOPICS["gains"], self._on_gains, QOS_COMMAND)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
@@ -128,20 +129,19 @@ class Controller(Node):
             self.get_logger().info(f"gains from {source}: kp = {kp:.5g}, Ti = {ti:.5g} s")
 
     # -- control --------------------------------------------------------------------------------------------
-    def _on_reference(self, msg: TwistStamped) -> None:
-        r = float(msg.twist.angular.z)
+    def _on_reference(self, raw: bytes) -> None:
+        stamp, r = twist_yaw_rate(raw)
         if not math.isfinite(r):
             self.get_logger().error("reference rejected: not finite", throttle_duration_sec=1.0)
             return
-        stamp = stamp_ns(msg.header.stamp)
         self._latest_r = r
         if self.mode == "lockstep":
             self._requests[stamp] = r
             if stamp in self._waiting:
                 self._answer(stamp, self._waiting.pop(stamp), r)
 
-    def _on_yaw_rate(self, msg: Imu) -> None:
-        stamp, y = stamp_ns(msg.header.stamp), float(msg.angular_velocity.z)
+    def _on_yaw_rate(self, raw: bytes) -> None:
+        stamp, y = imu_yaw_rate(raw)
         if self._answered is not None and stamp <= self._answered[0]:
             if stamp == self._answered[0]:
                 self._publish(stamp, self._answered[1])         # a re-sent sample: same answer

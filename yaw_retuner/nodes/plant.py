@@ -25,7 +25,8 @@ from ..core.plant_config import NOISE_RMS_REF, PlantEvent, parse_events, snr_to_
 from ..core.e2 import DEFAULT_NOISE_STD
 from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU, Twin
 from .common import (MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param,
-                     int_param, named_vector, ns_to_time, param_or, read_named, reject, string_param, stamp_ns)
+                     int_param, named_vector, ns_to_time, param_or, reject, string_param)
+from .fastcdr import named_vector_raw
 from .runner import run_node
 
 THETA_NAMES = ("mu", "mass_delta", "speed", "noise_std")
@@ -67,7 +68,7 @@ class Plant(Node):
         self._imu.orientation_covariance[0] = -1.0         # orientation and acceleration not provided
         self._imu.linear_acceleration_covariance[0] = -1.0
         self.pub_theta = self.create_publisher(JointState, TOPICS["theta"], QOS_LATCHED)
-        self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND)
+        self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND, raw=True)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._applied)
         self._publish_theta()
@@ -149,18 +150,19 @@ class Plant(Node):
         msg.angular_velocity_covariance[8] = self.noise_std ** 2
         self.pub_y.publish(msg)
 
-    def _on_steer(self, msg: JointState) -> None:
-        try:
-            u = read_named(msg, ("steer",))["steer"]
-        except ValueError as e:
-            self.get_logger().error(f"steer rejected: {e}", throttle_duration_sec=1.0)
+    def _on_steer(self, raw: bytes) -> None:
+        stamp, values = named_vector_raw(raw)
+        if "steer" not in values:
+            self.get_logger().error(f"steer rejected: message lacks 'steer' (has {', '.join(values) or 'nothing'})",
+                                    throttle_duration_sec=1.0)
             return
+        u = values["steer"]
         if not math.isfinite(u):
             self.get_logger().error(f"steer rejected: not finite ({u!r}); holding {self._last_u:.4g} rad",
                                     throttle_duration_sec=1.0)
             u = self._last_u
         self._last_u = u
-        if self.mode != "lockstep" or self.finished or stamp_ns(msg.header.stamp) != self._stamp:
+        if self.mode != "lockstep" or self.finished or stamp != self._stamp:
             return                                          # real time: held until the tick; or a stale repeat
         self.twin.step(u)
         self.k += 1

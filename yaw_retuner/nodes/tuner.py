@@ -25,7 +25,8 @@ from ..learning.predictor import Predictor
 from ..resources import shipped_model
 from ..tuning import APPLY_MODES, WindowTuner
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, int_param, named_vector, \
-    read_named, reject, stamp_ns, string_param
+    read_named, reject, string_param
+from .fastcdr import imu_yaw_rate, named_vector_raw
 from .runner import StartupError, run_node
 
 GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")
@@ -65,8 +66,8 @@ class Tuner(Node):
         self.last_reason = "no window yet"
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains"], QOS_COMMAND)
         self.pub_status = self.create_publisher(DiagnosticArray, TOPICS["tuner_status"], QOS_COMMAND)
-        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR)
-        self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND)
+        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR, raw=True)
+        self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND, raw=True)
         self.create_subscription(JointState, TOPICS["gains_applied"], self._on_applied, QOS_LATCHED)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
@@ -93,17 +94,15 @@ class Tuner(Node):
         except ValueError:
             pass
 
-    def _on_yaw_rate(self, msg: Imu) -> None:
-        self._add(stamp_ns(msg.header.stamp), "y", msg.angular_velocity.z)
+    def _on_yaw_rate(self, raw: bytes) -> None:
+        self._add(*imu_yaw_rate(raw), name="y")
 
-    def _on_steer(self, msg: JointState) -> None:
-        try:
-            u = read_named(msg, ("steer",))["steer"]
-        except ValueError:
-            return
-        self._add(stamp_ns(msg.header.stamp), "u", u)
+    def _on_steer(self, raw: bytes) -> None:
+        stamp, values = named_vector_raw(raw)
+        if "steer" in values:
+            self._add(stamp, values["steer"], name="u")
 
-    def _add(self, stamp: int, name: str, value: float) -> None:
+    def _add(self, stamp: int, value: float, name: str) -> None:
         t0 = time.perf_counter()
         self.core.current = self.current
         res = self.core.add(stamp, name, value)
