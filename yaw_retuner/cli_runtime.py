@@ -90,6 +90,11 @@ def cmd_demo(args) -> int:
             counts = dict(tuner.counts)
     except (StartupError, ValueError) as e:
         raise CliError(str(e)) from None
+    except KeyboardInterrupt:
+        import sys
+        where = f"; the bag {bag} holds the session so far (closed properly)" if bag is not None and bag.exists() else ""
+        print(f"yaw-retuner demo: interrupted: no summary written{where}", file=sys.stderr)
+        return 130
     summary = summarise(arrays, counts, **extra)
     tmp = out / ".summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1, allow_nan=True) + "\n")
