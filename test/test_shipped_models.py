@@ -11,25 +11,31 @@ import numpy as np
 import pytest
 
 from yaw_retuner.core import generate_e1
+from yaw_retuner.core.e2 import generate_e2
 from yaw_retuner.learning.predictor import Predictor
 from yaw_retuner.learning.train import relative_rms_pct
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
-SHIPPED = ["e1_wavenet.pt", "e1_wavenet_paper.pt", "e1_cnn.pt"]
+SHIPPED = ["e1_wavenet.pt", "e1_wavenet_paper.pt", "e1_cnn.pt", "e2_wavenet.pt", "e2_cnn.pt"]
+_FRESH: dict = {}
 
 
-@pytest.fixture(scope="module")
-def fresh():
-    return generate_e1(2000, seed=424_242)
+def _fresh(experiment: str):
+    if experiment not in _FRESH:
+        gen = generate_e1 if experiment == "e1" else generate_e2
+        _FRESH[experiment] = gen(2000, seed=424_242)
+    return _FRESH[experiment]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
-def test_shipped_model_meets_its_recorded_metric(name, fresh):
+def test_shipped_model_meets_its_recorded_metric(name):
     import torch
     torch.set_num_threads(2)
     path = MODELS / name
     assert path.is_file(), f"{path} is not in the repository"
-    p = Predictor(path, experiment="e1", ts_s=0.02, window=250)
+    experiment = name.split("_")[0]
+    fresh = _fresh(experiment)
+    p = Predictor(path, experiment=experiment, ts_s=0.02, window=250)
     kp, ti = p.predict(fresh["u"], fresh["y"])
     rec = p.metrics
     assert rec["epochs"] >= 1 and rec["train_seconds"] > 0
