@@ -1,6 +1,7 @@
 """Closed loop, all nodes in one executor, lock-step: the demo scenario re-tunes to the rule's gains.
 
-μ 1.0 → 0.4 at 20 s, ΔM 0 → 200 kg at 40 s, random steering, the shipped closed-loop WaveNet, live.
+The demo's defaults: μ 1.0 → 0.4 at 20 s, ΔM 0 → 200 kg at 40 s, random steering (2° rms, 1 Hz), seed 0,
+the shipped closed-loop WaveNet, live.
 """
 import math
 
@@ -12,6 +13,7 @@ from yaw_retuner.core import NOMINAL, PIController, Twin, discrete_matrices, tun
 from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
 from yaw_retuner.demo_report import summarise
 from yaw_retuner.nodes.controller import gains_problem
+from yaw_retuner.cli_runtime import BANDWIDTH_HZ
 from yaw_retuner.nodes.graph import Graph, GraphConfig
 
 EVENTS = ["20 mu 0.4", "40 mass_delta 200"]
@@ -20,7 +22,8 @@ SEED = 0
 
 def _config(duration=60.0):
     return GraphConfig(duration_s=duration, plant={"events": EVENTS, "seed": SEED},
-                       reference={"profile": "random", "seed": SEED}, tuner={"apply_mode": "live"})
+                       reference={"profile": "random", "seed": SEED, "amplitude_deg": 2.0,
+                                  "frequency_hz": BANDWIDTH_HZ}, tuner={"apply_mode": "live"})
 
 
 @pytest.fixture(scope="module")

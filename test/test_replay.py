@@ -62,8 +62,8 @@ def test_replay_with_the_online_model_reproduces_the_online_gains_exactly(sessio
     assert s["identical_to_online"] and s["max_abs_diff_kp"] == 0.0 and s["max_abs_diff_ti"] == 0.0
     replayed = [(w["kp"], w["ti"]) for w in r["windows"] if w["rejected"] is None]
     assert replayed == list(zip(online["kp"].tolist(), online["ti"].tolist()))
-    w = r["windows"][2]                                   # the first window after the friction drop
-    assert w["window_start_s"] == 10.0 and w["mu"] == 0.4 and "kp_rule" in w and "kp_error_pct" in w
+    w = next(w for w in r["windows"] if w["window_start_s"] >= 10.0)     # the first one after the friction drop
+    assert w["mu"] == 0.4 and w["theta_constant"] and "kp_rule" in w and "kp_error_pct" in w
 
 
 def test_replay_with_another_model_scores_it_on_the_recorded_drive(session, tmp_path):

@@ -136,3 +136,20 @@ def test_theta_problem_refuses_a_diverging_twin():
     assert "unstable" in theta_problem(1.0, 0.0, 2.0)
     assert "finite" in theta_problem(math.nan, 0.0, 20.0)
     assert theta_problem(1.0, -5.0, 20.0) is not None
+
+
+def test_buffer_drop_before_keeps_the_newer_samples_and_waits_for_a_full_window():
+    b = SampleBuffer(5)
+    for k in range(7):
+        b.push(k * TS, float(k), 0.0)
+    b.take()
+    b.drop_before(5 * TS)                       # a controller change from sample 5 on
+    assert not b.full and b.count == 2
+    starts = []
+    for k in range(7, 15):
+        b.push(k * TS, float(k), 0.0)
+        if b.due(hop=5):
+            s, u, _ = b.take()
+            starts.append(int(s[0] // TS))
+            np.testing.assert_array_equal(u, np.arange(starts[-1], starts[-1] + 5))
+    assert starts == [5, 10]

@@ -20,6 +20,9 @@ def add_parsers(sub) -> None:
     d.add_argument("--out", required=True, help="output directory (created if needed)")
     d.add_argument("--duration", type=_finite, default=60.0, help="sim time [s] (default 60)")
     d.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the steering and the sensor noise")
+    d.add_argument("--steer-deg", type=_finite, default=2.0, help="rms of the random steering [deg] (default 2)")
+    d.add_argument("--bandwidth-hz", type=_finite, default=BANDWIDTH_HZ,
+                   help=f"bandwidth of the random steering [Hz] (default {BANDWIDTH_HZ:g})")
     d.add_argument("--model", default="", help="tuner model file (default: the shipped closed-loop WaveNet)")
     d.add_argument("--apply-mode", choices=("live", "log_only"), default="live")
     d.add_argument("--hop", type=_positive_int, default=250, help="samples between tuner windows (default 250)")
@@ -44,11 +47,18 @@ def add_parsers(sub) -> None:
     r.set_defaults(func=cmd_replay)
 
 
+BANDWIDTH_HZ = 1.0
+
+
 def default_events(duration_s: float) -> list[str]:
     return [f"{duration_s / 3:g} mu 0.4", f"{2 * duration_s / 3:g} mass_delta 200"]
 
 
 def cmd_demo(args) -> int:
+    if not 0 < args.steer_deg <= 30:
+        raise CliError(f"--steer-deg must lie in (0, 30] deg, got {args.steer_deg:g}")
+    if not 0 < args.bandwidth_hz <= 10:
+        raise CliError(f"--bandwidth-hz must lie in (0, 10] Hz, got {args.bandwidth_hz:g}")
     if not 0 < args.duration <= 86400:
         raise CliError(f"--duration must lie in (0, 86400] s, got {args.duration:g}")
     from .core.plant_config import parse_events
@@ -73,7 +83,8 @@ def cmd_demo(args) -> int:
     cfg = GraphConfig(duration_s=args.duration, mode=args.mode, executor=args.executor, record=bag,
                       log_level="info" if args.verbose else "warn",
                       plant={"events": events, "seed": args.seed},
-                      reference={"profile": "random", "seed": args.seed},
+                      reference={"profile": "random", "seed": args.seed, "amplitude_deg": args.steer_deg,
+                                 "frequency_hz": args.bandwidth_hz},
                       tuner={"model": args.model, "apply_mode": args.apply_mode, "hop": args.hop})
     try:
         with Graph(cfg) as g:
@@ -82,6 +93,7 @@ def cmd_demo(args) -> int:
             tuner = g.nodes["tuner"]
             steps = g.nodes["plant"].k
             extra = {"config": {"duration_s": args.duration, "seed": args.seed, "events": events,
+                                "steer_deg": args.steer_deg, "bandwidth_hz": args.bandwidth_hz,
                                 "model": tuner.predictor.path, "apply_mode": args.apply_mode, "hop": args.hop,
                                 "mode": args.mode, "executor": args.executor},
                      "wall_s": wall, "steps": steps, "steps_per_s": steps / wall if wall > 0 else None,

@@ -1,8 +1,8 @@
 """Replay evaluation: re-run the tuner offline over a recorded drive and score it against R(Θ true).
 
-The recorded halves (steer on /steer, yaw rate on /yaw_rate) are fed in the order the recorder received
-them into the same `tuning.WindowTuner` the tuner node runs, with the gains in force taken from
-/controller/gains, so with the online model the replayed gains equal the online ones bit for bit. With
+The recorded halves (steer on /steer, yaw rate on /yaw_rate) and the controller's gain changes
+(/controller/gains) are fed in the order the recorder received them into the same `tuning.WindowTuner`
+the tuner node runs, so with the online model the replayed gains equal the online ones bit for bit. With
 another model it scores that model on the recorded drive.
 """
 from __future__ import annotations
@@ -42,14 +42,19 @@ def _tuner_config(bag) -> dict:
     return cfg
 
 
-def _halves(bag) -> list[tuple[int, int, str, float]]:
-    """(log_time, stamp, "u"|"y", value) in the recorder's order of arrival."""
+def _events(bag) -> list[tuple]:
+    """(log_time, stamp, "u"|"y", value) and (log_time, stamp, "gains", (kp, ti)) in the recorder's order."""
     y, u = bag.topics["/yaw_rate"], bag.topics["/steer"]
     ya, ua = y.arrays(), u.arrays()
     if "position.steer" not in ua:
         raise ReplayError("/steer messages carry no 'steer' entry")
     rows = [(int(t), int(s), "y", float(v)) for t, s, v in zip(y.log_time_ns, ya["stamp_ns"], ya["angular_velocity.z"])]
     rows += [(int(t), int(s), "u", float(v)) for t, s, v in zip(u.log_time_ns, ua["stamp_ns"], ua["position.steer"])]
+    g = bag.topics.get("/controller/gains")
+    if g is not None and g.count:
+        ga = g.arrays()
+        rows += [(int(t), int(s), "gains", (float(kp), float(ti))) for t, s, kp, ti in
+                 zip(g.log_time_ns, ga["stamp_ns"], ga["position.kp"], ga["position.ti"])]
     rows.sort(key=lambda r: r[0])          # stable: ties keep topic order, as the executor delivered them
     return rows
 
@@ -67,8 +72,6 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
     predictor = predictor_factory(use)
     tuner = WindowTuner(predictor, WindowChecks(window=predictor.window, ts_s=predictor.ts_s),
                         hop=hop or cfg.get("hop", 250), apply_mode=cfg.get("apply_mode", "live"))
-    applied = bag.topics.get("/controller/gains")
-    ga = applied.arrays() if applied is not None and applied.count else None
     gains = bag.topics.get("/tuner/gains")
     online = {}
     if gains is not None and gains.count:
@@ -82,10 +85,10 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
         problems.append("no /plant/theta: errors against R(Θ true) cannot be computed")
 
     rows = []
-    for _, stamp, name, value in _halves(bag):
-        if ga is not None:
-            i = np.searchsorted(ga["stamp_ns"], stamp, side="right") - 1
-            tuner.current = (float(ga["position.kp"][i]), float(ga["position.ti"][i])) if i >= 0 else None
+    for _, stamp, name, value in _events(bag):
+        if name == "gains":
+            tuner.controller_changed(stamp, value)
+            continue
         res = tuner.add(stamp, name, value)
         if res is not None:
             rows.append(_row(res, online.get(res.end_ns), th))

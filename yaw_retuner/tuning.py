@@ -1,5 +1,9 @@
 """The run-time tuner without ROS: samples in, checked windows through the network, decisions out.
 
+When the controller's gains change (a swap applied at sample s), the samples before s are dropped: a
+window then never mixes two controllers (the E2 windows it was trained on have one), and the next window
+is the first 250 samples under the new gains.
+
 The tuner node and the bag replay both run this class, fed with the same (stamp, steer | yaw rate)
 halves in the same order, so a replay with the online model reproduces the online gains exactly.
 """
@@ -54,6 +58,13 @@ class WindowTuner:
         if not self.buffer.due(self.hop):
             return None
         return self.evaluate(*self.buffer.take())
+
+    def controller_changed(self, stamp_ns: int, gains: tuple[float, float]) -> None:
+        """The gains in force changed from sample `stamp_ns` on (a /controller/gains message)."""
+        changed = self.current is not None and gains != self.current
+        self.current = gains
+        if changed:
+            self.buffer.drop_before(stamp_ns)
 
     def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
         self.counts["windows"] += 1

@@ -112,6 +112,16 @@ class SampleBuffer:
     def clear(self) -> None:
         self.count = self.since_window = self._next = 0
 
+    def drop_before(self, stamp_ns: int) -> None:
+        """Forget the samples older than `stamp_ns`; the next window is due once the buffer is full again."""
+        n = min(self.count, self.size)
+        stamps, u, y = self.take()
+        keep = stamps[self.size - n:] >= stamp_ns
+        kept = [(s, a, b) for s, a, b, k in zip(stamps[self.size - n:], u[self.size - n:], y[self.size - n:], keep) if k]
+        self.clear()
+        for sample in kept:
+            self.push(int(sample[0]), float(sample[1]), float(sample[2]))
+
 
 def check_window(stamps_ns: np.ndarray, u: np.ndarray, y: np.ndarray, checks: WindowChecks) -> str | None:
     """None if the window may be used, else the reason it is rejected (one line)."""

@@ -175,7 +175,7 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         model.train()
         order = torch.randperm(len(x_tr))
         total, count = 0.0, 0
-        bar = tqdm(range(0, len(order), cfg.batch), desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
+        bar = tqdm(range(0, len(order), cfg.batch), desc=f"epoch {offset + epoch + 1}/{offset + cfg.epochs}", leave=False,
                    file=sys.stderr, disable=not progress, unit="batch")
         for i in bar:
             idx = order[i:i + cfg.batch]

@@ -60,7 +60,6 @@ class Tuner(Node):
                               steer_limit_rad=math.radians(limit), max_saturated_fraction=saturated)
         self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay)
         self.counts = self.core.counts
-        self.current: tuple[float, float] | None = None         # gains in force, from /controller/gains
         self.inference_s: list[float] = []      # network only, per window
         self.window_s: list[float] = []         # checks + network + publishing, per window
         self.last_reason = "no window yet"
@@ -90,9 +89,10 @@ class Tuner(Node):
     def _on_applied(self, msg: JointState) -> None:
         try:
             g = read_named(msg, ("kp", "ti"))
-            self.current = (g["kp"], g["ti"])
         except ValueError:
-            pass
+            return
+        self.core.controller_changed(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec,
+                                     (g["kp"], g["ti"]))
 
     def _on_yaw_rate(self, raw: bytes) -> None:
         self._add(*imu_yaw_rate(raw), name="y")
@@ -104,7 +104,6 @@ class Tuner(Node):
 
     def _add(self, stamp: int, value: float, name: str) -> None:
         t0 = time.perf_counter()
-        self.core.current = self.current
         res = self.core.add(stamp, name, value)
         if res is None:
             return
