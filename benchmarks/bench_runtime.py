@@ -4,7 +4,7 @@
 
 Lock-step: the demo graph (plant, reference, controller, tuner on sim time; no monitor), one process, one
 executor; steps/s = samples / wall time of `Graph.run` (target >= 5,000, i.e. 100 x real time).
-Tuner: a long lock-step run with hop 25 gives many windows; p50/p99 of the network call and of the whole
+Tuner: a long lock-step run with hop 25 in log-only mode gives many windows; p50/p99 of the network call and of the whole
 window (checks + network + publish), single torch thread. Real time: the same graph at 50 Hz; CPU = process
 CPU time / wall time (all threads), in % of one core. Run on an idle machine.
 """
@@ -36,7 +36,7 @@ def lockstep(duration: float, executor: str, tuner: dict | None) -> float:
 
 def tuner_times(duration: float) -> dict:
     cfg = GraphConfig(duration_s=duration, monitor=False, log_level="warn", plant={"events": EVENTS},
-                      tuner={"hop": 25})
+                      tuner={"hop": 25, "apply_mode": "log_only"})   # log only: no swaps, so no restarts
     with Graph(cfg) as g:
         g.run(wall_timeout_s=600)
         t = g.nodes["tuner"]
