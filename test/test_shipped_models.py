@@ -44,3 +44,16 @@ def test_shipped_model_meets_its_recorded_metric(name):
     # Estimates stay inside the range of the training labels (give or take the error).
     lo, hi = rec_bounds = p.label_bounds["kp"]
     assert np.all(kp > 0.9 * lo) and np.all(kp < 1.1 * hi), rec_bounds
+
+
+def test_e2_estimates_are_mirror_invariant_and_e1_ones_are_not_averaged():
+    # E2 windows are as likely as their mirror images, so the predictor averages over both (exactly
+    # symmetric); E1's PRBS is not, so E1 models see the window only as it is.
+    d = _fresh("e2")
+    p2 = Predictor(MODELS / "e2_wavenet.pt")
+    assert p2.sign_average
+    a, b = p2.predict(d["u"][:50], d["y"][:50]), p2.predict(-d["u"][:50], -d["y"][:50])
+    np.testing.assert_allclose(a[0], b[0], rtol=1e-12)
+    np.testing.assert_allclose(a[1], b[1], rtol=1e-12)
+    p1 = Predictor(MODELS / "e1_wavenet.pt")
+    assert not p1.sign_average

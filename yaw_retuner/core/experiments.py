@@ -119,3 +119,14 @@ def generator_for(d: dict) -> Callable[[int, int], dict[str, np.ndarray]]:
     if isinstance(spec, E2Spec):
         return lambda m, seed: generate_e2(m, seed, spec)
     return lambda m, seed: generate_e1(m, seed, spec)
+
+
+def sign_symmetric(d: dict) -> bool:
+    """Whether the experiment's windows are as likely as their mirror images (u, y) → (−u, −y).
+
+    E2 without dither is: the driver's random steer, the PI, the twin and the noise are all odd-symmetric.
+    E1 is not (the complement of the PRBS is not a shift of it), nor is E2 with a PRBS dither. Where it
+    holds, a model's estimate is averaged over a window and its mirror image (in log-gain space), which
+    removes part of its error for free (measured in the README).
+    """
+    return d.get("experiment") == "e2" and float(d.get("dither_amplitude_rad", 0.0)) == 0.0

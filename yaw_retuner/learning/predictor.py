@@ -10,6 +10,7 @@ import os
 import numpy as np
 import torch
 
+from ..core.experiments import sign_symmetric
 from .checkpoint import CheckpointError, load_checkpoint
 from .models import build_model, config_from_dict
 from .normalise import Normaliser
@@ -39,6 +40,7 @@ class Predictor:
         self.window = int(self.spec["window"])
         self.ts_s = float(self.spec["vehicle"]["ts_s"])
         self.experiment = str(self.spec["experiment"])
+        self.sign_average = sign_symmetric(self.spec)
         if experiment is not None and experiment != self.experiment:
             raise CheckpointError(f"{path}: trained on experiment {self.experiment}, expected {experiment}")
         if ts_s is not None and abs(ts_s - self.ts_s) > 1e-12:
@@ -61,11 +63,18 @@ class Predictor:
             return self.model
 
     def predict(self, u: np.ndarray, y: np.ndarray, batch: int = 4096) -> tuple[np.ndarray, np.ndarray]:
-        """kp, Ti (M,) for u, y of shape (M, N) or (N,) in rad and rad/s; raises NormalisationError."""
+        """kp, Ti (M,) for u, y of shape (M, N) or (N,) in rad and rad/s; raises NormalisationError.
+
+        For a sign-symmetric experiment (core.experiments.sign_symmetric) the estimate is the mean, in
+        log-gain space, of the estimates for the window and its mirror image.
+        """
         x = torch.from_numpy(self.normaliser.inputs(u, y, self.window))
         with torch.inference_mode():
-            if len(x) <= batch:
-                z = self._forward(x).numpy()
-            else:
-                z = torch.cat([self._forward(x[i:i + batch]) for i in range(0, len(x), batch)]).numpy()
+            z = torch.cat([self._z(x[i:i + batch]) for i in range(0, len(x), batch)]).numpy()
         return self.normaliser.gains(z)
+
+    def _z(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.sign_average:
+            return self._forward(x)
+        both = self._forward(torch.cat([x, -x]))
+        return 0.5 * (both[:len(x)] + both[len(x):])

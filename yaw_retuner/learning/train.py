@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from ..core.datasets import load_npz
+from ..core.experiments import sign_symmetric
 from .checkpoint import CheckpointError, load_checkpoint, resume_path, save_checkpoint
 from .models import build_model, config_from_dict, config_to_dict
 from .normalise import Normaliser
@@ -72,10 +73,13 @@ def _load_data(path: str) -> tuple[dict, dict]:
 
 
 def _evaluate(model: nn.Module, x: torch.Tensor, kp: np.ndarray, ti: np.ndarray, norm: Normaliser,
-              batch: int = 2048) -> tuple[float, float]:
+              batch: int = 2048, sign_average: bool = False) -> tuple[float, float]:
+    """Validation metric, computed as the Predictor estimates (incl. its sign averaging)."""
     model.eval()
     with torch.no_grad():
         z = torch.cat([model(x[i:i + batch]) for i in range(0, len(x), batch)]).numpy()
+        if sign_average:
+            z = 0.5 * (z + torch.cat([model(-x[i:i + batch]) for i in range(0, len(x), batch)]).numpy())
     kp_hat, ti_hat = norm.gains(z)
     return relative_rms_pct(kp, kp_hat), relative_rms_pct(ti, ti_hat)
 
@@ -189,7 +193,7 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
                 bar.set_postfix(loss=f"{total / count:.4f}")
         bar.close()
         sched.step()
-        kp_pct, ti_pct = _evaluate(model, x_va, kp_va, ti_va, norm)
+        kp_pct, ti_pct = _evaluate(model, x_va, kp_va, ti_va, norm, sign_average=sign_symmetric(spec))
         dt = time.perf_counter() - t0
         elapsed += dt
         history.append({"epoch": offset + epoch + 1, "train_loss": total / count, "val_kp_pct": kp_pct,
