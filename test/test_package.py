@@ -204,3 +204,32 @@ def test_a_node_with_bad_parameters_exits_2_before_spinning(colcon_install, name
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 2, out
     assert message in out and "Traceback" not in out, out
+
+
+def test_recorder_starts_through_ros2_run_resolution_records_and_closes_the_bag_on_sigint(colcon_install, tmp_path):
+    import time
+    from sensor_msgs.msg import JointState
+    from yaw_retuner.bags import read_bag
+    from yaw_retuner.nodes.common import QOS_COMMAND, named_vector
+    exe = _prefix(colcon_install) / "lib" / "yaw_retuner" / "recorder"
+    assert exe.is_file() and os.access(exe, os.X_OK), exe
+    bag = tmp_path / "bag"
+    listener = _Listener()
+    proc = _start(colcon_install, exe, f"-p path:={bag}")
+    try:
+        pub = listener.node.create_publisher(JointState, "/steer", QOS_COMMAND)
+        t0 = time.monotonic()
+        while pub.get_subscription_count() < 1:
+            listener.ex.spin_once(timeout_sec=0.05)
+            assert proc.poll() is None and time.monotonic() - t0 < 60
+        time.sleep(1.0)
+        for k in range(50):
+            pub.publish(named_vector(k * 20_000_000, ("steer",), (0.01 * k,)))
+            time.sleep(0.005)
+        time.sleep(1.0)
+    finally:
+        rc, out = _stop(proc)
+        listener.close()
+    assert rc == 0, out
+    b = read_bag(bag)
+    assert b.problems == [] and b.topics["/steer"].count == 50
