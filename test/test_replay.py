@@ -2,7 +2,6 @@
 `yaw-retuner replay` reproduces the online gains exactly and survives damaged bags; the recorder leaves a
 complete bag on SIGINT/SIGTERM; an unwritable output stops the demo before any node starts."""
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -10,25 +9,25 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from yaw_retuner.bags import read_bag
 from yaw_retuner.cli import main as cli
-from yaw_retuner.nodes.graph import Graph, GraphConfig
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    bag = tmp_path_factory.mktemp("session") / "bag"
-    cfg = GraphConfig(duration_s=30.0, record=str(bag), log_level="warn",
-                      plant={"events": ["10 mu 0.4", "20 mass_delta 200"], "seed": 3}, reference={"seed": 3})
-    with Graph(cfg) as g:
-        g.run(wall_timeout_s=300)
-        online = g.nodes["monitor"].arrays()["gains"]
-        counts = dict(g.nodes["tuner"].counts)
-    return bag, online, counts
+    """The demo command's own bag (30 s, friction drop at 10 s, extra load at 20 s)."""
+    out = tmp_path_factory.mktemp("session")
+    assert cli(["demo", "--out", str(out), "--duration", "30", "--seed", "3"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    bag = Path(summary["bag"])
+    online = {"kp": np.array([w["kp"] for w in summary["windows"]]),
+              "ti": np.array([w["ti"] for w in summary["windows"]])}
+    return bag, online, summary["tuner"]
 
 
 def test_demo_bag_is_read_by_rosbags_and_mcap_ros2_with_the_counts_our_reader_reports(session):
@@ -198,3 +197,31 @@ def test_demo_with_an_unwritable_output_fails_before_any_node_starts(tmp_path, c
     f.write_text("x")
     assert cli(["demo", "--out", str(f), "--duration", "5"]) == 2
     assert "not a directory" in capsys.readouterr().err
+
+
+@pytest.fixture
+def full_filesystem(tmp_path):
+    """A 64 KiB tmpfs filled to the last byte (needs the right to mount, as root in a container)."""
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here to fill it")
+    try:
+        with open(mnt / "filler", "wb", buffering=0) as f:
+            try:
+                while True:
+                    f.write(b"\0" * 4096)
+            except OSError:
+                pass
+        yield mnt
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+def test_demo_with_a_full_output_disk_fails_before_any_node_starts(full_filesystem, capsys):
+    t0 = time.perf_counter()
+    assert cli(["demo", "--out", str(full_filesystem / "out"), "--duration", "5"]) == 2
+    assert time.perf_counter() - t0 < 5
+    err = capsys.readouterr().err
+    assert "not writable" in err and "No space left" in err and "Traceback" not in err, err
+    assert not list((full_filesystem / "out").glob("rosbag2_*"))
