@@ -5,7 +5,6 @@ import subprocess
 import sys
 import time
 
-import pytest
 
 from yaw_retuner.nodes.graph import Graph, GraphConfig
 

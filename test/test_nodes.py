@@ -12,7 +12,7 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import Imu, JointState
 
-from yaw_retuner.core import NOMINAL, discrete_matrices, simulate_closed_loop, tune
+from yaw_retuner.core import discrete_matrices, simulate_closed_loop, tune
 from yaw_retuner.core.driver import Driver, DriverProfile, nominal_yaw_gain
 from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
 from yaw_retuner.core.signals import prbs_windows

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import tempfile
+from pathlib import Path
 
 
 class CliError(Exception):
@@ -37,12 +40,8 @@ def _nonneg_int(text: str) -> int:
     return _int_at_least(text, 0)
 
 
-def ensure_output_dir(path: str) -> "Path":
+def ensure_output_dir(path: str) -> Path:
     """Create `path` if needed and prove it writable with a probe file, before any work starts."""
-    import os
-    import tempfile
-    from pathlib import Path
-
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise CliError(f"{p} exists and is not a directory")

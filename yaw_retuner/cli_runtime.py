@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import time
 
 from .cli_common import CliError, _finite, _nonneg_int, _positive_int, ensure_output_dir
 
