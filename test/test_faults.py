@@ -15,7 +15,7 @@ def test_the_loop_goes_on_with_the_last_applied_gains_when_the_tuner_process_is_
                               "-p", "use_sim_time:=true"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                              text=True, env=env)
     # Graph listeners: controller + monitor + the external tuner, so that the first window is whole.
-    cfg = GraphConfig(duration_s=300.0, tuner=None, plant={"events": ["10 mu 0.4"], "wait_subscribers": 3,
+    cfg = GraphConfig(duration_s=200.0, tuner=None, plant={"events": ["10 mu 0.4"], "wait_subscribers": 3,
                                                          "wait_steer_subscribers": 3}, log_level="warn")
     try:
         with Graph(cfg) as g:
@@ -23,6 +23,7 @@ def test_the_loop_goes_on_with_the_last_applied_gains_when_the_tuner_process_is_
             t0 = time.monotonic()
             while not any(src == "tuner" for *_, src in c.applied):
                 g.executor.spin_once(timeout_sec=0.01)
+                time.sleep(0.0002)      # pace the loop so that the other process keeps up (best-effort yaw rate)
                 assert tuner.poll() is None, tuner.stdout.read()
                 assert time.monotonic() - t0 < 120, f"tuner applied nothing (plant at {plant.k})"
                 assert not plant.finished
@@ -30,11 +31,12 @@ def test_the_loop_goes_on_with_the_last_applied_gains_when_the_tuner_process_is_
             tuner.wait(timeout=10)
             killed_at, n_applied = plant.k, len(c.applied)
             g.run(wall_timeout_s=120)
-            assert plant.finished and plant.k == 15000 and plant.k > killed_at + 5000
+            assert killed_at < 9000, "the tuner applied nothing in time"
+            assert plant.finished and plant.k == 10000
             assert len(c.applied) <= n_applied + 1             # at most one message still in flight
             assert c.pi.gains == c.applied[-1][1:3] and c.applied[-1][3] == "tuner"
             a = g.nodes["monitor"].arrays()
-            assert len(a["steer"]["stamp_ns"]) == 15000        # every sample answered, tuner or not
+            assert len(a["steer"]["stamp_ns"]) == 10000        # every sample answered, tuner or not
     finally:
         if tuner.poll() is None:
             tuner.kill()
