@@ -249,3 +249,15 @@ def test_tuner_log_only_publishes_without_applying(context):
         assert tuner.counts["applied"] == 0
     finally:
         tuner.destroy_node()
+
+
+def test_a_noise_free_plant_starts_and_measures_the_clean_yaw_rate():
+    with Graph(GraphConfig(duration_s=1.0, tuner=None, plant={"noise_std": 0.0})) as g:
+        g.run(wall_timeout_s=60)
+        assert g.nodes["plant"].get_parameter("noise_snr_db").value == 200.0
+        a = g.nodes["monitor"].arrays()
+    n = len(a["yaw_rate"]["yaw_rate"])
+    nominal = tune(1.0, 0.0)
+    am, bm = discrete_matrices(np.array([1.0]), np.array([0.0]))
+    run = simulate_closed_loop(am, bm, a["reference"]["reference"][None, :n], nominal.kp, nominal.ti, 0.02)
+    np.testing.assert_allclose(a["yaw_rate"]["yaw_rate"], run.y_clean[0], rtol=0, atol=1e-15)

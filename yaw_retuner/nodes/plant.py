@@ -40,7 +40,7 @@ class Plant(Node):
         md = float_param(self, "mass_delta", NOMINAL_MASS_DELTA, 0.0, 2000.0, "extra mass [kg]")
         speed = float_param(self, "speed", NOMINAL.speed_mps, 1.0, 60.0, "longitudinal speed [m/s]")
         std = float_param(self, "noise_std", DEFAULT_NOISE_STD, 0.0, 1.0, "yaw-rate sensor noise σ [rad/s]")
-        float_param(self, "noise_snr_db", std_to_snr(std), -20.0, 200.0,
+        float_param(self, "noise_snr_db", min(std_to_snr(std), 200.0), -20.0, 200.0,
                     f"sets noise_std = {NOISE_RMS_REF} rad/s · 10^(−SNR/20)")
         seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the sensor noise")
         self.duration_s = float_param(self, "duration_s", 0.0, 0.0, 1e7, "stop after this sim time (0: never)")
