@@ -135,7 +135,8 @@ def test_controller_rejects_invalid_gains_and_applies_a_valid_one_at_its_sample(
             assert c.applied == [(0, *initial, "initial"), (100 * TS_NS, 0.31, 0.125, "tuner")]
             assert c.get_parameter("kp").value == 0.31 and c.get_parameter("ti").value == 0.125
             ga = g.nodes["monitor"].arrays()["gains_applied"]
-            assert list(ga["kp"]) == [initial[0], 0.31]
+            # Latched (depth 1): a late-matching listener may see only the newest value.
+            assert list(ga["kp"])[-1] == 0.31 and set(ga["kp"]) <= {initial[0], 0.31}
         finally:
             g.executor.remove_node(inj)
             inj.destroy_node()

@@ -99,7 +99,7 @@ def cmd_demo(args) -> int:
                      "controller_rejected_gains": g.nodes["controller"].rejected,
                      "bag": str(bag) if bag is not None else None}
             counts = dict(tuner.counts)
-    except (StartupError, ValueError) as e:
+    except (StartupError, ValueError, TimeoutError) as e:
         raise CliError(str(e)) from None
     except KeyboardInterrupt:
         import sys

@@ -87,10 +87,24 @@ class Graph:
                 self.executor = SingleThreadedExecutor(context=self.context)
             for n in self.nodes.values():
                 self.executor.add_node(n)
+            # Latched topics: a listener matched late would see only the newest value, so wait (without
+            # spinning, so the plant cannot start yet) until each has matched its listeners.
+            quiet = (cfg.record is not None) + cfg.monitor
+            self._wait_matched([(self.nodes["controller"].pub_gains, quiet + (cfg.tuner is not None)),
+                                (self.nodes["plant"].pub_theta, quiet)])
         except BaseException:
             self.__exit__(None, None, None)
             raise
         return self
+
+    @staticmethod
+    def _wait_matched(pairs, timeout_s: float = 10.0) -> None:
+        t0 = time.perf_counter()
+        while any(pub.get_subscription_count() < n for pub, n in pairs):
+            if time.perf_counter() - t0 > timeout_s:
+                raise TimeoutError("the graph's nodes did not discover each other within "
+                                   f"{timeout_s:g} s (is ROS_AUTOMATIC_DISCOVERY_RANGE set to LOCALHOST?)")
+            time.sleep(0.002)
 
     def run(self, wall_timeout_s: float | None = None) -> float:
         """Spin until the plant has run `duration_s` of (sim) time; returns the wall time taken."""
