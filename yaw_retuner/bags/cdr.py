@@ -55,31 +55,35 @@ def _primitive(base: str) -> Reader:
     return read
 
 
+def _count(buf: bytes, pos: int, e: str, fixed: int | None) -> tuple[int, int]:
+    """Element count of an array: fixed, or a sequence's uint32 length prefix."""
+    if fixed is not None:
+        return fixed, pos
+    pos = _align(pos, 4)
+    (n,) = struct.unpack_from(e + "I", buf, pos)
+    return n, pos + 4
+
+
+def _repeat(one: Reader, fixed: int | None) -> Reader:
+    """Array or sequence of elements read one by one (strings, nested messages)."""
+    def read_many(buf: bytes, pos: int, e: str) -> tuple[object, int]:
+        n, pos = _count(buf, pos, e, fixed)
+        out = []
+        for _ in range(n):
+            value, pos = one(buf, pos, e)
+            out.append(value)
+        return out, pos
+    return read_many
+
+
 def _primitive_block(base: str, count_fixed: int | None) -> Reader:
     """Fixed array (count_fixed) or sequence (None) of one primitive; strings go one by one."""
     if base in ("string", "wstring"):
-        one = _primitive(base)
-
-        def read_strings(buf: bytes, pos: int, e: str) -> tuple[object, int]:
-            n = count_fixed
-            if n is None:
-                pos = _align(pos, 4)
-                (n,) = struct.unpack_from(e + "I", buf, pos)
-                pos += 4
-            out = []
-            for _ in range(n):
-                value, pos = one(buf, pos, e)
-                out.append(value)
-            return out, pos
-        return read_strings
+        return _repeat(_primitive(base), count_fixed)
     code, size = PRIMITIVE_FORMATS[base]
 
     def read_block(buf: bytes, pos: int, e: str) -> tuple[object, int]:
-        n = count_fixed
-        if n is None:
-            pos = _align(pos, 4)
-            (n,) = struct.unpack_from(e + "I", buf, pos)
-            pos += 4
+        n, pos = _count(buf, pos, e, count_fixed)
         if n == 0:
             return [], pos
         pos = _align(pos, size)
@@ -102,22 +106,7 @@ class CdrDecoder:
         if f.is_primitive:
             return _primitive(f.base) if f.kind == "scalar" else _primitive_block(f.base, f.size)
         one = self._struct(f.base, stack)
-        if f.kind == "scalar":
-            return one
-        fixed = f.size
-
-        def read_many(buf: bytes, pos: int, e: str) -> tuple[object, int]:
-            n = fixed
-            if n is None:
-                pos = _align(pos, 4)
-                (n,) = struct.unpack_from(e + "I", buf, pos)
-                pos += 4
-            out = []
-            for _ in range(n):
-                value, pos = one(buf, pos, e)
-                out.append(value)
-            return out, pos
-        return read_many
+        return one if f.kind == "scalar" else _repeat(one, f.size)
 
     def _struct(self, type_name: str, stack: tuple[str, ...]) -> Reader:
         if type_name in self._readers:

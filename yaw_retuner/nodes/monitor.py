@@ -21,6 +21,7 @@ COLUMNS = {
     "gains": ("stamp_ns",) + GAIN_NAMES,
     "gains_applied": ("stamp_ns", "kp", "ti"),
 }
+_PER_SAMPLE = ("yaw_rate", "reference", "steer")     # topics a lock-step re-send can repeat
 
 
 class Monitor(Node):
@@ -37,11 +38,11 @@ class Monitor(Node):
 
     def _named(self, key: str, msg: JointState) -> None:
         table = dict(zip(msg.name, msg.position))
-        self._row(key, msg, tuple(table.get(c, np.nan) for c in COLUMNS[key][1:]), dedupe=key in ("steer",))
+        self._row(key, msg, tuple(table.get(c, np.nan) for c in COLUMNS[key][1:]))
 
-    def _row(self, key: str, msg, values: tuple, dedupe: bool = True) -> None:
+    def _row(self, key: str, msg, values: tuple) -> None:
         s = stamp_ns(msg.header.stamp)
-        if dedupe and key in ("yaw_rate", "reference", "steer") and self._seen.get(key, -1) >= s:
+        if key in _PER_SAMPLE and self._seen.get(key, -1) >= s:
             return                                   # a lock-step re-send of a sample already kept
         self._seen[key] = s
         self.rows[key].append((s,) + tuple(float(v) for v in values))

@@ -62,7 +62,6 @@ class Tuner(Node):
         self.counts = self.core.counts
         self.inference_s: list[float] = []      # network only, per window
         self.window_s: list[float] = []         # checks + network + publishing, per window
-        self.last_reason = "no window yet"
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains"], QOS_COMMAND)
         self.pub_status = self.create_publisher(DiagnosticArray, TOPICS["tuner_status"], QOS_COMMAND)
         self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR, raw=True)
@@ -118,7 +117,6 @@ class Tuner(Node):
         self.window_s.append(time.perf_counter() - t0)
 
     def _status(self, level: bytes, message: str, kp: float, ti: float) -> None:
-        self.last_reason = message
         st = DiagnosticStatus(level=level, name="yaw_retuner/tuner", message=message[:200],
                               hardware_id=self.predictor.path)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
