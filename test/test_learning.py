@@ -11,7 +11,7 @@ from yaw_retuner.core.experiments import E1Spec
 from yaw_retuner.learning.checkpoint import CheckpointError, load_checkpoint, resume_path, save_checkpoint
 from yaw_retuner.learning.models import CNN, CNNConfig, WaveNet, WaveNetConfig, build_model, config_from_dict
 from yaw_retuner.learning.normalise import NormalisationError, Normaliser
-from yaw_retuner.learning.predictor import Predictor
+from yaw_retuner.learning.predictor import NUMPY_CHUNK, Predictor
 from yaw_retuner.learning.train import TrainConfig, TrainingError, relative_rms_pct, train
 
 torch.set_num_threads(1)
@@ -220,14 +220,17 @@ def test_predictor_refuses_a_mismatched_model(tiny_data, tmp_path):
 
 
 @pytest.mark.parametrize("cfg", [WaveNetConfig(), WaveNetConfig(interleave=False, readout="mean", channels=6),
-                                 CNNConfig(filters=(8, 4, 8))])
+                                 WaveNetConfig(separate=True, layers=9), CNNConfig(filters=(8, 4, 8))])
 def test_optimised_predictor_equals_the_eager_model(tiny_data, tmp_path, cfg):
     m = tmp_path / "m.pt"
     train(str(tiny_data), str(m), cfg, TrainConfig(epochs=1, threads=1), progress=False, log=lambda s: None)
     fast, eager = Predictor(m), Predictor(m, optimise=False)
-    assert fast._forward is not fast.model                     # the traced path is in use
+    if cfg.arch == "wavenet":
+        assert fast._numpy is not None                          # the NumPy forward pass is in use
+    else:
+        assert fast._forward is not fast.model                  # the traced path is in use
     d = generate_e1(70, seed=8)
-    for n in (1, 3, 70):
+    for n in (1, 3, 2, NUMPY_CHUNK + 1, 70, 1):                 # new chunk sizes, several chunks, a cached plan
         a, b = fast.predict(d["u"][:n], d["y"][:n]), eager.predict(d["u"][:n], d["y"][:n])
         np.testing.assert_allclose(a[0], b[0], rtol=1e-5)
         np.testing.assert_allclose(a[1], b[1], rtol=1e-5)

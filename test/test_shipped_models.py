@@ -57,3 +57,15 @@ def test_e2_estimates_are_mirror_invariant_and_e1_ones_are_not_averaged():
     np.testing.assert_allclose(a[1], b[1], rtol=1e-12)
     p1 = Predictor(MODELS / "e1_wavenet.pt")
     assert not p1.sign_average
+
+
+@pytest.mark.parametrize("name", [n for n in SHIPPED if "wavenet" in n])
+def test_small_batches_of_a_shipped_wavenet_match_the_pytorch_model(name):
+    # The tuner's one-window calls run the NumPy forward pass (learning/fastpath.py); PyTorch is the reference.
+    fast, eager = Predictor(MODELS / name), Predictor(MODELS / name, optimise=False)
+    assert fast._numpy is not None
+    d = _fresh(name.split("_")[0])
+    for i in range(0, 40, 4):
+        a, b = fast.predict(d["u"][i], d["y"][i]), eager.predict(d["u"][i], d["y"][i])
+        np.testing.assert_allclose(a[0], b[0], rtol=2e-6)
+        np.testing.assert_allclose(a[1], b[1], rtol=2e-6)

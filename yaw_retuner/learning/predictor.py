@@ -12,10 +12,17 @@ import torch
 
 from ..core.experiments import sign_symmetric
 from .checkpoint import CheckpointError, load_checkpoint
+from .fastpath import NumpyWaveNet
 from .models import build_model, config_from_dict
 from .normalise import Normaliser
 
 __all__ = ["Predictor", "CheckpointError"]
+
+
+# A WaveNet runs on the NumPy forward pass (fastpath.py) in chunks of this many rows: for one window it
+# has a fraction of PyTorch's per-call overhead, and batched it is still ~2x faster on this CPU
+# (measured: benchmarks/bench_learning.py). The CNN runs on the traced PyTorch model.
+NUMPY_CHUNK = 8
 
 
 class Predictor:
@@ -31,8 +38,12 @@ class Predictor:
             raise CheckpointError(f"{path}: inconsistent model file ({str(e)[:200]})") from e
         self.model.eval()
         self._forward = self.model
+        self._numpy = None
         if optimise:
-            self._forward = self._traced()
+            if self.config.arch == "wavenet":
+                self._numpy = NumpyWaveNet(self.model)
+            else:
+                self._forward = self._traced()
         self.path = str(path)
         self.spec = ck["experiment"]
         self.metrics = ck["metrics"]
@@ -49,7 +60,7 @@ class Predictor:
             raise CheckpointError(f"{path}: trained on windows of {self.window} samples, expected {window}")
 
     def _traced(self):
-        # TorchScript trace + freeze: ~30 % less per-call overhead for the tuner's one-window calls.
+        # TorchScript trace + freeze: ~30 % less per-call overhead for one-window calls.
         # The eager model stays the reference; a test checks both agree for several batch sizes.
         import warnings
         example = torch.zeros(1, 2, self.model.cfg.window)
@@ -68,13 +79,20 @@ class Predictor:
         For a sign-symmetric experiment (core.experiments.sign_symmetric) the estimate is the mean, in
         log-gain space, of the estimates for the window and its mirror image.
         """
-        x = torch.from_numpy(self.normaliser.inputs(u, y, self.window))
+        xn = self.normaliser.inputs(u, y, self.window)
+        if self._numpy is not None:
+            step = NUMPY_CHUNK // 2 if self.sign_average else NUMPY_CHUNK
+            return self.normaliser.gains(np.concatenate([self._z(xn[i:i + step], self._numpy, np.concatenate)
+                                                         for i in range(0, len(xn), step)]))
+        x = torch.from_numpy(xn)
         with torch.inference_mode():
-            z = torch.cat([self._z(x[i:i + batch]) for i in range(0, len(x), batch)]).numpy()
+            z = torch.cat([self._z(x[i:i + batch], self._forward, torch.cat)
+                           for i in range(0, len(x), batch)]).numpy()
         return self.normaliser.gains(z)
 
-    def _z(self, x: torch.Tensor) -> torch.Tensor:
+    def _z(self, x, forward, cat):
+        """forward(x), or for a sign-symmetric experiment the mean of forward over x and −x."""
         if not self.sign_average:
-            return self._forward(x)
-        both = self._forward(torch.cat([x, -x]))
+            return forward(x)
+        both = forward(cat([x, -x]))
         return 0.5 * (both[:len(x)] + both[len(x):])
