@@ -240,6 +240,22 @@ def test_tuner_estimates_a_clean_window_and_rejects_nan_and_gaps(context):
         tuner.destroy_node()
 
 
+def test_tuner_window_checks_change_at_run_time(context):
+    u, y, _ = _closed_loop_window(seed=2)                    # steer rms frequency 1.27 Hz
+    tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL)], context=context)
+    try:
+        assert tuner.core.checks.min_steer_frequency_hz == 0.5
+        res = tuner.set_parameters([Parameter("min_steer_frequency_hz", value=2.0)])
+        assert res[0].successful and tuner.core.checks.min_steer_frequency_hz == 2.0
+        assert not tuner.set_parameters([Parameter("min_steer_frequency_hz", value=-1.0)])[0].successful
+        got = _feed(tuner, context, list(zip(np.arange(250) * TS_NS, u, y)))
+        assert got == [] and tuner.counts["rejected"] == 1
+        tuner.set_parameters([Parameter("min_steer_rms_deg", value=0.2), Parameter("min_steer_frequency_hz", value=0.5)])
+        assert tuner.core.checks.min_steer_rms_rad == pytest.approx(np.radians(0.2))
+    finally:
+        tuner.destroy_node()
+
+
 def test_tuner_log_only_publishes_without_applying(context):
     u, y, _ = _closed_loop_window(seed=2)
     tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL), Parameter("apply_mode", value="log_only")],

@@ -65,6 +65,32 @@ def test_replay_with_the_online_model_reproduces_the_online_gains_exactly(sessio
     assert w["mu"] == 0.4 and w["theta_constant"] and "kp_rule" in w and "kp_error_pct" in w
 
 
+def test_replay_makes_the_online_decisions_under_non_default_tuner_settings(tmp_path):
+    # The tuner publishes its checks and hysteresis in /tuner/status; the replay reads them back, so a
+    # stricter excitation check and a wider hysteresis give the same rejections and applications offline.
+    from yaw_retuner.cli_runtime import default_events
+    from yaw_retuner.nodes.graph import Graph, GraphConfig
+    from yaw_retuner.replay import replay_bag
+    from yaw_retuner.learning.predictor import Predictor
+    bag = tmp_path / "bag"
+    cfg = GraphConfig(duration_s=30.0, log_level="error", record=str(bag),
+                      plant={"events": default_events(30.0), "seed": 5},
+                      reference={"profile": "random", "seed": 5, "frequency_hz": 1.0},
+                      tuner={"min_steer_frequency_hz": 1.3, "hysteresis": 0.05, "hop": 125})
+    with Graph(cfg) as g:
+        g.run(wall_timeout_s=120)
+        counts = dict(g.nodes["tuner"].counts)
+    assert counts["rejected"] >= 1 and counts["published"] >= 1                 # both kinds happen
+    r = replay_bag(bag, lambda path: Predictor(path or MODELS / "e2_wavenet.pt"))
+    w = r["windows"]
+    assert len(w) == counts["windows"]
+    assert sum(x["rejected"] is not None for x in w) == counts["rejected"]
+    assert any("steer rms frequency" in x["rejected"] for x in w if x["rejected"])
+    assert sum(x["applied"] for x in w) == counts["applied"] == r["summary"]["applied"]
+    assert all(x["applied"] == x["online_applied"] for x in w if x["rejected"] is None)
+    assert r["summary"]["identical_to_online"]
+
+
 def test_replay_with_another_model_scores_it_on_the_recorded_drive(session, tmp_path):
     bag, _, _ = session
     other = MODELS / "e2_cnn.pt"

@@ -7,7 +7,7 @@ import pytest
 
 from yaw_retuner.core.plant_config import parse_events, snr_to_std, std_to_snr, theta_problem
 from yaw_retuner.core.window import (SampleBuffer, SamplePairer, WindowChecks, check_estimate, check_window,
-                                     relative_change, should_apply)
+                                     relative_change, should_apply, steer_frequency_hz)
 
 TS = 20_000_000
 
@@ -79,6 +79,19 @@ def test_bad_windows_are_rejected_with_the_reason(spoil, expect):
     assert reason is not None and expect in reason, reason
 
 
+def test_steer_frequency_of_sines_and_the_slow_steering_check():
+    t = np.arange(250) * 0.02
+    for f in (0.3, 1.0, 3.5):
+        assert steer_frequency_hz(np.sin(2 * np.pi * f * t), 0.02) == pytest.approx(f, rel=0.02)
+    assert steer_frequency_hz(np.zeros(250), 0.02) == 0.0
+    s, _, y = _window()
+    slow = np.radians(2.0) * np.sin(2 * np.pi * 0.3 * t)
+    reason = check_window(s, slow, y, WindowChecks())
+    assert reason is not None and "steer rms frequency 0.299 Hz < 0.5 Hz" in reason, reason
+    assert check_window(s, slow, y, WindowChecks(min_steer_frequency_hz=0.2)) is None
+    assert check_window(s, np.radians(2.0) * np.sin(2 * np.pi * 0.8 * t), y, WindowChecks()) is None
+
+
 def test_wrong_length_window():
     s, u, y = _window(100)
     assert "expected 250" in check_window(s, u, y, WindowChecks())
@@ -86,7 +99,7 @@ def test_wrong_length_window():
 
 def test_window_checks_refuse_nonsense_settings():
     for kw in ({"window": 1}, {"ts_s": 0.0}, {"gap_tolerance": math.nan}, {"max_saturated_fraction": 2.0},
-               {"min_steer_rms_rad": -1.0}):
+               {"min_steer_rms_rad": -1.0}, {"min_steer_frequency_hz": math.nan}):
         with pytest.raises(ValueError):
             WindowChecks(**kw)
 

@@ -27,18 +27,31 @@ class ReplayError(ValueError):
     """A bag that cannot be replayed at all (nothing readable, needed topics missing)."""
 
 
+_CHECK_KEYS = ("min_steer_rms_rad", "min_steer_frequency_hz", "steer_limit_rad", "max_saturated_fraction",
+               "gap_tolerance")
+_TUNER_KEYS = ("hysteresis", "bound_tolerance")
+
+
 def _tuner_config(bag) -> dict:
-    """hop, apply mode and model of the online tuner, from its last /tuner/status message."""
+    """The online tuner's model, hop, apply mode, hysteresis, … and window checks, from its last
+    /tuner/status message (a bag without some of them gets the defaults for those)."""
     t = bag.topics.get("/tuner/status")
     if t is None or not t.messages:
         return {}
     status = t.messages[-1]["status"][0]
     values = {kv["key"]: kv["value"] for kv in status["values"]}
-    cfg = {"model": status["hardware_id"]}
-    if "hop" in values:
-        cfg["hop"] = int(values["hop"])
-    if "apply_mode" in values:
-        cfg["apply_mode"] = values["apply_mode"]
+    cfg = {"model": status["hardware_id"], "checks": {}}
+    try:
+        if "hop" in values:
+            cfg["hop"] = int(values["hop"])
+        if "apply_delay" in values:
+            cfg["apply_delay"] = int(float(values["apply_delay"]))
+        if "apply_mode" in values:
+            cfg["apply_mode"] = values["apply_mode"]
+        cfg.update({k: float(values[k]) for k in _TUNER_KEYS if k in values})
+        cfg["checks"] = {k: float(values[k]) for k in _CHECK_KEYS if k in values}
+    except ValueError as e:
+        raise ReplayError(f"/tuner/status carries a malformed setting: {e}") from e
     return cfg
 
 
@@ -70,8 +83,13 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
     online_model = cfg.get("model")
     use = model or (online_model if online_model and Path(online_model).is_file() else None)
     predictor = predictor_factory(use)
-    tuner = WindowTuner(predictor, WindowChecks(window=predictor.window, ts_s=predictor.ts_s),
-                        hop=hop or cfg.get("hop", 250), apply_mode=cfg.get("apply_mode", "live"))
+    try:
+        checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s, **cfg.get("checks", {}))
+        tuner = WindowTuner(predictor, checks, hop=hop or cfg.get("hop", 250),
+                            apply_mode=cfg.get("apply_mode", "live"),
+                            **{k: cfg[k] for k in ("hysteresis", "bound_tolerance", "apply_delay") if k in cfg})
+    except ValueError as e:
+        raise ReplayError(f"the recorded tuner settings are not usable: {e}") from e
     gains = bag.topics.get("/tuner/gains")
     online = {}
     if gains is not None and gains.count:
@@ -100,7 +118,7 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
 
 def _row(res, online, th) -> dict:
     row = {"stamp_s": res.end_ns * 1e-9, "window_start_s": res.start_ns * 1e-9, "kp": res.kp, "ti": res.ti,
-           "rejected": res.reason, "online_kp": None, "online_ti": None, "online_applied": None}
+           "rejected": res.reason, "applied": res.applied, "online_kp": None, "online_ti": None, "online_applied": None}
     if online is not None:
         row.update(online_kp=float(online[0]), online_ti=float(online[1]), online_applied=bool(online[2] == 1.0))
     if th is not None:

@@ -16,7 +16,7 @@ import numpy as np
 from .pi import DEFAULT_STEER_LIMIT_RAD
 
 __all__ = ["WindowChecks", "SamplePairer", "SampleBuffer", "check_window", "check_estimate", "relative_change",
-           "should_apply"]
+           "should_apply", "steer_frequency_hz"]
 
 
 @dataclass(frozen=True)
@@ -27,6 +27,10 @@ class WindowChecks:
     ts_s: float = 0.02
     gap_tolerance: float = 0.25                    # a stamp step may deviate from Ts by this fraction
     min_steer_rms_rad: float = math.radians(0.1)   # excitation: rms of the steer about its mean
+    # Excitation where the loop is shaped: the steer's rms frequency rms(Δu) / (2π Ts rms(u)) — for a sine
+    # of f Hz it is ≈ f. The E2 WaveNet's error doubles on windows below ~0.5 Hz (slow steering carries
+    # little information about the plant near the 3.5 Hz crossover): README, "Closed-loop models".
+    min_steer_frequency_hz: float = 0.5
     steer_limit_rad: float = DEFAULT_STEER_LIMIT_RAD
     max_saturated_fraction: float = 0.0            # share of samples at the steer limit
 
@@ -37,8 +41,10 @@ class WindowChecks:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-        if not (math.isfinite(self.min_steer_rms_rad) and self.min_steer_rms_rad >= 0):
-            raise ValueError(f"min_steer_rms_rad must be finite and >= 0, got {self.min_steer_rms_rad!r}")
+        for name in ("min_steer_rms_rad", "min_steer_frequency_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
         if not (0.0 <= self.max_saturated_fraction <= 1.0):
             raise ValueError(f"max_saturated_fraction must lie in [0, 1], got {self.max_saturated_fraction!r}")
 
@@ -123,6 +129,12 @@ class SampleBuffer:
             self.push(int(sample[0]), float(sample[1]), float(sample[2]))
 
 
+def steer_frequency_hz(u: np.ndarray, ts_s: float) -> float:
+    """rms frequency of a steer window: rms(Δu) / (2π Ts rms(u)), ≈ f for a sine of f Hz (0 for u ≡ 0)."""
+    r = float(np.sqrt(np.mean(u * u)))
+    return 0.0 if r == 0.0 else float(np.sqrt(np.mean(np.diff(u) ** 2))) / (2 * math.pi * ts_s * r)
+
+
 def check_window(stamps_ns: np.ndarray, u: np.ndarray, y: np.ndarray, checks: WindowChecks) -> str | None:
     """None if the window may be used, else the reason it is rejected (one line)."""
     if u.shape != (checks.window,) or y.shape != (checks.window,) or stamps_ns.shape != (checks.window,):
@@ -139,6 +151,10 @@ def check_window(stamps_ns: np.ndarray, u: np.ndarray, y: np.ndarray, checks: Wi
     rms = float(np.std(u))
     if rms < checks.min_steer_rms_rad:
         return f"too little excitation: steer rms {math.degrees(rms):.3g} deg < {math.degrees(checks.min_steer_rms_rad):.3g} deg"
+    f = steer_frequency_hz(u, checks.ts_s)
+    if f < checks.min_steer_frequency_hz:
+        return (f"too little excitation near the crossover: steer rms frequency {f:.3g} Hz < "
+                f"{checks.min_steer_frequency_hz:.3g} Hz")
     sat = float(np.mean(np.abs(u) >= checks.steer_limit_rad * (1 - 1e-9)))
     if sat > checks.max_saturated_fraction:
         return f"steer saturated in {sat * 100:.1f} % of the window (limit {math.degrees(checks.steer_limit_rad):.3g} deg)"

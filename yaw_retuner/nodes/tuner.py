@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from dataclasses import replace
 
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -31,6 +32,7 @@ from .runner import StartupError, run_node
 
 GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")
 _FIXED = ("model", "experiment", "window", "threads")
+_CHECK_PARAMS = ("min_steer_rms_deg", "min_steer_frequency_hz", "steer_limit_deg", "max_saturated_fraction")
 
 
 class Tuner(Node):
@@ -45,10 +47,12 @@ class Tuner(Node):
         bound_tolerance = float_param(self, "bound_tolerance", 0.02, 0.0, 1.0,
                                       "relative margin around the training labels' range")
         apply_delay = int_param(self, "apply_delay", 5, 1, 10_000, "samples from window end to swap")
-        excitation = float_param(self, "min_steer_rms_deg", 0.1, 0.0, 30.0, "least steer rms of a window [deg]")
-        limit = float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
-                            "the controller's steer limit [deg]")
-        saturated = float_param(self, "max_saturated_fraction", 0.0, 0.0, 1.0, "share of samples at the limit")
+        float_param(self, "min_steer_rms_deg", 0.1, 0.0, 30.0, "least steer rms of a window [deg]")
+        float_param(self, "min_steer_frequency_hz", WindowChecks.min_steer_frequency_hz, 0.0, 25.0,
+                    "least rms frequency of a window's steer, rms(du)/(2 pi Ts rms(u)) [Hz]")
+        float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
+                    "the controller's steer limit [deg]")
+        float_param(self, "max_saturated_fraction", 0.0, 0.0, 1.0, "share of samples at the limit")
         threads = int_param(self, "threads", 1, 1, 64, "torch threads")
         torch.set_num_threads(threads)
         try:
@@ -56,8 +60,7 @@ class Tuner(Node):
                                        window=window)
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
-        checks = WindowChecks(window=window, ts_s=NOMINAL.ts_s, min_steer_rms_rad=math.radians(excitation),
-                              steer_limit_rad=math.radians(limit), max_saturated_fraction=saturated)
+        checks = WindowChecks(window=window, ts_s=NOMINAL.ts_s, **self._check_values({}))
         self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay)
         self.counts = self.core.counts
         self.inference_s: list[float] = []      # network only, per window
@@ -80,10 +83,23 @@ class Tuner(Node):
                 return reject(f"apply_mode must be one of {', '.join(APPLY_MODES)}")
         return accept()
 
+    def _check_values(self, new: dict) -> dict:
+        """WindowChecks fields from the parameters (`new` overrides the current values)."""
+        v = {n: new.get(n, self.get_parameter(n).value) for n in _CHECK_PARAMS}
+        return {"min_steer_rms_rad": math.radians(v["min_steer_rms_deg"]),
+                "min_steer_frequency_hz": v["min_steer_frequency_hz"],
+                "steer_limit_rad": math.radians(v["steer_limit_deg"]),
+                "max_saturated_fraction": v["max_saturated_fraction"]}
+
     def _param_set(self, params: list[Parameter]) -> None:
+        checks = {}
         for p in params:
             if p.name in ("hop", "apply_mode", "hysteresis", "bound_tolerance", "apply_delay"):
                 setattr(self.core, p.name, p.value)
+            elif p.name in _CHECK_PARAMS:
+                checks[p.name] = p.value
+        if checks:
+            self.core.checks = replace(self.core.checks, **self._check_values(checks))
 
     def _on_applied(self, msg: JointState) -> None:
         try:
@@ -122,6 +138,13 @@ class Tuner(Node):
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
         st.values += [KeyValue(key="kp", value=repr(kp)), KeyValue(key="ti", value=repr(ti)),
                       KeyValue(key="hop", value=str(self.core.hop)), KeyValue(key="apply_mode", value=self.core.apply_mode)]
+        # The settings a replay needs to make the same decisions (replay.py reads them back).
+        c = self.core.checks
+        st.values += [KeyValue(key=k, value=repr(float(v))) for k, v in (
+            ("hysteresis", self.core.hysteresis), ("bound_tolerance", self.core.bound_tolerance),
+            ("apply_delay", self.core.apply_delay), ("min_steer_rms_rad", c.min_steer_rms_rad),
+            ("min_steer_frequency_hz", c.min_steer_frequency_hz), ("steer_limit_rad", c.steer_limit_rad),
+            ("max_saturated_fraction", c.max_saturated_fraction), ("gap_tolerance", c.gap_tolerance))]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_status.publish(arr)
