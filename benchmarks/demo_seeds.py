@@ -31,7 +31,8 @@ def one(seed: int, bandwidth: float, model: str) -> dict:
     firsts = [max(abs(c["first_window"]["kp_error_pct"]), abs(c["first_window"]["ti_error_pct"]))
               if c["first_window"] else None for c in s["changes"]]
     return {"seed": seed, "first_window_max_error_pct": firsts,
-            "steady_within": s["windows_theta_constant_within_tolerance"], "steady": s["windows_theta_constant"]}
+            "steady_within": s["windows_theta_constant_within_tolerance"], "steady": s["windows_theta_constant"],
+            "rejected": s["tuner"].get("rejected", 0), "windows": s["tuner"].get("windows", 0)}
 
 
 def main() -> None:
@@ -51,6 +52,7 @@ def main() -> None:
                                          "load change": int(np.sum(firsts[:, 1] <= 2)), "of": args.seeds},
             "first_window_max_error_pct_median": np.median(firsts, axis=0).round(2).tolist(),
             "steady_windows_within_2pct": f"{sum(r['steady_within'] for r in runs)}/{sum(r['steady'] for r in runs)}",
+            "windows_rejected_by_the_tuner": f"{sum(r['rejected'] for r in runs)}/{sum(r['windows'] for r in runs)}",
             "runs": runs}
     print(json.dumps(out, indent=1))
 
