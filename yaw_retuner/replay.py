@@ -15,8 +15,8 @@ import numpy as np
 from .bags import BagError, read_bag, require_topics
 from .core.rule import tune
 from .core.vehicle import NOMINAL
-from .core.window import WindowChecks
-from .tuning import WindowTuner
+from .core.window import CHECK_SETTINGS, WindowChecks
+from .tuning import TUNER_SETTINGS, WindowTuner
 
 __all__ = ["replay_bag", "ReplayError"]
 
@@ -27,11 +27,6 @@ class ReplayError(ValueError):
     """A bag that cannot be replayed at all (nothing readable, needed topics missing)."""
 
 
-_CHECK_KEYS = ("min_steer_rms_rad", "min_steer_frequency_hz", "steer_limit_rad", "max_saturated_fraction",
-               "gap_tolerance")
-_TUNER_KEYS = ("hysteresis", "bound_tolerance")
-
-
 def _tuner_config(bag) -> dict:
     """The online tuner's model, hop, apply mode, hysteresis, … and window checks, from its last
     /tuner/status message (a bag without some of them gets the defaults for those)."""
@@ -40,16 +35,16 @@ def _tuner_config(bag) -> dict:
         return {}
     status = t.messages[-1]["status"][0]
     values = {kv["key"]: kv["value"] for kv in status["values"]}
-    cfg = {"model": status["hardware_id"], "checks": {}}
+    cfg = {"model": status["hardware_id"]}
     try:
         if "hop" in values:
             cfg["hop"] = int(values["hop"])
-        if "apply_delay" in values:
-            cfg["apply_delay"] = int(float(values["apply_delay"]))
         if "apply_mode" in values:
             cfg["apply_mode"] = values["apply_mode"]
-        cfg.update({k: float(values[k]) for k in _TUNER_KEYS if k in values})
-        cfg["checks"] = {k: float(values[k]) for k in _CHECK_KEYS if k in values}
+        cfg["tuner"] = {k: float(values[k]) for k in TUNER_SETTINGS if k in values}
+        if "apply_delay" in cfg["tuner"]:
+            cfg["tuner"]["apply_delay"] = int(cfg["tuner"]["apply_delay"])
+        cfg["checks"] = {k: float(values[k]) for k in CHECK_SETTINGS if k in values}
     except ValueError as e:
         raise ReplayError(f"/tuner/status carries a malformed setting: {e}") from e
     return cfg
@@ -86,8 +81,7 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
     try:
         checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s, **cfg.get("checks", {}))
         tuner = WindowTuner(predictor, checks, hop=hop or cfg.get("hop", 250),
-                            apply_mode=cfg.get("apply_mode", "live"),
-                            **{k: cfg[k] for k in ("hysteresis", "bound_tolerance", "apply_delay") if k in cfg})
+                            apply_mode=cfg.get("apply_mode", "live"), **cfg.get("tuner", {}))
     except ValueError as e:
         raise ReplayError(f"the recorded tuner settings are not usable: {e}") from e
     gains = bag.topics.get("/tuner/gains")

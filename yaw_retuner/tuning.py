@@ -15,11 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .core.window import SampleBuffer, SamplePairer, WindowChecks, check_estimate, check_window, should_apply
+from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, WindowChecks, check_estimate, check_window,
+                          should_apply)
 
-__all__ = ["WindowResult", "WindowTuner", "APPLY_MODES"]
+__all__ = ["WindowResult", "WindowTuner", "APPLY_MODES", "TUNER_SETTINGS"]
 
 APPLY_MODES = ("live", "log_only")
+TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay")     # besides hop, apply mode and checks
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,12 @@ class WindowTuner:
         self.pairer, self.buffer = SamplePairer(), SampleBuffer(checks.window)
         self.current: tuple[float, float] | None = None       # gains in force in the controller
         self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0}
+
+    def settings(self) -> dict[str, float]:
+        """What a replay needs besides hop and apply mode to make the same decisions (TUNER_SETTINGS and
+        the window checks' CHECK_SETTINGS)."""
+        return {**{k: float(getattr(self, k)) for k in TUNER_SETTINGS},
+                **{k: float(getattr(self.checks, k)) for k in CHECK_SETTINGS}}
 
     def add(self, stamp_ns: int, name: str, value: float) -> WindowResult | None:
         """Half a sample ("u" steer or "y" yaw rate); a WindowResult when it completes a due window."""

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
 from .pi import DEFAULT_STEER_LIMIT_RAD
 
 __all__ = ["WindowChecks", "SamplePairer", "SampleBuffer", "check_window", "check_estimate", "relative_change",
-           "should_apply", "steer_frequency_hz"]
+           "should_apply", "steer_frequency_hz", "CHECK_SETTINGS"]
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,10 @@ class WindowChecks:
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
         if not (0.0 <= self.max_saturated_fraction <= 1.0):
             raise ValueError(f"max_saturated_fraction must lie in [0, 1], got {self.max_saturated_fraction!r}")
+
+
+# The checks' settable fields (window and Ts come from the model).
+CHECK_SETTINGS = tuple(f.name for f in fields(WindowChecks) if f.name not in ("window", "ts_s"))
 
 
 class SamplePairer:

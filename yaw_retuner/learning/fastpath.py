@@ -94,9 +94,8 @@ class _Net:
             hs, stacks, views = pl["hs"], pl["stacks"], pl["views"]
             a, z, rs, skips = pl["a"], pl["z"], pl["rs"], pl["skips"]
             f, g, zc = a[:, :c], a[:, c:], z[:, :c]
-            for i, ((_, _, taps, w), stack, view) in enumerate(zip(self.convs, stacks, views)):
-                rows = view.shape[1] * view.shape[2]
-                stack[:, :rows].reshape(view.shape)[...] = view
+            for i, ((_, _, _, w), stack, view) in enumerate(zip(self.convs, stacks, views)):
+                stack[:, :-1].reshape(view.shape)[...] = view      # splitting an axis: a view, no copy
                 if i == 0:
                     np.matmul(w, stack, out=pl["a0"])
                     hs[0][:, :, pad:] = pl["a0"]

@@ -63,6 +63,7 @@ class Tuner(Node):
         checks = WindowChecks(window=window, ts_s=NOMINAL.ts_s, **self._check_values({}))
         self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay)
         self.counts = self.core.counts
+        self._settings_kv = self._settings()
         self.inference_s: list[float] = []      # network only, per window
         self.window_s: list[float] = []         # checks + network + publishing, per window
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains"], QOS_COMMAND)
@@ -100,6 +101,11 @@ class Tuner(Node):
                 checks[p.name] = p.value
         if checks:
             self.core.checks = replace(self.core.checks, **self._check_values(checks))
+        self._settings_kv = self._settings()
+
+    def _settings(self) -> list[KeyValue]:
+        # The settings a replay needs to make the same decisions (replay.py reads them back).
+        return [KeyValue(key=k, value=repr(v)) for k, v in self.core.settings().items()]
 
     def _on_applied(self, msg: JointState) -> None:
         try:
@@ -138,13 +144,7 @@ class Tuner(Node):
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
         st.values += [KeyValue(key="kp", value=repr(kp)), KeyValue(key="ti", value=repr(ti)),
                       KeyValue(key="hop", value=str(self.core.hop)), KeyValue(key="apply_mode", value=self.core.apply_mode)]
-        # The settings a replay needs to make the same decisions (replay.py reads them back).
-        c = self.core.checks
-        st.values += [KeyValue(key=k, value=repr(float(v))) for k, v in (
-            ("hysteresis", self.core.hysteresis), ("bound_tolerance", self.core.bound_tolerance),
-            ("apply_delay", self.core.apply_delay), ("min_steer_rms_rad", c.min_steer_rms_rad),
-            ("min_steer_frequency_hz", c.min_steer_frequency_hz), ("steer_limit_rad", c.steer_limit_rad),
-            ("max_saturated_fraction", c.max_saturated_fraction), ("gap_tolerance", c.gap_tolerance))]
+        st.values += self._settings_kv
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_status.publish(arr)
