@@ -69,6 +69,23 @@ def test_cnn_layers_as_in_the_paper():
     assert m(torch.randn(4, 2, 250)).shape == (4, 2)
 
 
+@pytest.mark.parametrize("train_mode", [False, True])
+def test_cnn_one_dimensional_forward_is_the_paper_image_network(train_mode):
+    """forward() runs the 2-D convolutions as 1-D ones: the same numbers as the Conv2d stack on the image."""
+    torch.manual_seed(3)
+    m = CNN(CNNConfig(filters=(6, 5, 4), kernels=(2, 30, 7), dropout=0.0))
+    for bn in (l for l in m.features if isinstance(l, torch.nn.BatchNorm2d)):   # non-trivial running stats
+        bn.running_mean.uniform_(-0.5, 0.5)
+        bn.running_var.uniform_(0.5, 2.0)
+    m.train(train_mode)
+    x = torch.randn(5, 2, 250)
+    image = m.features(x.transpose(1, 2).unsqueeze(1))              # (B, f3, L, 1): time x signal image
+    reference = m.fc(image.flatten(1))
+    torch.testing.assert_close(m(x), reference, rtol=1e-5, atol=1e-6)
+    swapped = x.flip(1)                                             # the signals are not interchangeable
+    assert not torch.allclose(m(swapped), reference, atol=1e-3)
+
+
 def test_config_round_trip_and_rejection():
     for cfg in (WaveNetConfig(channels=7), CNNConfig(dropout=0.3)):
         from yaw_retuner.learning.models import config_to_dict
@@ -182,6 +199,30 @@ def test_a_continued_run_starts_from_the_weights_and_numbers_its_epochs_after_th
     with pytest.raises(TrainingError, match="--init"):
         train(str(tiny_data), str(tmp_path / "x.pt"), SMALL,
               TrainConfig(epochs=1, init_from=str(tmp_path / "missing.pt")), progress=False, log=lambda s: None)
+
+
+@pytest.mark.skipif(not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="CPU without bfloat16 support")
+def test_bf16_training_learns_is_recorded_and_kept_on_resume(tiny_data, tmp_path):
+    small_cnn = CNNConfig(filters=(8, 6, 8), kernels=(2, 30, 7))
+    m = tmp_path / "cnn.pt"
+    cfg = TrainConfig(epochs=3, batch=32, lr=3e-3, threads=1, precision="bf16")
+    train(str(tiny_data), str(m), small_cnn, cfg, progress=False, log=lambda s: None, stop_after=2)
+    train(str(tiny_data), str(m), small_cnn, TrainConfig(epochs=3, threads=1), resume=True, progress=False,
+          log=lambda s: None)
+    ck = load_checkpoint(m)
+    assert ck["train"]["precision"] == "bf16"                  # resumed without --precision: the run's own
+    assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
+    losses = [h["train_loss"] for h in ck["log"]]
+    assert losses[-1] < losses[0], losses
+    plain = tmp_path / "plain.pt"
+    train(str(tiny_data), str(plain), SMALL, TrainConfig(epochs=1, threads=1), progress=False, log=lambda s: None)
+    assert load_checkpoint(plain)["train"]["precision"] == "fp32"
+
+
+def test_unknown_precision_is_refused(tiny_data, tmp_path):
+    with pytest.raises(TrainingError, match="precision must be one of"):
+        train(str(tiny_data), str(tmp_path / "m.pt"), SMALL, TrainConfig(epochs=1, precision="fp16"),
+              progress=False, log=lambda s: None)
 
 
 def test_resume_without_checkpoint_and_mismatched_window(tiny_data, tmp_path):

@@ -192,6 +192,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--schedule", choices=("cosine", "constant"), default="cosine")
     t.add_argument("--seed", type=_nonneg_int, default=0)
     t.add_argument("--threads", type=_positive_int, default=2)
+    t.add_argument("--precision", choices=("fp32", "bf16"),
+                   help="arithmetic of the forward/backward pass: fp32 (default) or bf16 autocast (CPUs with "
+                   "AVX512-BF16/AMX; ~7x faster for the CNN here); weights and validation stay fp32; "
+                   "--resume keeps the run's own unless given")
     t.add_argument("--channels", type=_positive_int, help="WaveNet channels (paper: 4)")
     t.add_argument("--two-channel", action="store_true",
                    help="WaveNet input as 2 channels of length N instead of the paper's interleaved 2N")

@@ -117,9 +117,21 @@ class CNN(nn.Module):
         self.fc = nn.Linear(f3 * length, cfg.outputs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The paper's 2-D network, computed as 1-D convolutions over time.
+
+        `self.features` applied to the (B, 1, N, 2) image gives the same numbers (the tests check it), but
+        every kernel of the image spans its full width (1 or 2), so each Conv2d is a Conv1d with the
+        signals (or the filters) as channels; oneDNN runs those 1.5x faster in float32 and >10x faster in
+        bfloat16 than width-1 2-D convolutions (measured on this machine's CPU). The parameters stay the
+        Conv2d / BatchNorm2d ones, so model files keep their layout.
+        """
         assert x.shape[1] == 2, f"expected (B, 2, N), got {tuple(x.shape)}"
-        z = self.features(x.transpose(1, 2).unsqueeze(1))         # (B, 1, N, 2) image: time x signal
-        return self.fc(self.dropout(z.flatten(1)))
+        conv1, bn1, _, conv2, bn2, _, conv3, bn3, _ = self.features
+        h = F.conv1d(x, conv1.weight.squeeze(1).transpose(1, 2), conv1.bias)     # (f1, 1, k1, 2) → (f1, 2, k1)
+        h = F.relu(bn1(h.unsqueeze(-1)).squeeze(-1))
+        h = F.relu(bn2(F.conv1d(h, conv2.weight.squeeze(-1), conv2.bias).unsqueeze(-1)).squeeze(-1))
+        h = F.relu(bn3(F.conv1d(h, conv3.weight.squeeze(-1), conv3.bias).unsqueeze(-1)).squeeze(-1))
+        return self.fc(self.dropout(h.flatten(1)))
 
 
 class ParallelWaveNets(nn.Module):

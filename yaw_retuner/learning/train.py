@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -22,7 +22,13 @@ from .checkpoint import CheckpointError, load_checkpoint, resume_path, save_chec
 from .models import build_model, config_from_dict, config_to_dict
 from .normalise import Normaliser
 
-__all__ = ["TrainConfig", "TrainingError", "train", "relative_rms_pct"]
+__all__ = ["TrainConfig", "TrainingError", "train", "relative_rms_pct", "PRECISIONS"]
+
+# bf16 runs the forward pass (and so the backward) under CPU autocast: matrix products and convolutions in
+# bfloat16 on oneDNN (AMX / AVX512-BF16 where the CPU has them), weights, optimiser state, loss and the
+# validation in float32. Measured for the paper's CNN, batch 128, one core of this machine: 0.98 s per
+# step in fp32, 0.13 s in bf16.
+PRECISIONS = ("fp32", "bf16")
 
 
 class TrainingError(ValueError):
@@ -42,6 +48,8 @@ class TrainConfig:
     fresh_windows: bool = False       # draw new training windows from the twin every epoch
     threads: int = 2
     init_from: str | None = None      # continue from the weights (and normalisation) of this model file
+    precision: str | None = None      # "fp32" or "bf16" (autocast of the forward pass); None: fp32, or as
+                                      # the checkpoint was trained when resuming
 
 
 def relative_rms_pct(true: np.ndarray, est: np.ndarray) -> float:
@@ -109,7 +117,15 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         if state["experiment"] != spec:
             raise TrainingError(f"--resume: {ckpt_path} was trained on another experiment spec than {data}")
         model_cfg = config_from_dict(state["config"])
-        cfg = TrainConfig(**{**state["train"], "epochs": cfg.epochs, "threads": cfg.threads})
+        cfg = TrainConfig(**{**state["train"], "epochs": cfg.epochs, "threads": cfg.threads,
+                             "precision": cfg.precision or state["train"].get("precision")})
+    precision = cfg.precision or "fp32"
+    if precision not in PRECISIONS:
+        raise TrainingError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        raise TrainingError("precision bf16: this CPU has no bfloat16 support in oneDNN (it would be emulated, "
+                            "far slower than fp32); train with fp32")
+    cfg = replace(cfg, precision=precision)
     init = None
     if state is None and cfg.init_from:
         try:
@@ -183,7 +199,9 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
                    file=sys.stderr, disable=not progress, unit="batch")
         for i in bar:
             idx = order[i:i + cfg.batch]
-            loss = loss_fn(model(x_tr[idx]), t_tr[idx])
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+                z = model(x_tr[idx])
+            loss = loss_fn(z.float(), t_tr[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
