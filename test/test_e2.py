@@ -67,6 +67,23 @@ def test_reproducible_and_registered(e2):
     assert d["u"].shape == (5, 250)
 
 
+def test_low_mass_fraction_moves_that_share_of_the_scenarios_to_the_unloaded_car(e2):
+    lo, hi = E2Spec().mass_delta_range
+    edge = lo + 0.1 * (hi - lo)
+    low = generate_e2(300, seed=8, low_mass_fraction=0.5)
+    assert np.mean(e2["mass_delta"] <= edge) < 0.2 and 0.4 < np.mean(low["mass_delta"] <= edge) < 0.7
+    moved = low["mass_delta"] != e2["mass_delta"]
+    assert np.all(low["mass_delta"][moved] <= edge) and np.all(low["mass_delta"] >= lo)
+    assert np.array_equal(low["mu"], e2["mu"]) and np.array_equal(low["kp_loop"], e2["kp_loop"])
+    assert_allclose(low["kp"], tune(low["mu"], low["mass_delta"]).kp, rtol=0)   # labels follow the new ΔM
+    assert np.array_equal(generate_e2(300, seed=8, low_mass_fraction=0.0)["u"], e2["u"])
+    with pytest.raises(ValueError, match="low_mass_fraction"):
+        generate_e2(3, seed=1, low_mass_fraction=1.5)
+    from yaw_retuner.core.experiments import E1Spec
+    with pytest.raises(ValueError, match="E2 option"):
+        generator_for(E1Spec().to_dict(), low_mass_fraction=0.2)
+
+
 def test_dither_adds_a_prbs_to_the_steer():
     plain = generate_e2(20, seed=3)
     dith = generate_e2(20, seed=3, spec=E2Spec(dither_amplitude_rad=math.radians(0.5)))

@@ -219,10 +219,19 @@ def test_bf16_training_learns_is_recorded_and_kept_on_resume(tiny_data, tmp_path
     assert load_checkpoint(plain)["train"]["precision"] == "fp32"
 
 
-def test_unknown_precision_is_refused(tiny_data, tmp_path):
+def test_unknown_precision_and_bad_low_mass_fraction_are_refused(tiny_data, tmp_path):
     with pytest.raises(TrainingError, match="precision must be one of"):
         train(str(tiny_data), str(tmp_path / "m.pt"), SMALL, TrainConfig(epochs=1, precision="fp16"),
               progress=False, log=lambda s: None)
+    with pytest.raises(TrainingError, match="needs --fresh-windows"):
+        train(str(tiny_data), str(tmp_path / "m.pt"), SMALL, TrainConfig(epochs=1, low_mass_fraction=0.2),
+              progress=False, log=lambda s: None)
+    with pytest.raises(TrainingError, match=r"in \[0, 1\]"):
+        train(str(tiny_data), str(tmp_path / "m.pt"), SMALL,
+              TrainConfig(epochs=1, low_mass_fraction=-0.1, fresh_windows=True), progress=False, log=lambda s: None)
+    with pytest.raises(TrainingError, match="E2 option"):            # tiny_data is an E1 set
+        train(str(tiny_data), str(tmp_path / "m.pt"), SMALL,
+              TrainConfig(epochs=1, low_mass_fraction=0.2, fresh_windows=True), progress=False, log=lambda s: None)
 
 
 def test_resume_without_checkpoint_and_mismatched_window(tiny_data, tmp_path):

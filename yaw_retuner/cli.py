@@ -205,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="two single-output WaveNets, one per gain, as in the paper (default: one net, two outputs)")
     t.add_argument("--fresh-windows", action="store_true",
                    help="draw new training windows from the twin every epoch (validation stays fixed)")
+    t.add_argument("--low-mass-fraction", type=_finite, default=0.0, metavar="F",
+                   help="E2 with --fresh-windows: share F of the windows with ΔM from the lowest tenth of its range "
+                   "(the unloaded car, an edge of the range; default 0: uniform as the spec)")
     t.add_argument("--init", metavar="MODEL", help="continue training from this model file's weights and "
                    "normalisation (same experiment); epochs are numbered after its own")
     t.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")

@@ -31,7 +31,8 @@ def cmd_train(args) -> int:
         model_cfg = CNNConfig()
     cfg = TrainConfig(epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
                       schedule=args.schedule, fresh_windows=args.fresh_windows, threads=args.threads,
-                      init_from=args.init, precision=args.precision)
+                      init_from=args.init, precision=args.precision,
+                      low_mass_fraction=args.low_mass_fraction)
     if args.init and args.resume:
         raise CliError("--init starts a continued run; --resume continues one: use one of them")
     try:

@@ -62,11 +62,18 @@ class E2Spec:
 
 
 def generate_e2(scenarios: int, seed: int, spec: E2Spec = E2Spec(),
-                progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+                progress: Callable[[int], None] | None = None, low_mass_fraction: float = 0.0) -> dict[str, np.ndarray]:
     """Arrays u, y, y_clean, reference (M, N); kp, ti (labels), kp_loop, ti_loop, mu, mass_delta,
-    amplitude_rad, bandwidth_hz (M)."""
+    amplitude_rad, bandwidth_hz (M).
+
+    `low_mass_fraction` (training only, default 0: the spec's distribution): that share of the scenarios
+    takes its ΔM from the lowest tenth of the range instead — the unloaded car, at the range's edge, is the
+    common case, and a network trained on the uniform range pulls its estimates there towards the interior.
+    """
     if not (isinstance(scenarios, (int, np.integer)) and scenarios > 0):
         raise ValueError(f"scenarios must be a positive integer, got {scenarios!r}")
+    if not 0.0 <= low_mass_fraction <= 1.0:
+        raise ValueError(f"low_mass_fraction must be in [0, 1], got {low_mass_fraction!r}")
     m, n, w = int(scenarios), spec.window, spec.warmup
     rng = np.random.default_rng(seed)
     mu = rng.uniform(*spec.mu_range, m)
@@ -75,6 +82,11 @@ def generate_e2(scenarios: int, seed: int, spec: E2Spec = E2Spec(),
     md_loop = rng.uniform(*spec.mass_delta_range, m)
     amp = np.radians(rng.uniform(*spec.steer_amplitude_deg_range, m))
     bw = rng.uniform(*spec.bandwidth_hz_range, m)
+    if low_mass_fraction > 0:           # its own stream: the default draws above stay as they were
+        lrng = np.random.default_rng([seed, 0x10AD])
+        lo, hi = spec.mass_delta_range
+        low = lrng.random(m) < low_mass_fraction
+        mass_delta[low] = lrng.uniform(lo, lo + 0.1 * (hi - lo), int(low.sum()))
     labels = tune(mu, mass_delta, spec.vehicle, spec.rule)
     in_loop = tune(mu_loop, md_loop, spec.vehicle, spec.rule)
     if not (np.all(labels.feasible) and np.all(in_loop.feasible)):

@@ -112,12 +112,15 @@ def spec_from_dict(d: dict):
     return cls.from_dict(d)
 
 
-def generator_for(d: dict) -> Callable[[int, int], dict[str, np.ndarray]]:
-    """A function (scenarios, seed) → windows of the experiment described by the metadata `d`."""
+def generator_for(d: dict, low_mass_fraction: float = 0.0) -> Callable[[int, int], dict[str, np.ndarray]]:
+    """A function (scenarios, seed) → windows of the experiment described by the metadata `d`
+    (`low_mass_fraction`: E2 only, see `generate_e2`)."""
     from .e2 import E2Spec, generate_e2
     spec = spec_from_dict(d)
     if isinstance(spec, E2Spec):
-        return lambda m, seed: generate_e2(m, seed, spec)
+        return lambda m, seed: generate_e2(m, seed, spec, low_mass_fraction=low_mass_fraction)
+    if low_mass_fraction:
+        raise ValueError("low_mass_fraction is an E2 option; this is an E1 experiment")
     return lambda m, seed: generate_e1(m, seed, spec)
 
 

@@ -48,6 +48,7 @@ class TrainConfig:
     fresh_windows: bool = False       # draw new training windows from the twin every epoch
     threads: int = 2
     init_from: str | None = None      # continue from the weights (and normalisation) of this model file
+    low_mass_fraction: float = 0.0    # E2 fresh windows: share drawn from the lowest tenth of the ΔM range
     precision: str | None = None      # "fp32" or "bf16" (autocast of the forward pass); None: fp32, or as
                                       # the checkpoint was trained when resuming
 
@@ -126,6 +127,8 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         raise TrainingError("precision bf16: this CPU has no bfloat16 support in oneDNN (it would be emulated, "
                             "far slower than fp32); train with fp32")
     cfg = replace(cfg, precision=precision)
+    if not 0.0 <= cfg.low_mass_fraction <= 1.0:
+        raise TrainingError(f"--low-mass-fraction must be in [0, 1], got {cfg.low_mass_fraction!r}")
     init = None
     if state is None and cfg.init_from:
         try:
@@ -184,7 +187,12 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
     gen_fresh = None
     if cfg.fresh_windows:
         from ..core.experiments import generator_for
-        gen_fresh = generator_for(spec)
+        try:
+            gen_fresh = generator_for(spec, low_mass_fraction=cfg.low_mass_fraction)
+        except ValueError as e:
+            raise TrainingError(f"--low-mass-fraction: {e}") from None
+    elif cfg.low_mass_fraction:
+        raise TrainingError("--low-mass-fraction shapes the fresh windows: it needs --fresh-windows")
     last_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
     for epoch in range(start_epoch, last_epoch):
         t0 = time.perf_counter()
