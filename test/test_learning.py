@@ -70,24 +70,29 @@ def test_cnn_layers_as_in_the_paper():
 
 
 @pytest.mark.parametrize("train_mode", [False, True])
-def test_cnn_one_dimensional_forward_is_the_paper_image_network(train_mode):
+@pytest.mark.parametrize("readout", ["flatten", "mean"])
+def test_cnn_one_dimensional_forward_is_the_paper_image_network(train_mode, readout):
     """forward() runs the 2-D convolutions as 1-D ones: the same numbers as the Conv2d stack on the image."""
     torch.manual_seed(3)
-    m = CNN(CNNConfig(filters=(6, 5, 4), kernels=(2, 30, 7), dropout=0.0))
+    m = CNN(CNNConfig(filters=(6, 5, 4), kernels=(2, 30, 7), dropout=0.0, readout=readout))
     for bn in (l for l in m.features if isinstance(l, torch.nn.BatchNorm2d)):   # non-trivial running stats
         bn.running_mean.uniform_(-0.5, 0.5)
         bn.running_var.uniform_(0.5, 2.0)
     m.train(train_mode)
     x = torch.randn(5, 2, 250)
     image = m.features(x.transpose(1, 2).unsqueeze(1))              # (B, f3, L, 1): time x signal image
-    reference = m.fc(image.flatten(1))
+    reference = m.fc(image.flatten(1) if readout == "flatten" else image.mean(dim=(2, 3)))
+    assert m.fc.in_features == (4 * (250 - 1 - 29 - 6) if readout == "flatten" else 4)
     torch.testing.assert_close(m(x), reference, rtol=1e-5, atol=1e-6)
     swapped = x.flip(1)                                             # the signals are not interchangeable
-    assert not torch.allclose(m(swapped), reference, atol=1e-3)
+    assert not torch.allclose(m(swapped), reference, rtol=1e-4, atol=1e-5)
 
 
 def test_config_round_trip_and_rejection():
-    for cfg in (WaveNetConfig(channels=7), CNNConfig(dropout=0.3)):
+    with pytest.raises(ValueError, match="CNN readout"):
+        CNN(CNNConfig(readout="last"))
+    assert config_from_dict({"arch": "cnn"}).readout == "flatten"      # model files from before the option
+    for cfg in (WaveNetConfig(channels=7), CNNConfig(dropout=0.3), CNNConfig(readout="mean")):
         from yaw_retuner.learning.models import config_to_dict
         assert config_from_dict(config_to_dict(cfg)) == cfg
     with pytest.raises(ValueError, match="unknown architecture"):

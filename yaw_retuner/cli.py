@@ -200,7 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--two-channel", action="store_true",
                    help="WaveNet input as 2 channels of length N instead of the paper's interleaved 2N")
     t.add_argument("--readout", choices=("last", "mean"), default="last",
-                   help="WaveNet readout: last entry (paper) or mean of the output sequence")
+                   help="WaveNet: last entry of the output sequence (paper) or its mean; CNN: 'mean' feeds the "
+                   "fully connected layer the time average of the last feature map instead of all of it (paper)")
     t.add_argument("--separate", action="store_true",
                    help="two single-output WaveNets, one per gain, as in the paper (default: one net, two outputs)")
     t.add_argument("--fresh-windows", action="store_true",

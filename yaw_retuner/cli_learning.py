@@ -28,7 +28,7 @@ def cmd_train(args) -> int:
         model_cfg = WaveNetConfig(channels=args.channels or 4, interleave=not args.two_channel,
                                   readout=args.readout, separate=args.separate)
     else:
-        model_cfg = CNNConfig()
+        model_cfg = CNNConfig(readout="mean" if args.readout == "mean" else "flatten")
     cfg = TrainConfig(epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
                       schedule=args.schedule, fresh_windows=args.fresh_windows, threads=args.threads,
                       init_from=args.init, precision=args.precision,

@@ -42,6 +42,8 @@ class CNNConfig:
     kernels: tuple[int, int, int] = (2, 120, 20)     # along time; the first spans both signals too
     dropout: float = 0.2
     outputs: int = 2
+    readout: str = "flatten"     # paper: the fully connected layer sees every time step; "mean": it sees the
+                                 # time average of the last feature map (for stationary, unaligned windows)
 
 
 class _CausalConv1d(nn.Conv1d):
@@ -113,8 +115,10 @@ class CNN(nn.Module):
         length = cfg.window - (k1 - 1) - (k2 - 1) - (k3 - 1)
         if length <= 0:
             raise ValueError(f"kernels {cfg.kernels} do not fit a window of {cfg.window}")
+        if cfg.readout not in ("flatten", "mean"):
+            raise ValueError(f"CNN readout must be 'flatten' or 'mean', got {cfg.readout!r}")
         self.dropout = nn.Dropout(cfg.dropout)
-        self.fc = nn.Linear(f3 * length, cfg.outputs)
+        self.fc = nn.Linear(f3 * length if cfg.readout == "flatten" else f3, cfg.outputs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The paper's 2-D network, computed as 1-D convolutions over time.
@@ -131,7 +135,8 @@ class CNN(nn.Module):
         h = F.relu(bn1(h.unsqueeze(-1)).squeeze(-1))
         h = F.relu(bn2(F.conv1d(h, conv2.weight.squeeze(-1), conv2.bias).unsqueeze(-1)).squeeze(-1))
         h = F.relu(bn3(F.conv1d(h, conv3.weight.squeeze(-1), conv3.bias).unsqueeze(-1)).squeeze(-1))
-        return self.fc(self.dropout(h.flatten(1)))
+        h = h.flatten(1) if self.cfg.readout == "flatten" else h.mean(dim=-1)
+        return self.fc(self.dropout(h))
 
 
 class ParallelWaveNets(nn.Module):
