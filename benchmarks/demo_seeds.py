@@ -21,10 +21,10 @@ from yaw_retuner.demo_report import summarise  # noqa: E402
 from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 
 
-def one(seed: int, bandwidth: float, model: str) -> dict:
+def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None) -> dict:
     cfg = GraphConfig(duration_s=60.0, log_level="error", plant={"events": default_events(60.0), "seed": seed},
                       reference={"profile": "random", "seed": seed, "amplitude_deg": 2.0, "frequency_hz": bandwidth},
-                      tuner={"model": model})
+                      tuner={"model": model, **(tuner or {})})
     with Graph(cfg) as g:
         g.run(wall_timeout_s=300)
         s = summarise(g.nodes["monitor"].arrays(), dict(g.nodes["tuner"].counts))
@@ -40,12 +40,14 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--bandwidths", type=float, nargs="+", default=[1.0, 0.5])
     ap.add_argument("--model", default="")
+    ap.add_argument("--merge-tolerance", type=float, help="the tuner's merge_tolerance (default: the node's)")
     args = ap.parse_args()
     import torch
     torch.set_num_threads(1)
     out = {}
     for bw in args.bandwidths:
-        runs = [one(s, bw, args.model) for s in range(args.seeds)]
+        tuner = {} if args.merge_tolerance is None else {"merge_tolerance": args.merge_tolerance}
+        runs = [one(s, bw, args.model, tuner) for s in range(args.seeds)]
         firsts = np.array([r["first_window_max_error_pct"] for r in runs], dtype=float)   # (seeds, changes)
         out[f"{bw:g} Hz"] = {
             "first_window_within_2pct": {"friction drop": int(np.sum(firsts[:, 0] <= 2)),

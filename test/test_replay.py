@@ -67,7 +67,8 @@ def test_replay_with_the_online_model_reproduces_the_online_gains_exactly(sessio
 
 def test_replay_makes_the_online_decisions_under_non_default_tuner_settings(tmp_path):
     # The tuner publishes its checks and hysteresis in /tuner/status; the replay reads them back, so a
-    # stricter excitation check and a wider hysteresis give the same rejections and applications offline.
+    # stricter excitation check, a wider hysteresis and merging give the same rejections, estimates and
+    # applications offline.
     from yaw_retuner.cli_runtime import default_events
     from yaw_retuner.nodes.graph import Graph, GraphConfig
     from yaw_retuner.replay import replay_bag
@@ -76,7 +77,8 @@ def test_replay_makes_the_online_decisions_under_non_default_tuner_settings(tmp_
     cfg = GraphConfig(duration_s=30.0, log_level="error", record=str(bag),
                       plant={"events": default_events(30.0), "seed": 5},
                       reference={"profile": "random", "seed": 5, "frequency_hz": 1.0},
-                      tuner={"min_steer_frequency_hz": 1.3, "hysteresis": 0.05, "hop": 125})
+                      tuner={"min_steer_frequency_hz": 1.3, "hysteresis": 0.05, "hop": 125,
+                             "merge_tolerance": 0.03})
     with Graph(cfg) as g:
         g.run(wall_timeout_s=120)
         counts = dict(g.nodes["tuner"].counts)
@@ -89,6 +91,33 @@ def test_replay_makes_the_online_decisions_under_non_default_tuner_settings(tmp_
     assert sum(x["applied"] for x in w) == counts["applied"] == r["summary"]["applied"]
     assert all(x["applied"] == x["online_applied"] for x in w if x["rejected"] is None)
     assert r["summary"]["identical_to_online"]
+
+
+def test_merging_publishes_the_geometric_mean_of_consecutive_agreeing_estimates():
+    from yaw_retuner.core.e2 import E2Spec, generate_e2
+    from yaw_retuner.core.window import WindowChecks
+    from yaw_retuner.learning.predictor import Predictor
+    from yaw_retuner.tuning import WindowTuner
+    p = Predictor(MODELS / "e2_wavenet.pt")
+    d = generate_e2(5, seed=31, spec=E2Spec(bandwidth_hz_range=(1.0, 1.5)))
+    stamps = np.arange(250, dtype=np.int64) * 20_000_000
+    windows = [(stamps + 10**10 * k, d["u"][k], d["y"][k]) for k in range(5)]
+    windows[2] = (windows[2][0], np.full(250, np.nan), windows[2][2])            # rejected: not finite
+
+    def run(tol):
+        t = WindowTuner(p, WindowChecks(), merge_tolerance=tol)
+        return [t.evaluate(*w) for w in windows]
+    alone, always, never = run(0.0), run(100.0), run(1e-9)
+    assert alone[2].reason and always[2].reason                                  # the NaN window
+    own = [(r.kp, r.ti) for r in alone]
+    assert [(r.kp, r.ti) for r in never] == own                                  # no pair agrees that closely
+    assert (always[0].kp, always[0].ti) == own[0]                                # nothing before it
+    for k in (1, 4):                                                             # merged with the window before
+        assert always[k].kp == pytest.approx(np.sqrt(own[k][0] * own[k - 1][0]), rel=1e-12)
+        assert always[k].ti == pytest.approx(np.sqrt(own[k][1] * own[k - 1][1]), rel=1e-12)
+    assert (always[3].kp, always[3].ti) == own[3]                                # after a rejection: alone
+    tight = 0.5 * max(abs(own[4][0] / own[3][0] - 1), abs(own[4][1] / own[3][1] - 1))
+    assert (run(tight)[4].kp, run(tight)[4].ti) == own[4]                        # disagree: alone
 
 
 def test_replay_with_another_model_scores_it_on_the_recorded_drive(session, tmp_path):

@@ -16,12 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, WindowChecks, check_estimate, check_window,
-                          should_apply)
+                          relative_change, should_apply)
 
 __all__ = ["WindowResult", "WindowTuner", "APPLY_MODES", "TUNER_SETTINGS"]
 
 APPLY_MODES = ("live", "log_only")
-TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay")     # besides hop, apply mode and checks
+TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay", "merge_tolerance")     # besides hop, apply mode and checks
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,8 @@ class WindowResult:
 
 class WindowTuner:
     def __init__(self, predictor, checks: WindowChecks, hop: int = 250, apply_mode: str = "live",
-                 hysteresis: float = 0.01, bound_tolerance: float = 0.02, apply_delay: int = 5) -> None:
+                 hysteresis: float = 0.01, bound_tolerance: float = 0.02, apply_delay: int = 5,
+                 merge_tolerance: float = 0.0) -> None:
         if apply_mode not in APPLY_MODES:
             raise ValueError(f"apply_mode must be one of {', '.join(APPLY_MODES)}, got {apply_mode!r}")
         if checks.window != predictor.window:
@@ -47,6 +48,8 @@ class WindowTuner:
         self.predictor, self.checks = predictor, checks
         self.hop, self.apply_mode, self.hysteresis = int(hop), apply_mode, float(hysteresis)
         self.bound_tolerance, self.apply_delay = float(bound_tolerance), int(apply_delay)
+        self.merge_tolerance = float(merge_tolerance)
+        self._last: tuple[float, float] | None = None         # the previous window's own estimate
         self.pairer, self.buffer = SamplePairer(), SampleBuffer(checks.window)
         self.current: tuple[float, float] | None = None       # gains in force in the controller
         self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0}
@@ -88,9 +91,14 @@ class WindowTuner:
         end = int(stamps[-1])
         apply_at = end + self.apply_delay * round(self.checks.ts_s * 1e9)
         if reason is not None:
+            self._last = None
             self.counts["rejected"] += 1
             return WindowResult(int(stamps[0]), end, kp, ti, reason, False, apply_at, f"rejected: {reason}",
                                 network_s)
+        last, self._last = self._last, (kp, ti)
+        own = (kp, ti)
+        if self.merge_tolerance > 0 and last is not None and relative_change(last, own) <= self.merge_tolerance:
+            kp, ti = math.sqrt(kp * last[0]), math.sqrt(ti * last[1])
         apply = self.apply_mode == "live" and (self.current is None or
                                                should_apply(self.current, (kp, ti), self.hysteresis))
         self.counts["published"] += 1

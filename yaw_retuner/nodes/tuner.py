@@ -24,7 +24,7 @@ from ..core.vehicle import NOMINAL
 from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
 from ..resources import shipped_model
-from ..tuning import APPLY_MODES, WindowTuner
+from ..tuning import APPLY_MODES, TUNER_SETTINGS, WindowTuner
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, int_param, named_vector, \
     read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, named_vector_raw
@@ -47,6 +47,9 @@ class Tuner(Node):
         bound_tolerance = float_param(self, "bound_tolerance", 0.02, 0.0, 1.0,
                                       "relative margin around the training labels' range")
         apply_delay = int_param(self, "apply_delay", 5, 1, 10_000, "samples from window end to swap")
+        merge_tolerance = float_param(self, "merge_tolerance", 0.0, 0.0, 1.0,
+                                      "publish the geometric mean with the previous window's estimate when both "
+                                      "gains agree within this (relative); 0: each window alone")
         float_param(self, "min_steer_rms_deg", 0.1, 0.0, 30.0, "least steer rms of a window [deg]")
         float_param(self, "min_steer_frequency_hz", WindowChecks.min_steer_frequency_hz, 0.0, 25.0,
                     "least rms frequency of a window's steer, rms(du)/(2 pi Ts rms(u)) [Hz]")
@@ -61,7 +64,8 @@ class Tuner(Node):
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
         checks = WindowChecks(window=window, ts_s=NOMINAL.ts_s, **self._check_values({}))
-        self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay)
+        self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay,
+                                merge_tolerance)
         self.counts = self.core.counts
         self._settings_kv = self._settings()
         self.inference_s: list[float] = []      # network only, per window
@@ -95,7 +99,7 @@ class Tuner(Node):
     def _param_set(self, params: list[Parameter]) -> None:
         checks = {}
         for p in params:
-            if p.name in ("hop", "apply_mode", "hysteresis", "bound_tolerance", "apply_delay"):
+            if p.name in ("hop", "apply_mode") + TUNER_SETTINGS:
                 setattr(self.core, p.name, p.value)
             elif p.name in _CHECK_PARAMS:
                 checks[p.name] = p.value
