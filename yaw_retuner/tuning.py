@@ -4,6 +4,10 @@ When the controller's gains change (a swap applied at sample s), the samples bef
 window then never mixes two controllers (the E2 windows it was trained on have one), and the next window
 is the first 250 samples under the new gains.
 
+With `merge_tolerance` > 0, an accepted window whose kp and Ti both agree with the previous accepted
+window's own estimate within that relative tolerance publishes the geometric mean of the two (README:
+the measured trade-off; off by default).
+
 The tuner node and the bag replay both run this class, fed with the same (stamp, steer | yaw rate)
 halves in the same order, so a replay with the online model reproduces the online gains exactly.
 """
@@ -21,7 +25,8 @@ from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, WindowChec
 __all__ = ["WindowResult", "WindowTuner", "APPLY_MODES", "TUNER_SETTINGS"]
 
 APPLY_MODES = ("live", "log_only")
-TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay", "merge_tolerance")     # besides hop, apply mode and checks
+# Besides hop, apply mode and the checks:
+TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay", "merge_tolerance")
 
 
 @dataclass(frozen=True)
