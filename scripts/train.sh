@@ -20,7 +20,9 @@ data="data/${exp}_train.npz"
 case "$which" in
   wavenet-paper) out="models/${exp}_wavenet_paper.pt"; args=(--arch wavenet --channels 4 --readout last) ;;
   wavenet)       out="models/${exp}_wavenet.pt"; args=(--arch wavenet --channels 12 --two-channel --readout mean --fresh-windows) ;;
-  cnn)           out="models/${exp}_cnn.pt"; args=(--arch cnn) ;;
+  cnn)           out="models/${exp}_cnn.pt"; args=(--arch cnn)
+                 # E2: the mean readout, fresh windows, 80 epochs in bf16 (a CPU without bf16: add --precision fp32)
+                 [ "$exp" = e2 ] && args+=(--readout mean --fresh-windows --epochs 80 --precision bf16) ;;
   *) usage ;;
 esac
 resume=(--force)                       # no checkpoint: start over (replaces a shipped model)
