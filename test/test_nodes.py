@@ -78,6 +78,27 @@ def _set(graph, client_node, target, params):
     return fut.result().results
 
 
+def test_a_steer_before_the_first_sample_is_ignored():
+    # The plant waits for its subscribers before sample 0; a steer arriving meanwhile (e.g. from another
+    # graph on the same ROS domain) must neither advance the twin nor crash the callback.
+    with Graph(GraphConfig(duration_s=10.0, tuner=None, monitor=False, plant={"wait_subscribers": 50})) as g:
+        helper = rclpy.create_node("early_steer", context=g.context)
+        g.executor.add_node(helper)
+        pub = helper.create_publisher(JointState, TOPICS["steer"], QOS_COMMAND)
+        try:
+            plant = g.nodes["plant"]
+            for stamp in (0, 20_000_000):
+                pub.publish(named_vector(stamp, ["steer"], [0.01]))
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:
+                g.executor.spin_once(timeout_sec=0.05)
+            assert plant._last_u == 0.01                                  # received,
+            assert plant.k == 0 and plant._y_meas is None                  # but no step and no sample
+        finally:
+            g.executor.remove_node(helper)
+            helper.destroy_node()
+
+
 def test_parameters_are_validated_through_the_parameter_service():
     with Graph(GraphConfig(duration_s=1e6, tuner=None, monitor=False)) as g:
         helper = rclpy.create_node("param_helper", context=g.context)

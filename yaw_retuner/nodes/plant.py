@@ -62,6 +62,7 @@ class Plant(Node):
         self.k, self.finished, self.resends = 0, False, 0
         self._pending: dict[str, float] = {}
         self._last_u, self._y_meas = 0.0, None
+        self._stamp: int | None = None                      # of the sample last published (None: none yet)
         self.pub_y = self.create_publisher(Imu, TOPICS["yaw_rate"], QOS_SENSOR)
         self._imu = Imu()
         self._imu.header.frame_id = "base_link"
