@@ -100,8 +100,8 @@ class WindowTuner:
             self.counts["rejected"] += 1
             return WindowResult(int(stamps[0]), end, kp, ti, reason, False, apply_at, f"rejected: {reason}",
                                 network_s)
-        last, self._last = self._last, (kp, ti)
         own = (kp, ti)
+        last, self._last = self._last, own
         if self.merge_tolerance > 0 and last is not None and relative_change(last, own) <= self.merge_tolerance:
             kp, ti = math.sqrt(kp * last[0]), math.sqrt(ti * last[1])
         apply = self.apply_mode == "live" and (self.current is None or
