@@ -44,3 +44,60 @@ def lfsr9(n, state=0x1FF):
         bit = ((state >> 0) ^ (state >> 4)) & 1
         state = (state >> 1) | (bit << 8)
     return np.array(out, dtype=np.int8)
+
+
+def car_continuous(mu, dm, vx=20.0, tau=0.0):
+    """The continuous single-track car from the textbook equations, with a first-order actuator if tau > 0:
+    state [beta, r] (tau = 0) or [beta, r, delta]; input the steer command; output r."""
+    cf, cr, m = mu * CF, mu * CR, M0 + dm
+    a = np.array([[-(cf + cr) / (m * vx), (LR * cr - LF * cf) / (m * vx ** 2) - 1.0],
+                  [(LR * cr - LF * cf) / JZ, -(LF ** 2 * cf + LR ** 2 * cr) / (JZ * vx)]])
+    b = np.array([cf / (m * vx), cf * LF / JZ])
+    if tau == 0:
+        return a, b.reshape(2, 1), np.array([[0.0, 1.0]])
+    a3 = np.zeros((3, 3))
+    a3[:2, :2], a3[:2, 2], a3[2, 2] = a, b, -1.0 / tau
+    return a3, np.array([[0.0], [0.0], [1.0 / tau]]), np.array([[0.0, 1.0, 0.0]])
+
+
+def control_car(mu, dm, vx=20.0, tau=0.0, d=0):
+    """The car sampled with a zero-order hold by python-control, times z^-d."""
+    import control
+    a, b, c = car_continuous(mu, dm, vx, tau)
+    sys_ = control.c2d(control.ss(a, b, c, [[0.0]]), TS, method="zoh")
+    if d:
+        sys_ = control.tf(sys_) * control.tf([1.0], [1.0] + [0.0] * d, TS)
+    return sys_
+
+
+def car_rule_via_control(mu, dm, vx=20.0, tau=0.0, d=0, fc=3.5, pm=80.0, fmin=0.5, lag_deg=5.0):
+    """The family's rule from python-control's frequency response: the closed form at fc if the controller
+    phase is <= -lag_deg there, else the largest crossover in [fmin, fc] where it is (brentq on a grid)."""
+    import control
+    from scipy.optimize import brentq
+    sys_ = control_car(mu, dm, vx, tau, d)
+
+    wc = 2 * np.pi * fc
+    grid = np.linspace(1e-4, wc, 4000)              # the phase unwrapped from w -> 0 on a dense grid
+    unwrapped = np.unwrap(np.angle(control.frequency_response(sys_, grid).complex.ravel()))
+
+    def phase(w):                                   # the branch of angle(P(w)) nearest the unwrapped curve
+        p = np.angle(complex(control.frequency_response(sys_, [w]).complex.ravel()[0]))
+        return p + 2 * np.pi * np.round((np.interp(w, grid, unwrapped) - p) / (2 * np.pi))
+
+    def phi_c(w):
+        return np.deg2rad(-180 + pm) - phase(w)
+
+    w = wc
+    if phi_c(wc) > -np.deg2rad(lag_deg):
+        ws = np.linspace(2 * np.pi * fmin, wc, 200)
+        vals = np.array([phi_c(x) + np.deg2rad(lag_deg) for x in ws])
+        ok = np.flatnonzero(vals <= 0)
+        if ok.size == 0:
+            return None
+        j = ok[-1]
+        w = brentq(lambda x: phi_c(x) + np.deg2rad(lag_deg), ws[j], ws[j + 1], xtol=1e-14, rtol=1e-13)
+    p = complex(control.frequency_response(sys_, [w]).complex.ravel()[0])
+    ph = phi_c(w)
+    wp = 2 / TS * np.tan(w * TS / 2)
+    return np.cos(ph) / abs(p), 1 / (wp * np.tan(-ph)), w / (2 * np.pi)

@@ -10,10 +10,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .car import TransferFunctions
 from .pi import pi_frequency_response
 from .vehicle import frequency_response
 
-__all__ = ["LoopMargins", "loop_margins", "closed_loop_poles"]
+__all__ = ["LoopMargins", "loop_margins", "loop_margins_tf", "closed_loop_poles", "closed_loop_poles_tf",
+           "twin_transfer_functions"]
 
 
 @dataclass(frozen=True)
@@ -24,10 +26,7 @@ class LoopMargins:
     phase_margin_deg: np.ndarray
     crossover_hz: np.ndarray
     stable: np.ndarray
-
-
-def _loop(kp, ti, a, b, omega, ts_s):
-    return pi_frequency_response(kp, ti, omega, ts_s) * frequency_response(a, b, omega, ts_s)
+    crossovers: np.ndarray | None = None     # how many gain crossovers the loop has (a fast car can have several)
 
 
 def closed_loop_poles(kp, ti, a: np.ndarray, b: np.ndarray, ts_s: float) -> np.ndarray:
@@ -48,37 +47,95 @@ def closed_loop_poles(kp, ti, a: np.ndarray, b: np.ndarray, ts_s: float) -> np.n
     return np.linalg.eigvals(comp)
 
 
-def loop_margins(kp, ti, a: np.ndarray, b: np.ndarray, ts_s: float, grid_points: int = 2000) -> LoopMargins:
-    """Gain crossover and phase margin of C(kp, Ti)·P up to Nyquist, like `control.margin`.
+def twin_transfer_functions(a: np.ndarray, b: np.ndarray, ts_s: float) -> TransferFunctions:
+    """Two-state discrete plants (M, 2, 2), (M, 2) with y = x2 as `TransferFunctions` (times z/z)."""
+    a = np.asarray(a, float).reshape(-1, 2, 2)
+    b = np.asarray(b, float).reshape(-1, 2)
+    a11, a12, a21, a22 = a[:, 0, 0], a[:, 0, 1], a[:, 1, 0], a[:, 1, 1]
+    zero = np.zeros(len(a))
+    num = np.stack([zero, b[:, 1], a21 * b[:, 0] - a11 * b[:, 1], zero], axis=-1)
+    den = np.stack([np.ones(len(a)), -(a11 + a22), a11 * a22 - a12 * a21, zero], axis=-1)
+    return TransferFunctions(num, den, np.zeros(len(a), np.int64), ts_s)
+
+
+def closed_loop_poles_tf(kp, ti, tf: TransferFunctions) -> np.ndarray:
+    """Poles (M, 4 + max d) of Tustin PI + z^−d N/D: roots of (z−1) D z^d + kp((1+α)z + α−1) N, α = Ts/(2Ti)
+    (plants with a shorter delay get extra roots at 0)."""
+    kp, ti = np.broadcast_to(np.asarray(kp, float), (len(tf),)), np.broadcast_to(np.asarray(ti, float), (len(tf),))
+    dmax = int(tf.delay.max()) if len(tf) else 0
+    n = 5 + dmax
+    al = tf.ts_s / (2.0 * ti)
+    ones = np.ones(len(tf))
+    dz = _polymul(np.stack([ones, -ones], axis=-1), tf.den)                        # (z−1) D, degree 4
+    pi = _polymul(np.stack([kp * (1.0 + al), kp * (al - 1.0)], axis=-1), tf.num)   # degree ≤ 4 (leading 0)
+    char = np.zeros((len(tf), n))
+    for d in np.unique(tf.delay):                                                 # (z−1) D z^d + PI·N, padded
+        rows = tf.delay == d
+        char[rows, :5] = dz[rows]
+        char[rows, 5 + d - pi.shape[1]:5 + d] += pi[rows]
+    comp = np.zeros((len(tf), n - 1, n - 1))
+    comp[:, 0, :] = -char[:, 1:] / char[:, :1]
+    comp[:, np.arange(1, n - 1), np.arange(n - 2)] = 1.0
+    return np.linalg.eigvals(comp)
+
+
+def _polymul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise product of polynomials (M, p) · (M, q) → (M, p + q − 1), descending powers."""
+    out = np.zeros((a.shape[0], a.shape[1] + b.shape[1] - 1))
+    for i in range(a.shape[1]):
+        out[:, i:i + b.shape[1]] += a[:, i:i + 1] * b
+    return out
+
+
+def loop_margins_tf(kp, ti, tf: TransferFunctions, grid_points: int = 2000) -> LoopMargins:
+    """Phase margin at every gain crossover of C(kp, Ti)·P up to Nyquist, like `control.stability_margins`
+    with returnall; reports the crossover with the smallest margin, the number of crossovers and stability.
 
     A log grid brackets every crossing of |L| = 1; bisection refines each to ~1e-12 relative.
     """
     kp, ti = np.broadcast_arrays(np.asarray(kp, float), np.asarray(ti, float))
-    shape = np.broadcast_shapes(kp.shape, a.shape[:-2])
-    kp, ti = np.broadcast_to(kp, shape).ravel(), np.broadcast_to(ti, shape).ravel()
-    a = np.broadcast_to(a, shape + (2, 2)).reshape(-1, 2, 2)
-    b = np.broadcast_to(b, shape + (2,)).reshape(-1, 2)
+    shape = kp.shape if kp.ndim else (len(tf),)
+    kp, ti = np.broadcast_to(kp, (len(tf),)), np.broadcast_to(ti, (len(tf),))
+    ts_s = tf.ts_s
+
+    def loop(rows, w):
+        return pi_frequency_response(kp[rows], ti[rows], w, ts_s) * tf.response(w, index=rows)
+
     nyq = math.pi / ts_s
     grid = np.geomspace(1e-3, nyq * (1 - 1e-9), grid_points)
-    mag = np.log(np.abs(_loop(kp[:, None], ti[:, None], a[:, None], b[:, None], grid[None, :], ts_s)))
+    every = np.arange(len(tf))
+    mag = np.log(np.abs(loop(every[:, None], grid[None, :])))
     rows, cols = np.nonzero(np.sign(mag[:, :-1]) != np.sign(mag[:, 1:]))
     lo, hi = np.log(grid[cols]), np.log(grid[cols + 1])
     sign_lo = np.sign(mag[rows, cols])
     for _ in range(45):
         mid = 0.5 * (lo + hi)
-        m = np.log(np.abs(_loop(kp[rows], ti[rows], a[rows], b[rows], np.exp(mid), ts_s)))
+        m = np.log(np.abs(loop(rows, np.exp(mid))))
         same = np.sign(m) == sign_lo
         lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
     w = np.exp(0.5 * (lo + hi))
-    pm = np.degrees(np.angle(_loop(kp[rows], ti[rows], a[rows], b[rows], w, ts_s))) + 180.0
+    pm = np.degrees(np.angle(loop(rows, w))) + 180.0
     pm = np.where(pm > 180.0, pm - 360.0, pm)
-    n = kp.size
+    n = len(tf)
     best_pm = np.full(n, np.nan)
     best_w = np.full(n, np.nan)
     order = np.argsort(-np.abs(pm))           # write largest |pm| first so the smallest wins
     best_pm[rows[order]] = pm[order]
     best_w[rows[order]] = w[order]
-    stable = np.max(np.abs(closed_loop_poles(kp, ti, a, b, ts_s)), axis=-1) < 1.0
+    stable = np.max(np.abs(closed_loop_poles_tf(kp, ti, tf)), axis=-1) < 1.0
+    count = np.bincount(rows, minlength=n)
     return LoopMargins(phase_margin_deg=best_pm.reshape(shape)[()],
                        crossover_hz=(best_w / (2 * math.pi)).reshape(shape)[()],
-                       stable=stable.reshape(shape)[()])
+                       stable=stable.reshape(shape)[()], crossovers=count.reshape(shape)[()])
+
+
+def loop_margins(kp, ti, a: np.ndarray, b: np.ndarray, ts_s: float, grid_points: int = 2000) -> LoopMargins:
+    """`loop_margins_tf` for the paper's two-state twin (a, b) of any batch shape broadcasting with the gains."""
+    kp, ti = np.broadcast_arrays(np.asarray(kp, float), np.asarray(ti, float))
+    shape = np.broadcast_shapes(kp.shape, a.shape[:-2])
+    a = np.broadcast_to(a, shape + (2, 2)).reshape(-1, 2, 2)
+    b = np.broadcast_to(b, shape + (2,)).reshape(-1, 2)
+    res = loop_margins_tf(np.broadcast_to(kp, shape).ravel(), np.broadcast_to(ti, shape).ravel(),
+                          twin_transfer_functions(a, b, ts_s), grid_points)
+    return LoopMargins(*(np.asarray(v).reshape(shape)[()] for v in
+                         (res.phase_margin_deg, res.crossover_hz, res.stable, res.crossovers)))

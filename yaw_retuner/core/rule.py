@@ -1,8 +1,13 @@
-"""Tuning rule R: closed-form loop-shaping PI (DESIGN.md §4) — the project's `pidtune`.
+"""Tuning rule R: closed-form loop-shaping PI — the project's `pidtune` (docs/design.md, "Rule R").
 
 With P = P(e^{j ωc Ts}) and the Tustin PI C = kp (1 − j/(ω'c Ti)), |C P| = 1 and ∠(C P) = −180° + φm give
 φC = −180° + φm − ∠P, Ti = 1/(ω'c tan(−φC)), kp = cos(φC)/|P|. A PI can only lag by (−90°, 0°); outside
 that the target is infeasible and R returns NaN gains with `feasible` False — never silent gains.
+
+On a plant of the real-car family (`tune_plants`) ∠P is the continuous phase from ω → 0, and where the
+plant lags too much for a PI with real integral action at ωc (φC > −5°) the margin is kept and the
+crossover lowered to the largest ω ≥ 2π·0.5 rad/s with φC(ω) ≤ −5° — MATLAB's pidtune keeps the
+crossover and gives up margin; we keep the margin.
 """
 from __future__ import annotations
 
@@ -11,9 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .car import Plants, TransferFunctions, transfer_functions
 from .vehicle import NOMINAL, VehicleParams, discrete_matrices, frequency_response
 
-__all__ = ["LoopShapingSpec", "DEFAULT_SPEC", "RuleResult", "tune_from_response", "tune"]
+__all__ = ["LoopShapingSpec", "DEFAULT_SPEC", "RuleResult", "tune_from_response", "tune", "tune_plants",
+           "tune_transfer_functions", "MIN_CONTROLLER_LAG_DEG", "MIN_CROSSOVER_HZ"]
+
+MIN_CONTROLLER_LAG_DEG = 5.0      # φC ≤ −5°: the least integral action R accepts at the crossover
+MIN_CROSSOVER_HZ = 0.5            # R never lowers the crossover below this
 
 
 @dataclass(frozen=True)
@@ -43,6 +53,8 @@ class RuleResult:
     ti: np.ndarray
     feasible: np.ndarray
     controller_phase_deg: np.ndarray
+    crossover_hz: np.ndarray | float | None = None     # the design crossover (NaN where infeasible)
+    crossover_reduced: np.ndarray | bool = False
 
 
 def tune_from_response(p_at_wc, ts_s: float, spec: LoopShapingSpec = DEFAULT_SPEC) -> RuleResult:
@@ -57,10 +69,70 @@ def tune_from_response(p_at_wc, ts_s: float, spec: LoopShapingSpec = DEFAULT_SPE
     with np.errstate(divide="ignore", invalid="ignore"):
         ti = np.where(feasible, 1.0 / (w_prime * np.tan(-phi_c)), np.nan)
         kp = np.where(feasible, np.cos(phi_c) / np.abs(p), np.nan)
-    return RuleResult(kp=kp[()], ti=ti[()], feasible=feasible[()], controller_phase_deg=np.degrees(phi_c)[()])
+    return RuleResult(kp=kp[()], ti=ti[()], feasible=feasible[()], controller_phase_deg=np.degrees(phi_c)[()],
+                      crossover_hz=np.where(feasible, spec.crossover_hz, np.nan)[()],
+                      crossover_reduced=np.zeros(np.shape(feasible), bool)[()])
 
 
 def tune(mu, mass_delta, params: VehicleParams = NOMINAL, spec: LoopShapingSpec = DEFAULT_SPEC) -> RuleResult:
     """R(Θ) for the twin with friction scale mu and extra mass mass_delta [kg]; broadcasts."""
     a, b = discrete_matrices(mu, mass_delta, params)
     return tune_from_response(frequency_response(a, b, spec.omega_c, params.ts_s), params.ts_s, spec)
+
+
+def _closed_form(tf: TransferFunctions, omega: np.ndarray, phi_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    w_prime = (2.0 / tf.ts_s) * np.tan(omega * tf.ts_s / 2.0)
+    return np.cos(phi_c) / np.abs(tf.response(omega)), 1.0 / (w_prime * np.tan(-phi_c))
+
+
+def tune_transfer_functions(tf: TransferFunctions, spec: LoopShapingSpec = DEFAULT_SPEC,
+                            min_crossover_hz: float = MIN_CROSSOVER_HZ, grid: int = 64) -> RuleResult:
+    """R on sampled plants z^−d N/D, with the reduced crossover where the plant lags too much at ωc."""
+    if spec.omega_c * tf.ts_s >= math.pi:
+        raise ValueError(f"crossover {spec.crossover_hz} Hz is at or above Nyquist for Ts = {tf.ts_s} s")
+    target = math.radians(-180.0 + spec.phase_margin_deg)
+    limit = -math.radians(MIN_CONTROLLER_LAG_DEG)
+    m = len(tf)
+    w_c = np.full(m, spec.omega_c)
+    phi = target - tf.phase(w_c)
+    omega = w_c.copy()
+    closed = (phi > -np.pi / 2) & (phi <= limit)
+    lagging = phi > limit
+    w_min = 2.0 * math.pi * min(min_crossover_hz, spec.crossover_hz)
+    rows = np.flatnonzero(lagging)
+    found = np.zeros(m, bool)
+    if rows.size:
+        # The largest ω in [w_min, ωc] with φC(ω) ≤ −5°: scan a log grid down from ωc, then bisect.
+        ws = np.geomspace(w_min, spec.omega_c, grid + 1)                     # ascending, ws[-1] = ωc
+        phis = target - tf.phase(np.broadcast_to(ws, (rows.size, ws.size)), index=rows[:, None])
+        ok = phis <= limit
+        has = ok.any(axis=1)
+        j = ws.size - 1 - np.argmax(ok[:, ::-1], axis=1)                      # last grid point that is ok
+        rows, j = rows[has], j[has]
+        lo, hi = np.log(ws[j]), np.log(ws[np.minimum(j + 1, ws.size - 1)])
+        for _ in range(60):                                                  # far below 1e-6 relative
+            mid = 0.5 * (lo + hi)
+            good = target - tf.phase(np.exp(mid), index=rows) <= limit
+            lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
+        omega[rows] = np.exp(lo)
+        phi[rows] = target - tf.phase(omega[rows], index=rows)
+        found[rows] = True
+    feasible = closed | found
+    kp, ti = np.full(m, np.nan), np.full(m, np.nan)
+    if feasible.any():
+        idx = np.flatnonzero(feasible)
+        kp[idx], ti[idx] = _closed_form(tf.subset(idx), omega[idx], phi[idx])
+    feasible &= np.isfinite(kp) & np.isfinite(ti) & (kp > 0) & (ti > 0)
+    kp[~feasible], ti[~feasible] = np.nan, np.nan
+    return RuleResult(kp=kp, ti=ti, feasible=feasible, controller_phase_deg=np.degrees(phi),
+                      crossover_hz=np.where(feasible, omega / (2 * math.pi), np.nan),
+                      crossover_reduced=feasible & found)
+
+
+def tune_plants(plants: Plants, params: VehicleParams = NOMINAL, spec: LoopShapingSpec = DEFAULT_SPEC) -> RuleResult:
+    """R on plants of the family (arrays (M,)): the linear car at each plant's μ, ΔM, speed, actuator and
+    latency — for Pacejka tyres their zero-slip linearisation, the car a control engineer designs for.
+
+    On the paper's twin ("paper" plants) this is `tune`: its phase at ωc never needs the reduced crossover.
+    """
+    return tune_transfer_functions(transfer_functions(plants, params), spec)

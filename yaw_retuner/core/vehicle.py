@@ -74,15 +74,18 @@ def _worst(a: np.ndarray, bad: np.ndarray):
     return flat[idx[0]] if idx.size else flat[0]
 
 
-def continuous_matrices(mu, mass_delta, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
-    """Ac of shape (..., 2, 2) and Bc of shape (..., 2) of the linear single-track model."""
+def continuous_matrices(mu, mass_delta, params: VehicleParams = NOMINAL, speed=None) -> tuple[np.ndarray, np.ndarray]:
+    """Ac of shape (..., 2, 2) and Bc of shape (..., 2) of the linear single-track model.
+
+    `speed` [m/s] (broadcasts against Θ) replaces params.speed_mps: one speed per plant.
+    """
     mu, mass_delta = validate_theta(mu, mass_delta)
-    mu, mass_delta = np.broadcast_arrays(mu, mass_delta)
     p = params
+    v = np.asarray(p.speed_mps if speed is None else speed, dtype=float)
+    mu, mass_delta, v = np.broadcast_arrays(mu, mass_delta, v)
     cf = mu * p.cf_n_per_rad
     cr = mu * p.cr_n_per_rad
     m = p.mass_kg + mass_delta
-    v = p.speed_mps
     ac = np.empty(mu.shape + (2, 2))
     ac[..., 0, 0] = -(cf + cr) / (m * v)
     ac[..., 0, 1] = (p.lr_m * cr - p.lf_m * cf) / (m * v * v) - 1.0

@@ -1,0 +1,341 @@
+"""The real-car family: the continuous single-track car, sampled, with actuator, latency and tyres.
+
+The paper's twin (`vehicle`) is the forward-Euler image of the linear car at one speed. A real car is
+continuous and a controller samples it: the steer u_k is held over [t_k, t_{k+1}) (zero-order hold) and the
+yaw rate is read every Ts. The family (docs/design.md, "The real car"):
+- speed vx ∈ [10, 35] m/s, measured (the tuner is given it);
+- a first-order steering actuator τ δ̇ = u − δ, τ ∈ [0, 30] ms (τ = 0: δ = u), state [β, r, δ];
+- yaw-rate sensor latency d ∈ {0, 1, 2} samples: y_meas,k = r(t_{k−d}) + e_k;
+- tyres `linear` (the paper's) or `pacejka`: F_y = μ F_z sin(C_s atan(B α)), B = C_0/(C_s F_z), whose
+  zero-slip linearisation is the linear car.
+
+Linear tyres step with the exact discretisation (matrix exponential) of the car with its actuator; Pacejka
+tyres with RK4 over `substeps` per sample, the actuator solved exactly inside the sample (an explicit step
+on it would blow up for small τ). The paper's Euler twin is the model "paper" of the same representation,
+so one simulator (`Cars`) steps M plants of either model at once — the plant node steps one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+from scipy.linalg import expm
+
+from .vehicle import NOMINAL, VehicleParams, continuous_matrices
+
+__all__ = ["SPEED_RANGE", "ACTUATOR_LAG_RANGE", "SENSOR_DELAYS", "TYRES", "MODELS", "PACEJKA_SHAPE", "GRAVITY",
+           "MAX_SENSOR_DELAY", "Plants", "sampled_matrices", "TransferFunctions", "transfer_functions", "Cars",
+           "pacejka_forces", "pacejka_rates"]
+
+SPEED_RANGE = (10.0, 35.0)            # m/s
+ACTUATOR_LAG_RANGE = (0.0, 0.030)     # s
+SENSOR_DELAYS = (0, 1, 2)             # samples
+TYRES = ("linear", "pacejka")
+MODELS = ("paper", "car")             # the Euler twin of the paper; the sampled continuous car
+PACEJKA_SHAPE = 1.3                   # C_s
+GRAVITY = 9.81                        # m/s²
+MAX_SENSOR_DELAY = 8                  # samples a simulator can hold (the family uses 0-2; off-family tests more)
+_MAX_LAG_S = 1.0
+
+
+@dataclass(frozen=True)
+class Plants:
+    """M plants: every field has shape (M,). `model` is one for the batch: "car" or "paper".
+
+    Build with `Plants.make`, which broadcasts scalars and checks that each plant is physical (family
+    membership is a separate question: `family_problem`).
+    """
+
+    mu: np.ndarray
+    mass_delta: np.ndarray
+    speed: np.ndarray                 # m/s
+    actuator_lag: np.ndarray          # s
+    sensor_delay: np.ndarray          # samples (int)
+    pacejka: np.ndarray               # bool: Pacejka tyres, else linear
+    model: str = "car"
+
+    @classmethod
+    def make(cls, mu, mass_delta, speed=NOMINAL.speed_mps, actuator_lag=0.0, sensor_delay=0, tyre="linear",
+             model: str = "car") -> "Plants":
+        if model not in MODELS:
+            raise ValueError(f"plant model must be one of {', '.join(MODELS)}, got {model!r}")
+        if isinstance(tyre, str) or (isinstance(tyre, np.ndarray) and tyre.dtype.kind == "U"):
+            bad = set(np.atleast_1d(tyre).tolist()) - set(TYRES)
+            if bad:
+                raise ValueError(f"tyre must be one of {', '.join(TYRES)}, got {sorted(bad)[0]!r}")
+            pac = np.asarray(tyre) == "pacejka"
+        else:
+            pac = np.asarray(tyre, dtype=bool)
+        arrays = np.broadcast_arrays(np.atleast_1d(np.asarray(mu, float)), np.asarray(mass_delta, float),
+                                     np.asarray(speed, float), np.asarray(actuator_lag, float),
+                                     np.asarray(sensor_delay), pac)
+        if arrays[0].ndim != 1:
+            raise ValueError(f"plants must be one-dimensional, got shape {arrays[0].shape}")
+        mu, md, vx, lag, d, pac = (np.array(a) for a in arrays)
+        if not np.all(np.isfinite(mu) & (mu > 0)):
+            raise ValueError(f"mu (friction scale) must be finite and > 0, got {_first_bad(mu, mu > 0)}")
+        if not np.all(np.isfinite(md) & (md >= 0)):
+            raise ValueError(f"mass_delta must be finite and >= 0 kg, got {_first_bad(md, md >= 0)}")
+        if not np.all(np.isfinite(vx) & (vx > 0)):
+            raise ValueError(f"speed must be finite and > 0 m/s, got {_first_bad(vx, vx > 0)}")
+        if not np.all(np.isfinite(lag) & (lag >= 0) & (lag <= _MAX_LAG_S)):
+            raise ValueError(f"actuator_lag must lie in [0, {_MAX_LAG_S:g}] s, got {_first_bad(lag, lag >= 0)}")
+        df = d.astype(float)
+        if not np.all(np.isfinite(df) & (df == np.round(df)) & (df >= 0) & (df <= MAX_SENSOR_DELAY)):
+            raise ValueError(f"sensor_delay must be a whole number of samples in [0, {MAX_SENSOR_DELAY}], "
+                             f"got {_first_bad(df, (df == np.round(df)) & (df >= 0))}")
+        d = df.astype(np.int64)
+        if model == "paper" and (np.any(lag != 0) or np.any(d != 0) or np.any(pac)):
+            raise ValueError("the paper's twin has no actuator lag, no sensor delay and linear tyres")
+        return cls(mu, md, vx, lag, d, pac, model)
+
+    def __len__(self) -> int:
+        return len(self.mu)
+
+    def subset(self, index) -> "Plants":
+        return Plants(*(getattr(self, f.name)[index] for f in fields(self) if f.name != "model"), model=self.model)
+
+    def family_problem(self) -> str | None:
+        """None if every plant lies in the real-car family's ranges, else why the first one does not."""
+        lo, hi = SPEED_RANGE
+        checks = (((self.speed < lo - 1e-9) | (self.speed > hi + 1e-9), f"speed outside [{lo:g}, {hi:g}] m/s"),
+                  (self.actuator_lag > ACTUATOR_LAG_RANGE[1] + 1e-12,
+                   f"actuator lag above {ACTUATOR_LAG_RANGE[1] * 1e3:g} ms"),
+                  (self.sensor_delay > max(SENSOR_DELAYS), f"sensor delay above {max(SENSOR_DELAYS)} samples"))
+        for bad, why in checks:
+            if np.any(bad):
+                return f"plant {int(np.flatnonzero(bad)[0])}: {why}"
+        return None
+
+
+def _first_bad(a: np.ndarray, good: np.ndarray):
+    bad = np.flatnonzero(~(np.isfinite(a) & good))
+    return a[bad[0]] if bad.size else a[0]
+
+
+def sampled_matrices(plants: Plants, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
+    """Ad (M, 3, 3), Bd (M, 3) of x_{k+1} = Ad x_k + Bd u_k, x = [β, r, δ], y = r (linear tyres).
+
+    Model "car": exact zero-order-hold discretisation of the continuous car with its actuator; for τ = 0 the
+    δ row just records u (δ_{k+1} = u_k) and δ does not act on [β, r]. Model "paper": the forward-Euler twin
+    A = I + Ts Ac, B = Ts Bc of the paper, in the same three-state form.
+    """
+    ts = params.ts_s
+    ac, bc = continuous_matrices(plants.mu, plants.mass_delta, params, speed=plants.speed)
+    m = len(plants)
+    ad, bd = np.zeros((m, 3, 3)), np.zeros((m, 3))
+    bd[:, 2] = 1.0
+    if plants.model == "paper":
+        ad[:, :2, :2] = np.eye(2) + ts * ac
+        bd[:, :2] = ts * bc
+        return ad, bd
+    lag = plants.actuator_lag
+    fast = lag == 0
+    if fast.any():
+        aug = np.zeros((int(fast.sum()), 3, 3))
+        aug[:, :2, :2], aug[:, :2, 2] = ac[fast], bc[fast]
+        e = expm(aug * ts)
+        ad[fast, :2, :2], bd[fast, :2] = e[:, :2, :2], e[:, :2, 2]
+    slow = ~fast
+    if slow.any():
+        tau = lag[slow]
+        aug = np.zeros((int(slow.sum()), 4, 4))
+        aug[:, :2, :2], aug[:, :2, 2] = ac[slow], bc[slow]
+        aug[:, 2, 2], aug[:, 2, 3] = -1.0 / tau, 1.0 / tau
+        e = expm(aug * ts)
+        ad[slow], bd[slow] = e[:, :3, :3], e[:, :3, 3]
+    return ad, bd
+
+
+def _charpoly3(a: np.ndarray) -> np.ndarray:
+    """det(zI − A) of (..., 3, 3) as coefficients (..., 4), descending powers of z."""
+    tr = a[..., 0, 0] + a[..., 1, 1] + a[..., 2, 2]
+    minors = (a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+              + a[..., 0, 0] * a[..., 2, 2] - a[..., 0, 2] * a[..., 2, 0]
+              + a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1])
+    return np.stack([np.ones_like(tr), -tr, minors, -np.linalg.det(a)], axis=-1)
+
+
+@dataclass(frozen=True)
+class TransferFunctions:
+    """M sampled plants y = z^−d N(z)/D(z) u; num, den (M, 4) in descending powers of z, delay (M,)."""
+
+    num: np.ndarray
+    den: np.ndarray
+    delay: np.ndarray
+    ts_s: float
+
+    def __len__(self) -> int:
+        return len(self.den)
+
+    def subset(self, index) -> "TransferFunctions":
+        return TransferFunctions(self.num[index], self.den[index], self.delay[index], self.ts_s)
+
+    def response(self, omega, index=None) -> np.ndarray:
+        """P(e^{jωTs}) for each plant (or plants[index]); omega broadcasts against the plants' shape."""
+        num, den, d = ((self.num, self.den, self.delay) if index is None
+                       else (self.num[index], self.den[index], self.delay[index]))
+        wt = np.asarray(omega, float) * self.ts_s
+        z = np.exp(1j * wt)
+        return _polyval(num, z) / _polyval(den, z) * np.exp(-1j * wt * d)
+
+    def phase(self, omega, index=None, points: int = 256) -> np.ndarray:
+        """∠P(e^{jωTs}) [rad], continuous from ω → 0 (where the car's phase is 0); omega (...,) per plant."""
+        omega = np.asarray(omega, float)
+        num, den, d = ((self.num, self.den, self.delay) if index is None
+                       else (self.num[index], self.den[index], self.delay[index]))
+        shape = np.broadcast_shapes(omega.shape, d.shape)
+        w = np.broadcast_to(omega, shape)
+        grid = w[..., None] * np.linspace(1e-4, 1.0, points)           # from ≈0 to ω, per plant
+        z = np.exp(1j * grid * self.ts_s)
+        rational = _polyval(num[..., None, :], z) / _polyval(den[..., None, :], z)
+        unwrapped = np.unwrap(np.angle(rational), axis=-1)[..., -1]
+        return unwrapped - w * self.ts_s * np.broadcast_to(d, shape)
+
+
+def _polyval(coef: np.ndarray, z):
+    """Σ coef[..., i] z^(n−1−i) (Horner), broadcasting coef's leading shape against z."""
+    acc = np.zeros(np.broadcast_shapes(coef.shape[:-1], np.shape(z)), dtype=complex)
+    for i in range(coef.shape[-1]):
+        acc = acc * z + coef[..., i]
+    return acc
+
+
+def transfer_functions(plants: Plants, params: VehicleParams = NOMINAL) -> TransferFunctions:
+    """The sampled plants as z^−d N/D, with N(z) = det(zI − A + B C) − det(zI − A) for C = [0, 1, 0]."""
+    ad, bd = sampled_matrices(plants, params)
+    den = _charpoly3(ad)
+    a_fb = ad.copy()
+    a_fb[:, :, 1] -= bd                                           # A − B C
+    num = _charpoly3(a_fb) - den
+    num[:, 0] = 0.0                                               # z³ terms cancel exactly
+    return TransferFunctions(num, den, plants.sensor_delay.copy(), params.ts_s)
+
+
+# -- Pacejka tyres ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _TyreConstants:
+    """Per plant (M,): α → x = B α for both axles, and the rates' coefficients of sin(C_s atan x)."""
+
+    bf: np.ndarray
+    br: np.ndarray
+    lf_v: np.ndarray       # lf / vx
+    lr_v: np.ndarray       # lr / vx
+    pf: np.ndarray         # μ Fz,f / (m vx): β̇ per unit normalised front force
+    pr: np.ndarray
+    qf: np.ndarray         # lf μ Fz,f / Jz: ṙ per unit normalised front force
+    qr: np.ndarray
+
+
+def _tyre_constants(plants: Plants, params: VehicleParams) -> _TyreConstants:
+    m = params.mass_kg + plants.mass_delta
+    wheelbase = params.lf_m + params.lr_m
+    fzf = m * GRAVITY * params.lr_m / wheelbase
+    fzr = m * GRAVITY * params.lf_m / wheelbase
+    v = plants.speed
+    return _TyreConstants(bf=params.cf_n_per_rad / (PACEJKA_SHAPE * fzf), br=params.cr_n_per_rad / (PACEJKA_SHAPE * fzr),
+                          lf_v=params.lf_m / v, lr_v=params.lr_m / v,
+                          pf=plants.mu * fzf / (m * v), pr=plants.mu * fzr / (m * v),
+                          qf=params.lf_m * plants.mu * fzf / params.jz_kgm2,
+                          qr=params.lr_m * plants.mu * fzr / params.jz_kgm2)
+
+
+def pacejka_forces(alpha_f, alpha_r, plants: Plants, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral forces [N] of the front and rear axle at slip angles [rad]: μ F_z sin(C_s atan(B α))."""
+    m = params.mass_kg + plants.mass_delta
+    wheelbase = params.lf_m + params.lr_m
+    fzf = m * GRAVITY * params.lr_m / wheelbase
+    fzr = m * GRAVITY * params.lf_m / wheelbase
+    c = _tyre_constants(plants, params)
+    return (plants.mu * fzf * np.sin(PACEJKA_SHAPE * np.arctan(c.bf * alpha_f)),
+            plants.mu * fzr * np.sin(PACEJKA_SHAPE * np.arctan(c.br * alpha_r)))
+
+
+def pacejka_rates(plants: Plants, beta, r, delta, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
+    """(β̇, ṙ) of the Pacejka car in continuous time at side slip β, yaw rate r and road-wheel steer δ."""
+    return _pacejka_rates(_tyre_constants(plants, params), beta, r, delta)
+
+
+def _pacejka_rates(c: _TyreConstants, beta, r, delta):
+    sf = np.sin(PACEJKA_SHAPE * np.arctan(c.bf * (delta - beta - c.lf_v * r)))
+    sr = np.sin(PACEJKA_SHAPE * np.arctan(c.br * (c.lr_v * r - beta)))
+    return c.pf * sf + c.pr * sr - r, c.qf * sf - c.qr * sr
+
+
+class Cars:
+    """M plants stepped one sample at a time: the batch simulator of the data sets and the plant node's.
+
+    `measured()` is the noise-free sensor reading y_k = r(t_{k−d}) before u_k is applied; `step(u)` holds
+    u over the sample and moves to k+1. `set_plants` changes Θ, speed, lag, latency or tyres and keeps the
+    state, as a friction drop on a moving car does.
+    """
+
+    def __init__(self, plants: Plants, params: VehicleParams = NOMINAL, substeps: int = 4) -> None:
+        if not (isinstance(substeps, (int, np.integer)) and 1 <= substeps <= 1000):
+            raise ValueError(f"substeps must be an integer in [1, 1000], got {substeps!r}")
+        self.params, self.substeps = params, int(substeps)
+        m = len(plants)
+        self.x = np.zeros((m, 3))                              # β, r, δ
+        self.history = np.zeros((m, MAX_SENSOR_DELAY + 1))     # r(t_k), r(t_{k−1}), …
+        self.set_plants(plants)
+
+    def set_plants(self, plants: Plants) -> None:
+        if self.x.shape[0] != len(plants):
+            raise ValueError(f"{len(plants)} plants for a simulator of {self.x.shape[0]}")
+        self.plants = plants
+        self._rows = np.arange(len(plants))
+        self._ad, self._bd = sampled_matrices(plants, self.params)
+        pac = plants.pacejka
+        self._lin = None if pac.all() else (slice(None) if not pac.any() else np.flatnonzero(~pac))
+        self._pac = None if not pac.any() else (slice(None) if pac.all() else np.flatnonzero(pac))
+        if self._pac is not None:
+            sub = plants.subset(self._pac)
+            self._tyres = _tyre_constants(sub, self.params)
+            h = self.params.ts_s / self.substeps
+            t = np.arange(2 * self.substeps + 1) * (h / 2)            # stage times within the sample
+            tau = sub.actuator_lag[:, None]
+            with np.errstate(divide="ignore"):
+                self._decay = np.where(tau > 0, np.exp(-t / np.where(tau > 0, tau, 1.0)), 0.0)   # (Mp, 2S+1)
+
+    @property
+    def yaw_rate(self) -> np.ndarray:
+        """True yaw rate r(t_k) [rad/s], (M,)."""
+        return self.x[:, 1]
+
+    def measured(self) -> np.ndarray:
+        """Noise-free sensor reading r(t_{k−d}) [rad/s], (M,)."""
+        self.history[:, 0] = self.x[:, 1]
+        return self.history[self._rows, self.plants.sensor_delay]
+
+    def step(self, u) -> None:
+        """Hold the steer u_k [rad] (M,) or scalar over the sample; advance every plant to t_{k+1}."""
+        u = np.broadcast_to(np.asarray(u, float), (self.x.shape[0],))
+        self.history[:, 1:] = self.history[:, :-1]
+        self.history[:, 1] = self.x[:, 1]
+        x_new = np.empty_like(self.x)
+        if self._lin is not None:
+            a, b, x, ul = self._ad[self._lin], self._bd[self._lin], self.x[self._lin], u[self._lin]
+            for i in range(3):
+                x_new[self._lin, i] = a[:, i, 0] * x[:, 0] + a[:, i, 1] * x[:, 1] + a[:, i, 2] * x[:, 2] + b[:, i] * ul
+        if self._pac is not None:
+            x_new[self._pac] = self._rk4(self.x[self._pac], u[self._pac])
+        self.x = x_new
+
+    def _rk4(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        c, e = self._tyres, self._decay
+        beta, r = x[:, 0], x[:, 1]
+        gap = x[:, 2] - u                                  # δ(t) = u + (δ_k − u) e^{−t/τ}
+        h = self.params.ts_s / self.substeps
+        for j in range(self.substeps):
+            d0, dm, d1 = u + gap * e[:, 2 * j], u + gap * e[:, 2 * j + 1], u + gap * e[:, 2 * j + 2]
+            k1b, k1r = _pacejka_rates(c, beta, r, d0)
+            k2b, k2r = _pacejka_rates(c, beta + 0.5 * h * k1b, r + 0.5 * h * k1r, dm)
+            k3b, k3r = _pacejka_rates(c, beta + 0.5 * h * k2b, r + 0.5 * h * k2r, dm)
+            k4b, k4r = _pacejka_rates(c, beta + h * k3b, r + h * k3r, d1)
+            beta = beta + (h / 6.0) * (k1b + 2.0 * k2b + 2.0 * k3b + k4b)
+            r = r + (h / 6.0) * (k1r + 2.0 * k2r + 2.0 * k3r + k4r)
+        return np.stack([beta, r, u + gap * e[:, -1]], axis=-1)
+
+    def reset(self) -> None:
+        self.x[:] = 0.0
+        self.history[:] = 0.0
