@@ -149,3 +149,45 @@ def test_help_and_version():
         assert proc.returncode == 0 and "usage" in proc.stdout
     assert run("--version").stdout.startswith("yaw-retuner ")
     assert_clean_error(run(), 2)
+
+
+@pytest.mark.parametrize("row", [(0.4, 100, 20, 0.03, 0), (0.9, 0, 28, 0.02, 1), (0.3, 300, 35, 0.03, 2),
+                                 (1.1, 0, 10, 0.0, 0)])
+def test_rule_on_the_car_agrees_with_an_independent_implementation(row):
+    from reference import car_rule_via_control
+    mu, dm, vx, tau, d = row
+    proc = run("rule", "--plant", "car", "--mu", mu, "--mass-delta", dm, "--speed", vx, "--actuator-lag", tau,
+               "--sensor-delay", d, "--tyre", "pacejka", "--compact")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    kp, ti, fc = car_rule_via_control(*row)
+    assert out["kp"] == pytest.approx(kp, rel=1e-4) and out["ti"] == pytest.approx(ti, rel=1e-4)
+    assert out["crossover_hz"] == pytest.approx(fc, rel=1e-4)            # what the gains achieve
+    assert out["phase_margin_deg"] == pytest.approx(80.0, abs=1e-4)
+    assert out["crossover_reduced"] is (fc < 3.4999)
+    assert (out["plant"], out["tyre"], out["sensor_delay"]) == ("car", "pacejka", d)
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--mu", "1", "--mass-delta", "0", "--actuator-lag", "0.01"], ["--plant car"]),
+    (["--mu", "1", "--mass-delta", "0", "--plant", "car", "--actuator-lag", "-0.01"], ["actuator_lag"]),
+    (["--mu", "1", "--mass-delta", "0", "--plant", "car", "--sensor-delay", "-1"], ["--sensor-delay"]),
+    (["--mu", "1", "--mass-delta", "0", "--plant", "car", "--tyre", "slick"], ["--tyre"]),
+    (["--mu", "1", "--mass-delta", "0", "--plant", "boat"], ["--plant"]),
+])
+def test_rule_car_bad_input(args, words):
+    assert_clean_error(run("rule", *args), 2, *words)
+
+
+def test_dataset_e3_fields_and_metadata(tmp_path):
+    f = tmp_path / "e3.npz"
+    proc = run("dataset", "--experiment", "e3", "--scenarios", 40, "--seed", 4, "--out", f, "--workers", 1)
+    assert proc.returncode == 0, proc.stderr
+    with np.load(f) as z:
+        assert {"u", "y", "kp", "ti", "speed", "actuator_lag", "sensor_delay", "pacejka"} <= set(z.files)
+        assert z["u"].shape == (40, 250) and z["speed"].shape == (40,)
+        meta = json.loads(str(z["meta"]))
+    assert meta["spec"]["experiment"] == "e3" and meta["spec"]["tyres"] == {"linear": 0.5, "pacejka": 0.5}
+    assert_clean_error(run("dataset", "--experiment", "e3", "--scenarios", 5, "--seed", 1, "--speed", 20,
+                           "--out", tmp_path / "x.npz"), 2, "--speed")
+    assert not (tmp_path / "x.npz").exists()

@@ -16,15 +16,18 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .core import (DEFAULT_SPEC, NOMINAL, E1Spec, LoopShapingSpec, discrete_matrices, generate_e1,
-                   loop_margins, tune)
+from .core import DEFAULT_SPEC, NOMINAL, E1Spec, LoopShapingSpec, generate_e1
+from .core.analysis import loop_margins_tf
+from .core.car import MODELS, SENSOR_DELAYS, TYRES, Plants, transfer_functions
+from .core.plant_config import theta_problem
+from .core.rule import MIN_CROSSOVER_HZ, tune_transfer_functions
 from .cli_common import CliError, _finite, _nonneg_int, _positive_int
 from .cli_learning import _inspect_model, cmd_evaluate, cmd_predict, cmd_train
 from .cli_runtime import add_parsers as add_runtime_parsers
 from .core.datasets import DatasetError, check_writable, load_npz, save_npz
 
 PROG = "yaw-retuner"
-EXPERIMENTS = ("e1", "e2")
+EXPERIMENTS = ("e1", "e2", "e3")
 
 
 def _vehicle(speed: float):
@@ -47,24 +50,42 @@ def _none_if_nan(x) -> float | None:
 
 def cmd_rule(args) -> int:
     params, spec = _vehicle(args.speed), _spec(args)
+    if args.plant == "paper" and (args.actuator_lag or args.sensor_delay or args.tyre != "linear"):
+        raise CliError("--actuator-lag, --sensor-delay and --tyre describe the real car: add --plant car")
     try:
-        res = tune(args.mu, args.mass_delta, params, spec)
+        plants = Plants.make(args.mu, args.mass_delta, params.speed_mps, args.actuator_lag, args.sensor_delay,
+                             args.tyre, model=args.plant)
+        if args.plant == "paper":
+            problem = theta_problem(args.mu, args.mass_delta, params.speed_mps)
+            if problem:
+                raise ValueError(problem)
+        score_tf = transfer_functions(plants, params)
+        res = tune_transfer_functions(score_tf, spec, reduce=args.plant == "car")
     except ValueError as e:
         raise CliError(str(e)) from None
-    out = {"mu": args.mu, "mass_delta": args.mass_delta, "speed": params.speed_mps, "ts": params.ts_s,
-           "target_crossover_hz": spec.crossover_hz, "target_phase_margin_deg": spec.phase_margin_deg,
-           "feasible": bool(res.feasible), "kp": _none_if_nan(res.kp), "ti": _none_if_nan(res.ti),
-           "controller_phase_deg": _none_if_nan(res.controller_phase_deg),
-           "phase_margin_deg": None, "crossover_hz": None, "closed_loop_stable": None}
-    if res.feasible:
-        a, b = discrete_matrices(args.mu, args.mass_delta, params)
-        m = loop_margins(res.kp, res.ti, a, b, params.ts_s)
-        out.update(phase_margin_deg=_none_if_nan(m.phase_margin_deg), crossover_hz=_none_if_nan(m.crossover_hz),
-                   closed_loop_stable=bool(m.stable))
+    feasible = bool(res.feasible[0])
+    out = {"plant": args.plant, "mu": args.mu, "mass_delta": args.mass_delta, "speed": params.speed_mps,
+           "actuator_lag": args.actuator_lag, "sensor_delay": args.sensor_delay, "tyre": args.tyre,
+           "ts": params.ts_s, "target_crossover_hz": spec.crossover_hz,
+           "target_phase_margin_deg": spec.phase_margin_deg, "feasible": feasible,
+           "kp": _none_if_nan(res.kp[0]), "ti": _none_if_nan(res.ti[0]),
+           "ki": _none_if_nan(res.kp[0] / res.ti[0]) if feasible else None,
+           "controller_phase_deg": _none_if_nan(res.controller_phase_deg[0]),
+           "crossover_reduced": bool(res.crossover_reduced[0]), "design_crossover_hz": _none_if_nan(res.crossover_hz[0]),
+           "phase_margin_deg": None, "crossover_hz": None, "gain_crossovers": None, "closed_loop_stable": None}
+    if args.plant == "paper":
+        for key in ("actuator_lag", "sensor_delay", "tyre"):
+            del out[key]
+    if feasible:
+        m = loop_margins_tf(res.kp, res.ti, score_tf)
+        out.update(phase_margin_deg=_none_if_nan(m.phase_margin_deg[0]), crossover_hz=_none_if_nan(m.crossover_hz[0]),
+                   gain_crossovers=int(m.crossovers[0]), closed_loop_stable=bool(m.stable[0]))
     print(json.dumps(out, indent=None if args.compact else 2))
-    if not res.feasible:
+    if not feasible:
         print(f"{PROG} rule: infeasible: a PI cannot give {spec.phase_margin_deg} deg at {spec.crossover_hz} Hz "
-              f"for this plant (needed controller phase {res.controller_phase_deg:.1f} deg, outside (-90, 0))",
+              f"{'(nor at a crossover down to %g Hz) ' % MIN_CROSSOVER_HZ if args.plant == 'car' else ''}for this "
+              f"plant (needed controller phase {res.controller_phase_deg[0]:.1f} deg at {spec.crossover_hz} Hz, "
+              f"outside (-90, {-5 if args.plant == 'car' else 0}))",
               file=sys.stderr)
         return 1
     return 0
@@ -76,11 +97,13 @@ def _progress(total: int, desc: str):
 
 
 def cmd_dataset(args) -> int:
-    params = _vehicle(args.speed)
+    if args.experiment == "e3" and args.speed is not None:
+        raise CliError("--speed: e3 draws each window's speed from the family's range (10-35 m/s)")
+    params = _vehicle(NOMINAL.speed_mps if args.speed is None else args.speed)
     if not 0.0 <= args.dither_deg <= 5.0:
         raise CliError(f"--dither-deg must lie in [0, 5], got {args.dither_deg}")
-    if args.dither_deg and args.experiment != "e2":
-        raise CliError("--dither-deg applies to the closed-loop experiment e2 only")
+    if args.dither_deg and args.experiment == "e1":
+        raise CliError("--dither-deg applies to the closed-loop experiments e2 and e3 only")
     out = Path(args.out)
     try:
         check_writable(out)
@@ -89,9 +112,15 @@ def cmd_dataset(args) -> int:
     t0 = time.perf_counter()
     if args.experiment == "e1":
         spec, gen = E1Spec(vehicle=params), generate_e1
-    else:
+    elif args.experiment == "e2":
         from .core.e2 import E2Spec, generate_e2
         spec, gen = E2Spec(vehicle=params, dither_amplitude_rad=math.radians(args.dither_deg)), generate_e2
+    else:
+        from functools import partial
+
+        from .core.e3 import E3Spec, generate_e3
+        spec = E3Spec(dither_amplitude_rad=math.radians(args.dither_deg))
+        gen = partial(generate_e3, workers=args.workers)
     with _progress(args.scenarios, f"{args.experiment.upper()} {args.scenarios} scenarios") as bar:
         data = gen(args.scenarios, args.seed, spec, progress=bar.update)
     for derivable in ("y_clean", "reference"):   # from u, Θ and the seed; keeps files at the documented size
@@ -108,6 +137,9 @@ def cmd_dataset(args) -> int:
           f"seed {args.seed}, {out.stat().st_size / 1e6:.1f} MB in {dt:.2f} s")
     print(f"  labels: kp in [{data['kp'].min():.4f}, {data['kp'].max():.4f}], "
           f"Ti in [{data['ti'].min():.4f}, {data['ti'].max():.4f}] s")
+    if "crossover_reduced" in data:
+        print(f"  {100 * data['crossover_reduced'].mean():.1f} % of the windows with a reduced crossover; peak "
+              f"lateral acceleration at most {data['lateral_accel_peak'].max():.3f} μg")
     return 0
 
 
@@ -158,11 +190,23 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     r = sub.add_parser("rule", help="PI gains of the loop-shaping rule R for one car (JSON on stdout)",
-                       description="Closed-form loop-shaping PI (DESIGN.md §4). Exit 1 if the target is "
-                                   "infeasible for a PI, 2 on bad input.")
+                       description="Loop-shaping PI (docs/design.md, 'Rule R'): the closed form at the target "
+                                   "crossover, or on the real car (--plant car) a lower crossover with the margin "
+                                   "kept where the plant lags too much. crossover_hz and phase_margin_deg are what "
+                                   "the gains achieve on the plant. Exit 1 if the target is infeasible for a PI, "
+                                   "2 on bad input.")
+    r.add_argument("--plant", choices=MODELS, default="paper",
+                   help="paper: the paper's Euler twin (default); car: the continuous car sampled exactly, with "
+                   "actuator, latency and tyres")
     r.add_argument("--mu", type=_finite, required=True, help="tyre-road friction scale (> 0; E1 range 0.3-1.1)")
     r.add_argument("--mass-delta", type=_finite, required=True, help="extra mass [kg] (>= 0; E1 range 0-300)")
     r.add_argument("--speed", type=_finite, default=NOMINAL.speed_mps, help="longitudinal speed [m/s] (default 20)")
+    r.add_argument("--actuator-lag", type=_finite, default=0.0, metavar="S",
+                   help="car: steering-actuator time constant [s] (family 0-0.03; default 0)")
+    r.add_argument("--sensor-delay", type=_nonneg_int, default=0, metavar="SAMPLES",
+                   help=f"car: yaw-rate latency in samples of 20 ms (family {SENSOR_DELAYS[0]}-{SENSOR_DELAYS[-1]}; default 0)")
+    r.add_argument("--tyre", choices=TYRES, default="linear",
+                   help="car: tyre model (R designs for the zero-slip linearisation either way; default linear)")
     r.add_argument("--crossover-hz", type=_finite, default=DEFAULT_SPEC.crossover_hz, help="target crossover [Hz]")
     r.add_argument("--phase-margin", type=_finite, default=DEFAULT_SPEC.phase_margin_deg,
                    help="target phase margin [deg]")
@@ -171,14 +215,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("dataset", help="generate a dataset of (steer, yaw rate) windows and rule gains",
                        description="E1: open-loop PRBS windows of the perturbed twin; E2: closed-loop windows "
-                                   "of the loop the nodes run. Labels R(Θ true). Same seed, same file.")
+                                   "of the loop the nodes run; E3: closed-loop windows of the real-car family "
+                                   "(speed, actuator lag, latency, linear and Pacejka tyres, plausible driving). "
+                                   "Labels R on the true plant. Same seed, same file.")
     d.add_argument("--experiment", choices=EXPERIMENTS, required=True, help="experiment (DESIGN.md §3)")
     d.add_argument("--scenarios", type=_positive_int, required=True, help="number of windows M")
     d.add_argument("--seed", type=_nonneg_int, required=True, help="seed of the random generator")
     d.add_argument("--out", required=True, help="output .npz file (written atomically)")
-    d.add_argument("--speed", type=_finite, default=NOMINAL.speed_mps, help="longitudinal speed [m/s]")
+    d.add_argument("--speed", type=_finite, help="e1, e2: longitudinal speed [m/s] (default 20)")
     d.add_argument("--dither-deg", type=_finite, default=0.0,
-                   help="E2 only: amplitude of a PRBS dither added to the steer [deg] (default 0: none)")
+                   help="e2, e3: amplitude of a PRBS dither added to the steer [deg] (default 0: none)")
+    d.add_argument("--workers", type=_positive_int, default=2,
+                   help="e3: processes that simulate (default 2; the file is the same for any number)")
     d.set_defaults(func=cmd_dataset)
 
     t = sub.add_parser("train", help="train a WaveNet or CNN on an E1 dataset (90/10 split)",

@@ -24,7 +24,7 @@ from scipy.linalg import expm
 from .vehicle import NOMINAL, VehicleParams, continuous_matrices
 
 __all__ = ["SPEED_RANGE", "ACTUATOR_LAG_RANGE", "SENSOR_DELAYS", "TYRES", "MODELS", "PACEJKA_SHAPE", "GRAVITY",
-           "MAX_SENSOR_DELAY", "Plants", "sampled_matrices", "TransferFunctions", "transfer_functions", "Cars",
+           "MAX_SENSOR_DELAY", "Plants", "sampled_matrices", "TransferFunctions", "PhaseCurve", "transfer_functions", "Cars",
            "pacejka_forces", "pacejka_rates"]
 
 SPEED_RANGE = (10.0, 35.0)            # m/s
@@ -171,26 +171,59 @@ class TransferFunctions:
     def subset(self, index) -> "TransferFunctions":
         return TransferFunctions(self.num[index], self.den[index], self.delay[index], self.ts_s)
 
+    def _pick(self, index):
+        return (self.num, self.den, self.delay) if index is None else (self.num[index], self.den[index], self.delay[index])
+
+    def rational(self, omega, index=None) -> np.ndarray:
+        """N/D at e^{jωTs}, the plant without its latency."""
+        num, den, _ = self._pick(index)
+        z = np.exp(1j * np.asarray(omega, float) * self.ts_s)
+        return _polyval(num, z) / _polyval(den, z)
+
     def response(self, omega, index=None) -> np.ndarray:
         """P(e^{jωTs}) for each plant (or plants[index]); omega broadcasts against the plants' shape."""
-        num, den, d = ((self.num, self.den, self.delay) if index is None
-                       else (self.num[index], self.den[index], self.delay[index]))
-        wt = np.asarray(omega, float) * self.ts_s
-        z = np.exp(1j * wt)
-        return _polyval(num, z) / _polyval(den, z) * np.exp(-1j * wt * d)
+        _, _, d = self._pick(index)
+        return self.rational(omega, index) * np.exp(-1j * np.asarray(omega, float) * self.ts_s * d)
 
-    def phase(self, omega, index=None, points: int = 256) -> np.ndarray:
-        """∠P(e^{jωTs}) [rad], continuous from ω → 0 (where the car's phase is 0); omega (...,) per plant."""
+    def phase_curve(self, grid: np.ndarray, index=None) -> "PhaseCurve":
+        """The continuous phase on an ascending grid of ω [rad/s] (its first point near 0), for look-ups."""
+        return PhaseCurve(self, np.asarray(grid, float), index)
+
+    def phase(self, omega, index=None, points: int = 128) -> np.ndarray:
+        """∠P(e^{jωTs}) [rad], continuous from ω → 0 (where the car's phase is 0); omega per plant."""
         omega = np.asarray(omega, float)
-        num, den, d = ((self.num, self.den, self.delay) if index is None
-                       else (self.num[index], self.den[index], self.delay[index]))
+        _, _, d = self._pick(index)
         shape = np.broadcast_shapes(omega.shape, d.shape)
         w = np.broadcast_to(omega, shape)
         grid = w[..., None] * np.linspace(1e-4, 1.0, points)           # from ≈0 to ω, per plant
-        z = np.exp(1j * grid * self.ts_s)
-        rational = _polyval(num[..., None, :], z) / _polyval(den[..., None, :], z)
-        unwrapped = np.unwrap(np.angle(rational), axis=-1)[..., -1]
+        idx = None if index is None else np.asarray(index)[..., None]
+        unwrapped = np.unwrap(np.angle(self.rational(grid, idx)), axis=-1)[..., -1]
         return unwrapped - w * self.ts_s * np.broadcast_to(d, shape)
+
+
+class PhaseCurve:
+    """The continuous phase of plants on a shared grid; `at(ω)` takes the branch of ∠P(ω) nearest it.
+
+    One grid evaluation per plant, then one response evaluation per look-up (a bisection needs many).
+    Valid where the phase moves by less than π between grid points.
+    """
+
+    def __init__(self, tf: TransferFunctions, grid: np.ndarray, index=None) -> None:
+        self.tf, self.grid = tf, grid
+        self.index = np.arange(len(tf)) if index is None else np.asarray(index)
+        self.curve = np.unwrap(np.angle(tf.rational(grid[None, :], self.index[:, None])), axis=-1)   # (R, G)
+
+    def at(self, omega, rows=None) -> np.ndarray:
+        """Phase [rad] at omega (R,) — or at omega for the curve's rows `rows` — latency included."""
+        rows = np.arange(len(self.index)) if rows is None else np.asarray(rows)
+        omega = np.broadcast_to(np.asarray(omega, float), rows.shape)
+        plant = self.index[rows]
+        j = np.clip(np.searchsorted(self.grid, omega) - 1, 0, self.grid.size - 2)
+        g0, g1 = self.grid[j], self.grid[j + 1]
+        f = np.clip((omega - g0) / (g1 - g0), 0.0, 1.0)
+        ref = (1 - f) * self.curve[rows, j] + f * self.curve[rows, j + 1]
+        p = np.angle(self.tf.rational(omega, plant))
+        return p + 2 * np.pi * np.round((ref - p) / (2 * np.pi)) - omega * self.tf.ts_s * self.tf.delay[plant]
 
 
 def _polyval(coef: np.ndarray, z):
@@ -262,6 +295,45 @@ def _pacejka_rates(c: _TyreConstants, beta, r, delta):
     return c.pf * sf + c.pr * sr - r, c.qf * sf - c.qr * sr
 
 
+class _RK4Group:
+    """Pacejka plants integrated over one sample by RK4 with δ(t) = u + (δ_k − u) e^{−t/τ} exact inside.
+
+    Substep boundaries are per plant: `substeps` equal ones, the first split at 1.5 τ and 5 τ for a fast
+    actuator (`split`), so that the stages see its transient (measured: without the split, windows with
+    τ < 3 ms changed by up to 4e-3 when the substeps were doubled).
+    """
+
+    def __init__(self, plants: Plants, params: VehicleParams, substeps: int, split: bool) -> None:
+        self.tyres = _tyre_constants(plants, params)
+        m, h = len(plants), params.ts_s / substeps
+        bounds = np.broadcast_to(np.arange(substeps + 1) * h, (m, substeps + 1))
+        if split:
+            tau = plants.actuator_lag[:, None]
+            inner = np.minimum(np.hstack([1.5 * tau, 5.0 * tau]), h * np.array([1 / 3, 2 / 3]))
+            bounds = np.hstack([bounds[:, :1], inner, bounds[:, 1:]])
+        self.h = np.diff(bounds, axis=1).T.copy()                                      # (S', M)
+        stage_t = np.stack([bounds[:, :-1], 0.5 * (bounds[:, :-1] + bounds[:, 1:]), bounds[:, 1:]])
+        tau = plants.actuator_lag[None, :, None]
+        with np.errstate(divide="ignore", over="ignore"):
+            decay = np.where(tau > 0, np.exp(-stage_t / np.where(tau > 0, tau, 1.0)), 0.0)   # (3, M, S')
+        self.decay = decay.transpose(0, 2, 1).copy()                 # (3, S', M): substep start, middle, end
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        c, e = self.tyres, self.decay
+        beta, r = x[:, 0], x[:, 1]
+        gap = x[:, 2] - u                                  # δ(t) = u + (δ_k − u) e^{−t/τ}
+        for j in range(self.h.shape[0]):
+            h = self.h[j]
+            d0, dm, d1 = u + gap * e[0, j], u + gap * e[1, j], u + gap * e[2, j]
+            k1b, k1r = _pacejka_rates(c, beta, r, d0)
+            k2b, k2r = _pacejka_rates(c, beta + 0.5 * h * k1b, r + 0.5 * h * k1r, dm)
+            k3b, k3r = _pacejka_rates(c, beta + 0.5 * h * k2b, r + 0.5 * h * k2r, dm)
+            k4b, k4r = _pacejka_rates(c, beta + h * k3b, r + h * k3r, d1)
+            beta = beta + (h / 6.0) * (k1b + 2.0 * k2b + 2.0 * k3b + k4b)
+            r = r + (h / 6.0) * (k1r + 2.0 * k2r + 2.0 * k3r + k4r)
+        return np.stack([beta, r, u + gap * e[2, -1]], axis=-1)
+
+
 class Cars:
     """M plants stepped one sample at a time: the batch simulator of the data sets and the plant node's.
 
@@ -288,14 +360,20 @@ class Cars:
         pac = plants.pacejka
         self._lin = None if pac.all() else (slice(None) if not pac.any() else np.flatnonzero(~pac))
         self._pac = None if not pac.any() else (slice(None) if pac.all() else np.flatnonzero(pac))
+        if self._lin is not None:                                   # contiguous rows of Ad | Bd: (3, 4, Ml)
+            self._coef = np.ascontiguousarray(np.concatenate([self._ad[self._lin], self._bd[self._lin][:, :, None]],
+                                                             axis=2).transpose(1, 2, 0))
+        self._groups = []
         if self._pac is not None:
-            sub = plants.subset(self._pac)
-            self._tyres = _tyre_constants(sub, self.params)
-            h = self.params.ts_s / self.substeps
-            t = np.arange(2 * self.substeps + 1) * (h / 2)            # stage times within the sample
-            tau = sub.actuator_lag[:, None]
-            with np.errstate(divide="ignore"):
-                self._decay = np.where(tau > 0, np.exp(-t / np.where(tau > 0, tau, 1.0)), 0.0)   # (Mp, 2S+1)
+            rows = np.arange(len(plants))[self._pac]
+            sub = plants.subset(rows)
+            # A fast actuator (0 < τ < 2h) changes δ within one substep faster than RK4's stages sample it:
+            # those plants split their first substep into three that resolve the transient.
+            fast = (sub.actuator_lag > 0) & (sub.actuator_lag < 2 * self.params.ts_s / self.substeps)
+            for sel, split in ((~fast, False), (fast, True)):
+                if sel.any():
+                    idx = slice(None) if sel.all() and pac.all() else rows[sel]
+                    self._groups.append((idx, _RK4Group(sub.subset(sel), self.params, self.substeps, split)))
 
     @property
     def yaw_rate(self) -> np.ndarray:
@@ -314,27 +392,13 @@ class Cars:
         self.history[:, 1] = self.x[:, 1]
         x_new = np.empty_like(self.x)
         if self._lin is not None:
-            a, b, x, ul = self._ad[self._lin], self._bd[self._lin], self.x[self._lin], u[self._lin]
+            c, x, ul = self._coef, self.x[self._lin], u[self._lin]
+            x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
             for i in range(3):
-                x_new[self._lin, i] = a[:, i, 0] * x[:, 0] + a[:, i, 1] * x[:, 1] + a[:, i, 2] * x[:, 2] + b[:, i] * ul
-        if self._pac is not None:
-            x_new[self._pac] = self._rk4(self.x[self._pac], u[self._pac])
+                x_new[self._lin, i] = c[i, 0] * x0 + c[i, 1] * x1 + c[i, 2] * x2 + c[i, 3] * ul
+        for idx, group in self._groups:
+            x_new[idx] = group.step(self.x[idx], u[idx])
         self.x = x_new
-
-    def _rk4(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        c, e = self._tyres, self._decay
-        beta, r = x[:, 0], x[:, 1]
-        gap = x[:, 2] - u                                  # δ(t) = u + (δ_k − u) e^{−t/τ}
-        h = self.params.ts_s / self.substeps
-        for j in range(self.substeps):
-            d0, dm, d1 = u + gap * e[:, 2 * j], u + gap * e[:, 2 * j + 1], u + gap * e[:, 2 * j + 2]
-            k1b, k1r = _pacejka_rates(c, beta, r, d0)
-            k2b, k2r = _pacejka_rates(c, beta + 0.5 * h * k1b, r + 0.5 * h * k1r, dm)
-            k3b, k3r = _pacejka_rates(c, beta + 0.5 * h * k2b, r + 0.5 * h * k2r, dm)
-            k4b, k4r = _pacejka_rates(c, beta + h * k3b, r + h * k3r, d1)
-            beta = beta + (h / 6.0) * (k1b + 2.0 * k2b + 2.0 * k3b + k4b)
-            r = r + (h / 6.0) * (k1r + 2.0 * k2r + 2.0 * k3r + k4r)
-        return np.stack([beta, r, u + gap * e[:, -1]], axis=-1)
 
     def reset(self) -> None:
         self.x[:] = 0.0

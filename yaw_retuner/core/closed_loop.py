@@ -1,19 +1,21 @@
 """Batch closed-loop simulation: the loop the nodes run (reference → PI → twin → noisy yaw rate), vectorised.
 
 Per sample k: y_k = C x_k, y_meas,k = y_k + n_k, e_k = r_k − y_meas,k, u_k = PI(e_k) (+ dither d_k),
-x_{k+1} = A x_k + B u_k. The same `pi_update` and `advance` as `PIController` and `Twin` step it, so a
-node graph in lock-step reproduces this sample for sample.
+x_{k+1} = A x_k + B u_k. The same `pi_update` and plant step as `PIController` and the plant node use, so a
+node graph in lock-step reproduces this sample for sample. Any plant with `measured()` and `step(u)` runs
+in it: the paper's twin (E2) or cars of the real-car family (E3).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from .pi import DEFAULT_STEER_LIMIT_RAD, pi_update, validate_gains
 from .vehicle import advance
 
-__all__ = ["ClosedLoopRun", "simulate_closed_loop"]
+__all__ = ["ClosedLoopRun", "Plant", "simulate_closed_loop", "run_closed_loop"]
 
 
 @dataclass(frozen=True)
@@ -22,7 +24,36 @@ class ClosedLoopRun:
 
     u: np.ndarray          # applied steer [rad]
     y: np.ndarray          # measured yaw rate [rad/s]
-    y_clean: np.ndarray    # true yaw rate [rad/s]
+    y_clean: np.ndarray    # the sensor's reading without noise [rad/s] (the true yaw rate d samples ago)
+    yaw_rate: np.ndarray | None = None     # the true yaw rate r(t_k) [rad/s]
+
+
+class Plant(Protocol):
+    """What the loop needs of M plants: the noise-free reading before u_k, then a step under u_k."""
+
+    def measured(self) -> np.ndarray: ...
+
+    def step(self, u: np.ndarray) -> None: ...
+
+    @property
+    def yaw_rate(self) -> np.ndarray: ...
+
+
+class _EulerTwins:
+    """The paper's twin (a, b) as a `Plant`: `advance`, exactly as `Twin` steps it."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> None:
+        self.a, self.b, self.x = a, b, x0
+
+    def measured(self) -> np.ndarray:
+        return self.x[:, 1]
+
+    @property
+    def yaw_rate(self) -> np.ndarray:
+        return self.x[:, 1]
+
+    def step(self, u: np.ndarray) -> None:
+        self.x = advance(self.a, self.b, self.x, u)
 
 
 def simulate_closed_loop(a: np.ndarray, b: np.ndarray, reference: np.ndarray, kp, ti, ts_s: float,
@@ -30,24 +61,38 @@ def simulate_closed_loop(a: np.ndarray, b: np.ndarray, reference: np.ndarray, kp
                          steer_limit_rad: float = DEFAULT_STEER_LIMIT_RAD,
                          x0: np.ndarray | None = None) -> ClosedLoopRun:
     """Simulate M loops of N samples; a (M, 2, 2), b (M, 2), reference/noise/dither (M, N), kp/ti (M) or scalar."""
+    m = a.shape[0]
+    x = np.zeros((m, 2)) if x0 is None else np.array(x0, dtype=float).reshape(m, 2)
+    return run_closed_loop(_EulerTwins(a, b, x), reference, kp, ti, ts_s, noise, dither, steer_limit_rad,
+                           record_yaw_rate=False)
+
+
+def run_closed_loop(plant: Plant, reference: np.ndarray, kp, ti, ts_s: float, noise: np.ndarray | None = None,
+                    dither: np.ndarray | None = None, steer_limit_rad: float = DEFAULT_STEER_LIMIT_RAD,
+                    record_yaw_rate: bool = True) -> ClosedLoopRun:
+    """M loops of N samples around any `Plant` (the twin, or `car.Cars` of the real-car family)."""
     reference = np.asarray(reference, dtype=float)
-    if reference.ndim != 2 or reference.shape[0] != a.shape[0]:
-        raise ValueError(f"reference must be (M, N) with M = {a.shape[0]}, got {reference.shape}")
+    if reference.ndim != 2:
+        raise ValueError(f"reference must be (M, N), got {reference.shape}")
     m, n = reference.shape
+    if plant.measured().shape != (m,):
+        raise ValueError(f"reference must be (M, N) with M = {plant.measured().shape[0]}, got {reference.shape}")
     for name, arr in (("noise", noise), ("dither", dither)):
         if arr is not None and np.shape(arr) != (m, n):
             raise ValueError(f"{name} must be {(m, n)}, got {np.shape(arr)}")
     validate_gains(kp, ti)
     kp = np.broadcast_to(np.asarray(kp, float), (m,))
     ti = np.broadcast_to(np.asarray(ti, float), (m,))
-    x = np.zeros((m, 2)) if x0 is None else np.array(x0, dtype=float).reshape(m, 2)
     integ = np.zeros(m)
     e_prev = np.zeros(m)
     u = np.empty((m, n))
     y = np.empty((m, n))
     y_clean = np.empty((m, n))
+    r_true = np.empty((m, n)) if record_yaw_rate else None
     for k in range(n):
-        y_clean[:, k] = x[:, 1]
+        y_clean[:, k] = plant.measured()
+        if r_true is not None:
+            r_true[:, k] = plant.yaw_rate
         y[:, k] = y_clean[:, k] if noise is None else y_clean[:, k] + noise[:, k]
         e = reference[:, k] - y[:, k]
         u_k, integ = pi_update(integ, e_prev, e, kp, ti, ts_s, steer_limit_rad)
@@ -55,5 +100,5 @@ def simulate_closed_loop(a: np.ndarray, b: np.ndarray, reference: np.ndarray, kp
         if dither is not None:
             u_k = u_k + dither[:, k]
         u[:, k] = u_k
-        x = advance(a, b, x, u_k)
-    return ClosedLoopRun(u=u, y=y, y_clean=y_clean)
+        plant.step(u_k)
+    return ClosedLoopRun(u=u, y=y, y_clean=y_clean, yaw_rate=r_true)

@@ -17,7 +17,11 @@ import numpy as np
 
 from .vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU, VehicleParams, steady_state_gain
 
-__all__ = ["PROFILES", "DriverProfile", "Driver", "nominal_yaw_gain"]
+__all__ = ["PROFILES", "DriverProfile", "Driver", "nominal_yaw_gain", "PEAK_TO_RMS", "MAX_LATERAL_FRACTION",
+           "lateral_yaw_rate_limit", "plausible_steer_rms", "plausible_request"]
+
+PEAK_TO_RMS = 2.5            # a random steer's peak over a window is about 2.5x its rms (clipped above)
+MAX_LATERAL_FRACTION = 0.5   # plausible driving: peak vx·|r| at most this share of μ g
 
 PROFILES = ("step", "sine", "random", "double_lane_change")
 
@@ -46,9 +50,31 @@ class DriverProfile:
         return asdict(self)
 
 
-def nominal_yaw_gain(params: VehicleParams = NOMINAL) -> float:
-    """Steady-state yaw rate per steer of the nominal car [1/s]."""
-    return float(steady_state_gain(NOMINAL_MU, NOMINAL_MASS_DELTA, params))
+def nominal_yaw_gain(params: VehicleParams = NOMINAL, speed=None):
+    """Steady-state yaw rate per steer of the nominal car [1/s]; at each of `speed` [m/s] if given."""
+    if speed is None:
+        return float(steady_state_gain(NOMINAL_MU, NOMINAL_MASS_DELTA, params))
+    return steady_state_gain(NOMINAL_MU, NOMINAL_MASS_DELTA, params, speed)
+
+
+def lateral_yaw_rate_limit(mu, speed_mps, fraction):
+    """The yaw rate [rad/s] at which vx·r reaches `fraction` of the road's friction limit μ g."""
+    from .car import GRAVITY
+    return np.asarray(fraction, float) * np.asarray(mu, float) * GRAVITY / np.asarray(speed_mps, float)
+
+
+def plausible_steer_rms(mu, speed_mps, fraction, params: VehicleParams = NOMINAL):
+    """Steer rms [rad] of a random-steering driver whose request peaks near `fraction` of μ g.
+
+    The driver adapts to the road: it asks for yaw rates that keep vx·|r| within the friction it feels.
+    """
+    return lateral_yaw_rate_limit(mu, speed_mps, fraction) / (nominal_yaw_gain(params, speed_mps) * PEAK_TO_RMS)
+
+
+def plausible_request(request, mu, speed_mps, fraction):
+    """The yaw-rate request [rad/s] held within ± the lateral limit: the driver's hands stop at the grip."""
+    limit = lateral_yaw_rate_limit(mu, speed_mps, fraction)
+    return np.clip(request, -limit, limit)
 
 
 def _lowpass_pole(bandwidth_hz, ts_s: float):

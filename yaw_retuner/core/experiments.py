@@ -104,7 +104,8 @@ def e1_windows(mu, mass_delta, seed: int, spec: E1Spec = E1Spec()) -> tuple[np.n
 def spec_from_dict(d: dict):
     """The experiment spec (E1Spec or E2Spec) stored in a dataset's or a model's metadata."""
     from .e2 import E2Spec
-    cls = {"e1": E1Spec, "e2": E2Spec}.get(d.get("experiment"))
+    from .e3 import E3Spec
+    cls = {"e1": E1Spec, "e2": E2Spec, "e3": E3Spec}.get(d.get("experiment"))
     if cls is None:
         raise ValueError(f"unknown experiment {d.get('experiment')!r}")
     if d.get("spec_version") != cls.spec_version:

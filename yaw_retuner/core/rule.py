@@ -85,37 +85,40 @@ def _closed_form(tf: TransferFunctions, omega: np.ndarray, phi_c: np.ndarray) ->
     return np.cos(phi_c) / np.abs(tf.response(omega)), 1.0 / (w_prime * np.tan(-phi_c))
 
 
-def tune_transfer_functions(tf: TransferFunctions, spec: LoopShapingSpec = DEFAULT_SPEC,
+def tune_transfer_functions(tf: TransferFunctions, spec: LoopShapingSpec = DEFAULT_SPEC, reduce: bool = True,
                             min_crossover_hz: float = MIN_CROSSOVER_HZ, grid: int = 64) -> RuleResult:
-    """R on sampled plants z^−d N/D, with the reduced crossover where the plant lags too much at ωc."""
+    """R on sampled plants z^−d N/D, with the reduced crossover where the plant lags too much at ωc.
+
+    `reduce` False is the rule of the paper's twin: the closed form where −90° < φC < 0, else infeasible.
+    """
     if spec.omega_c * tf.ts_s >= math.pi:
         raise ValueError(f"crossover {spec.crossover_hz} Hz is at or above Nyquist for Ts = {tf.ts_s} s")
     target = math.radians(-180.0 + spec.phase_margin_deg)
     limit = -math.radians(MIN_CONTROLLER_LAG_DEG)
     m = len(tf)
-    w_c = np.full(m, spec.omega_c)
-    phi = target - tf.phase(w_c)
-    omega = w_c.copy()
-    closed = (phi > -np.pi / 2) & (phi <= limit)
-    lagging = phi > limit
     w_min = 2.0 * math.pi * min(min_crossover_hz, spec.crossover_hz)
-    rows = np.flatnonzero(lagging)
+    ws = np.geomspace(w_min, spec.omega_c, grid + 1)                         # ascending, ws[-1] = ωc
+    below = np.linspace(1e-3 * w_min, w_min, 17)[:-1]                        # from ≈0: the phase's origin
+    curve = tf.phase_curve(np.concatenate([below, ws]))
+    omega = np.full(m, spec.omega_c)
+    phi = target - curve.at(omega)
+    closed = (phi > -np.pi / 2) & ((phi <= limit) if reduce else (phi < 0))
+    rows = np.flatnonzero(phi > limit) if reduce else np.zeros(0, np.int64)
     found = np.zeros(m, bool)
     if rows.size:
-        # The largest ω in [w_min, ωc] with φC(ω) ≤ −5°: scan a log grid down from ωc, then bisect.
-        ws = np.geomspace(w_min, spec.omega_c, grid + 1)                     # ascending, ws[-1] = ωc
-        phis = target - tf.phase(np.broadcast_to(ws, (rows.size, ws.size)), index=rows[:, None])
-        ok = phis <= limit
+        # The largest ω in [w_min, ωc] with φC(ω) ≤ −5°: scan the grid down from ωc, then bisect.
+        on_grid = curve.curve[rows][:, below.size:] - ws * tf.ts_s * tf.delay[rows, None]
+        ok = target - on_grid <= limit
         has = ok.any(axis=1)
         j = ws.size - 1 - np.argmax(ok[:, ::-1], axis=1)                      # last grid point that is ok
         rows, j = rows[has], j[has]
         lo, hi = np.log(ws[j]), np.log(ws[np.minimum(j + 1, ws.size - 1)])
         for _ in range(60):                                                  # far below 1e-6 relative
             mid = 0.5 * (lo + hi)
-            good = target - tf.phase(np.exp(mid), index=rows) <= limit
+            good = target - curve.at(np.exp(mid), rows) <= limit
             lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
         omega[rows] = np.exp(lo)
-        phi[rows] = target - tf.phase(omega[rows], index=rows)
+        phi[rows] = target - curve.at(omega[rows], rows)
         found[rows] = True
     feasible = closed | found
     kp, ti = np.full(m, np.nan), np.full(m, np.nan)
@@ -133,6 +136,6 @@ def tune_plants(plants: Plants, params: VehicleParams = NOMINAL, spec: LoopShapi
     """R on plants of the family (arrays (M,)): the linear car at each plant's μ, ΔM, speed, actuator and
     latency — for Pacejka tyres their zero-slip linearisation, the car a control engineer designs for.
 
-    On the paper's twin ("paper" plants) this is `tune`: its phase at ωc never needs the reduced crossover.
+    On the paper's twin ("paper" plants) this is `tune`, the closed form without a reduced crossover.
     """
-    return tune_transfer_functions(transfer_functions(plants, params), spec)
+    return tune_transfer_functions(transfer_functions(plants, params), spec, reduce=plants.model == "car")

@@ -97,9 +97,9 @@ def continuous_matrices(mu, mass_delta, params: VehicleParams = NOMINAL, speed=N
     return ac, bc
 
 
-def discrete_matrices(mu, mass_delta, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
+def discrete_matrices(mu, mass_delta, params: VehicleParams = NOMINAL, speed=None) -> tuple[np.ndarray, np.ndarray]:
     """Forward-Euler A = I + Ts*Ac, B = Ts*Bc (the paper's discretisation); C = [0, 1], D = 0."""
-    ac, bc = continuous_matrices(mu, mass_delta, params)
+    ac, bc = continuous_matrices(mu, mass_delta, params, speed)
     return np.eye(2) + params.ts_s * ac, params.ts_s * bc
 
 
@@ -122,9 +122,10 @@ def frequency_response(a: np.ndarray, b: np.ndarray, omega, ts_s: float) -> np.n
     return (a21 * b1 + (z - a11) * b2) / ((z - a11) * (z - a22) - a12 * a21)
 
 
-def steady_state_gain(mu, mass_delta, params: VehicleParams = NOMINAL):
-    """DC gain yaw rate / steer [1/s] of the discrete model (equal to the continuous one)."""
-    a, b = discrete_matrices(mu, mass_delta, params)
+def steady_state_gain(mu, mass_delta, params: VehicleParams = NOMINAL, speed=None):
+    """DC gain yaw rate / steer [1/s] of the discrete model (equal to the continuous one); `speed` [m/s]
+    broadcasts and replaces params.speed_mps."""
+    a, b = discrete_matrices(mu, mass_delta, params, speed)
     return np.real(frequency_response(a, b, 0.0, params.ts_s))[()]
 
 
