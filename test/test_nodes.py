@@ -36,7 +36,8 @@ def _spin_until(graph, cond, wall_s=10.0):
 @pytest.mark.parametrize("dither_deg, offset", [(0.0, 0), (0.5, 123)])
 def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample(dither_deg, offset):
     n, plant_seed, ref_seed = 500, 3, 5
-    cfg = GraphConfig(duration_s=n * 0.02, tuner=None, plant={"seed": plant_seed}, reference={"seed": ref_seed},
+    cfg = GraphConfig(duration_s=n * 0.02, tuner=None, plant={"seed": plant_seed},
+                      reference={"seed": ref_seed, "max_lateral_accel": 0.0},
                       controller={"dither_deg": dither_deg, "dither_offset": offset})
     with Graph(cfg) as g:
         g.run(wall_timeout_s=60)
@@ -57,12 +58,51 @@ def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample(dithe
     np.testing.assert_allclose(a["steer"]["steer"], run.u[0], rtol=0, atol=1e-14)
 
 
+def test_lockstep_graph_on_the_car_reproduces_the_batch_closed_loop_and_drives_plausibly():
+    from yaw_retuner.core.car import Cars, Plants
+    from yaw_retuner.core.closed_loop import run_closed_loop
+    from yaw_retuner.core.driver import plausible_request, plausible_steer_rms
+    n, plant_seed, ref_seed, mu, vx = 400, 4, 6, 0.8, 28.0
+    car = {"plant": "car", "mu": mu, "speed": vx, "actuator_lag": 0.02, "sensor_delay": 1, "tyre": "pacejka"}
+    cfg = GraphConfig(duration_s=n * 0.02, tuner=None, plant={"seed": plant_seed, **car},
+                      reference={"seed": ref_seed, "amplitude_deg": 3.0, "max_lateral_accel": 0.4})
+    with Graph(cfg) as g:
+        speeds = []
+        helper = rclpy.create_node("speed_listener", context=g.context)
+        from geometry_msgs.msg import TwistStamped
+        helper.create_subscription(TwistStamped, TOPICS["speed"], lambda m: speeds.append(m.twist.linear.x),
+                                   QOS_SENSOR)
+        g.executor.add_node(helper)
+        _spin_until(g, lambda: g.nodes["plant"].pub_speed.get_subscription_count() > 0)
+        g.run(wall_timeout_s=60)
+        a = g.nodes["monitor"].arrays()
+        g.executor.remove_node(helper)
+        helper.destroy_node()
+    assert speeds and set(speeds) == {vx}
+    th = a["theta"]
+    assert (th["mu"][0], th["speed"][0], th["actuator_lag"][0], th["sensor_delay"][0], th["tyre"][0],
+            th["model"][0]) == (mu, vx, 0.02, 1.0, 1.0, 1.0)
+    steer = Driver(DriverProfile("random", amplitude_rad=math.radians(3.0)), 0.02,
+                   np.random.default_rng(ref_seed)).run(n)
+    scale = min(1.0, plausible_steer_rms(mu, vx, 0.4) / math.radians(3.0))
+    ref = plausible_request(nominal_yaw_gain(speed=np.array([vx]))[0] * steer * scale, mu, vx, 0.4)
+    np.testing.assert_allclose(a["reference"]["reference"][:n], ref, rtol=0, atol=1e-15)
+    plants = Plants.make(mu, 0.0, vx, 0.02, 1, "pacejka")
+    noise = DEFAULT_NOISE_STD * np.random.default_rng(plant_seed).standard_normal(n)
+    c = g.nodes["controller"]
+    kp0, ti0 = c.applied[0][1:3]                                     # the controller's initial gains
+    run = run_closed_loop(Cars(plants), ref[None], kp0, ti0, 0.02, noise=noise[None])
+    np.testing.assert_allclose(a["yaw_rate"]["yaw_rate"], run.y[0], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(a["steer"]["steer"], run.u[0], rtol=0, atol=1e-14)
+    assert np.max(np.abs(run.yaw_rate)) * vx <= 0.5 * mu * 9.81
+
+
 def test_plant_events_take_effect_at_their_sample_and_are_published():
     cfg = GraphConfig(duration_s=3.0, tuner=None, plant={"events": ["2 mass_delta 150", "1 mu 0.5"]})
     with Graph(cfg) as g:
         g.run(wall_timeout_s=60)
         th = g.nodes["monitor"].arrays()["theta"]
-        assert (g.nodes["plant"].twin.mu, g.nodes["plant"].twin.mass_delta) == (0.5, 150.0)
+        assert (g.nodes["plant"].plant.mu[0], g.nodes["plant"].plant.mass_delta[0]) == (0.5, 150.0)
         assert g.nodes["plant"].get_parameter("mu").value == 0.5
     np.testing.assert_array_equal(th["stamp_ns"], [0, 50 * TS_NS, 100 * TS_NS])
     np.testing.assert_array_equal(th["mu"], [1.0, 0.5, 0.5])
@@ -107,7 +147,9 @@ def test_parameters_are_validated_through_the_parameter_service():
             r = _set(g, helper, "/plant", [Parameter("mu", value=10.0)])[0]
             assert not r.successful and "out of range" in r.reason
             r = _set(g, helper, "/plant", [Parameter("speed", value=2.0)])[0]
-            assert not r.successful and "unstable" in r.reason
+            assert not r.successful and "out of range" in r.reason
+            r = _set(g, helper, "/plant", [Parameter("sensor_delay", value=1)])[0]
+            assert not r.successful and "plant:=car" in r.reason
             r = _set(g, helper, "/plant", [Parameter("mode", value="realtime")])[0]
             assert not r.successful and "fixed" in r.reason
             r = _set(g, helper, "/controller", [Parameter("kp", value=-1.0)])[0]
@@ -126,7 +168,7 @@ def test_parameters_are_validated_through_the_parameter_service():
             assert r.successful
             k = g.nodes["plant"].k
             _spin_until(g, lambda: g.nodes["plant"].k > k + 2)
-            assert g.nodes["plant"].twin.mu == 0.6
+            assert g.nodes["plant"].plant.mu[0] == 0.6
         finally:
             g.executor.remove_node(helper)
             helper.destroy_node()

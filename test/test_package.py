@@ -194,7 +194,7 @@ def test_every_node_starts_through_ros2_run_resolution_publishes_and_stops_on_si
 
 @pytest.mark.parametrize("name, ros_args, message", [
     ("tuner", "-p model:=/nonexistent.pt", "cannot use the model"),
-    ("plant", "-p speed:=2.0", "unstable"),
+    ("plant", "-p sensor_delay:=1", "plant:=car"),
     ("reference", "-p profile:=zigzag", "profile must be one of"),
     ("controller", "-p kp:=-1.0", "kp"),
 ])

@@ -26,7 +26,21 @@ def add_parsers(sub) -> None:
     d.add_argument("--apply-mode", choices=("live", "log_only"), default="live")
     d.add_argument("--hop", type=_positive_int, default=250, help="samples between tuner windows (default 250)")
     d.add_argument("--event", action="append", metavar="'T NAME VALUE'",
-                   help="a plant change instead of the default two (repeatable), e.g. --event '20 mu 0.4'")
+                   help="a plant change instead of the default two (repeatable), e.g. --event '20 mu 0.4'; NAME is "
+                   "mu, mass_delta, speed, actuator_lag, sensor_delay, tyre or noise_std")
+    d.add_argument("--plant", choices=("paper", "car"), default="paper",
+                   help="paper: the paper's Euler twin (default); car: the continuous car with actuator, latency, tyres")
+    d.add_argument("--mu", type=_finite, default=1.0, help="road friction at the start (default 1.0, dry)")
+    d.add_argument("--mass-delta", type=_finite, default=0.0, help="extra mass at the start [kg] (default 0)")
+    d.add_argument("--speed", type=_finite, default=20.0, help="speed at the start [m/s] (10-35; default 20)")
+    d.add_argument("--actuator-lag", type=_finite, default=0.0, metavar="S",
+                   help="car: steering-actuator time constant [s] (default 0)")
+    d.add_argument("--sensor-delay", type=_nonneg_int, default=0, metavar="SAMPLES",
+                   help="car: yaw-rate latency [samples] (default 0)")
+    d.add_argument("--tyre", choices=("linear", "pacejka"), default="linear", help="car: tyre model (default linear)")
+    d.add_argument("--max-lateral-accel", type=_finite, default=0.4, metavar="F",
+                   help="plausible driving: the driver's request peaks near F·μg and never passes it (0: off; "
+                   "default 0.4, so that windows stay within 0.5 μg)")
     d.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     d.add_argument("--executor", choices=("events", "single"), default="events")
     d.add_argument("--verbose", action="store_true", help="show the nodes' info messages (default: warnings)")
@@ -60,10 +74,22 @@ def cmd_demo(args) -> int:
         raise CliError(f"--bandwidth-hz must lie in (0, 10] Hz, got {args.bandwidth_hz:g}")
     if not 0 < args.duration <= 86400:
         raise CliError(f"--duration must lie in (0, 86400] s, got {args.duration:g}")
-    from .core.plant_config import parse_events
+    from .core.car import Plants
+    from .core.plant_config import parse_events, theta_problem
     events = args.event if args.event else default_events(args.duration)
+    if not 0 <= args.max_lateral_accel <= 0.5:
+        raise CliError(f"--max-lateral-accel must lie in [0, 0.5], got {args.max_lateral_accel:g}")
+    if not 10 <= args.speed <= 35:
+        raise CliError(f"--speed must lie in [10, 35] m/s, got {args.speed:g}")
+    if args.plant == "paper" and (args.actuator_lag or args.sensor_delay or args.tyre != "linear"):
+        raise CliError("--actuator-lag, --sensor-delay and --tyre describe the real car: add --plant car")
     try:
         parse_events(events)
+        Plants.make(args.mu, args.mass_delta, args.speed, args.actuator_lag, args.sensor_delay, args.tyre,
+                    model=args.plant)
+        problem = theta_problem(args.mu, args.mass_delta, args.speed) if args.plant == "paper" else None
+        if problem:
+            raise ValueError(problem)
     except ValueError as e:
         raise CliError(str(e)) from None
     if args.model and not os.path.isfile(args.model):
@@ -81,9 +107,11 @@ def cmd_demo(args) -> int:
         bag = out / default_bag_name()
     cfg = GraphConfig(duration_s=args.duration, mode=args.mode, executor=args.executor, record=bag,
                       log_level="info" if args.verbose else "warn",
-                      plant={"events": events, "seed": args.seed},
+                      plant={"events": events, "seed": args.seed, "plant": args.plant, "mu": args.mu,
+                             "mass_delta": args.mass_delta, "speed": args.speed, "actuator_lag": args.actuator_lag,
+                             "sensor_delay": args.sensor_delay, "tyre": args.tyre},
                       reference={"profile": "random", "seed": args.seed, "amplitude_deg": args.steer_deg,
-                                 "frequency_hz": args.bandwidth_hz},
+                                 "frequency_hz": args.bandwidth_hz, "max_lateral_accel": args.max_lateral_accel},
                       tuner={"model": args.model, "apply_mode": args.apply_mode, "hop": args.hop})
     try:
         with Graph(cfg) as g:
@@ -92,6 +120,10 @@ def cmd_demo(args) -> int:
             tuner = g.nodes["tuner"]
             steps = g.nodes["plant"].k
             extra = {"config": {"duration_s": args.duration, "seed": args.seed, "events": events,
+                                "plant": args.plant, "mu": args.mu, "mass_delta": args.mass_delta,
+                                "speed": args.speed, "actuator_lag": args.actuator_lag,
+                                "sensor_delay": args.sensor_delay, "tyre": args.tyre,
+                                "max_lateral_accel": args.max_lateral_accel,
                                 "steer_deg": args.steer_deg, "bandwidth_hz": args.bandwidth_hz,
                                 "model": tuner.predictor.path, "apply_mode": args.apply_mode, "hop": args.hop,
                                 "mode": args.mode, "executor": args.executor},

@@ -1,6 +1,9 @@
-"""What a run of the loop did: per-window gains against the rule for the true Θ, a summary and a figure.
+"""What a run of the loop did: per-window gains scored against R on the plant that really ran, a summary
+and a figure.
 
-Input is the monitor's arrays (nodes.monitor.COLUMNS); no ROS here, so the bag replay can reuse it.
+Input is the monitor's arrays (nodes.monitor.COLUMNS); no ROS here, so the bag replay reuses it. Every
+window is scored by `core.scoring.score_gains` on the plant in force at its end (its speed, actuator,
+latency and tyres from /plant/theta): the same helper as the replay and the evaluations.
 """
 from __future__ import annotations
 
@@ -8,44 +11,63 @@ import math
 
 import numpy as np
 
-from .core.rule import tune
-from .core.vehicle import NOMINAL
+from .core.car import GRAVITY, TYRES
+from .core.plant_config import PlantHistory
+from .core.scoring import score_gains
 
-__all__ = ["theta_at", "window_table", "summarise", "human_summary", "plot_run"]
+__all__ = ["score_windows", "window_table", "summarise", "human_summary", "plot_run", "plot_replay"]
 
 
-def theta_at(theta: dict, stamp_ns) -> tuple[np.ndarray, np.ndarray]:
-    """(mu, mass_delta) in force at each stamp (the last /plant/theta at or before it)."""
-    i = np.searchsorted(theta["stamp_ns"], np.asarray(stamp_ns), side="right") - 1
-    if np.any(i < 0):
-        raise ValueError("a stamp precedes the first /plant/theta message")
-    return theta["mu"][i], theta["mass_delta"][i]
+def _pct(x):
+    return None if x is None else x * 100.0
+
+
+def score_windows(truth: PlantHistory, start_ns, end_ns, kp, ti) -> list[dict]:
+    """Per window: the true plant at its end, whether it stayed constant, R on it, errors [%] and margins."""
+    end_ns = np.asarray(end_ns, dtype=np.int64)
+    if end_ns.size == 0:
+        return []
+    plants = truth.at(end_ns)
+    score = score_gains(kp, ti, plants)
+    constant = truth.constant(start_ns, end_ns)
+    rows = []
+    for i in range(end_ns.size):
+        r = score.row(i)
+        rows.append({
+            "mu": float(plants.mu[i]), "mass_delta": float(plants.mass_delta[i]), "speed": float(plants.speed[i]),
+            "actuator_lag": float(plants.actuator_lag[i]), "sensor_delay": int(plants.sensor_delay[i]),
+            "tyre": TYRES[int(plants.pacejka[i])], "theta_constant": bool(constant[i]),
+            "kp_rule": r["kp_rule"], "ti_rule": r["ti_rule"], "crossover_rule_hz": r["crossover_rule_hz"],
+            "crossover_reduced": r["crossover_reduced"],
+            "kp_error_pct": _pct(r["kp_error"]), "ti_error_pct": _pct(r["ti_error"]), "ki_error_pct": _pct(r["ki_error"]),
+            "phase_margin_deg": r["phase_margin_deg"], "crossover_hz": r["crossover_hz"], "stable": r["stable"]})
+    return rows
 
 
 def window_table(arrays: dict) -> list[dict]:
-    """One row per published estimate: stamps, gains, applied, true Θ, R(Θ true) and relative errors [%]."""
-    g, th = arrays["gains"], arrays["theta"]
-    rows = []
+    """One row per published estimate: stamps, gains, applied, the true plant, R on it, errors [%], margins
+    achieved there, tracking, and the window's peak lateral acceleration vx·|r| / (μ g) (measured r)."""
+    g = arrays["gains"]
     if len(g["stamp_ns"]) == 0:
-        return rows
+        return []
     start_ns = np.round(g["window_start_s"] * 1e9).astype(np.int64)
-    mu, md = theta_at(th, g["stamp_ns"])
-    mu0, md0 = theta_at(th, start_ns)
-    rule = tune(mu, md, NOMINAL)
+    truth = PlantHistory(arrays["theta"])
+    scored = score_windows(truth, start_ns, g["stamp_ns"], g["kp"], g["ti"])
     y, r = arrays["yaw_rate"], arrays["reference"]
-    for i in range(len(g["stamp_ns"])):
-        inside = (th["stamp_ns"] > start_ns[i]) & (th["stamp_ns"] <= g["stamp_ns"][i])
+    ok = y["stamp_ns"] >= truth.stamp_ns[0]
+    lateral = np.full(len(y["stamp_ns"]), np.nan)           # vx·|r| / (μ g) with the plant of each sample
+    i_y = truth.index(y["stamp_ns"][ok])
+    lateral[ok] = np.abs(y["yaw_rate"][ok]) * truth.values["speed"][i_y] / (truth.values["mu"][i_y] * GRAVITY)
+    rows = []
+    for i, sc in enumerate(scored):
         sel_y = (y["stamp_ns"] >= start_ns[i]) & (y["stamp_ns"] <= g["stamp_ns"][i])
         r_at = np.interp(y["stamp_ns"][sel_y], r["stamp_ns"], r["reference"]) if len(r["stamp_ns"]) else np.nan
+        peak = float(np.nanmax(lateral[sel_y])) if sel_y.any() else math.nan
         rows.append({
             "stamp_s": g["stamp_ns"][i] * 1e-9, "window_start_s": start_ns[i] * 1e-9,
             "kp": float(g["kp"][i]), "ti": float(g["ti"][i]), "applied": bool(g["applied"][i] == 1.0),
-            "apply_at_s": float(g["apply_at_s"][i]),
-            "mu": float(mu[i]), "mass_delta": float(md[i]),
-            "theta_constant": bool(not inside.any() and mu0[i] == mu[i] and md0[i] == md[i]),
-            "kp_rule": float(rule.kp[i]), "ti_rule": float(rule.ti[i]),
-            "kp_error_pct": float((g["kp"][i] / rule.kp[i] - 1) * 100),
-            "ti_error_pct": float((g["ti"][i] / rule.ti[i] - 1) * 100),
+            "apply_at_s": float(g["apply_at_s"][i]), **sc,
+            "peak_lateral_accel_mu_g": peak,
             "tracking_rms_rad_s": float(np.sqrt(np.mean((r_at - y["yaw_rate"][sel_y]) ** 2))) if sel_y.any() else math.nan,
         })
     return rows
@@ -59,7 +81,8 @@ def summarise(arrays: dict, tuner_counts: dict | None = None, tolerance_pct: flo
     for j in range(1, len(th["stamp_ns"])):
         t = th["stamp_ns"][j] * 1e-9
         first = next((w for w in windows if w["window_start_s"] >= t - 1e-9 and w["theta_constant"]), None)
-        entry = {"time_s": t, "mu": float(th["mu"][j]), "mass_delta": float(th["mass_delta"][j]),
+        entry = {"time_s": t, **{k: float(th[k][j]) for k in ("mu", "mass_delta", "speed", "actuator_lag",
+                                                                "sensor_delay") if k in th},
                  "first_window": first}
         if first is not None:
             entry["within_tolerance"] = bool(max(abs(first["kp_error_pct"]), abs(first["ti_error_pct"])) <= tolerance_pct)
@@ -72,6 +95,10 @@ def summarise(arrays: dict, tuner_counts: dict | None = None, tolerance_pct: flo
         "windows_theta_constant_within_tolerance": sum(
             max(abs(w["kp_error_pct"]), abs(w["ti_error_pct"])) <= tolerance_pct for w in steady),
         "windows_theta_constant": len(steady),
+        # Windows of a constant plant are the scored ones; one that straddles a sudden friction drop can
+        # briefly exceed 0.5 μg (the car was driven for the old road) until the driver adapts.
+        "peak_lateral_accel_mu_g_max": max((w["peak_lateral_accel_mu_g"] for w in steady), default=None),
+        "peak_lateral_accel_mu_g_max_all_windows": max((w["peak_lateral_accel_mu_g"] for w in windows), default=None),
         "gains_applied": [{"stamp_s": s * 1e-9, "kp": kp, "ti": ti} for s, kp, ti in zip(
             arrays["gains_applied"]["stamp_ns"], arrays["gains_applied"]["kp"], arrays["gains_applied"]["ti"])],
         "tuner": tuner_counts or {},
@@ -86,7 +113,8 @@ def human_summary(summary: dict) -> str:
                  + ", ".join(f"{k} {v}" for k, v in summary["tuner"].items()))
     for c in summary["changes"]:
         f = c["first_window"]
-        head = f"t = {c['time_s']:5.1f} s  mu {c['mu']:.3g}, mass_delta {c['mass_delta']:.4g} kg:"
+        head = (f"t = {c['time_s']:5.1f} s  mu {c['mu']:.3g}, mass_delta {c['mass_delta']:.4g} kg, "
+                f"speed {c.get('speed', 20.0):.3g} m/s:")
         if f is None:
             lines.append(f"{head} no window fully after the change")
         else:
@@ -96,6 +124,9 @@ def human_summary(summary: dict) -> str:
                          f"{'within' if c['within_tolerance'] else 'OUTSIDE'} {summary['tolerance_pct']:g} %")
     lines.append(f"windows with constant Θ within {summary['tolerance_pct']:g} % of R(Θ true): "
                  f"{summary['windows_theta_constant_within_tolerance']}/{summary['windows_theta_constant']}")
+    if summary.get("peak_lateral_accel_mu_g_max") is not None:
+        lines.append(f"peak lateral acceleration vx·|r|/(μg): {summary['peak_lateral_accel_mu_g_max']:.2f} in windows of "
+                     f"constant plant, {summary['peak_lateral_accel_mu_g_max_all_windows']:.2f} in all")
     return "\n".join(lines)
 
 
@@ -115,12 +146,13 @@ def plot_run(arrays: dict, summary: dict, path) -> None:
     t_end = (y["stamp_ns"][-1] * 1e-9) if len(y["stamp_ns"]) else 0.0
     th = arrays["theta"]
     t_th = np.append(th["stamp_ns"] * 1e-9, t_end)
-    rule = tune(th["mu"], th["mass_delta"], NOMINAL)
+    truth = PlantHistory(th)
+    rule = score_gains(1.0, 1.0, truth.plants(np.arange(len(th["stamp_ns"]))))
     for a, key, label in ((ax[2], "kp", "kp"), (ax[3], "ti", "Ti [s]")):
         a.step(np.append(ga["stamp_ns"] * 1e-9, t_end), np.append(ga[key], ga[key][-1:]), where="post",
                label="in the controller")
-        a.step(t_th, np.append(getattr(rule, key), getattr(rule, key)[-1:]), where="post", ls="--", color="k",
-               label="R(Θ true)")
+        ruled = getattr(rule, f"{key}_rule")
+        a.step(t_th, np.append(ruled, ruled[-1:]), where="post", ls="--", color="k", label="R(true plant)")
         a.plot([x["stamp_s"] for x in w], [x[key] for x in w], "o", ms=4, color="C3", label="tuner estimate")
         a.set_ylabel(label)
     for a in ax:
@@ -130,7 +162,7 @@ def plot_run(arrays: dict, summary: dict, path) -> None:
     ax[0].legend(loc="upper right", fontsize=8)
     ax[2].legend(loc="upper left", fontsize=8)
     ax[3].set_xlabel("time [s]")
-    fig.suptitle("yaw_retuner demo: friction and load change, learned re-tuning")
+    fig.suptitle("yaw_retuner demo: plant changes, learned re-tuning")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from .bags import BagError, read_bag, require_topics
-from .core.rule import tune
-from .core.vehicle import NOMINAL
+from .core.plant_config import PlantHistory
 from .core.window import CHECK_SETTINGS, WindowChecks
+from .demo_report import score_windows
 from .tuning import TUNER_SETTINGS, WindowTuner
 
 __all__ = ["replay_bag", "ReplayError"]
@@ -91,10 +91,17 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
         online = {int(s): (kp, ti, ap) for s, kp, ti, ap in zip(g["stamp_ns"], g["position.kp"], g["position.ti"],
                                                                  g["position.applied"])}
     theta = bag.topics.get("/plant/theta")
-    th = theta.arrays() if theta is not None and theta.count else None
     problems = list(bag.problems)
-    if th is None:
-        problems.append("no /plant/theta: errors against R(Θ true) cannot be computed")
+    truth = None
+    if theta is not None and theta.count:
+        th = theta.arrays()
+        try:
+            truth = PlantHistory({"stamp_ns": th["stamp_ns"], **{k.removeprefix("position."): v for k, v in th.items()
+                                                                 if k.startswith("position.")}})
+        except ValueError as e:
+            problems.append(f"/plant/theta is not usable ({e}): errors against R(true plant) cannot be computed")
+    else:
+        problems.append("no /plant/theta: errors against R(true plant) cannot be computed")
 
     rows = []
     for _, stamp, name, value in _events(bag):
@@ -103,30 +110,44 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
             continue
         res = tuner.add(stamp, name, value)
         if res is not None:
-            rows.append(_row(res, online.get(res.end_ns), th))
+            rows.append(_row(res, online.get(res.end_ns)))
+    if truth is not None:
+        _score(rows, truth)
     if not rows:
         raise ReplayError(f"{path}: no complete window of {predictor.window} samples in the bag")
+    for r in rows:
+        del r["_span"]
     return {"bag": str(path), "model": predictor.path, "online_model": online_model, "hop": tuner.hop,
             "problems": problems, "windows": rows, "summary": _summary(rows, tuner.counts, len(online))}
 
 
-def _row(res, online, th) -> dict:
+def _row(res, online) -> dict:
     row = {"stamp_s": res.end_ns * 1e-9, "window_start_s": res.start_ns * 1e-9, "kp": res.kp, "ti": res.ti,
-           "rejected": res.reason, "applied": res.applied, "online_kp": None, "online_ti": None, "online_applied": None}
+           "rejected": res.reason, "applied": res.applied, "online_kp": None, "online_ti": None, "online_applied": None,
+           "_span": (res.start_ns, res.end_ns)}
     if online is not None:
         row.update(online_kp=float(online[0]), online_ti=float(online[1]), online_applied=bool(online[2] == 1.0))
-    if th is not None:
-        i0 = np.searchsorted(th["stamp_ns"], res.start_ns, side="right") - 1
-        i1 = np.searchsorted(th["stamp_ns"], res.end_ns, side="right") - 1
-        if i1 >= 0:
-            mu, md = float(th["position.mu"][i1]), float(th["position.mass_delta"][i1])
-            r = tune(mu, md, NOMINAL)
-            row.update(mu=mu, mass_delta=md, theta_constant=bool(i0 == i1), kp_rule=float(r.kp), ti_rule=float(r.ti))
-            for key, rule in (("kp", float(r.kp)), ("ti", float(r.ti))):
-                row[f"{key}_error_pct"] = (row[key] / rule - 1) * 100 if math.isfinite(row[key]) else None
-                if row[f"online_{key}"] is not None:
-                    row[f"online_{key}_error_pct"] = (row[f"online_{key}"] / rule - 1) * 100
     return row
+
+
+def _score(rows: list[dict], truth: PlantHistory) -> None:
+    """Scores each row (replayed and online gains) on the plant that ran, with the demo's helper."""
+    inside = [r for r in rows if r["_span"][1] >= truth.stamp_ns[0]]
+    if not inside:
+        return
+    start, end = np.array([r["_span"] for r in inside]).T
+    kp = np.array([r["kp"] for r in inside], float)
+    ti = np.array([r["ti"] for r in inside], float)
+    for row, sc in zip(inside, score_windows(truth, start, end, kp, ti)):
+        row.update(sc)
+    online = [r for r in inside if r["online_kp"] is not None]
+    if online:
+        start, end = np.array([r["_span"] for r in online]).T
+        scored = score_windows(truth, start, end, [r["online_kp"] for r in online], [r["online_ti"] for r in online])
+        for row, sc in zip(online, scored):
+            for key in ("kp", "ti", "ki"):
+                row[f"online_{key}_error_pct"] = sc[f"{key}_error_pct"]
+            row["online_phase_margin_deg"] = sc["phase_margin_deg"]
 
 
 def _rms(values) -> float | None:

@@ -23,7 +23,8 @@ __all__ = ["TOPICS", "TYPES", "QOS", "QOS_SENSOR", "QOS_COMMAND", "QOS_LATCHED",
 TOPICS = {
     "clock": "/clock",                       # rosgraph_msgs/Clock, lock-step only
     "yaw_rate": "/yaw_rate",                 # sensor_msgs/Imu, angular_velocity.z [rad/s]
-    "theta": "/plant/theta",                 # JointState [mu, mass_delta kg, speed m/s, noise_std rad/s]
+    "theta": "/plant/theta",                 # JointState: the ground truth, core.plant_config.TRUTH_NAMES
+    "speed": "/speed",                       # geometry_msgs/TwistStamped, twist.linear.x [m/s], measured
     "reference": "/yaw_rate_ref",            # geometry_msgs/TwistStamped, twist.angular.z [rad/s]
     "steer": "/steer",                       # JointState [steer rad]
     "gains_applied": "/controller/gains",    # JointState [kp, ti s]
@@ -35,6 +36,7 @@ TYPES = {
     "clock": "rosgraph_msgs/msg/Clock",
     "yaw_rate": "sensor_msgs/msg/Imu",
     "theta": "sensor_msgs/msg/JointState",
+    "speed": "geometry_msgs/msg/TwistStamped",
     "reference": "geometry_msgs/msg/TwistStamped",
     "steer": "sensor_msgs/msg/JointState",
     "gains_applied": "sensor_msgs/msg/JointState",
@@ -47,7 +49,7 @@ QOS_COMMAND = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, histo
 QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 QOS_CLOCK = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
-QOS = {"clock": QOS_CLOCK, "yaw_rate": QOS_SENSOR, "theta": QOS_LATCHED, "reference": QOS_COMMAND,
+QOS = {"clock": QOS_CLOCK, "yaw_rate": QOS_SENSOR, "speed": QOS_SENSOR, "theta": QOS_LATCHED, "reference": QOS_COMMAND,
        "steer": QOS_COMMAND, "gains_applied": QOS_LATCHED, "gains": QOS_COMMAND, "tuner_status": QOS_COMMAND}
 
 

@@ -91,7 +91,7 @@ class Graph:
             # spinning, so the plant cannot start yet) until each has matched its listeners.
             quiet = (cfg.record is not None) + cfg.monitor
             self._wait_matched([(self.nodes["controller"].pub_gains, quiet + (cfg.tuner is not None)),
-                                (self.nodes["plant"].pub_theta, quiet)])
+                                (self.nodes["plant"].pub_theta, quiet + 1)])     # + the reference (the driver)
         except BaseException:
             self.__exit__(None, None, None)
             raise

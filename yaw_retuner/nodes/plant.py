@@ -1,4 +1,7 @@
-"""`plant`: the digital twin as a node — publishes the measured yaw rate and its true Θ, subscribes the steer.
+"""`plant`: the plant as a node — publishes the measured yaw rate, the measured speed and the whole ground
+truth, subscribes the steer. `plant:=paper` is the paper's Euler twin; `plant:=car` the continuous car of the
+real-car family, sampled exactly, with its actuator lag, yaw-rate latency and tyres (`core.car.Cars`, the
+simulator of the E3 data set).
 
 Lock-step: sample k (stamp k·Ts) is published (and /clock every `clock_every` samples: the nodes' sim
 time then moves in steps of clock_every·Ts, while every message carries its exact sample stamp); the twin advances when the steer stamped k
@@ -6,8 +9,9 @@ arrives, then sample k+1 follows — deterministic and as fast as the graph answ
 re-sends sample k if no steer came (a dropped best-effort message must not stall the loop). Real time: a
 50 Hz timer advances with the latest steer (zero-order hold) and publishes with the wall-clock stamp.
 
-Θ changes (parameters, or the `events` list "T_S NAME VALUE") take effect from the next published sample;
-that sample's stamp is the stamp of the new Θ on /plant/theta.
+Changes (parameters, or the `events` list "T_S NAME VALUE": mu, mass_delta, speed, actuator_lag,
+sensor_delay, tyre, noise) take effect from the next published sample; that sample's stamp is the stamp
+of the new truth on /plant/theta. The state is kept, as on a moving car.
 """
 from __future__ import annotations
 
@@ -18,27 +22,37 @@ import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from geometry_msgs.msg import TwistStamped
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 
-from ..core.plant_config import NOISE_RMS_REF, PlantEvent, parse_events, snr_to_std, std_to_snr, theta_problem
+from ..core.car import ACTUATOR_LAG_RANGE, MAX_SENSOR_DELAY, MODELS, SPEED_RANGE, TYRES, Cars, Plants
 from ..core.e2 import DEFAULT_NOISE_STD
-from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU, Twin
+from ..core.plant_config import (NOISE_RMS_REF, TRUTH_NAMES, PlantEvent, parse_events, snr_to_std, std_to_snr,
+                                 theta_problem, truth_vector)
+from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU
 from .common import (MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param,
                      int_param, named_vector, ns_to_time, param_or, reject, string_param)
 from .fastcdr import named_vector_raw
 from .runner import run_node
 
-THETA_NAMES = ("mu", "mass_delta", "speed", "noise_std")
+THETA_NAMES = TRUTH_NAMES
+_PLANT_PARAMS = ("mu", "mass_delta", "speed", "actuator_lag", "sensor_delay", "tyre")
 
 
 class Plant(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("plant", **kwargs)
         self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES)
-        mu = float_param(self, "mu", NOMINAL_MU, 0.05, 3.0, "tyre-road friction coefficient")
-        md = float_param(self, "mass_delta", NOMINAL_MASS_DELTA, 0.0, 2000.0, "extra mass [kg]")
-        speed = float_param(self, "speed", NOMINAL.speed_mps, 1.0, 60.0, "longitudinal speed [m/s]")
+        self.model = string_param(self, "plant", "paper", "paper: the paper's Euler twin; car: the sampled "
+                                  "continuous car with actuator, latency and tyres (fixed at start-up)", MODELS)
+        float_param(self, "mu", NOMINAL_MU, 0.05, 3.0, "tyre-road friction coefficient")
+        float_param(self, "mass_delta", NOMINAL_MASS_DELTA, 0.0, 2000.0, "extra mass [kg]")
+        float_param(self, "speed", NOMINAL.speed_mps, *SPEED_RANGE, "longitudinal speed [m/s]")
+        float_param(self, "actuator_lag", 0.0, 0.0, 0.1, "car: steering-actuator time constant [s] (family "
+                    f"{ACTUATOR_LAG_RANGE[0]:g}-{ACTUATOR_LAG_RANGE[1]:g})")
+        int_param(self, "sensor_delay", 0, 0, MAX_SENSOR_DELAY, "car: yaw-rate latency [samples] (family 0-2)")
+        string_param(self, "tyre", "linear", "car: tyre model", TYRES)
         std = float_param(self, "noise_std", DEFAULT_NOISE_STD, 0.0, 1.0, "yaw-rate sensor noise σ [rad/s]")
         float_param(self, "noise_snr_db", min(std_to_snr(std), 200.0), -20.0, 200.0,
                     f"sets noise_std = {NOISE_RMS_REF} rad/s · 10^(−SNR/20)")
@@ -52,11 +66,8 @@ class Plant(Node):
         watchdog = float_param(self, "watchdog_s", 0.25, 0.01, 60.0, "lock-step: re-send after this wall time")
         self.declare_parameter("events", Parameter.Type.STRING_ARRAY)
         self.events: list[PlantEvent] = parse_events(param_or(self, "events", []))
-        problem = theta_problem(mu, md, speed)
-        if problem:
-            raise ValueError(problem)
         self.ts_ns = round(NOMINAL.ts_s * 1e9)
-        self.twin = Twin(mu, md, NOMINAL.with_speed(speed))
+        self.cars = Cars(self._plants({}))
         self.noise_std = std
         self.rng = np.random.default_rng(seed)
         self.k, self.finished, self.resends = 0, False, 0
@@ -68,6 +79,9 @@ class Plant(Node):
         self._imu.header.frame_id = "base_link"
         self._imu.orientation_covariance[0] = -1.0         # orientation and acceleration not provided
         self._imu.linear_acceleration_covariance[0] = -1.0
+        self.pub_speed = self.create_publisher(TwistStamped, TOPICS["speed"], QOS_SENSOR)
+        self._speed_msg = TwistStamped()
+        self._speed_msg.header.frame_id = "base_link"
         self.pub_theta = self.create_publisher(JointState, TOPICS["theta"], QOS_LATCHED)
         self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND, raw=True)
         self.add_on_set_parameters_callback(self._validate)
@@ -83,10 +97,29 @@ class Plant(Node):
             self.create_timer(NOMINAL.ts_s, self._tick)
 
     # -- parameters ---------------------------------------------------------------------------------------
+    @property
+    def plant(self) -> Plants:
+        """The plant in force (one of `Plants`)."""
+        return self.cars.plants
+
+    def _plants(self, new: dict) -> Plants:
+        """The plant the parameters describe, with `new` values over the current ones; ValueError if unusable."""
+        v = {n: new.get(n, self.get_parameter(n).value) for n in _PLANT_PARAMS}
+        if self.model == "paper":
+            if v["actuator_lag"] or v["sensor_delay"] or v["tyre"] != "linear":
+                raise ValueError("actuator_lag, sensor_delay and tyre belong to the car: start with plant:=car")
+            problem = theta_problem(v["mu"], v["mass_delta"], v["speed"])
+            if problem:
+                raise ValueError(problem)
+        return Plants.make(v["mu"], v["mass_delta"], v["speed"], v["actuator_lag"], v["sensor_delay"], v["tyre"],
+                           model=self.model)
+
     def _validate(self, params: list[Parameter]):
         new = {p.name: p.value for p in params}
         if "mode" in new and new["mode"] != self.mode:
             return reject("mode is fixed at start-up")
+        if "plant" in new and new["plant"] != self.model:
+            return reject("plant is fixed at start-up")
         if "clock_every" in new:
             return reject("clock_every is fixed at start-up")
         if "events" in new:
@@ -94,15 +127,16 @@ class Plant(Node):
                 parse_events(new["events"] or [])
             except ValueError as e:
                 return reject(str(e))
-        t = self.twin
-        problem = theta_problem(new.get("mu", t.mu), new.get("mass_delta", t.mass_delta),
-                                new.get("speed", t.params.speed_mps))
-        return reject(problem) if problem else accept()
+        try:
+            self._plants(new)
+        except ValueError as e:
+            return reject(str(e))
+        return accept()
 
     def _applied(self, params: list[Parameter]) -> None:
         for p in params:
-            if p.name in ("mu", "mass_delta", "speed", "noise_std"):
-                self._pending[p.name] = float(p.value)
+            if p.name in _PLANT_PARAMS + ("noise_std",):
+                self._pending[p.name] = p.value
             elif p.name == "noise_snr_db":
                 self._pending["noise_std"] = snr_to_std(float(p.value))
             elif p.name == "events":
@@ -111,24 +145,26 @@ class Plant(Node):
     def _apply_changes(self, t_s: float) -> None:
         while self.events and self.events[0].time_s <= t_s + 1e-12:
             ev = self.events.pop(0)
-            result = self.set_parameters([Parameter(ev.name, value=float(ev.value))])[0]
+            result = self.set_parameters([Parameter(ev.name, value=ev.value)])[0]
             if not result.successful:
                 self.get_logger().error(f"event at {ev.time_s:g} s rejected: {result.reason}")
         if not self._pending:
             return
         p, self._pending = self._pending, {}
-        self.noise_std = p.pop("noise_std", self.noise_std)
-        if "speed" in p:
-            self.twin.params = self.twin.params.with_speed(p["speed"])
-        self.twin.set_theta(p.get("mu", self.twin.mu), p.get("mass_delta", self.twin.mass_delta))
+        self.noise_std = float(p.pop("noise_std", self.noise_std))
+        if p:
+            self.cars.set_plants(self._plants({}))
         self._publish_theta()
-        self.get_logger().info(f"t = {t_s:.2f} s: mu = {self.twin.mu:g}, mass_delta = {self.twin.mass_delta:g} kg, "
-                               f"speed = {self.twin.params.speed_mps:g} m/s, noise_std = {self.noise_std:g} rad/s")
+        q = self.plant
+        self.get_logger().info(
+            f"t = {t_s:.2f} s: mu = {q.mu[0]:g}, mass_delta = {q.mass_delta[0]:g} kg, speed = {q.speed[0]:g} m/s, "
+            f"actuator_lag = {q.actuator_lag[0]:g} s, sensor_delay = {q.sensor_delay[0]}, tyre = "
+            f"{'pacejka' if q.pacejka[0] else 'linear'}, noise_std = {self.noise_std:g} rad/s")
 
     def _publish_theta(self) -> None:
-        t = self.twin
+        names, values = truth_vector(self.plant, self.noise_std)
         self.pub_theta.publish(named_vector(self.k * self.ts_ns if self.mode == "lockstep" else self._now_ns(),
-                                            THETA_NAMES, (t.mu, t.mass_delta, t.params.speed_mps, self.noise_std)))
+                                            names, values))
 
     # -- sampling -----------------------------------------------------------------------------------------
     def _now_ns(self) -> int:
@@ -139,7 +175,7 @@ class Plant(Node):
         if stamp is None:                                   # a new sample: changes first, then one noise draw
             stamp = self.k * self.ts_ns
             self._apply_changes(stamp * 1e-9)
-            self._y_meas = self.twin.yaw_rate + self.noise_std * self.rng.standard_normal()
+            self._y_meas = float(self.cars.measured()[0]) + self.noise_std * self.rng.standard_normal()
             self._stamp = stamp
         if self.mode == "lockstep" and (repeat or self.k % self.clock_every == 0):
             c = ClockMsg()
@@ -150,6 +186,10 @@ class Plant(Node):
         msg.angular_velocity.z = self._y_meas
         msg.angular_velocity_covariance[8] = self.noise_std ** 2
         self.pub_y.publish(msg)
+        speed = self._speed_msg
+        speed.header.stamp = msg.header.stamp
+        speed.twist.linear.x = float(self.plant.speed[0])
+        self.pub_speed.publish(speed)
 
     def _on_steer(self, raw: bytes) -> None:
         stamp, values = named_vector_raw(raw)
@@ -165,7 +205,7 @@ class Plant(Node):
         self._last_u = u
         if self.mode != "lockstep" or self.finished or stamp != self._stamp:
             return                                          # real time: held until the tick; or a stale repeat
-        self.twin.step(u)
+        self.cars.step(u)
         self.k += 1
         if self.duration_s > 0 and self.k * self.ts_ns >= round(self.duration_s * 1e9):
             self.finished = True
@@ -190,7 +230,7 @@ class Plant(Node):
         if self.finished:
             return
         if self._y_meas is not None:
-            self.twin.step(self._last_u)
+            self.cars.step(self._last_u)
             self.k += 1
         self._publish_sample_realtime()
         if self.duration_s > 0 and self.k * self.ts_ns >= round(self.duration_s * 1e9):
@@ -198,7 +238,7 @@ class Plant(Node):
 
     def _publish_sample_realtime(self) -> None:
         self._apply_changes(self.k * self.ts_ns * 1e-9)
-        self._y_meas = self.twin.yaw_rate + self.noise_std * self.rng.standard_normal()
+        self._y_meas = float(self.cars.measured()[0]) + self.noise_std * self.rng.standard_normal()
         self._stamp = self._now_ns()
         self._publish_sample(self._stamp)
 

@@ -1,7 +1,11 @@
 """`reference`: the driver's demand — a steer profile turned into a yaw-rate request.
 
-The request is the nominal car's steady-state yaw gain times the steer profile (DESIGN.md §7), so a
-friction or load change shows up as a tracking error the controller must remove. Lock-step: each /clock at
+The request is the nominal car's steady-state yaw gain at the current speed times the steer profile, so a
+friction or load change shows up as a tracking error the controller must remove. The driver drives
+plausibly (`max_lateral_accel`, a share of μ g; 0: off): it feels the road and its speed (from
+/plant/theta — the simulated world, not the tuner, which never reads it), scales its steering so that the
+request peaks near that share of the grip and never asks past it (`core.driver.plausible_request`, as
+the E3 data set does). Lock-step: each /clock at
 t publishes the requests of all samples up to t + lookahead (the driver profile does not depend on the
 plant, and the controller picks the request whose stamp matches its sample), so the plant may publish
 /clock less often than every sample. A repeated /clock (the plant's watchdog: the loop is waiting) re-sends
@@ -18,10 +22,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from ..core.driver import PROFILES, Driver, DriverProfile, nominal_yaw_gain
-from ..core.vehicle import NOMINAL
-from .common import MODES, QOS_CLOCK, QOS_COMMAND, TOPICS, accept, float_param, int_param, ns_to_time, reject, \
-    stamp_ns, string_param
+from sensor_msgs.msg import JointState
+
+from ..core.driver import (MAX_LATERAL_FRACTION, PROFILES, Driver, DriverProfile, nominal_yaw_gain,
+                           plausible_request, plausible_steer_rms)
+from ..core.vehicle import NOMINAL, NOMINAL_MU
+from .common import MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, TOPICS, accept, float_param, int_param, \
+    ns_to_time, reject, stamp_ns, string_param
 from .runner import run_node
 
 _PROFILE_PARAMS = ("profile", "amplitude_deg", "frequency_hz", "period_s")
@@ -37,12 +44,16 @@ class Reference(Node):
         float_param(self, "period_s", 10.0, 0.1, 1e4, "step and double-lane-change period [s]")
         self.seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the random steer")
         self.lookahead = int_param(self, "lookahead", 10, 1, 100_000, "lock-step: samples published ahead of /clock")
+        float_param(self, "max_lateral_accel", 0.4, 0.0, MAX_LATERAL_FRACTION,
+                    "plausible driving: the request peaks near this share of mu g and never passes it (0: off)")
         self.ts_ns = round(NOMINAL.ts_s * 1e9)
+        self.mu, self.speed = NOMINAL_MU, NOMINAL.speed_mps          # what the driver feels, until /plant/theta
         self.gain = nominal_yaw_gain(NOMINAL)
         self.driver = Driver(self._profile({}), NOMINAL.ts_s, np.random.default_rng(self.seed))
         self.next_k, self.last_clock = 0, None
         self.sent: dict[int, float] = {}                # recent requests by sample, for re-sending
         self.pub = self.create_publisher(TwistStamped, TOPICS["reference"], QOS_COMMAND)
+        self.create_subscription(JointState, TOPICS["theta"], self._on_theta, QOS_LATCHED)
         self._msg = TwistStamped()
         self._msg.header.frame_id = "base_link"
         self.add_on_set_parameters_callback(self._validate)
@@ -77,6 +88,24 @@ class Reference(Node):
             self.driver = Driver(self._profile({}), NOMINAL.ts_s, rng)
             self.driver.k = k
 
+    def _on_theta(self, msg: JointState) -> None:
+        table = dict(zip(msg.name, msg.position))
+        mu, speed = table.get("mu", self.mu), table.get("speed", self.speed)
+        if math.isfinite(mu) and mu > 0 and math.isfinite(speed) and speed > 0:
+            if speed != self.speed:
+                self.gain = float(nominal_yaw_gain(NOMINAL, speed))
+            self.mu, self.speed = float(mu), float(speed)
+
+    def _demand(self, steer: float) -> float:
+        """The yaw-rate request [rad/s] for the profile's steer, plausible for the road and speed felt."""
+        fraction = self.get_parameter("max_lateral_accel").value
+        if fraction <= 0:
+            return self.gain * steer
+        amplitude = math.radians(self.get_parameter("amplitude_deg").value)
+        rms = float(plausible_steer_rms(self.mu, self.speed, fraction))
+        scale = min(1.0, rms / amplitude) if amplitude > 0 else 1.0
+        return float(plausible_request(self.gain * steer * scale, self.mu, self.speed, fraction))
+
     def _request(self, stamp: int, value: float) -> None:
         msg = self._msg                                    # one message object, refilled (publish copies it)
         ns_to_time(stamp, msg.header.stamp)
@@ -97,13 +126,13 @@ class Reference(Node):
             j = self.next_k
             while self.driver.k < j:                    # keep the profile in time
                 self.driver.step()
-            value = self.gain * float(self.driver.step())
+            value = self._demand(float(self.driver.step()))
             self.sent[j] = value
             self.next_k = j + 1
             self._request(j * self.ts_ns, value)
 
     def _tick(self) -> None:
-        self._request(self.get_clock().now().nanoseconds, self.gain * float(self.driver.step()))
+        self._request(self.get_clock().now().nanoseconds, self._demand(float(self.driver.step())))
 
 
 def main(args=None) -> int:
