@@ -273,18 +273,26 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--threads", type=_positive_int, default=1)
     pr.set_defaults(func=cmd_predict)
 
-    ev = sub.add_parser("evaluate", help="the paper's Table II and Figs. 5-7 on an E1 test set",
-                        description="GB, BB, VRFT and the given models on the same test windows; writes a "
-                                    "results folder (table.md, PNG figures, JSON).")
-    ev.add_argument("--out", default="results/e1", help="results folder (default results/e1)")
+    ev = sub.add_parser("evaluate", help="the paper's Table II on E1 (default), or the sim-to-real table (--experiment e3)",
+                        description="e1: GB, BB, VRFT and the given models on the same E1 test windows (the paper's "
+                                    "Table II, Figs. 5-7). e3: every method on fresh closed-loop windows of each plant "
+                                    "group of the real-car family, scored on the true plant. Writes a results folder "
+                                    "(table.md, PNG figures, JSON).")
+    ev.add_argument("--experiment", choices=("e1", "e3"), default="e1")
+    ev.add_argument("--out", help="results folder (default results/e1 or results/e3)")
     ev.add_argument("--test", help="test set .npz (default: generate --scenarios windows with --seed)")
     ev.add_argument("--scenarios", type=_positive_int, default=1000)
     ev.add_argument("--seed", type=_nonneg_int, default=2, help="test-set seed (default 2; training uses 1)")
     ev.add_argument("--wavenet", help="WaveNet model file (row WN)")
     ev.add_argument("--wavenet-paper", help="paper-size WaveNet model file (row WN-paper)")
     ev.add_argument("--cnn", help="CNN model file (row CNN)")
-    ev.add_argument("--skip", nargs="*", default=[], choices=("gb", "bb", "vrft"), help="baselines to leave out")
-    ev.add_argument("--limit", type=_positive_int, help="use only the first N test windows")
+    ev.add_argument("--skip", nargs="*", default=[], choices=("gb", "gb-ext", "bb", "vrft"),
+                    help="baselines to leave out (gb-ext: e3 only)")
+    ev.add_argument("--limit", type=_positive_int, help="e1: use only the first N test windows")
+    ev.add_argument("--windows", type=_positive_int, default=240, help="e3: windows per plant group (default 240)")
+    ev.add_argument("--bb-windows", type=_positive_int, default=60,
+                    help="e3: of those, how many the black-box workflow (~0.3 s each) identifies (default 60)")
+    ev.add_argument("--groups", nargs="*", help="e3: only these plant groups (default: all)")
     ev.set_defaults(func=cmd_evaluate)
 
     add_runtime_parsers(sub)

@@ -5,10 +5,11 @@ torch is imported inside the commands, so `yaw-retuner rule` and `dataset` start
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
-from .cli_common import CliError
+from .cli_common import CliError, ensure_output_dir
 from .core import E1Spec, generate_e1
 from .core.datasets import DatasetError, check_writable, load_npz, save_npz
 
@@ -77,11 +78,57 @@ def cmd_predict(args) -> int:
     return 0
 
 
+def cmd_evaluate_e3(args) -> int:
+    """The sim-to-real table on the plant groups of the real-car family (yaw_retuner.sim2real)."""
+    from .learning.checkpoint import CheckpointError
+    from .resources import shipped_model
+    from .sim2real import GROUPS, METHODS, run_sim2real, write_sim2real
+    if args.test or args.wavenet_paper or args.limit:
+        raise CliError("--test, --wavenet-paper and --limit belong to --experiment e1")
+    models = {}
+    given = (("WN", args.wavenet), ("CNN", args.cnn))
+    if not any(p for _, p in given):                     # the shipped closed-loop models
+        try:
+            given = (("WN-E2", str(shipped_model("e2_wavenet.pt"))), ("CNN-E2", str(shipped_model("e2_cnn.pt"))))
+        except FileNotFoundError as e:
+            raise CliError(str(e)) from None
+    for name, path in given:
+        if path:
+            if not Path(path).is_file():
+                raise CliError(f"no such model file: {path}")
+            models[name] = path
+    methods = tuple(m for m in METHODS if m.lower() not in args.skip)
+    names = [g.name for g in GROUPS]
+    groups = GROUPS
+    if args.groups:
+        unknown = [g for g in args.groups if g not in names]
+        if unknown:
+            raise CliError(f"--groups: unknown group {unknown[0]!r} (groups: {', '.join(names)})")
+        groups = tuple(g for g in GROUPS if g.name in args.groups)
+    out = ensure_output_dir(args.out or "results/e3")
+    t0 = time.perf_counter()
+    try:
+        res = run_sim2real(args.windows, args.seed, models, methods, args.bb_windows, groups,
+                           progress=lambda name: print(f"  {name}: done ({time.perf_counter() - t0:.0f} s)",
+                                                       file=sys.stderr, flush=True))
+    except CheckpointError as e:
+        raise CliError(str(e)) from None
+    files = write_sim2real(res, out)
+    print((out / "table.md").read_text(), end="")
+    print(f"{len(groups)} groups x {args.windows} windows, {time.perf_counter() - t0:.0f} s; wrote {', '.join(files)} "
+          f"to {out}")
+    return 0
+
+
 def cmd_evaluate(args) -> int:
+    if args.experiment == "e3":
+        return cmd_evaluate_e3(args)
     from .core.experiments import spec_from_dict
     from .evaluation import evaluate, write_results
     from .learning.checkpoint import CheckpointError
-    out = Path(args.out)
+    if "gb-ext" in args.skip or args.groups is not None:
+        raise CliError("gb-ext and --groups belong to --experiment e3")
+    out = Path(args.out or "results/e1")
     if out.exists() and not out.is_dir():
         raise CliError(f"--out: {out} exists and is not a directory")
     try:

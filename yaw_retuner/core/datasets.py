@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["DatasetError", "check_writable", "save_npz", "load_npz"]
+__all__ = ["DatasetError", "check_writable", "save_npz", "load_npz", "atomic_write_text"]
 
 
 class DatasetError(ValueError):
@@ -77,3 +77,18 @@ def load_npz(path: str | os.PathLike, required: tuple[str, ...] = ()) -> tuple[d
     if missing:
         raise DatasetError(f"{path}: missing arrays {', '.join(missing)} (has {', '.join(sorted(arrays))})")
     return arrays, meta
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write a text file via a temporary file in the same directory: a reader never sees half of it."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

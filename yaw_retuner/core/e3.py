@@ -61,6 +61,7 @@ class E3Spec:
     substeps: int = 4                                              # RK4 substeps per sample (Pacejka)
     dither_amplitude_rad: float = 0.0
     steer_limit_rad: float = DEFAULT_STEER_LIMIT_RAD
+    plant_model: str = "car"                                       # "paper": the Euler twin, driven the same way
     mu_range: tuple[float, float] = MU_RANGE
     mass_delta_range: tuple[float, float] = MASS_DELTA_RANGE
     vehicle: VehicleParams = field(default_factory=lambda: NOMINAL)
@@ -101,10 +102,14 @@ def _chunk(p: dict[str, np.ndarray], child: np.random.SeedSequence, spec: E3Spec
     """Simulate one chunk of scenarios (arrays (k,)); returns its windows and labels."""
     k, n, w = len(p["mu"]), spec.window, spec.warmup
     ts = spec.vehicle.ts_s
-    true = Plants.make(p["mu"], p["mass_delta"], p["speed"], p["actuator_lag"], p["sensor_delay"], p["pacejka"])
-    loop_car = Plants.make(p["mu_loop"], p["mass_delta_loop"], p["speed"], p["actuator_lag"], p["sensor_delay"])
-    labels = tune_transfer_functions(transfer_functions(true, spec.vehicle), spec.rule)
-    in_loop = tune_transfer_functions(transfer_functions(loop_car, spec.vehicle), spec.rule)
+    model = spec.plant_model
+    true = Plants.make(p["mu"], p["mass_delta"], p["speed"], p["actuator_lag"], p["sensor_delay"], p["pacejka"],
+                       model=model)
+    loop_car = Plants.make(p["mu_loop"], p["mass_delta_loop"], p["speed"], p["actuator_lag"], p["sensor_delay"],
+                           model=model)
+    reduce = model == "car"
+    labels = tune_transfer_functions(transfer_functions(true, spec.vehicle), spec.rule, reduce=reduce)
+    in_loop = tune_transfer_functions(transfer_functions(loop_car, spec.vehicle), spec.rule, reduce=reduce)
     if not (np.all(labels.feasible) and np.all(in_loop.feasible)):
         raise ValueError("rule infeasible for part of the E3 range")
     crng = np.random.default_rng(child)
@@ -156,12 +161,14 @@ def _single_blas_thread() -> None:
 
 
 def generate_e3(scenarios: int, seed: int, spec: E3Spec = E3Spec(), progress: Callable[[int], None] | None = None,
-                workers: int = 1) -> dict[str, np.ndarray]:
+                workers: int = 1, signal_seed: int | None = None) -> dict[str, np.ndarray]:
     """Arrays u, y, y_clean, reference (M, N); kp, ti (labels), crossover_hz, crossover_reduced, kp_loop,
     ti_loop, mu, mass_delta, mu_loop, mass_delta_loop, speed, actuator_lag, sensor_delay, pacejka, request_fraction, bandwidth_hz,
     amplitude_rad (the steer rms), lateral_accel_peak (the window's peak vx·|r| / (μ g)) (M).
 
-    `workers` > 1 simulates chunks in that many processes; the result is the same.
+    `workers` > 1 simulates chunks in that many processes; the result is the same. `signal_seed` (default
+    `seed`) draws the steering and the noise: another one gives new windows of the same plants (a
+    validation experiment).
     """
     if not (isinstance(scenarios, (int, np.integer)) and scenarios > 0):
         raise ValueError(f"scenarios must be a positive integer, got {scenarios!r}")
@@ -171,7 +178,7 @@ def generate_e3(scenarios: int, seed: int, spec: E3Spec = E3Spec(), progress: Ca
     m = int(scenarios)
     params = _draw(m, seed, spec)
     bounds = [(s, min(s + _CHUNK, m)) for s in range(0, m, _CHUNK)]
-    children = np.random.SeedSequence(seed).spawn(len(bounds))
+    children = np.random.SeedSequence(seed if signal_seed is None else signal_seed).spawn(len(bounds))
     jobs = [({key: v[a:b] for key, v in params.items()}, children[c], spec) for c, (a, b) in enumerate(bounds)]
     parts = []
     if workers == 1 or len(jobs) == 1:
@@ -199,5 +206,10 @@ def check_spec(spec: E3Spec) -> None:
         raise ValueError(f"pacejka_fraction must lie in [0, 1], got {spec.pacejka_fraction}")
     if not (0 < spec.request_fraction_range[0] <= spec.request_fraction_range[1] <= spec.max_lateral_fraction):
         raise ValueError("the request's share of μ g must lie in (0, max_lateral_fraction]")
+    if spec.plant_model not in ("car", "paper"):
+        raise ValueError(f"plant_model must be car or paper, got {spec.plant_model!r}")
+    if spec.plant_model == "paper" and (spec.actuator_lag_range != (0.0, 0.0) or spec.sensor_delays != (0,)
+                                        or spec.pacejka_fraction):
+        raise ValueError("the paper's twin has no actuator lag, no latency and linear tyres")
     if not (math.isfinite(spec.noise_std) and spec.noise_std >= 0):
         raise ValueError(f"noise_std must be finite and >= 0, got {spec.noise_std}")

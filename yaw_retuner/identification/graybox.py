@@ -14,7 +14,8 @@ from scipy.signal import lfilter
 
 from ..core.vehicle import NOMINAL, VehicleParams, discrete_matrices
 
-__all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "graybox_fit"]
+__all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "graybox_fit", "CarGrayBoxFit", "CAR_THETA0",
+           "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
 _SCALE = np.array([0.1, 100.0])          # typical sizes of mu and mass_delta, for the optimiser
@@ -68,3 +69,62 @@ def graybox_fit(u: np.ndarray, y: np.ndarray, theta0: tuple[float, float] = THET
     return GrayBoxFit(mu=float(sol.x[0]), mass_delta=float(sol.x[1]),
                       rms_residual=float(np.sqrt(np.mean(sol.fun ** 2))), evaluations=int(sol.nfev),
                       converged=bool(sol.success))
+
+
+@dataclass(frozen=True)
+class CarGrayBoxFit:
+    """The extended gray-box estimate of a car of the family at its known speed."""
+
+    mu: float
+    mass_delta: float
+    actuator_lag: float          # s
+    sensor_delay: int            # samples
+    rms_residual: float
+    evaluations: int
+    converged: bool
+
+
+_CAR_SCALE = np.array([0.1, 100.0, 0.01])
+CAR_THETA0 = (0.7, 150.0, 0.015)
+
+
+def car_graybox_fit(u: np.ndarray, y: np.ndarray, speed: float, delays=(0, 1, 2), theta0=CAR_THETA0,
+                    params: VehicleParams = NOMINAL) -> CarGrayBoxFit:
+    """Output-error fit of (μ, ΔM, τ) of the sampled continuous car at the known speed, for each latency d in
+    `delays` (d is discrete: each is fitted and the best kept), with the initial state of the window estimated
+    by variable projection (every initial state of the filter z^−d N/D is a linear term).
+
+    Bounds: 0.02 ≤ μ ≤ 5, 0 ≤ ΔM ≤ 5000 kg, 0 ≤ τ ≤ 0.1 s. The model is the linear car (for Pacejka tyres,
+    its zero-slip linearisation, which plausible driving keeps it near).
+    """
+    from ..core.car import Plants, transfer_functions
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    n = len(y)
+    best = None
+    for d in delays:
+        order = 3 + d
+        basis = np.eye(order)
+
+        def model(th, d=d, order=order, basis=basis):
+            tf = transfer_functions(Plants.make(th[0], th[1], speed, th[2], d), params)
+            b = np.concatenate([np.zeros(d), tf.num[0]])
+            a = np.concatenate([tf.den[0], np.zeros(d)])
+            free = np.stack([lfilter(b, a, np.zeros(n), zi=basis[j])[0] for j in range(order)], axis=1)
+            return lfilter(b, a, u), free
+
+        def residual(th):
+            yhat, free = model(th)
+            r = y - yhat
+            coef, *_ = np.linalg.lstsq(free, r, rcond=None)
+            return r - free @ coef
+
+        sol = least_squares(residual, np.asarray(theta0, float), x_scale=_CAR_SCALE,
+                            bounds=([0.02, 0.0, 0.0], [5.0, 5000.0, 0.1]), method="trf", xtol=1e-10, ftol=1e-12,
+                            gtol=1e-12, max_nfev=200)
+        fit = CarGrayBoxFit(mu=float(sol.x[0]), mass_delta=float(sol.x[1]), actuator_lag=float(sol.x[2]),
+                            sensor_delay=int(d), rms_residual=float(np.sqrt(np.mean(sol.fun ** 2))),
+                            evaluations=int(sol.nfev), converged=bool(sol.success))
+        if best is None or fit.rms_residual < best.rms_residual:
+            best = fit
+    return best
