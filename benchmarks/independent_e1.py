@@ -1,4 +1,4 @@
-"""Score a model on E1 windows made by an independent generator written from DESIGN.md §2-3 alone.
+"""Score a model on E1 windows made by an independent generator written from docs/design.md §2-3 alone.
 
 Nothing from yaw_retuner is used to make the windows or the labels: the single-track matrices are typed
 from the paper, the PRBS is a textbook 9-bit Fibonacci LFSR (taps 9, 5), and the labels come from the

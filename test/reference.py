@@ -1,4 +1,4 @@
-"""Independent implementations for the tests, written from the paper and DESIGN.md, not from the package."""
+"""Independent implementations for the tests, written from the paper and docs/design.md, not from the package."""
 import numpy as np
 
 M0, LF, LR, JZ, CF, CR, TS = 1729.0, 1.49, 1.16, 2483.0, 1.42e5, 2.93e5, 0.02
@@ -27,7 +27,7 @@ def control_pi(kp, ti):
 
 
 def rule_via_control(mu, dm, vx=20.0, fc=3.5, pm=80.0):
-    """DESIGN §4 from python-control's frequency response of the paper's model."""
+    """docs/design.md §4 from python-control's frequency response of the paper's model."""
     import control
     wc = 2 * np.pi * fc
     p = complex(control.frequency_response(control_plant(mu, dm, vx), [wc]).complex.ravel()[0])

@@ -1,4 +1,4 @@
-"""Bags (DESIGN.md §8): our writer's bags are read by our reader, rosbags and mcap_ros2 alike,
+"""Bags (docs/design.md §8): our writer's bags are read by our reader, rosbags and mcap_ros2 alike,
 and our reader survives what a killed recorder or a cut-short copy leaves behind."""
 import array
 import dataclasses

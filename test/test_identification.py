@@ -147,3 +147,25 @@ def test_graybox_with_initial_state_on_closed_loop_windows():
         assert f.mass_delta == pytest.approx(d["mass_delta"][i], rel=1e-4, abs=1e-2)
         assert f.rms_residual < 1e-9
         assert graybox_fit(d["u"][i], d["y_clean"][i]).rms_residual > 1e-4   # x0 = 0 cannot explain it
+
+
+def test_vrft_agrees_with_pyvrft_with_the_same_reference_model_and_basis():
+    """pyvrft (Eckhard, Boeira) is an independent VRFT: same M(z), PI basis and prefilter L = M(1 − M)."""
+    import math
+
+    import scipy.signal as signal
+    import vrft
+
+    from yaw_retuner.core.e3 import generate_e3
+    from yaw_retuner.core.experiments import generate_e1
+    from yaw_retuner.identification.vrft import vrft_pi
+    ts = 0.02
+    p = 1 - 2 * math.pi * 3.5 * ts
+    td = signal.TransferFunction([1 - p], [1, -p], dt=ts)
+    lf = signal.TransferFunction([1 - p, -(1 - p)], np.convolve([1, -p], [1, -p]), dt=ts)
+    basis = [[signal.TransferFunction([1], [1], dt=ts)], [signal.TransferFunction([ts / 2, ts / 2], [1, -1], dt=ts)]]
+    e1, e3 = generate_e1(3, 5), generate_e3(3, 5)
+    for u, y in list(zip(e1["u"], e1["y"])) + list(zip(e3["u"], e3["y"])):
+        theirs = vrft.design(u[:, None], y[:, None], y[:, None], td, basis, lf).ravel()
+        ours = vrft_pi(u, y, ts)
+        np.testing.assert_allclose([ours.kp, ours.ki], theirs, rtol=1e-8)

@@ -116,3 +116,28 @@ def test_lockstep_is_deterministic(run):
     assert k >= 5
     np.testing.assert_array_equal(again["gains"]["kp"], first["gains"]["kp"][:k])
     np.testing.assert_array_equal(again["gains"]["ti"], first["gains"]["ti"][:k])
+
+
+def test_windows_of_constant_plant_stay_within_half_the_grip(run):
+    s = run["summary"]
+    assert s["windows_theta_constant"] >= 8
+    assert 0.2 < s["peak_lateral_accel_mu_g_max"] <= 0.5
+    assert all(w["peak_lateral_accel_mu_g"] <= 0.5 for w in s["windows"] if w["theta_constant"])
+
+
+def test_a_speed_change_is_scored_at_the_new_speed(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from yaw_retuner.core.car import Plants
+    from yaw_retuner.core.rule import tune_plants
+    proc = subprocess.run([sys.executable, "-m", "yaw_retuner.cli", "demo", "--out", str(tmp_path), "--duration", "12",
+                           "--event", "0 speed 25", "--no-record"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((tmp_path / "summary.json").read_text())
+    at25 = tune_plants(Plants.make(1.0, 0.0, 25.0, model="paper"))
+    assert s["windows"] and all(w["speed"] == 25.0 for w in s["windows"])
+    w = s["windows"][-1]
+    assert w["kp_rule"] == pytest.approx(float(at25.kp[0]), rel=1e-12)
+    assert w["ti_rule"] == pytest.approx(float(at25.ti[0]), rel=1e-12)
+    assert w["kp_error_pct"] == pytest.approx((w["kp"] / w["kp_rule"] - 1) * 100, rel=1e-9)

@@ -1,4 +1,4 @@
-"""The numerical core stays free of rclpy and torch (DESIGN.md §11): nodes and learning build on it."""
+"""The numerical core stays free of rclpy and torch (docs/design.md §11): nodes and learning build on it."""
 import ast
 import subprocess
 import sys

@@ -11,7 +11,7 @@ from reference import control_pi, control_plant, rule_via_control
 TABLE = [(0.3, 0.0, 20), (0.3, 300.0, 20), (1.1, 0.0, 20), (1.1, 300.0, 20), (0.7, 150.0, 20), (1.0, 0.0, 20),
          (0.55, 75.0, 20), (0.3, 0.0, 12), (1.1, 300.0, 12), (0.7, 150.0, 30), (1.1, 0.0, 35)]
 
-# Regression table: DESIGN §4 evaluated with python-control (reference.rule_via_control), 10 digits.
+# Regression table: docs/design.md §4 evaluated with python-control (reference.rule_via_control), 10 digits.
 REFERENCE = {(0.3, 0.0): (0.8016703138, 0.3872693840), (0.3, 300.0): (0.8016938501, 0.3729776010),
              (1.1, 0.0): (0.1887344102, 0.0636815657), (1.1, 300.0): (0.1884314810, 0.0625566961),
              (0.7, 150.0): (0.3168629745, 0.1149247852)}

@@ -1,4 +1,4 @@
-"""`yaw-retuner`: the command line (DESIGN.md §9). Argparse wiring only; the work lives in the library.
+"""`yaw-retuner`: the command line (docs/design.md §9). Argparse wiring only; the work lives in the library.
 
 Exit codes: 0 success, 1 a well-formed request with no answer (an infeasible tuning target),
 2 bad input (arguments, files), 130 interrupted.
@@ -218,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "of the loop the nodes run; E3: closed-loop windows of the real-car family "
                                    "(speed, actuator lag, latency, linear and Pacejka tyres, plausible driving). "
                                    "Labels R on the true plant. Same seed, same file.")
-    d.add_argument("--experiment", choices=EXPERIMENTS, required=True, help="experiment (DESIGN.md §3)")
+    d.add_argument("--experiment", choices=EXPERIMENTS, required=True, help="experiment (docs/design.md §3)")
     d.add_argument("--scenarios", type=_positive_int, required=True, help="number of windows M")
     d.add_argument("--seed", type=_nonneg_int, required=True, help="seed of the random generator")
     d.add_argument("--out", required=True, help="output .npz file (written atomically)")

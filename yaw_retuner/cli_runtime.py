@@ -83,10 +83,15 @@ def cmd_demo(args) -> int:
         raise CliError(f"--speed must lie in [10, 35] m/s, got {args.speed:g}")
     if args.plant == "paper" and (args.actuator_lag or args.sensor_delay or args.tyre != "linear"):
         raise CliError("--actuator-lag, --sensor-delay and --tyre describe the real car: add --plant car")
+    controller = {}
     try:
         parse_events(events)
         Plants.make(args.mu, args.mass_delta, args.speed, args.actuator_lag, args.sensor_delay, args.tyre,
                     model=args.plant)
+        if args.plant == "car":              # the controller starts from R of the same car on a dry, unloaded road
+            from .core.rule import tune_plants
+            g = tune_plants(Plants.make(1.0, 0.0, args.speed, args.actuator_lag, args.sensor_delay))
+            controller = {"kp": float(g.kp[0]), "ti": float(g.ti[0])}
         problem = theta_problem(args.mu, args.mass_delta, args.speed) if args.plant == "paper" else None
         if problem:
             raise ValueError(problem)
@@ -112,6 +117,7 @@ def cmd_demo(args) -> int:
                              "sensor_delay": args.sensor_delay, "tyre": args.tyre},
                       reference={"profile": "random", "seed": args.seed, "amplitude_deg": args.steer_deg,
                                  "frequency_hz": args.bandwidth_hz, "max_lateral_accel": args.max_lateral_accel},
+                      controller=controller,
                       tuner={"model": args.model, "apply_mode": args.apply_mode, "hop": args.hop})
     try:
         with Graph(cfg) as g:

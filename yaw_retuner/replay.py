@@ -7,7 +7,6 @@ another model it scores that model on the recorded drive.
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np

@@ -6,7 +6,7 @@ from pathlib import Path
 
 __all__ = ["DEFAULT_TUNER_MODEL", "shipped_model"]
 
-DEFAULT_TUNER_MODEL = "e2_wavenet.pt"      # the closed-loop WaveNet (DESIGN.md §6)
+DEFAULT_TUNER_MODEL = "e2_wavenet.pt"      # the closed-loop WaveNet (docs/design.md §6)
 
 
 def shipped_model(name: str = DEFAULT_TUNER_MODEL) -> Path:

@@ -1,4 +1,4 @@
-"""rosbag2-layout MCAP bags (DESIGN.md §8): write, read and describe, with no rclpy.
+"""rosbag2-layout MCAP bags (docs/design.md §8): write, read and describe, with no rclpy.
 
 `BagWriter` records already-serialised CDR messages the way rosbag2 Jazzy's MCAP storage plugin
 does, so `ros2 bag`, Foxglove, rosbags and mcap_ros2 read the result; `read_bag` is our own

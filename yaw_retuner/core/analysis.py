@@ -12,7 +12,6 @@ import numpy as np
 
 from .car import TransferFunctions
 from .pi import pi_frequency_response
-from .vehicle import frequency_response
 
 __all__ = ["LoopMargins", "loop_margins", "loop_margins_tf", "closed_loop_poles", "closed_loop_poles_tf",
            "twin_transfer_functions"]

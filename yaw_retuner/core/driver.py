@@ -3,7 +3,7 @@
 Profiles: "step" (a square wave of ±A steps every half period), "sine", "random" (white noise through two
 cascaded first-order low-passes at the bandwidth, scaled to rms A) and "double_lane_change" (two
 opposite one-period sine steers separated by a straight, repeated every period). The yaw-rate request
-is the nominal car's steady-state gain times the steer (DESIGN.md §7).
+is the nominal car's steady-state gain times the steer (docs/design.md §7).
 
 `Driver` is stepped one sample at a time and works on a batch of drivers at once (arrays of shape (M,)):
 the reference node uses M = 1, the E2 dataset many — the same arithmetic either way.

@@ -1,4 +1,4 @@
-"""Experiment E2 (DESIGN.md §6): closed-loop windows — the data the run-time tuner sees.
+"""Experiment E2 (docs/design.md §6): closed-loop windows — the data the run-time tuner sees.
 
 Each scenario runs the loop the nodes run: a random-steering driver → yaw-rate request (nominal steady-state
 gain) → PI with the gains currently in the loop, R(Θ') of another random car Θ' (as after a friction or

@@ -1,4 +1,4 @@
-"""Experiment E1 of DESIGN.md §3: open-loop PRBS windows of the perturbed twin, labelled by R(Θ true).
+"""Experiment E1 of docs/design.md §3: open-loop PRBS windows of the perturbed twin, labelled by R(Θ true).
 
 Draw order from one `np.random.Generator(seed)` (fixed, so a seed reproduces a file exactly, whatever the
 chunk size): mu (M), mass_delta (M), PRBS offsets (M), then N(0, 1) noise (M, N) row by row.

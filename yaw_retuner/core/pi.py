@@ -1,4 +1,4 @@
-"""Discrete PI controller: Tustin image of C(s) = kp (1 + 1/(Ti s)) (DESIGN.md §2, §5).
+"""Discrete PI controller: Tustin image of C(s) = kp (1 + 1/(Ti s)) (docs/design.md §2, §5).
 
 C(z) = kp (1 + Ts/(2 Ti) · (z + 1)/(z − 1)). The paper prints kp/(1 + 2Ti/Ts) · (z + 1)/(z + (Ts − 2Ti)/(Ts + 2Ti)),
 which is the Tustin image of kp/(1 + Ti s), a lag without integral action; we implement the PI.

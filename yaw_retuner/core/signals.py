@@ -1,4 +1,4 @@
-"""Excitation and noise signals: the maximum-length PRBS of E1 and measurement noise (DESIGN.md §3, §6)."""
+"""Excitation and noise signals: the maximum-length PRBS of E1 and measurement noise (docs/design.md §3, §6)."""
 from __future__ import annotations
 
 from functools import lru_cache

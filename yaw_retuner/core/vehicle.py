@@ -1,4 +1,4 @@
-"""Single-track (bicycle) model of the car: the digital twin of DESIGN.md §2.
+"""Single-track (bicycle) model of the car: the digital twin of docs/design.md §2.
 
 State x = [beta, r] (side-slip angle [rad], yaw rate [rad/s]), input u = front road-wheel steer [rad],
 output y = r. Forward-Euler discretisation A = I + Ts*Ac, B = Ts*Bc, as in the paper.

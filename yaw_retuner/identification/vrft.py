@@ -25,6 +25,7 @@ class VRFTFit:
     kp: float
     ti: float
     feasible: bool
+    ki: float = math.nan          # kp/Ti as identified (may be ≤ 0 where the fit is infeasible)
 
 
 def vrft_pi(u: np.ndarray, y: np.ndarray, ts_s: float = 0.02, spec: LoopShapingSpec = DEFAULT_SPEC) -> VRFTFit:
@@ -47,4 +48,4 @@ def vrft_pi(u: np.ndarray, y: np.ndarray, ts_s: float = 0.02, spec: LoopShapingS
     theta, *_ = np.linalg.lstsq(phi, u_l, rcond=None)
     kp, ki = float(theta[0]), float(theta[1])
     ok = math.isfinite(kp) and math.isfinite(ki) and kp > 0 and ki > 0
-    return VRFTFit(kp=kp, ti=kp / ki if ok else math.nan, feasible=ok)
+    return VRFTFit(kp=kp, ti=kp / ki if ok else math.nan, feasible=ok, ki=ki)

@@ -1,0 +1,40 @@
+"""The sim-to-real evaluation: the extended gray-box and the table on a few windows."""
+import json
+
+import numpy as np
+import pytest
+
+from yaw_retuner.core.car import Cars, Plants
+from yaw_retuner.core.closed_loop import run_closed_loop
+from yaw_retuner.identification.graybox import car_graybox_fit
+from yaw_retuner.sim2real import GROUPS, run_sim2real, write_sim2real
+
+
+@pytest.mark.parametrize("mu, dm, vx, tau, d", [(0.55, 120.0, 25.0, 0.018, 1), (0.9, 30.0, 12.0, 0.0, 2),
+                                                 (0.35, 260.0, 33.0, 0.027, 0)])
+def test_extended_graybox_recovers_a_noise_free_car_from_a_running_loop(mu, dm, vx, tau, d):
+    rng = np.random.default_rng(1)
+    ref = 0.05 * np.convolve(rng.standard_normal(500), np.ones(15) / 15, mode="same")[None]
+    run = run_closed_loop(Cars(Plants.make(mu, dm, vx, tau, d)), ref, 0.3, 0.3, 0.02)
+    f = car_graybox_fit(run.u[0, 250:], run.y[0, 250:], vx)              # the window starts mid-run
+    assert f.sensor_delay == d
+    assert [f.mu, f.mass_delta, f.actuator_lag] == pytest.approx([mu, dm, tau], rel=1e-4, abs=1e-6)
+
+
+def test_table_on_a_few_windows(tmp_path):
+    groups = tuple(g for g in GROUPS if g.name in ("twin 20 m/s", "latency 2", "Pacejka 1.3 μg"))
+    from yaw_retuner.resources import shipped_model
+    res = run_sim2real(4, 3, {"WN-E2": str(shipped_model("e2_wavenet.pt"))}, ("GB", "GB-ext", "BB", "VRFT"),
+                       bb_windows=1, groups=groups)
+    twin = res["groups"]["twin 20 m/s"]["methods"]
+    assert twin["GB"]["kp_rms_pct"] < 2 and twin["GB"]["within_3deg_share"] == 1.0   # the paper's GB at home
+    lat = res["groups"]["latency 2"]["methods"]
+    assert lat["GB-ext"]["pm_worst_deg"] > 75 > lat["WN-E2"]["pm_median_deg"]        # latency needs its model
+    assert lat["BB"]["windows"] == 1
+    assert not res["groups"]["Pacejka 1.3 μg"]["in_family"]
+    files = write_sim2real(res, tmp_path)
+    assert {"table.md", "results.json", "errors_kp.png", "errors_ki.png", "phase_margin.png"} <= set(files)
+    text = (tmp_path / "table.md").read_text()
+    assert "Pacejka 1.3 μg (outside the family)" in text and "| latency 2 | GB-ext |" in text
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["groups"]["latency 2"]["methods"]["GB-ext"]["windows"] == 4
