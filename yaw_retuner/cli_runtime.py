@@ -144,7 +144,10 @@ def cmd_demo(args) -> int:
         where = f"; the bag {bag} holds the session so far (closed properly)" if bag is not None and bag.exists() else ""
         print(f"yaw-retuner demo: interrupted: no summary written{where}", file=sys.stderr)
         return 130
-    summary = summarise(arrays, counts, **extra)
+    try:
+        summary = summarise(arrays, counts, **extra)
+    except ValueError as e:
+        raise CliError(f"the run cannot be scored: {e} (another graph on this ROS_DOMAIN_ID? give each its own)") from None
     tmp = out / ".summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1, allow_nan=True) + "\n")
     os.replace(tmp, out / "summary.json")

@@ -130,20 +130,20 @@ def sampled_matrices(plants: Plants, params: VehicleParams = NOMINAL) -> tuple[n
         bd[:, :2] = ts * bc
         return ad, bd
     lag = plants.actuator_lag
-    fast = lag == 0
-    if fast.any():
-        aug = np.zeros((int(fast.sum()), 3, 3))
-        aug[:, :2, :2], aug[:, :2, 2] = ac[fast], bc[fast]
+    instant = lag == 0                       # exp([[Ac, Bc], [0, 0]] Ts) = [[Ad, Bd], [0, 1]]
+    if instant.any():
+        aug = np.zeros((int(instant.sum()), 3, 3))
+        aug[:, :2, :2], aug[:, :2, 2] = ac[instant], bc[instant]
         e = expm(aug * ts)
-        ad[fast, :2, :2], bd[fast, :2] = e[:, :2, :2], e[:, :2, 2]
-    slow = ~fast
-    if slow.any():
-        tau = lag[slow]
-        aug = np.zeros((int(slow.sum()), 4, 4))
-        aug[:, :2, :2], aug[:, :2, 2] = ac[slow], bc[slow]
+        ad[instant, :2, :2], bd[instant, :2] = e[:, :2, :2], e[:, :2, 2]
+    lagged = ~instant
+    if lagged.any():
+        tau = lag[lagged]
+        aug = np.zeros((int(lagged.sum()), 4, 4))
+        aug[:, :2, :2], aug[:, :2, 2] = ac[lagged], bc[lagged]
         aug[:, 2, 2], aug[:, 2, 3] = -1.0 / tau, 1.0 / tau
         e = expm(aug * ts)
-        ad[slow], bd[slow] = e[:, :3, :3], e[:, :3, 3]
+        ad[lagged], bd[lagged] = e[:, :3, :3], e[:, :3, 3]
     return ad, bd
 
 
