@@ -120,7 +120,7 @@ def _poly_as_tf(model, ts: float):
 
 def _network(path: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from .learning.predictor import Predictor
-    p = Predictor(path, window=d["u"].shape[1])
+    p = Predictor(path, window=d["u"].shape[1], threads=1)
     p.predict(d["u"][:1], d["y"][:1])
     secs = np.empty(len(d["u"]))
     for i in range(len(d["u"])):
@@ -161,8 +161,6 @@ def run_sim2real(windows: int, seed: int, models: dict[str, str], methods=METHOD
                  groups=GROUPS, progress=None) -> dict:
     """{group: {method: figures}} plus the run's settings."""
     from threadpoolctl import threadpool_limits
-    import torch
-    torch.set_num_threads(1)
     out = {"windows_per_group": windows, "bb_windows_per_group": bb_windows, "seed": seed, "groups": {}}
     with threadpool_limits(1):
         for gi, group in enumerate(groups):

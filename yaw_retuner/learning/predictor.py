@@ -27,7 +27,12 @@ NUMPY_CHUNK = 8
 
 class Predictor:
     def __init__(self, path: str | os.PathLike, experiment: str | None = None, ts_s: float | None = None,
-                 window: int | None = None, optimise: bool = True) -> None:
+                 window: int | None = None, optimise: bool = True, threads: int | None = None) -> None:
+        """`threads`: how many threads torch may use in this process (None: leave it as it is)."""
+        if threads is not None:
+            if not (isinstance(threads, int) and 1 <= threads <= (os.cpu_count() or 1)):
+                raise ValueError(f"threads must be an integer in [1, {os.cpu_count() or 1}], got {threads!r}")
+            torch.set_num_threads(threads)
         ck = load_checkpoint(path)
         try:
             self.config = config_from_dict(ck["config"])
