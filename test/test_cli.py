@@ -115,13 +115,24 @@ def test_dataset_unwritable_paths(tmp_path):
 
 
 def test_interrupted_dataset_leaves_no_file_and_keeps_an_old_one(tmp_path):
+    import threading
     out = tmp_path / "big.npz"
     out.write_bytes(b"previous result")
+    # SIGINT as a terminal delivers it, whatever this suite inherited (a background job ignores it).
     proc = subprocess.Popen(CLI + ["dataset", "--experiment", "e1", "--scenarios", "400000", "--seed", "1",
-                                   "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
+                                   "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    err_parts = []
+    reader = threading.Thread(target=lambda: err_parts.extend(iter(lambda: proc.stderr.read(64), "")), daemon=True)
+    reader.start()
+    t0 = time.monotonic()
+    while "scenarios" not in "".join(err_parts):        # the progress bar: the generation is under way
+        assert proc.poll() is None and time.monotonic() - t0 < 60, "".join(err_parts)
+        time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    proc.wait(timeout=60)
+    reader.join(timeout=10)
+    err = "".join(err_parts)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err
     assert out.read_bytes() == b"previous result"
