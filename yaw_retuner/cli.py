@@ -257,6 +257,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--low-mass-fraction", type=_finite, default=0.0, metavar="F",
                    help="E2 with --fresh-windows: share F of the windows with ΔM from the lowest tenth of its range "
                    "(the unloaded car, an edge of the range; default 0: uniform as the spec)")
+    t.add_argument("--speed-input", choices=("none", "channel", "film"), default="none",
+                   help="models of the real-car family (e3): how the network takes the window's speed — a constant "
+                   "input channel, or FiLM scaling of every layer (default none)")
+    t.add_argument("--target", choices=("ti", "ki"), default="ti",
+                   help="the second gain the network outputs: log Ti (default) or log ki = log(kp/Ti)")
+    t.add_argument("--aux", action="store_true",
+                   help="also estimate the plant: mu, mass_delta, actuator_lag, sensor_delay (those the data has)")
+    t.add_argument("--aux-weight", type=_finite, default=0.5, help="weight of the plant estimates in the loss")
     t.add_argument("--init", metavar="MODEL", help="continue training from this model file's weights and "
                    "normalisation (same experiment); epochs are numbered after its own")
     t.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")

@@ -5,6 +5,7 @@ torch is imported inside the commands, so `yaw-retuner rule` and `dataset` start
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -27,13 +28,16 @@ def cmd_train(args) -> int:
         raise CliError(f"--out: {out} (or its checkpoint) exists; --resume continues it, --force starts over")
     if args.arch == "wavenet":
         model_cfg = WaveNetConfig(channels=args.channels or 4, interleave=not args.two_channel,
-                                  readout=args.readout, separate=args.separate)
+                                  readout=args.readout, separate=args.separate, speed_input=args.speed_input)
     else:
-        model_cfg = CNNConfig(readout="mean" if args.readout == "mean" else "flatten")
+        model_cfg = CNNConfig(readout="mean" if args.readout == "mean" else "flatten", speed_input=args.speed_input)
+    if not 0.0 <= args.aux_weight <= 100.0:
+        raise CliError(f"--aux-weight must lie in [0, 100], got {args.aux_weight:g}")
     cfg = TrainConfig(epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
                       schedule=args.schedule, fresh_windows=args.fresh_windows, threads=args.threads,
                       init_from=args.init, precision=args.precision,
-                      low_mass_fraction=args.low_mass_fraction)
+                      low_mass_fraction=args.low_mass_fraction, target=args.target, aux=args.aux,
+                      aux_weight=args.aux_weight)
     if args.init and args.resume:
         raise CliError("--init starts a continued run; --resume continues one: use one of them")
     try:
@@ -54,18 +58,20 @@ def cmd_predict(args) -> int:
         spec = meta.get("spec", {})
         # Windows made by `yaw-retuner dataset` say what they are: the model must match them.
         predictor = Predictor(args.model, experiment=spec.get("experiment"),
-                              ts_s=spec.get("vehicle", {}).get("ts_s"), window=spec.get("window"))
+                              ts_s=spec.get("vehicle", {}).get("ts_s"), window=spec.get("window"),
+                              threads=min(args.threads, os.cpu_count() or 1))
     except (DatasetError, CheckpointError) as e:
         raise CliError(str(e)) from None
-    import torch
-    torch.set_num_threads(args.threads)
+    speed = arrays.get("speed")
+    if predictor.takes_speed and speed is None:
+        raise CliError(f"{args.windows}: {args.model} was trained over speeds: the windows need `speed` (M,) [m/s]")
     t0 = time.perf_counter()
     try:
-        kp, ti = predictor.predict(arrays["u"], arrays["y"])
+        out = predictor.predict_plant(arrays["u"], arrays["y"], speed=speed if predictor.takes_speed else None)
     except NormalisationError as e:
         raise CliError(f"{args.windows}: {e}") from None
     dt = time.perf_counter() - t0
-    out = {"kp": kp, "ti": ti}
+    kp, ti = out["kp"], out["ti"]
     save_npz(args.out, out, {"model": str(args.model), "windows": str(args.windows),
                              "experiment": predictor.experiment})
     summary = {"out": str(args.out), "windows": int(len(kp)), "seconds": dt,

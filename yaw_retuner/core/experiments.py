@@ -117,7 +117,12 @@ def generator_for(d: dict, low_mass_fraction: float = 0.0) -> Callable[[int, int
     """A function (scenarios, seed) → windows of the experiment described by the metadata `d`
     (`low_mass_fraction`: E2 only, see `generate_e2`)."""
     from .e2 import E2Spec, generate_e2
+    from .e3 import E3Spec, generate_e3
     spec = spec_from_dict(d)
+    if isinstance(spec, E3Spec):
+        if low_mass_fraction:
+            raise ValueError("low_mass_fraction is an E2 option; this is an E3 experiment")
+        return lambda m, seed: generate_e3(m, seed, spec)
     if isinstance(spec, E2Spec):
         return lambda m, seed: generate_e2(m, seed, spec, low_mass_fraction=low_mass_fraction)
     if low_mass_fraction:
@@ -128,9 +133,10 @@ def generator_for(d: dict, low_mass_fraction: float = 0.0) -> Callable[[int, int
 def sign_symmetric(d: dict) -> bool:
     """Whether the experiment's windows are as likely as their mirror images (u, y) → (−u, −y).
 
-    E2 without dither is: the driver's random steer, the PI, the twin and the noise are all odd-symmetric.
+    E2 and E3 without dither are: the driver's random steer, the PI, the plant (the Pacejka tyre's force is
+    odd in the slip angle too) and the noise are all odd-symmetric.
     E1 is not (the complement of the PRBS is not a shift of it), nor is E2 with a PRBS dither. Where it
     holds, a model's estimate is averaged over a window and its mirror image (in log-gain space), which
     removes part of its error for free (measured in the README).
     """
-    return d.get("experiment") == "e2" and float(d.get("dither_amplitude_rad", 0.0)) == 0.0
+    return d.get("experiment") in ("e2", "e3") and float(d.get("dither_amplitude_rad", 0.0)) == 0.0

@@ -14,9 +14,9 @@ from ..core.experiments import sign_symmetric
 from .checkpoint import CheckpointError, load_checkpoint
 from .fastpath import NumpyWaveNet
 from .models import build_model, config_from_dict
-from .normalise import Normaliser
+from .normalise import NormalisationError, Normaliser
 
-__all__ = ["Predictor", "CheckpointError"]
+__all__ = ["Predictor", "CheckpointError", "NormalisationError"]
 
 
 # A WaveNet runs on the NumPy forward pass (fastpath.py) in chunks of this many rows: for one window it
@@ -44,7 +44,8 @@ class Predictor:
         self.model.eval()
         self._forward = self.model
         self._numpy = None
-        if optimise:
+        self.takes_speed = self.normaliser.takes_speed
+        if optimise and not self.takes_speed:          # the fast paths know the speed-free networks only
             if self.config.arch == "wavenet":
                 self._numpy = NumpyWaveNet(self.model)
             else:
@@ -78,22 +79,43 @@ class Predictor:
         except (RuntimeError, TypeError):
             return self.model
 
-    def predict(self, u: np.ndarray, y: np.ndarray, batch: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, u: np.ndarray, y: np.ndarray, batch: int = 4096, speed=None) -> tuple[np.ndarray, np.ndarray]:
         """kp, Ti (M,) for u, y of shape (M, N) or (N,) in rad and rad/s; raises NormalisationError.
 
-        For a sign-symmetric experiment (core.experiments.sign_symmetric) the estimate is the mean, in
-        log-gain space, of the estimates for the window and its mirror image.
+        A model of the real-car family needs each window's measured speed [m/s] (`speed`, (M,) or scalar);
+        one without a speed input refuses one. For a sign-symmetric experiment
+        (core.experiments.sign_symmetric) the estimate is the mean, in log-gain space, of the estimates for
+        the window and its mirror image.
         """
+        return self.normaliser.gains(self.outputs(u, y, batch, speed))
+
+    def predict_plant(self, u: np.ndarray, y: np.ndarray, speed=None, batch: int = 4096) -> dict[str, np.ndarray]:
+        """kp, ti and the model's plant estimates (mu, mass_delta, actuator_lag, sensor_delay where it has them)."""
+        z = self.outputs(u, y, batch, speed)
+        kp, ti = self.normaliser.gains(z)
+        return {"kp": kp, "ti": ti, **self.normaliser.plant(z)}
+
+    def outputs(self, u: np.ndarray, y: np.ndarray, batch: int = 4096, speed=None) -> np.ndarray:
+        """The network's standardised outputs (M, outputs)."""
         xn = self.normaliser.inputs(u, y, self.window)
+        if self.takes_speed and speed is None:
+            raise NormalisationError(f"{self.path} was trained over speeds: it needs each window's speed")
+        if not self.takes_speed and speed is not None:
+            raise NormalisationError(f"{self.path} was trained at one speed: it takes no speed")
         if self._numpy is not None:
             step = NUMPY_CHUNK // 2 if self.sign_average else NUMPY_CHUNK
-            return self.normaliser.gains(np.concatenate([self._z(xn[i:i + step], self._numpy, np.concatenate)
-                                                         for i in range(0, len(xn), step)]))
+            return np.concatenate([self._z(xn[i:i + step], self._numpy, np.concatenate)
+                                   for i in range(0, len(xn), step)])
         x = torch.from_numpy(xn)
+        v = None
+        if self.takes_speed:
+            v = torch.from_numpy(np.broadcast_to(self.normaliser.speed(speed), (len(xn),)).copy())
         with torch.inference_mode():
-            z = torch.cat([self._z(x[i:i + batch], self._forward, torch.cat)
-                           for i in range(0, len(x), batch)]).numpy()
-        return self.normaliser.gains(z)
+            if v is None:
+                return torch.cat([self._z(x[i:i + batch], self._forward, torch.cat)
+                                  for i in range(0, len(x), batch)]).numpy()
+            return torch.cat([self._z(x[i:i + batch], lambda xs, vs=v[i:i + batch]: self._forward(
+                xs, vs.repeat(len(xs) // len(vs))), torch.cat) for i in range(0, len(x), batch)]).numpy()
 
     def _z(self, x, forward, cat):
         """forward(x), or for a sign-symmetric experiment the mean of forward over x and −x."""

@@ -51,6 +51,9 @@ class TrainConfig:
     low_mass_fraction: float = 0.0    # E2 fresh windows: share drawn from the lowest tenth of the ΔM range
     precision: str | None = None      # "fp32" or "bf16" (autocast of the forward pass); None: fp32, or as
                                       # the checkpoint was trained when resuming
+    target: str = "ti"                # the second gain output: log Ti, or log ki = log(kp/Ti)
+    aux: bool = False                 # also estimate the plant (μ, ΔM, actuator lag, latency where the data has them)
+    aux_weight: float = 0.5           # weight of the plant estimates in the loss (the gains' weight is 1)
 
 
 def relative_rms_pct(true: np.ndarray, est: np.ndarray) -> float:
@@ -81,16 +84,29 @@ def _load_data(path: str) -> tuple[dict, dict]:
     return arrays, meta
 
 
+def _forward(model: nn.Module, x: torch.Tensor, v: torch.Tensor | None) -> torch.Tensor:
+    return model(x) if v is None else model(x, v)
+
+
 def _evaluate(model: nn.Module, x: torch.Tensor, kp: np.ndarray, ti: np.ndarray, norm: Normaliser,
-              batch: int = 2048, sign_average: bool = False) -> tuple[float, float]:
-    """Validation metric, computed as the Predictor estimates (incl. its sign averaging)."""
+              batch: int = 2048, sign_average: bool = False, v: torch.Tensor | None = None,
+              aux: dict | None = None) -> dict:
+    """Validation metrics, computed as the Predictor estimates (incl. its sign averaging): rms relative error
+    [%] of kp, Ti and ki = kp/Ti, and the rms error of each plant estimate (in its own unit)."""
     model.eval()
     with torch.no_grad():
-        z = torch.cat([model(x[i:i + batch]) for i in range(0, len(x), batch)]).numpy()
+        def run(xs):
+            return torch.cat([_forward(model, xs[i:i + batch], None if v is None else v[i:i + batch])
+                              for i in range(0, len(xs), batch)]).numpy()
+        z = run(x)
         if sign_average:
-            z = 0.5 * (z + torch.cat([model(-x[i:i + batch]) for i in range(0, len(x), batch)]).numpy())
+            z = 0.5 * (z + run(-x))
     kp_hat, ti_hat = norm.gains(z)
-    return relative_rms_pct(kp, kp_hat), relative_rms_pct(ti, ti_hat)
+    out = {"kp": relative_rms_pct(kp, kp_hat), "ti": relative_rms_pct(ti, ti_hat),
+           "ki": relative_rms_pct(kp / ti, kp_hat / ti_hat)}
+    for name, est in norm.plant(z).items():
+        out[f"{name}_rms"] = float(np.sqrt(np.mean((est - aux[name]) ** 2)))
+    return out
 
 
 def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False,
@@ -150,15 +166,36 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         raise TrainingError(f"model window {model_cfg.window} != dataset window {spec['window']}")
 
     tr_idx, va_idx = _split(len(arrays["kp"]), cfg.val_fraction, cfg.seed)
-    norm = Normaliser.fit(arrays["kp"][tr_idx], arrays["ti"][tr_idx], arrays["u"][tr_idx], arrays["y"][tr_idx]) \
-        if prior is None else \
-        Normaliser.from_dict(prior["normalisation"])
+    takes_speed = getattr(model_cfg, "speed_input", "none") != "none"
+    if takes_speed and "speed" not in arrays:
+        raise TrainingError(f"{data}: a model with a speed input needs windows with their speed (experiment e3)")
+    if cfg.target not in ("ti", "ki"):
+        raise TrainingError(f"target must be ti or ki, got {cfg.target!r}")
+    from .normalise import AUX_NAMES
+    aux_names = [n for n in AUX_NAMES if n in arrays] if cfg.aux else []
+    if cfg.aux and not aux_names:
+        raise TrainingError(f"{data}: --aux needs the plant in the data set (mu, mass_delta, …)")
+    if prior is None:
+        norm = Normaliser.fit(arrays["kp"][tr_idx], arrays["ti"][tr_idx], arrays["u"][tr_idx], arrays["y"][tr_idx],
+                              second=cfg.target, aux={n: arrays[n][tr_idx] for n in aux_names} or None,
+                              speed=arrays["speed"][tr_idx] if takes_speed else None)
+        model_cfg = replace(model_cfg, outputs=norm.outputs)
+    else:
+        norm = Normaliser.from_dict(prior["normalisation"])
     x_all = torch.from_numpy(norm.inputs(arrays["u"], arrays["y"], spec["window"]))
-    t_all = torch.from_numpy(norm.targets(arrays["kp"], arrays["ti"]))
+    t_all = torch.from_numpy(norm.targets(arrays["kp"], arrays["ti"], arrays))
+    v_all = torch.from_numpy(norm.speed(arrays["speed"])) if norm.takes_speed else None
     x_va, kp_va, ti_va = x_all[va_idx], arrays["kp"][va_idx], arrays["ti"][va_idx]
+    v_va = None if v_all is None else v_all[va_idx]
+    aux_va = {n: arrays[n][va_idx] for n in norm.aux}
     x_tr, t_tr = x_all[tr_idx], t_all[tr_idx]
+    v_tr = None if v_all is None else v_all[tr_idx]
+    second = "ki" if spec.get("experiment") == "e3" else "ti"        # the gain the best epoch is chosen by
+    weights = torch.tensor([1.0, 1.0] + [cfg.aux_weight] * len(norm.aux))
     bounds = {"kp": [float(arrays["kp"].min()), float(arrays["kp"].max())],
               "ti": [float(arrays["ti"].min()), float(arrays["ti"].max())]}
+    if "speed" in arrays:
+        bounds["speed"] = [float(arrays["speed"].min()), float(arrays["speed"].max())]
 
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg)
@@ -183,7 +220,6 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
     if start_epoch >= cfg.epochs:
         log(f"{out}: already trained for {start_epoch} epochs")
 
-    loss_fn = nn.MSELoss()
     gen_fresh = None
     if cfg.fresh_windows:
         from ..core.experiments import generator_for
@@ -199,7 +235,8 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         if gen_fresh is not None and epoch > 0:
             d = gen_fresh(len(tr_idx), _fresh_seed(cfg.seed, offset + epoch))
             x_tr = torch.from_numpy(norm.inputs(d["u"], d["y"], spec["window"]))
-            t_tr = torch.from_numpy(norm.targets(d["kp"], d["ti"]))
+            t_tr = torch.from_numpy(norm.targets(d["kp"], d["ti"], d))
+            v_tr = torch.from_numpy(norm.speed(d["speed"])) if norm.takes_speed else None
         model.train()
         order = torch.randperm(len(x_tr))
         total, count = 0.0, 0
@@ -208,8 +245,8 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         for i in bar:
             idx = order[i:i + cfg.batch]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-                z = model(x_tr[idx])
-            loss = loss_fn(z.float(), t_tr[idx])
+                z = _forward(model, x_tr[idx], None if v_tr is None else v_tr[idx])
+            loss = torch.mean(weights * (z.float() - t_tr[idx]) ** 2)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -219,23 +256,28 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
                 bar.set_postfix(loss=f"{total / count:.4f}")
         bar.close()
         sched.step()
-        kp_pct, ti_pct = _evaluate(model, x_va, kp_va, ti_va, norm, sign_average=sign_symmetric(spec))
+        val = _evaluate(model, x_va, kp_va, ti_va, norm, sign_average=sign_symmetric(spec), v=v_va, aux=aux_va)
+        kp_pct, ti_pct = val["kp"], val["ti"]
         dt = time.perf_counter() - t0
         elapsed += dt
         history.append({"epoch": offset + epoch + 1, "train_loss": total / count, "val_kp_pct": kp_pct,
-                        "val_ti_pct": ti_pct, "lr": opt.param_groups[0]["lr"], "seconds": dt})
-        score = kp_pct + ti_pct
+                        "val_ti_pct": ti_pct, "val_ki_pct": val["ki"], "lr": opt.param_groups[0]["lr"], "seconds": dt,
+                        **{f"val_{k}": v for k, v in val.items() if k.endswith("_rms")}})
+        score = kp_pct + val[second]
         if score < best:
             best = score
             best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
         log(f"epoch {offset + epoch + 1}/{offset + cfg.epochs}  train loss {total / count:.5f}  val rms kp {kp_pct:.3f} %  "
-            f"Ti {ti_pct:.3f} %  ({dt:.0f} s)")
-        best_entry = min(history, key=lambda h: h["val_kp_pct"] + h["val_ti_pct"])
+            f"Ti {ti_pct:.3f} %  ki {val['ki']:.3f} %" + "".join(f"  {k[:-4]} {v:.4g}" for k, v in val.items()
+                                                              if k.endswith("_rms")) + f"  ({dt:.0f} s)")
+        best_entry = min(history, key=lambda h: h["val_kp_pct"] + h.get(f"val_{second}_pct", h["val_ti_pct"]))
         common = {"model": best_weights, "config": config_to_dict(model_cfg), "normalisation": norm.to_dict(),
                   "experiment": spec, "train": asdict(cfg), "log": history, "label_bounds": bounds,
                   "dataset": {"path": str(data), "seed": meta.get("seed"), "scenarios": len(arrays["kp"])},
                   "epoch_offset": offset, "previous_log": previous_log, "previous_seconds": prev_seconds,
                   "metrics": {"val_kp_rms_pct": best_entry["val_kp_pct"], "val_ti_rms_pct": best_entry["val_ti_pct"],
+                              "val_ki_rms_pct": best_entry.get("val_ki_pct"),
+                              **{k: v for k, v in best_entry.items() if k.endswith("_rms")},
                               "best_epoch": best_entry["epoch"], "epochs": offset + epoch + 1,
                               "train_seconds": prev_seconds + elapsed,
                               "parameters": sum(p.numel() for p in model.parameters())}}

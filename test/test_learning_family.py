@@ -1,0 +1,105 @@
+"""Networks for the real-car family: the speed input (channel, FiLM), the ki target, the plant estimates."""
+import numpy as np
+import pytest
+import torch
+
+from yaw_retuner.core.datasets import save_npz
+from yaw_retuner.core.e3 import E3Spec, generate_e3
+from yaw_retuner.learning.models import CNNConfig, WaveNetConfig, build_model
+from yaw_retuner.learning.normalise import NormalisationError, Normaliser
+from yaw_retuner.learning.predictor import Predictor
+from yaw_retuner.learning.train import TrainConfig, TrainingError, train
+
+CONFIGS = [WaveNetConfig(channels=6, interleave=False, readout="mean", outputs=6),
+           CNNConfig(filters=(8, 8, 8), readout="mean", outputs=6)]
+
+
+@pytest.mark.parametrize("base", CONFIGS, ids=["wavenet", "cnn"])
+@pytest.mark.parametrize("mode", ["channel", "film"])
+def test_speed_input_shapes_and_effect(base, mode):
+    from dataclasses import replace
+    torch.manual_seed(0)
+    model = build_model(replace(base, speed_input=mode)).eval()
+    x = torch.randn(4, 2, 250)
+    v = torch.tensor([-1.0, 0.0, 1.0, 2.0])
+    out = model(x, v)
+    assert out.shape == (4, 6)
+    same_x = x[:1].expand(4, 2, 250)
+    moved = model(same_x, v)
+    if mode == "film":                          # zero-initialised: the untrained net ignores the speed
+        assert torch.allclose(moved, moved[:1].expand(4, 6))
+        with torch.no_grad():
+            model.film.map.weight.fill_(0.1)
+        moved = model(same_x, v)
+    assert not torch.allclose(moved[0], moved[3])     # the speed reaches the output
+    with pytest.raises(AssertionError, match="speed"):
+        model(x)
+
+
+def test_normaliser_ki_target_aux_and_speed_round_trip():
+    rng = np.random.default_rng(0)
+    kp, ti = rng.uniform(0.2, 0.8, 50), rng.uniform(0.05, 1.5, 50)
+    aux = {"mu": rng.uniform(0.3, 1.1, 50), "sensor_delay": rng.integers(0, 3, 50)}
+    n = Normaliser.fit(kp, ti, second="ki", aux=aux, speed=rng.uniform(10, 35, 50))
+    z = n.targets(kp, ti, aux)
+    assert z.shape == (50, 4) and abs(z[:, 1].mean()) < 1e-5 and abs(z[:, 1].std() - 1) < 1e-4
+    k2, t2 = n.gains(z)
+    np.testing.assert_allclose(k2, kp, rtol=1e-5)
+    np.testing.assert_allclose(t2, ti, rtol=1e-5)
+    np.testing.assert_allclose(n.plant(z)["mu"], aux["mu"], rtol=1e-5)
+    assert Normaliser.from_dict(n.to_dict()) == n
+    with pytest.raises(NormalisationError, match="speed"):
+        n.speed([20.0, float("nan")])
+    with pytest.raises(NormalisationError, match="plant"):
+        n.targets(kp, ti)
+    with pytest.raises(ValueError, match="second"):
+        Normaliser(0, 1, 0, 1, second="td")
+
+
+@pytest.fixture(scope="module")
+def e3_data(tmp_path_factory):
+    spec = E3Spec()
+    d = generate_e3(400, 9, spec)
+    path = tmp_path_factory.mktemp("e3") / "e3.npz"
+    save_npz(path, {k: v for k, v in d.items() if k not in ("y_clean", "reference")}, {"spec": spec.to_dict(), "seed": 9})
+    return path, d
+
+
+def test_train_a_speed_aware_model_with_plant_estimates_and_predict(e3_data, tmp_path):
+    path, d = e3_data
+    out = tmp_path / "m.pt"
+    cfg = WaveNetConfig(channels=6, interleave=False, readout="mean", speed_input="film")
+    metrics = train(str(path), str(out), cfg, TrainConfig(epochs=2, batch=64, threads=1, target="ki", aux=True),
+                    progress=False, log=lambda s: None)
+    assert {"val_ki_rms_pct", "val_mu_rms", "val_sensor_delay_rms"} <= set(metrics)
+    p = Predictor(out, experiment="e3")
+    assert p.takes_speed and p.normaliser.second == "ki" and p.normaliser.aux == (
+        "mu", "mass_delta", "actuator_lag", "sensor_delay")
+    est = p.predict_plant(d["u"][:5], d["y"][:5], speed=d["speed"][:5])
+    assert set(est) == {"kp", "ti", "mu", "mass_delta", "actuator_lag", "sensor_delay"}
+    assert all(v.shape == (5,) and np.all(np.isfinite(v)) for v in est.values())
+    kp, ti = p.predict(d["u"][:5], d["y"][:5], speed=d["speed"][:5])
+    np.testing.assert_array_equal(kp, est["kp"])
+    one = p.predict(d["u"][:1], d["y"][:1], speed=d["speed"][0])         # a scalar speed for one window
+    assert one[0][0] == pytest.approx(kp[0], rel=1e-6)
+    with pytest.raises(NormalisationError, match="speed"):
+        p.predict(d["u"][:5], d["y"][:5])
+
+
+def test_speed_models_need_speed_data_and_speed_free_models_refuse_a_speed(e3_data, tmp_path):
+    from yaw_retuner.core.experiments import E1Spec, generate_e1
+    e1 = tmp_path / "e1.npz"
+    save_npz(e1, {k: v for k, v in generate_e1(50, 1).items() if k not in ("mu", "mass_delta")},
+             {"spec": E1Spec().to_dict()})
+    with pytest.raises(TrainingError, match="speed"):
+        train(str(e1), str(tmp_path / "x.pt"), WaveNetConfig(speed_input="channel"), TrainConfig(epochs=1, threads=1),
+              progress=False, log=lambda s: None)
+    with pytest.raises(TrainingError, match="--aux"):
+        train(str(e1), str(tmp_path / "x.pt"), WaveNetConfig(), TrainConfig(epochs=1, threads=1, aux=True),
+              progress=False, log=lambda s: None)
+    path, d = e3_data
+    train(str(path), str(tmp_path / "plain.pt"), WaveNetConfig(channels=4), TrainConfig(epochs=1, threads=1),
+          progress=False, log=lambda s: None)
+    p = Predictor(tmp_path / "plain.pt")
+    with pytest.raises(NormalisationError, match="no speed"):
+        p.predict(d["u"][:2], d["y"][:2], speed=d["speed"][:2])
