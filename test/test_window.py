@@ -166,3 +166,51 @@ def test_buffer_drop_before_keeps_the_newer_samples_and_waits_for_a_full_window(
             starts.append(int(s[0] // TS))
             np.testing.assert_array_equal(u, np.arange(starts[-1], starts[-1] + 5))
     assert starts == [5, 10]
+
+
+class _SpeedModel:
+    """A stand-in predictor of the real-car family: records the speed it was given."""
+
+    window, takes_speed = 250, True
+    label_bounds = {"kp": [0.1, 1.0], "ti": [0.01, 2.0], "speed": [10.0, 35.0]}
+
+    def __init__(self):
+        self.speeds = []
+
+    def predict(self, u, y, speed=None):
+        self.speeds.append(speed)
+        return np.array([0.3]), np.array([0.2])
+
+
+def _feed(tuner, speeds, start=0):
+    rng = np.random.default_rng(1)
+    res = None
+    for k, v in enumerate(speeds):
+        stamp = (start + k) * 20_000_000
+        if v is not None:
+            tuner.add(stamp, "v", v)
+        tuner.add(stamp, "y", 0.01 * rng.standard_normal())
+        res = tuner.add(stamp, "u", 0.02 * np.sin(0.9 * (start + k)))
+    return res
+
+
+@pytest.mark.parametrize("speeds, reason", [
+    ([20.0] * 250, None),
+    ([20.0] * 240 + [None] * 10, None),                       # a few speed messages lost: the mean of the rest
+    ([20.0] * 200 + [None] * 50, "no measured speed for 50"),
+    (list(np.linspace(20.0, 21.5, 250)), "speed changes by 7.2 %"),
+    ([40.0] * 250, "outside the model's trained range"),
+])
+def test_tuner_takes_the_windows_mean_speed_and_refuses_a_varying_or_unknown_one(speeds, reason):
+    from yaw_retuner.tuning import WindowTuner
+    model = _SpeedModel()
+    tuner = WindowTuner(model, WindowChecks(min_steer_frequency_hz=0.0))
+    res = _feed(tuner, speeds)
+    assert res is not None
+    if reason is None:
+        assert res.reason is None and model.speeds == [pytest.approx(20.0)]
+    else:
+        assert res.reason is not None and reason in res.reason and model.speeds == []
+    tuner.checks = WindowChecks(min_steer_frequency_hz=0.0, max_speed_change=0.1)
+    if reason and reason.startswith("speed changes"):
+        assert _feed(tuner, list(np.linspace(20.0, 21.5, 250)), start=250).reason is None

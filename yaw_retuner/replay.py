@@ -57,6 +57,10 @@ def _events(bag) -> list[tuple]:
         raise ReplayError("/steer messages carry no 'steer' entry")
     rows = [(int(t), int(s), "y", float(v)) for t, s, v in zip(y.log_time_ns, ya["stamp_ns"], ya["angular_velocity.z"])]
     rows += [(int(t), int(s), "u", float(v)) for t, s, v in zip(u.log_time_ns, ua["stamp_ns"], ua["position.steer"])]
+    v = bag.topics.get("/speed")
+    if v is not None and v.count:
+        va = v.arrays()
+        rows += [(int(t), int(s), "v", float(x)) for t, s, x in zip(v.log_time_ns, va["stamp_ns"], va["twist.linear.x"])]
     g = bag.topics.get("/controller/gains")
     if g is not None and g.count:
         ga = g.arrays()

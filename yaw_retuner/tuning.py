@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, WindowChecks, check_estimate, check_window,
-                          relative_change, should_apply)
+from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, SpeedTrack, WindowChecks, check_estimate,
+                          check_speed, check_window, relative_change, should_apply)
 
 __all__ = ["WindowResult", "WindowTuner", "APPLY_MODES", "TUNER_SETTINGS"]
 
@@ -56,6 +56,9 @@ class WindowTuner:
         self.merge_tolerance = float(merge_tolerance)
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
         self.pairer, self.buffer = SamplePairer(), SampleBuffer(checks.window)
+        self.speeds = SpeedTrack(keep=2 * checks.window)
+        self.takes_speed = bool(getattr(predictor, "takes_speed", False))
+        self.speed_range = predictor.label_bounds.get("speed") if self.takes_speed else None
         self.current: tuple[float, float] | None = None       # gains in force in the controller
         self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0}
 
@@ -66,7 +69,11 @@ class WindowTuner:
                 **{k: float(getattr(self.checks, k)) for k in CHECK_SETTINGS}}
 
     def add(self, stamp_ns: int, name: str, value: float) -> WindowResult | None:
-        """Half a sample ("u" steer or "y" yaw rate); a WindowResult when it completes a due window."""
+        """Half a sample ("u" steer or "y" yaw rate), or the measured speed ("v"); a WindowResult when it
+        completes a due window."""
+        if name == "v":
+            self.speeds.add(stamp_ns, value)
+            return None
         sample = self.pairer.add(stamp_ns, name, value)
         if sample is None:
             return None
@@ -87,9 +94,14 @@ class WindowTuner:
         reason = check_window(stamps, u, y, self.checks)
         kp = ti = math.nan
         network_s = 0.0
+        speed = None
+        if reason is None and self.takes_speed:
+            speed, reason = check_speed(self.speeds.at(stamps), self.checks,
+                                        None if self.speed_range is None else tuple(self.speed_range),
+                                        self.bound_tolerance)
         if reason is None:
             t0 = time.perf_counter()
-            kp_a, ti_a = self.predictor.predict(u, y)
+            kp_a, ti_a = self.predictor.predict(u, y, speed=speed) if self.takes_speed else self.predictor.predict(u, y)
             network_s = time.perf_counter() - t0
             kp, ti = float(kp_a[0]), float(ti_a[0])
             reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)

@@ -15,8 +15,11 @@ import numpy as np
 
 from .pi import DEFAULT_STEER_LIMIT_RAD
 
-__all__ = ["WindowChecks", "SamplePairer", "SampleBuffer", "check_window", "check_estimate", "relative_change",
-           "should_apply", "steer_frequency_hz", "CHECK_SETTINGS"]
+__all__ = ["WindowChecks", "SamplePairer", "SampleBuffer", "SpeedTrack", "check_window", "check_speed",
+           "check_estimate", "relative_change", "should_apply", "steer_frequency_hz", "CHECK_SETTINGS",
+           "MIN_SPEED_COVERAGE"]
+
+MIN_SPEED_COVERAGE = 0.9       # share of a window's samples whose measured speed must be known
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,9 @@ class WindowChecks:
     min_steer_frequency_hz: float = 0.5
     steer_limit_rad: float = DEFAULT_STEER_LIMIT_RAD
     max_saturated_fraction: float = 0.0            # share of samples at the steer limit
+    # Models of the real-car family: the window's speed may vary by at most this share of its mean (else
+    # the plant is time-varying within the window), and must lie in the model's trained range.
+    max_speed_change: float = 0.05
 
     def __post_init__(self) -> None:
         if not (isinstance(self.window, int) and self.window >= 2):
@@ -47,6 +53,8 @@ class WindowChecks:
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
         if not (0.0 <= self.max_saturated_fraction <= 1.0):
             raise ValueError(f"max_saturated_fraction must lie in [0, 1], got {self.max_saturated_fraction!r}")
+        if not (math.isfinite(self.max_speed_change) and 0.0 <= self.max_speed_change <= 1.0):
+            raise ValueError(f"max_speed_change must lie in [0, 1], got {self.max_speed_change!r}")
 
 
 # The checks' settable fields (window and Ts come from the model).
@@ -131,6 +139,42 @@ class SampleBuffer:
         self.clear()
         for sample in kept:
             self.push(int(sample[0]), float(sample[1]), float(sample[2]))
+
+
+class SpeedTrack:
+    """The measured speed by sample stamp (it arrives on its own topic, in any order with the rest)."""
+
+    def __init__(self, keep: int) -> None:
+        self.keep = int(keep)
+        self._v: OrderedDict[int, float] = OrderedDict()
+
+    def add(self, stamp_ns: int, speed_mps: float) -> None:
+        self._v[int(stamp_ns)] = float(speed_mps)
+        while len(self._v) > self.keep:
+            self._v.popitem(last=False)
+
+    def at(self, stamps_ns: np.ndarray) -> np.ndarray:
+        """Speed at each stamp, NaN where none was received."""
+        return np.array([self._v.get(int(s), math.nan) for s in stamps_ns])
+
+
+def check_speed(speed: np.ndarray, checks: WindowChecks, trained: tuple[float, float] | None,
+                tolerance: float = 0.0) -> tuple[float, str | None]:
+    """(mean speed, None) if a window's measured speeds (NaN: not received) may be used, else (NaN, reason)."""
+    known = speed[~np.isnan(speed)]
+    if known.size < MIN_SPEED_COVERAGE * speed.size:
+        return math.nan, f"no measured speed for {speed.size - known.size} of {speed.size} samples"
+    if not np.all(np.isfinite(known)) or np.any(known <= 0):
+        return math.nan, "measured speed not finite or not > 0"
+    mean = float(np.mean(known))
+    change = float((known.max() - known.min()) / mean)
+    if change > checks.max_speed_change:
+        return math.nan, (f"speed changes by {change * 100:.1f} % within the window (limit "
+                          f"{checks.max_speed_change * 100:.3g} %): the plant is time-varying")
+    if trained is not None and not (trained[0] * (1 - tolerance) <= mean <= trained[1] * (1 + tolerance)):
+        return math.nan, (f"speed {mean:.3g} m/s outside the model's trained range [{trained[0]:.3g}, "
+                          f"{trained[1]:.3g}] m/s")
+    return mean, None
 
 
 def steer_frequency_hz(u: np.ndarray, ts_s: float) -> float:

@@ -15,6 +15,7 @@ from dataclasses import replace
 
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import TwistStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
@@ -32,7 +33,8 @@ from .runner import StartupError, run_node
 
 GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")
 _FIXED = ("model", "experiment", "window", "threads")
-_CHECK_PARAMS = ("min_steer_rms_deg", "min_steer_frequency_hz", "steer_limit_deg", "max_saturated_fraction")
+_CHECK_PARAMS = ("min_steer_rms_deg", "min_steer_frequency_hz", "steer_limit_deg", "max_saturated_fraction",
+                 "max_speed_change")
 
 
 class Tuner(Node):
@@ -56,6 +58,8 @@ class Tuner(Node):
         float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
                     "the controller's steer limit [deg]")
         float_param(self, "max_saturated_fraction", 0.0, 0.0, 1.0, "share of samples at the limit")
+        float_param(self, "max_speed_change", WindowChecks.max_speed_change, 0.0, 1.0,
+                    "models over speeds: most the measured speed may change within a window, relative to its mean")
         threads = int_param(self, "threads", 1, 1, 64, "torch threads")
         torch.set_num_threads(threads)
         try:
@@ -75,6 +79,8 @@ class Tuner(Node):
         self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR, raw=True)
         self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND, raw=True)
         self.create_subscription(JointState, TOPICS["gains_applied"], self._on_applied, QOS_LATCHED)
+        if self.core.takes_speed:                    # the measured speed, never the ground truth
+            self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, QOS_SENSOR)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
         self.get_logger().info(f"model {self.predictor.path} ({self.predictor.experiment}, "
@@ -94,7 +100,7 @@ class Tuner(Node):
         return {"min_steer_rms_rad": math.radians(v["min_steer_rms_deg"]),
                 "min_steer_frequency_hz": v["min_steer_frequency_hz"],
                 "steer_limit_rad": math.radians(v["steer_limit_deg"]),
-                "max_saturated_fraction": v["max_saturated_fraction"]}
+                "max_saturated_fraction": v["max_saturated_fraction"], "max_speed_change": v["max_speed_change"]}
 
     def _param_set(self, params: list[Parameter]) -> None:
         checks = {}
@@ -118,6 +124,9 @@ class Tuner(Node):
             return
         self.core.controller_changed(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec,
                                      (g["kp"], g["ti"]))
+
+    def _on_speed(self, msg: TwistStamped) -> None:
+        self.core.add(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, "v", msg.twist.linear.x)
 
     def _on_yaw_rate(self, raw: bytes) -> None:
         self._add(*imu_yaw_rate(raw), name="y")
