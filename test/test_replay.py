@@ -280,3 +280,41 @@ def test_demo_with_a_full_output_disk_fails_before_any_node_starts(full_filesyst
     err = capsys.readouterr().err
     assert "not writable" in err and "No space left" in err and "Traceback" not in err, err
     assert not list((full_filesystem / "out").glob("rosbag2_*"))
+
+
+def test_a_speed_model_on_the_car_uses_the_measured_speed_and_is_replayed_exactly(tmp_path):
+    """A model of the real-car family in a graph of the car: the tuner takes /speed, refuses the window in
+    which the speed changes, and the replay of the recorded bag makes the same decisions, bit for bit."""
+    from yaw_retuner.core.car import Plants
+    from yaw_retuner.core.datasets import save_npz
+    from yaw_retuner.core.e3 import E3Spec, generate_e3
+    from yaw_retuner.core.rule import tune_plants
+    from yaw_retuner.learning.models import WaveNetConfig
+    from yaw_retuner.learning.predictor import Predictor
+    from yaw_retuner.learning.train import TrainConfig, train
+    from yaw_retuner.nodes.graph import Graph, GraphConfig
+    from yaw_retuner.replay import replay_bag
+    data, model = tmp_path / "e3.npz", tmp_path / "e3.pt"
+    d = generate_e3(300, 4)
+    save_npz(data, {k: v for k, v in d.items() if k not in ("y_clean", "reference")}, {"spec": E3Spec().to_dict()})
+    train(str(data), str(model), WaveNetConfig(channels=4, interleave=False, readout="mean", speed_input="channel"),
+          TrainConfig(epochs=1, threads=1, target="ki", aux=True), progress=False, log=lambda s: None)
+    g0 = tune_plants(Plants.make(1.0, 0.0, 25.0, 0.01, 1))
+    bag = tmp_path / "bag"
+    cfg = GraphConfig(duration_s=16.0, log_level="error", record=str(bag),
+                      plant={"plant": "car", "speed": 25.0, "actuator_lag": 0.01, "sensor_delay": 1, "tyre": "pacejka",
+                             "seed": 2, "events": ["7 speed 28"]},
+                      reference={"profile": "random", "seed": 2, "frequency_hz": 1.0},
+                      controller={"kp": float(g0.kp[0]), "ti": float(g0.ti[0])},
+                      tuner={"model": str(model), "experiment": "e3", "hop": 125, "min_steer_frequency_hz": 0.0,
+                             "apply_mode": "log_only"})
+    with Graph(cfg) as g:
+        g.run(wall_timeout_s=120)
+        counts = dict(g.nodes["tuner"].counts)
+    assert counts["windows"] >= 5 and counts["published"] >= 2 and counts["rejected"] >= 1
+    r = replay_bag(bag, lambda path: Predictor(path or str(model), threads=1))
+    reasons = [w["rejected"] for w in r["windows"]]
+    assert any(x and "speed changes" in x for x in reasons)               # the window across 25 → 28 m/s
+    assert r["summary"]["identical_to_online"] and r["summary"]["matched_online"] == counts["published"]
+    speeds = {w["speed"] for w in r["windows"]}
+    assert speeds == {25.0, 28.0}                                          # scored at the speed that ran
