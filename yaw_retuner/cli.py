@@ -257,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--low-mass-fraction", type=_finite, default=0.0, metavar="F",
                    help="E2 with --fresh-windows: share F of the windows with ΔM from the lowest tenth of its range "
                    "(the unloaded car, an edge of the range; default 0: uniform as the spec)")
+    t.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="where to train (default cpu); under torchrun each process uses its local GPU (NCCL) or the "
+                   "CPU (gloo) and takes its share of every batch")
     t.add_argument("--speed-input", choices=("none", "channel", "film"), default="none",
                    help="models of the real-car family (e3): how the network takes the window's speed — a constant "
                    "input channel, or FiLM scaling of every layer (default none)")

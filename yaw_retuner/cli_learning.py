@@ -37,7 +37,7 @@ def cmd_train(args) -> int:
                       schedule=args.schedule, fresh_windows=args.fresh_windows, threads=args.threads,
                       init_from=args.init, precision=args.precision,
                       low_mass_fraction=args.low_mass_fraction, target=args.target, aux=args.aux,
-                      aux_weight=args.aux_weight)
+                      aux_weight=args.aux_weight, device=args.device)
     if args.init and args.resume:
         raise CliError("--init starts a continued run; --resume continues one: use one of them")
     try:

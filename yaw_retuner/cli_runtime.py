@@ -99,6 +99,13 @@ def cmd_demo(args) -> int:
         raise CliError(str(e)) from None
     if args.model and not os.path.isfile(args.model):
         raise CliError(f"model file {args.model} does not exist")
+    experiment = "e2"                        # the shipped tuner model's; a given model says its own
+    if args.model:
+        from .learning.checkpoint import CheckpointError, load_checkpoint
+        try:
+            experiment = str(load_checkpoint(args.model)["experiment"]["experiment"])
+        except (CheckpointError, KeyError, TypeError) as e:
+            raise CliError(f"--model: {e}") from None
     out = ensure_output_dir(args.out)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
@@ -118,7 +125,8 @@ def cmd_demo(args) -> int:
                       reference={"profile": "random", "seed": args.seed, "amplitude_deg": args.steer_deg,
                                  "frequency_hz": args.bandwidth_hz, "max_lateral_accel": args.max_lateral_accel},
                       controller=controller,
-                      tuner={"model": args.model, "apply_mode": args.apply_mode, "hop": args.hop})
+                      tuner={"model": args.model, "apply_mode": args.apply_mode, "hop": args.hop,
+                             "experiment": experiment})
     try:
         with Graph(cfg) as g:
             wall = g.run(wall_timeout_s=max(120.0, 10 * args.duration))

@@ -26,6 +26,7 @@ class LoopMargins:
     crossover_hz: np.ndarray
     stable: np.ndarray
     crossovers: np.ndarray | None = None     # how many gain crossovers the loop has (a fast car can have several)
+    crossings: tuple | None = None           # every crossover: (plant index, frequency [Hz], phase margin [deg])
 
 
 def closed_loop_poles(kp, ti, a: np.ndarray, b: np.ndarray, ts_s: float) -> np.ndarray:
@@ -125,7 +126,8 @@ def loop_margins_tf(kp, ti, tf: TransferFunctions, grid_points: int = 2000) -> L
     count = np.bincount(rows, minlength=n)
     return LoopMargins(phase_margin_deg=best_pm.reshape(shape)[()],
                        crossover_hz=(best_w / (2 * math.pi)).reshape(shape)[()],
-                       stable=stable.reshape(shape)[()], crossovers=count.reshape(shape)[()])
+                       stable=stable.reshape(shape)[()], crossovers=count.reshape(shape)[()],
+                       crossings=(rows, w / (2 * math.pi), pm))
 
 
 def loop_margins(kp, ti, a: np.ndarray, b: np.ndarray, ts_s: float, grid_points: int = 2000) -> LoopMargins:

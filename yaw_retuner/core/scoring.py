@@ -15,7 +15,10 @@ from .car import Plants, transfer_functions
 from .rule import DEFAULT_SPEC, LoopShapingSpec, tune_transfer_functions
 from .vehicle import NOMINAL, VehicleParams
 
-__all__ = ["Score", "score_gains"]
+__all__ = ["Score", "score_gains", "SPEC_TOLERANCE_DEG", "MIN_ANY_MARGIN_DEG"]
+
+SPEC_TOLERANCE_DEG = 3.0      # a gain crossover within 80 ± 3° ...
+MIN_ANY_MARGIN_DEG = 70.0     # ... and none below 70°
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,7 @@ class Score:
     crossover_hz: np.ndarray
     crossovers: np.ndarray
     stable: np.ndarray
+    meets_spec: np.ndarray | None = None  # a crossover within 80 ± 3° and none below 70° (and a stable loop)
 
     @property
     def ki_rule(self) -> np.ndarray:
@@ -60,15 +64,20 @@ def score_gains(kp, ti, plants: Plants, params: VehicleParams = NOMINAL,
     rule = tune_transfer_functions(tf, spec, reduce=plants.model == "car")
     ok = np.isfinite(kp) & np.isfinite(ti) & (kp > 0) & (ti > 0)
     pm, fc = np.full(m, np.nan), np.full(m, np.nan)
-    count, stable = np.zeros(m, np.int64), np.zeros(m, bool)
+    count, stable, meets = np.zeros(m, np.int64), np.zeros(m, bool), np.zeros(m, bool)
     if ok.any():
         idx = np.flatnonzero(ok)
         lm = loop_margins_tf(kp[idx], ti[idx], tf.subset(idx))
         pm[idx], fc[idx], count[idx], stable[idx] = lm.phase_margin_deg, lm.crossover_hz, lm.crossovers, lm.stable
+        rows, _, pms = lm.crossings
+        near = np.bincount(rows, weights=np.abs(pms - spec.phase_margin_deg) <= SPEC_TOLERANCE_DEG, minlength=idx.size)
+        low = np.bincount(rows, weights=pms < MIN_ANY_MARGIN_DEG, minlength=idx.size)
+        meets[idx] = (near > 0) & (low == 0) & lm.stable
     with np.errstate(invalid="ignore", divide="ignore"):
         kp_err = np.where(ok, kp / rule.kp - 1.0, np.nan)
         ti_err = np.where(ok, ti / rule.ti - 1.0, np.nan)
         ki_err = np.where(ok, (kp / ti) / (rule.kp / rule.ti) - 1.0, np.nan)
     return Score(kp_rule=rule.kp, ti_rule=rule.ti, crossover_rule_hz=rule.crossover_hz,
                  crossover_reduced=np.asarray(rule.crossover_reduced), kp_error=kp_err, ti_error=ti_err,
-                 ki_error=ki_err, phase_margin_deg=pm, crossover_hz=fc, crossovers=count, stable=stable)
+                 ki_error=ki_err, phase_margin_deg=pm, crossover_hz=fc, crossovers=count, stable=stable,
+                 meets_spec=meets)

@@ -51,6 +51,7 @@ class TrainConfig:
     low_mass_fraction: float = 0.0    # E2 fresh windows: share drawn from the lowest tenth of the ΔM range
     precision: str | None = None      # "fp32" or "bf16" (autocast of the forward pass); None: fp32, or as
                                       # the checkpoint was trained when resuming
+    device: str = "cpu"               # "cpu" or "cuda" (with torchrun: each process its own local GPU)
     target: str = "ti"                # the second gain output: log Ti, or log ki = log(kp/Ti)
     aux: bool = False                 # also estimate the plant (μ, ΔM, actuator lag, latency where the data has them)
     aux_weight: float = 0.5           # weight of the plant estimates in the loss (the gains' weight is 1)
@@ -84,8 +85,33 @@ def _load_data(path: str) -> tuple[dict, dict]:
     return arrays, meta
 
 
-def _forward(model: nn.Module, x: torch.Tensor, v: torch.Tensor | None) -> torch.Tensor:
+def _forward(model: nn.Module, x: torch.Tensor, v: torch.Tensor | None, device=None) -> torch.Tensor:
+    if device is not None:
+        x = x.to(device, non_blocking=True)
+        v = None if v is None else v.to(device, non_blocking=True)
     return model(x) if v is None else model(x, v)
+
+
+def _distributed(device: str) -> tuple[int, int, torch.device]:
+    """(rank, world size, device) — under torchrun (WORLD_SIZE > 1) the process group is set up here: gloo
+    on CPUs, NCCL on GPUs. Data-parallel: every process takes its share of each batch, DDP averages the
+    gradients, so the trajectory is the one-process run's (a test checks it)."""
+    import os
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if device not in ("cpu", "cuda"):
+        raise TrainingError(f"device must be cpu or cuda, got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise TrainingError("--device cuda: no CUDA device is visible to torch here (this build or machine)")
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    dev = torch.device("cuda", local) if device == "cuda" else torch.device("cpu")
+    if world == 1:
+        return 0, 1, dev
+    import torch.distributed as dist
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device == "cuda" else "gloo")
+    if device == "cuda":
+        torch.cuda.set_device(dev)
+    return dist.get_rank(), dist.get_world_size(), dev
 
 
 def _evaluate(model: nn.Module, x: torch.Tensor, kp: np.ndarray, ti: np.ndarray, norm: Normaliser,
@@ -94,9 +120,10 @@ def _evaluate(model: nn.Module, x: torch.Tensor, kp: np.ndarray, ti: np.ndarray,
     """Validation metrics, computed as the Predictor estimates (incl. its sign averaging): rms relative error
     [%] of kp, Ti and ki = kp/Ti, and the rms error of each plant estimate (in its own unit)."""
     model.eval()
+    device = next(model.parameters()).device
     with torch.no_grad():
         def run(xs):
-            return torch.cat([_forward(model, xs[i:i + batch], None if v is None else v[i:i + batch])
+            return torch.cat([_forward(model, xs[i:i + batch], None if v is None else v[i:i + batch], device).cpu()
                               for i in range(0, len(xs), batch)]).numpy()
         z = run(x)
         if sign_average:
@@ -197,11 +224,17 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
     if "speed" in arrays:
         bounds["speed"] = [float(arrays["speed"].min()), float(arrays["speed"].max())]
 
+    rank, world, device = _distributed(cfg.device)
+    if rank != 0:                                    # one voice and one writer
+        log, progress = (lambda s: None), False
+    if cfg.batch % world:
+        raise TrainingError(f"batch {cfg.batch} must divide among {world} processes")
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg)
     if init is not None:
         model.load_state_dict(init["model"])
         log(f"continuing from {cfg.init_from} (trained {offset} epochs)")
+    model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
     if cfg.schedule not in ("cosine", "constant"):
         raise TrainingError(f"schedule must be 'cosine' or 'constant', got {cfg.schedule!r}")
@@ -219,6 +252,13 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         log(f"resuming {out} at epoch {start_epoch}/{cfg.epochs} (best val {best:.3f})")
     if start_epoch >= cfg.epochs:
         log(f"{out}: already trained for {start_epoch} epochs")
+    net = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+        # The WaveNet's last residual convolution feeds nothing (the readout takes the skips): unused.
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                      find_unused_parameters=True)
+    weights = weights.to(device)
 
     gen_fresh = None
     if cfg.fresh_windows:
@@ -243,10 +283,10 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         bar = tqdm(range(0, len(order), cfg.batch), desc=f"epoch {offset + epoch + 1}/{offset + cfg.epochs}", leave=False,
                    file=sys.stderr, disable=not progress, unit="batch")
         for i in bar:
-            idx = order[i:i + cfg.batch]
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-                z = _forward(model, x_tr[idx], None if v_tr is None else v_tr[idx])
-            loss = torch.mean(weights * (z.float() - t_tr[idx]) ** 2)
+            idx = order[i:i + cfg.batch][rank::world]                  # this process's share of the batch
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+                z = _forward(net, x_tr[idx], None if v_tr is None else v_tr[idx], device)
+            loss = torch.mean(weights * (z.float() - t_tr[idx].to(device)) ** 2)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -255,6 +295,11 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
             if (i // cfg.batch) % 20 == 0:
                 bar.set_postfix(loss=f"{total / count:.4f}")
         bar.close()
+        if world > 1:                                    # the epoch's loss over every process's samples
+            import torch.distributed as dist
+            sums = torch.tensor([total, float(count)], dtype=torch.float64)
+            dist.all_reduce(sums)
+            total, count = float(sums[0]), int(sums[1])
         sched.step()
         val = _evaluate(model, x_va, kp_va, ti_va, norm, sign_average=sign_symmetric(spec), v=v_va, aux=aux_va)
         kp_pct, ti_pct = val["kp"], val["ti"]
@@ -266,7 +311,7 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
         score = kp_pct + val[second]
         if score < best:
             best = score
-            best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            best_weights = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         log(f"epoch {offset + epoch + 1}/{offset + cfg.epochs}  train loss {total / count:.5f}  val rms kp {kp_pct:.3f} %  "
             f"Ti {ti_pct:.3f} %  ki {val['ki']:.3f} %" + "".join(f"  {k[:-4]} {v:.4g}" for k, v in val.items()
                                                               if k.endswith("_rms")) + f"  ({dt:.0f} s)")
@@ -281,10 +326,15 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
                               "best_epoch": best_entry["epoch"], "epochs": offset + epoch + 1,
                               "train_seconds": prev_seconds + elapsed,
                               "parameters": sum(p.numel() for p in model.parameters())}}
-        save_checkpoint(ckpt_path, {**common, "last_model": model.state_dict(), "optimizer": opt.state_dict(),
-                                    "scheduler": sched.state_dict(),
-                                    "epoch": epoch + 1, "torch_rng": torch.get_rng_state(),
-                                    "best_val": best, "train_seconds": elapsed})
-        save_checkpoint(out, common)
+        if rank == 0:
+            last = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+            save_checkpoint(ckpt_path, {**common, "last_model": last, "optimizer": opt.state_dict(),
+                                        "scheduler": sched.state_dict(),
+                                        "epoch": epoch + 1, "torch_rng": torch.get_rng_state(),
+                                        "best_val": best, "train_seconds": elapsed})
+            save_checkpoint(out, common)
+    if world > 1:
+        import torch.distributed as dist
+        dist.barrier()
     final = load_checkpoint(out)
     return final["metrics"]

@@ -1,0 +1,109 @@
+"""Benchmark: a model of the real-car family on fresh E3 windows, per tyre model, against the rule on the true
+plant and against the extended gray-box on the same windows. Not a test: a measurement.
+
+    .venv/bin/python benchmarks/e3_accuracy.py [--model models/e3_wavenet.pt] [--windows 1000] [--seed 31]
+                                               [--graybox-windows 1000] [--json FILE]
+
+Per tyre model: rms relative error of kp, ki = kp/Ti and Ti against R of docs/design.md §13; the share of
+windows whose gains have a gain crossover within 80 ± 3° and none below 70° (and a stable loop); the plant
+estimates' accuracy; the extended gray-box (μ, ΔM, τ, d at the known speed) on the first --graybox-windows
+of the same windows and the ratio of the errors; inference per window (p50, one thread, one window at a
+time) and batched. Targets (issue "Models for the real car"): kp and ki rms ≤ 1 % each, ≥ 99 % of windows
+within the spec, inference ≤ 0.5 ms p50.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import numpy as np
+
+from yaw_retuner.core.car import Plants
+from yaw_retuner.core.e3 import E3Spec, generate_e3
+from yaw_retuner.core.scoring import score_gains
+from yaw_retuner.learning.predictor import Predictor
+
+TARGETS = {"kp_rms_pct": 1.0, "ki_rms_pct": 1.0, "meets_spec_share": 0.99, "inference_p50_ms": 0.5}
+
+
+def _rms(e) -> float:
+    e = np.asarray(e)[np.isfinite(e)]
+    return float(np.sqrt(np.mean(e * e)) * 100) if e.size else float("nan")
+
+
+def _figures(kp, ti, plants: Plants) -> dict:
+    s = score_gains(kp, ti, plants)
+    return {"kp_rms_pct": _rms(s.kp_error), "ki_rms_pct": _rms(s.ki_error), "ti_rms_pct": _rms(s.ti_error),
+            "meets_spec_share": float(np.mean(s.meets_spec)), "pm_median_deg": float(np.nanmedian(s.phase_margin_deg)),
+            "pm_worst_deg": float(np.nanmin(s.phase_margin_deg)), "unstable": int(np.sum(~s.stable))}
+
+
+def _graybox(d: dict, n: int) -> tuple[np.ndarray, np.ndarray, float]:
+    from yaw_retuner.core.car import transfer_functions
+    from yaw_retuner.core.rule import tune_transfer_functions
+    from yaw_retuner.identification.graybox import car_graybox_fit
+    kp, ti, secs = np.full(n, np.nan), np.full(n, np.nan), []
+    for i in range(n):
+        t0 = time.perf_counter()
+        f = car_graybox_fit(d["u"][i], d["y"][i], float(d["speed"][i]))
+        g = tune_transfer_functions(transfer_functions(Plants.make(f.mu, f.mass_delta, float(d["speed"][i]),
+                                                                   f.actuator_lag, f.sensor_delay)))
+        secs.append(time.perf_counter() - t0)
+        kp[i], ti[i] = g.kp[0], g.ti[0]
+    return kp, ti, float(np.median(secs))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="models/e3_wavenet.pt")
+    ap.add_argument("--windows", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=31, help="test windows' seed (training uses 21 and its fresh seeds)")
+    ap.add_argument("--graybox-windows", type=int, default=1000)
+    ap.add_argument("--json")
+    args = ap.parse_args()
+    p = Predictor(args.model, experiment="e3", threads=1)
+    out = {"model": args.model, "windows": args.windows, "seed": args.seed, "targets": TARGETS, "tyres": {}}
+    for tyre, frac in (("linear", 0.0), ("pacejka", 1.0)):
+        spec = dataclasses.replace(E3Spec(), pacejka_fraction=frac)
+        d = generate_e3(args.windows, args.seed, spec)
+        plants = Plants.make(d["mu"], d["mass_delta"], d["speed"], d["actuator_lag"], d["sensor_delay"], d["pacejka"])
+        p.predict(d["u"][:1], d["y"][:1], speed=d["speed"][:1])
+        t0 = time.perf_counter()
+        est = p.predict_plant(d["u"], d["y"], speed=d["speed"])
+        batched_ms = (time.perf_counter() - t0) / args.windows * 1e3
+        single = []
+        for i in range(min(200, args.windows)):
+            t0 = time.perf_counter()
+            p.predict(d["u"][i:i + 1], d["y"][i:i + 1], speed=d["speed"][i:i + 1])
+            single.append(time.perf_counter() - t0)
+        net = _figures(est["kp"], est["ti"], plants)
+        net.update(inference_p50_ms=float(np.median(single) * 1e3), inference_batched_ms=batched_ms)
+        net["plant"] = {k: float(np.sqrt(np.mean((est[k] - d[k]) ** 2))) for k in p.normaliser.aux}
+        if "sensor_delay" in est:
+            net["plant"]["sensor_delay_correct_share"] = float(np.mean(np.round(est["sensor_delay"]) == d["sensor_delay"]))
+        row = {"network": net}
+        n = min(args.graybox_windows, args.windows)
+        if n:
+            kp, ti, sec = _graybox(d, n)
+            gb = _figures(kp, ti, plants.subset(np.arange(n)))
+            gb["seconds_median"] = sec
+            row["graybox_ext"] = gb
+            sub = _figures(est["kp"][:n], est["ti"][:n], plants.subset(np.arange(n)))
+            row["ratio_network_to_graybox"] = {k: sub[k] / gb[k] for k in ("kp_rms_pct", "ki_rms_pct", "ti_rms_pct")}
+        out["tyres"][tyre] = row
+        print(f"{tyre}: network kp {net['kp_rms_pct']:.2f} %, ki {net['ki_rms_pct']:.2f} %, Ti {net['ti_rms_pct']:.2f} %, "
+              f"within spec {100 * net['meets_spec_share']:.1f} %, PM median {net['pm_median_deg']:.1f}°, worst "
+              f"{net['pm_worst_deg']:.1f}°, inference p50 {net['inference_p50_ms']:.3f} ms (batched "
+              f"{net['inference_batched_ms']:.3f} ms); plant {net['plant']}")
+        if n:
+            print(f"{tyre}: extended gray-box ({n} windows) kp {gb['kp_rms_pct']:.2f} %, ki {gb['ki_rms_pct']:.2f} %, "
+                  f"within spec {100 * gb['meets_spec_share']:.1f} %, {gb['seconds_median'] * 1e3:.0f} ms/window")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
