@@ -48,7 +48,7 @@ def test_demo_bag_is_read_by_rosbags_and_mcap_ros2_with_the_counts_our_reader_re
     by_mcap = {}
     for m in read_ros2_messages(str(next(bag.glob("*.mcap")))):
         by_mcap[m.channel.topic] = by_mcap.get(m.channel.topic, 0) + 1
-    assert by_mcap == {k: v[1] for k, v in mine.items()}
+    assert by_mcap == {k: v[1] for k, v in mine.items() if v[1]}      # mcap_ros2 sees no empty channel
 
 
 def test_replay_with_the_online_model_reproduces_the_online_gains_exactly(session, tmp_path):
@@ -318,3 +318,9 @@ def test_a_speed_model_on_the_car_uses_the_measured_speed_and_is_replayed_exactl
     assert r["summary"]["identical_to_online"] and r["summary"]["matched_online"] == counts["published"]
     speeds = {w["speed"] for w in r["windows"]}
     assert speeds == {25.0, 28.0}                                          # scored at the speed that ran
+    est = read_bag(bag).topics["/tuner/plant"]                             # μ̂ (road friction), ΔM̂, τ̂, d̂
+    assert est.count == counts["published"]
+    online = est.arrays()
+    replayed = [w["plant_estimate"] for w in r["windows"] if w["rejected"] is None]
+    assert [p["mu"] for p in replayed] == online["position.mu"].tolist()
+    assert set(replayed[0]) == {"mu", "mass_delta", "actuator_lag", "sensor_delay"}

@@ -177,9 +177,9 @@ class _SpeedModel:
     def __init__(self):
         self.speeds = []
 
-    def predict(self, u, y, speed=None):
+    def predict_plant(self, u, y, speed=None):
         self.speeds.append(speed)
-        return np.array([0.3]), np.array([0.2])
+        return {"kp": np.array([0.3]), "ti": np.array([0.2]), "mu": np.array([0.5])}
 
 
 def _feed(tuner, speeds, start=0):
@@ -208,7 +208,7 @@ def test_tuner_takes_the_windows_mean_speed_and_refuses_a_varying_or_unknown_one
     res = _feed(tuner, speeds)
     assert res is not None
     if reason is None:
-        assert res.reason is None and model.speeds == [pytest.approx(20.0)]
+        assert res.reason is None and model.speeds == [pytest.approx(20.0)] and res.plant == {"mu": 0.5}
     else:
         assert res.reason is not None and reason in res.reason and model.speeds == []
     tuner.checks = WindowChecks(min_steer_frequency_hz=0.0, max_speed_change=0.1)

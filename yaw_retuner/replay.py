@@ -127,7 +127,7 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
 def _row(res, online) -> dict:
     row = {"stamp_s": res.end_ns * 1e-9, "window_start_s": res.start_ns * 1e-9, "kp": res.kp, "ti": res.ti,
            "rejected": res.reason, "applied": res.applied, "online_kp": None, "online_ti": None, "online_applied": None,
-           "_span": (res.start_ns, res.end_ns)}
+           "plant_estimate": res.plant, "_span": (res.start_ns, res.end_ns)}
     if online is not None:
         row.update(online_kp=float(online[0]), online_ti=float(online[1]), online_applied=bool(online[2] == 1.0))
     return row

@@ -40,6 +40,7 @@ class WindowResult:
     apply_at_ns: int
     why: str                  # "applied", "within hysteresis", "log only" or "rejected: …"
     network_s: float
+    plant: dict | None = None  # the model's estimate of the plant (mu, mass_delta, …) where it makes one
 
 
 class WindowTuner:
@@ -99,9 +100,15 @@ class WindowTuner:
             speed, reason = check_speed(self.speeds.at(stamps), self.checks,
                                         None if self.speed_range is None else tuple(self.speed_range),
                                         self.bound_tolerance)
+        plant = None
         if reason is None:
             t0 = time.perf_counter()
-            kp_a, ti_a = self.predictor.predict(u, y, speed=speed) if self.takes_speed else self.predictor.predict(u, y)
+            if self.takes_speed:
+                est = self.predictor.predict_plant(u, y, speed=speed)
+                kp_a, ti_a = est.pop("kp"), est.pop("ti")
+                plant = {k: float(v[0]) for k, v in est.items()} or None
+            else:
+                kp_a, ti_a = self.predictor.predict(u, y)
             network_s = time.perf_counter() - t0
             kp, ti = float(kp_a[0]), float(ti_a[0])
             reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
@@ -121,4 +128,4 @@ class WindowTuner:
         self.counts["published"] += 1
         self.counts["applied"] += int(apply)
         why = "applied" if apply else ("log only" if self.apply_mode != "live" else "within hysteresis")
-        return WindowResult(int(stamps[0]), end, kp, ti, None, apply, apply_at, why, network_s)
+        return WindowResult(int(stamps[0]), end, kp, ti, None, apply, apply_at, why, network_s, plant)

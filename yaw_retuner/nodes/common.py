@@ -29,6 +29,7 @@ TOPICS = {
     "steer": "/steer",                       # JointState [steer rad]
     "gains_applied": "/controller/gains",    # JointState [kp, ti s]
     "gains": "/tuner/gains",                 # JointState [kp, ti, applied, window_start_s, apply_at_s]
+    "plant_estimate": "/tuner/plant",        # JointState [mu, mass_delta kg, actuator_lag s, sensor_delay samples]
     "tuner_status": "/tuner/status",         # diagnostic_msgs/DiagnosticArray
 }
 MODES = ("lockstep", "realtime")
@@ -41,6 +42,7 @@ TYPES = {
     "steer": "sensor_msgs/msg/JointState",
     "gains_applied": "sensor_msgs/msg/JointState",
     "gains": "sensor_msgs/msg/JointState",
+    "plant_estimate": "sensor_msgs/msg/JointState",
     "tuner_status": "diagnostic_msgs/msg/DiagnosticArray",
 }
 
@@ -50,7 +52,7 @@ QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, histor
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 QOS_CLOCK = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
 QOS = {"clock": QOS_CLOCK, "yaw_rate": QOS_SENSOR, "speed": QOS_SENSOR, "theta": QOS_LATCHED, "reference": QOS_COMMAND,
-       "steer": QOS_COMMAND, "gains_applied": QOS_LATCHED, "gains": QOS_COMMAND, "tuner_status": QOS_COMMAND}
+       "steer": QOS_COMMAND, "gains_applied": QOS_LATCHED, "gains": QOS_COMMAND, "plant_estimate": QOS_COMMAND, "tuner_status": QOS_COMMAND}
 
 
 def stamp_ns(t) -> int:

@@ -76,6 +76,7 @@ class Tuner(Node):
         self.window_s: list[float] = []         # checks + network + publishing, per window
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains"], QOS_COMMAND)
         self.pub_status = self.create_publisher(DiagnosticArray, TOPICS["tuner_status"], QOS_COMMAND)
+        self.pub_plant = self.create_publisher(JointState, TOPICS["plant_estimate"], QOS_COMMAND)
         self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR, raw=True)
         self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND, raw=True)
         self.create_subscription(JointState, TOPICS["gains_applied"], self._on_applied, QOS_LATCHED)
@@ -148,6 +149,8 @@ class Tuner(Node):
             self.inference_s.append(res.network_s)
             self.pub_gains.publish(named_vector(res.end_ns, GAIN_NAMES, (
                 res.kp, res.ti, 1.0 if res.applied else 0.0, res.start_ns * 1e-9, res.apply_at_ns * 1e-9), "tuner"))
+            if res.plant:                    # μ̂ is the road-friction estimate
+                self.pub_plant.publish(named_vector(res.end_ns, tuple(res.plant), tuple(res.plant.values()), "tuner"))
             self._status(DiagnosticStatus.OK, res.why, res.kp, res.ti)
         self.window_s.append(time.perf_counter() - t0)
 
