@@ -69,3 +69,16 @@ def test_small_batches_of_a_shipped_wavenet_match_the_pytorch_model(name):
         a, b = fast.predict(d["u"][i], d["y"][i]), eager.predict(d["u"][i], d["y"][i])
         np.testing.assert_allclose(a[0], b[0], rtol=2e-6)
         np.testing.assert_allclose(a[1], b[1], rtol=2e-6)
+
+
+def test_shipped_e3_wavenet_meets_its_recorded_metric_on_fresh_family_windows():
+    """The work-in-progress model of the real-car family (not the tuner's default yet)."""
+    from yaw_retuner.core.e3 import generate_e3
+    p = Predictor(MODELS / "e3_wavenet.pt", experiment="e3", ts_s=0.02, window=250, threads=2)
+    fresh = generate_e3(1000, seed=424_243)
+    est = p.predict_plant(fresh["u"], fresh["y"], speed=fresh["speed"])
+    rec = p.metrics
+    assert p.takes_speed and rec["epochs"] >= 1
+    assert relative_rms_pct(fresh["kp"], est["kp"]) <= 1.15 * rec["val_kp_rms_pct"]
+    assert relative_rms_pct(fresh["kp"] / fresh["ti"], est["kp"] / est["ti"]) <= 1.15 * rec["val_ki_rms_pct"]
+    assert np.sqrt(np.mean((est["mu"] - fresh["mu"]) ** 2)) <= 1.15 * rec["val_mu_rms"]
