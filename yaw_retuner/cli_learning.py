@@ -190,7 +190,14 @@ def _inspect_model(args) -> int:
     m, c = ck["metrics"], ck["config"]
     print(f"{args.file}: {c['arch']} ({m['parameters']:,} parameters), trained on {info['experiment']}")
     print("  config: " + ", ".join(f"{k}={v}" for k, v in c.items() if k != "arch"))
-    print(f"  validation rms(1 - k/k^): kp {m['val_kp_rms_pct']:.3f} %, Ti {m['val_ti_rms_pct']:.3f} % "
+    ki = f", ki {m['val_ki_rms_pct']:.3f} %" if m.get("val_ki_rms_pct") is not None else ""
+    print(f"  validation rms(1 - k/k^): kp {m['val_kp_rms_pct']:.3f} %, Ti {m['val_ti_rms_pct']:.3f} %{ki} "
           f"(best epoch {m['best_epoch']} of {m['epochs']})")
+    plant = [(k[:-4], v) for k, v in m.items() if k.endswith("_rms") and k.startswith("val_")]
+    if plant:
+        print("  plant estimates, validation rms: " + ", ".join(f"{k[4:]} {v:.4g}" for k, v in plant))
+    norm = ck.get("normalisation", {})
+    if norm.get("speed_mean") is not None:
+        print(f"  takes the window's speed; trained over {ck.get('label_bounds', {}).get('speed')} m/s")
     print(f"  training time {m['train_seconds'] / 60:.1f} min")
     return 0
