@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 
 from .car import ACTUATOR_LAG_RANGE, GRAVITY, SENSOR_DELAYS, SPEED_RANGE, Cars, Plants, transfer_functions
+from .analysis import closed_loop_poles_tf
 from .closed_loop import run_closed_loop
 from .driver import (MAX_LATERAL_FRACTION, Driver, DriverProfile, lateral_yaw_rate_limit, nominal_yaw_gain,
                      plausible_request, plausible_steer_rms)
@@ -108,8 +109,22 @@ def _chunk(p: dict[str, np.ndarray], child: np.random.SeedSequence, spec: E3Spec
     loop_car = Plants.make(p["mu_loop"], p["mass_delta_loop"], p["speed"], p["actuator_lag"], p["sensor_delay"],
                            model=model)
     reduce = model == "car"
-    labels = tune_transfer_functions(transfer_functions(true, spec.vehicle), spec.rule, reduce=reduce)
+    tf_true = transfer_functions(true, spec.vehicle)
+    labels = tune_transfer_functions(tf_true, spec.rule, reduce=reduce)
+    mu_loop, md_loop = p["mu_loop"].copy(), p["mass_delta_loop"].copy()
     in_loop = tune_transfer_functions(transfer_functions(loop_car, spec.vehicle), spec.rule, reduce=reduce)
+    # A loop that the other road's gains make unstable is no drive (measured: 1 in 41,000 windows): move that
+    # road halfway to the true one until the loop is stable (the true road's own gains always are).
+    for _ in range(12):
+        if not np.all(in_loop.feasible):
+            break
+        bad = np.max(np.abs(closed_loop_poles_tf(in_loop.kp, in_loop.ti, tf_true)), axis=1) >= 1.0
+        if not bad.any():
+            break
+        mu_loop[bad] = 0.5 * (mu_loop[bad] + p["mu"][bad])
+        md_loop[bad] = 0.5 * (md_loop[bad] + p["mass_delta"][bad])
+        loop_car = Plants.make(mu_loop, md_loop, p["speed"], p["actuator_lag"], p["sensor_delay"], model=model)
+        in_loop = tune_transfer_functions(transfer_functions(loop_car, spec.vehicle), spec.rule, reduce=reduce)
     if not (np.all(labels.feasible) and np.all(in_loop.feasible)):
         raise ValueError("rule infeasible for part of the E3 range")
     crng = np.random.default_rng(child)
@@ -148,6 +163,7 @@ def _chunk(p: dict[str, np.ndarray], child: np.random.SeedSequence, spec: E3Spec
     return {"u": cut["u"], "y": cut["y"], "y_clean": cut["y_clean"], "reference": reference[:, w:] * scale[:, None],
             "kp": labels.kp, "ti": labels.ti, "crossover_hz": labels.crossover_hz,
             "crossover_reduced": labels.crossover_reduced, "kp_loop": in_loop.kp, "ti_loop": in_loop.ti,
+            "mu_loop": mu_loop, "mass_delta_loop": md_loop,
             "amplitude_rad": steer_rms * scale, "lateral_accel_peak": peak_fraction}
 
 
@@ -196,7 +212,8 @@ def generate_e3(scenarios: int, seed: int, spec: E3Spec = E3Spec(), progress: Ca
                 if progress is not None:
                     progress(len(job[0]["mu"]))
     out = {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
-    out.update(params)
+    for key, value in params.items():                 # the drawn parameters (the loop's road as used, above)
+        out.setdefault(key, value)
     return out
 
 
