@@ -49,6 +49,7 @@ class Reference(Node):
         self.ts_ns = round(NOMINAL.ts_s * 1e9)
         self.mu, self.speed = NOMINAL_MU, NOMINAL.speed_mps          # what the driver feels, until /plant/theta
         self.gain = nominal_yaw_gain(NOMINAL)
+        self._plausible({})
         self.driver = Driver(self._profile({}), NOMINAL.ts_s, np.random.default_rng(self.seed))
         self.next_k, self.last_clock = 0, None
         self.sent: dict[int, float] = {}                # recent requests by sample, for re-sending
@@ -82,6 +83,8 @@ class Reference(Node):
         return accept()
 
     def _applied(self, params: list[Parameter]) -> None:
+        if any(p.name in ("max_lateral_accel", "amplitude_deg") for p in params):
+            self._plausible({p.name: p.value for p in params})
         if any(p.name in _PROFILE_PARAMS for p in params):
             k = self.driver.k                  # keep time and the random stream: only the shape changes
             rng = self.driver.rng if hasattr(self.driver, "rng") else np.random.default_rng(self.seed)
@@ -95,16 +98,24 @@ class Reference(Node):
             if speed != self.speed:
                 self.gain = float(nominal_yaw_gain(NOMINAL, speed))
             self.mu, self.speed = float(mu), float(speed)
+            self._plausible({})
+
+    def _plausible(self, new: dict) -> None:
+        """The steer scale and the request's limit for the road and speed felt (at changes, not per sample)."""
+        fraction = new.get("max_lateral_accel", self.get_parameter("max_lateral_accel").value)
+        amplitude = math.radians(new.get("amplitude_deg", self.get_parameter("amplitude_deg").value))
+        self._fraction = fraction
+        if fraction <= 0:
+            self._scale = 1.0
+            return
+        rms = float(plausible_steer_rms(self.mu, self.speed, fraction))
+        self._scale = min(1.0, rms / amplitude) if amplitude > 0 else 1.0
 
     def _demand(self, steer: float) -> float:
         """The yaw-rate request [rad/s] for the profile's steer, plausible for the road and speed felt."""
-        fraction = self.get_parameter("max_lateral_accel").value
-        if fraction <= 0:
+        if self._fraction <= 0:
             return self.gain * steer
-        amplitude = math.radians(self.get_parameter("amplitude_deg").value)
-        rms = float(plausible_steer_rms(self.mu, self.speed, fraction))
-        scale = min(1.0, rms / amplitude) if amplitude > 0 else 1.0
-        return float(plausible_request(self.gain * steer * scale, self.mu, self.speed, fraction))
+        return float(plausible_request(self.gain * steer * self._scale, self.mu, self.speed, self._fraction))
 
     def _request(self, stamp: int, value: float) -> None:
         msg = self._msg                                    # one message object, refilled (publish copies it)
