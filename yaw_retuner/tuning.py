@@ -75,7 +75,11 @@ class WindowTuner:
         if name == "v":
             self.speeds.add(stamp_ns, value)
             return None
+        restarts = self.pairer.restarts
         sample = self.pairer.add(stamp_ns, name, value)
+        if self.pairer.restarts != restarts:             # the plant's time started again: a new drive
+            self.buffer.clear()
+            self._last = None
         if sample is None:
             return None
         self.buffer.push(*sample)

@@ -3,7 +3,7 @@ the last N samples, the checks a window and an estimate must pass, and the hyste
 
 Stamps are integer nanoseconds (a ROS `builtin_interfaces/Time` as sec·1e9 + nanosec): pairing and gap
 checks are exact in lock-step. The tuner node is a thin ROS layer over these classes, and the bag replay
-(issue 5) will run the same ones, so online and offline windows are identical.
+runs the same ones, so online and offline windows are identical.
 """
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from .loop_state import RESTART_NS
 from .pi import DEFAULT_STEER_LIMIT_RAD
 
 __all__ = ["WindowChecks", "SamplePairer", "SampleBuffer", "SpeedTrack", "check_window", "check_speed",
@@ -69,14 +70,23 @@ class SamplePairer:
     stamps are pending; the buffer then sees a stamp gap.
     """
 
-    def __init__(self, horizon: int = 16) -> None:
+    def __init__(self, horizon: int = 16, restart_ns: int = RESTART_NS) -> None:
         self.horizon = int(horizon)
+        self.restart_ns = int(restart_ns)
         self._pending: OrderedDict[int, dict[str, float]] = OrderedDict()
         self.last_emitted: int | None = None
         self.dropped = 0
+        self.restarts = 0              # times the stamps went back by more than restart_ns
 
     def add(self, stamp_ns: int, name: str, value: float) -> tuple[int, float, float] | None:
-        """Add half a sample ("u" or "y"); return (stamp_ns, u, y) when it completes one, else None."""
+        """Add half a sample ("u" or "y"); return (stamp_ns, u, y) when it completes one, else None.
+
+        A stamp more than `restart_ns` older than the last sample emitted means the time base started
+        again (a restarted plant counts from sample 0): the pairer forgets its past and `restarts` grows."""
+        if self.last_emitted is not None and stamp_ns < self.last_emitted - self.restart_ns:
+            self._pending.clear()
+            self.last_emitted = None
+            self.restarts += 1
         if self.last_emitted is not None and stamp_ns <= self.last_emitted:
             return None                                  # a repeat (watchdog re-send) or a stale message
         entry = self._pending.setdefault(stamp_ns, {})
@@ -149,6 +159,8 @@ class SpeedTrack:
         self._v: OrderedDict[int, float] = OrderedDict()
 
     def add(self, stamp_ns: int, speed_mps: float) -> None:
+        if self._v and stamp_ns < next(reversed(self._v)) - RESTART_NS:
+            self._v.clear()                              # the time base started again
         self._v[int(stamp_ns)] = float(speed_mps)
         while len(self._v) > self.keep:
             self._v.popitem(last=False)

@@ -16,7 +16,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
                        qos_profile_sensor_data)
 from sensor_msgs.msg import JointState
 
-__all__ = ["TOPICS", "TYPES", "QOS", "QOS_SENSOR", "QOS_COMMAND", "QOS_LATCHED", "QOS_CLOCK", "MODES", "stamp_ns", "ns_to_time",
+__all__ = ["TOPICS", "TYPES", "QOS", "deep", "QOS_SENSOR", "QOS_COMMAND", "QOS_LATCHED", "QOS_CLOCK", "MODES", "stamp_ns", "ns_to_time",
            "named_vector", "read_named", "float_param", "int_param", "string_param", "param_or",
            "accept", "reject"]
 
@@ -51,6 +51,15 @@ QOS_COMMAND = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, histo
 QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 QOS_CLOCK = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
+SUBSCRIBER_DEPTH = 1000       # a window-collecting subscriber holds 4 windows: a burst (a bag played fast) fits
+
+
+def deep(qos: QoSProfile, depth: int = SUBSCRIBER_DEPTH) -> QoSProfile:
+    """The same QoS with a deeper keep-last history, for a subscriber that must not drop samples under load."""
+    return QoSProfile(depth=max(depth, qos.depth), reliability=qos.reliability, history=HistoryPolicy.KEEP_LAST,
+                      durability=qos.durability)
+
+
 QOS = {"clock": QOS_CLOCK, "yaw_rate": QOS_SENSOR, "speed": QOS_SENSOR, "theta": QOS_LATCHED, "reference": QOS_COMMAND,
        "steer": QOS_COMMAND, "gains_applied": QOS_LATCHED, "gains": QOS_COMMAND, "plant_estimate": QOS_COMMAND, "tuner_status": QOS_COMMAND}
 
@@ -75,7 +84,11 @@ def named_vector(ns: int, names: Iterable[str], values: Iterable[float], frame_i
 
 
 def read_named(msg: JointState, names: Iterable[str]) -> dict[str, float]:
-    """The labelled entries of a named vector; raises ValueError if one is missing."""
+    """The labelled entries of a named vector; raises ValueError if one is missing or names and values
+    do not pair up."""
+    if len(msg.name) != len(msg.position):
+        raise ValueError(f"message has {len(msg.name)} names ({', '.join(msg.name) or 'none'}) but "
+                         f"{len(msg.position)} values")
     table = dict(zip(msg.name, msg.position))
     missing = [n for n in names if n not in table]
     if missing:

@@ -6,17 +6,26 @@ not stepped twice); in real time the latest request is used. New gains come from
 those marked applied, at the sample their `apply_at_s` names) or from `ros2 param set` (next sample); both
 are validated, a bad one is logged and the last good gains stay. The swap is bumpless in kp and Ti
 (core.pi.PIController). The controller never waits for the tuner: if the tuner dies, the loop goes on.
+
+Every field of a gains message is range-checked (an apply time beyond `max_apply_ahead_s` of the loop's
+time is refused; at most MAX_SCHEDULED swaps wait at once), a yaw-rate sample stamped more than
+`max_stamp_skew_s` from the node's clock is refused with a log line, and a stamp far behind the last one
+answered (a restarted plant counts from 0 again) restarts the PI's state at the gains in force. Those gains
+are kept in `<state_dir>/controller.yaml` (a ROS parameter file), and a restarted controller resumes at them.
 """
 from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 
 from geometry_msgs.msg import TwistStamped
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
 
+from ..core.loop_state import GainStore, Timeline, default_state_dir, stamp_problem
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
 from ..core.rule import tune
 from ..core.signals import PRBS_PERIOD, prbs_sequence
@@ -28,6 +37,7 @@ from .runner import run_node
 
 KP_RANGE = (1e-3, 10.0)
 TI_RANGE = (1e-3, 10.0)     # s
+MAX_SCHEDULED = 16          # swaps waiting for their apply time at once
 
 
 def gains_problem(kp: float, ti: float) -> str | None:
@@ -52,12 +62,28 @@ class Controller(Node):
         self.dither_rad = math.radians(float_param(self, "dither_deg", 0.0, 0.0, 5.0,
                                                    "PRBS dither added to the steer [deg] (0: none)"))
         self.dither_offset = int_param(self, "dither_offset", 0, 0, PRBS_PERIOD - 1, "PRBS phase at sample 0")
+        self.max_skew_ns = round(1e9 * float_param(
+            self, "max_stamp_skew_s", 1.0, 0.001, 86_400.0,
+            "refuse a yaw-rate sample stamped further than this from the node's clock [s]"))
+        self.max_ahead_ns = round(1e9 * float_param(
+            self, "max_apply_ahead_s", 60.0, 0.0, 86_400.0,
+            "refuse gains whose apply time lies further than this after the loop's time [s]"))
+        state_dir = string_param(self, "state_dir", default_state_dir(),
+                                 "directory of controller.yaml, the gains in force kept across restarts (empty: none)")
+        restore = bool(self.declare_parameter("restore_gains", True, ParameterDescriptor(
+            description="start from the gains kept in state_dir, over the kp and ti parameters")).value)
+        self.store = GainStore(Path(state_dir)) if state_dir else None
+        source = "initial"
+        if self.store is not None and restore:
+            kp, ti, source = self._restore(kp, ti)
         self.pi = PIController(kp, ti, NOMINAL.ts_s, math.radians(limit))
         self._prbs = prbs_sequence()
         self._samples = 0
-        self.scheduled: list[tuple[int, float, float, str]] = []    # (apply_at_ns, kp, ti, source)
-        self.applied: list[tuple[int, float, float, str]] = [(0, kp, ti, "initial")]
+        # (apply_at_ns, kp, ti, source, stamp of the loop when it arrived)
+        self.scheduled: list[tuple[int, float, float, str, int | None]] = []
+        self.applied: list[tuple[int, float, float, str]] = [(0, kp, ti, source)]
         self.rejected = 0
+        self.timeline = Timeline()
         self._requests: dict[int, float] = {}
         self._waiting: dict[int, float] = {}
         self._latest_r, self._answered = 0.0, None         # (stamp, u) of the last sample answered
@@ -70,7 +96,42 @@ class Controller(Node):
         self.create_subscription(JointState, TOPICS["gains"], self._on_gains, QOS_COMMAND)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
-        self.pub_gains.publish(named_vector(0, ("kp", "ti"), (kp, ti), "initial"))
+        if source != "initial":
+            self._mirror(kp, ti)
+        self.pub_gains.publish(named_vector(0, ("kp", "ti"), (kp, ti), source))
+
+    # -- kept gains -----------------------------------------------------------------------------------------
+    def _restore(self, kp: float, ti: float) -> tuple[float, float, str]:
+        try:
+            kept = self.store.load()
+        except ValueError as e:
+            self.get_logger().error(f"kept gains not used: {e}; starting from kp = {kp:.5g}, Ti = {ti:.5g} s")
+            return kp, ti, "initial"
+        if kept is None:
+            return kp, ti, "initial"
+        problem = gains_problem(*kept)
+        if problem:
+            self.get_logger().error(f"kept gains in {self.store.path} not used: {problem}")
+            return kp, ti, "initial"
+        self.get_logger().info(f"gains restored from {self.store.path}: kp = {kept[0]:.5g}, Ti = {kept[1]:.5g} s "
+                               "(restore_gains:=false starts from the kp and ti parameters)")
+        return kept[0], kept[1], "restored"
+
+    def _keep(self, kp: float, ti: float) -> None:
+        if self.store is None:
+            return
+        try:
+            self.store.save(kp, ti)
+        except OSError as e:
+            self.get_logger().error(f"cannot keep the gains in {self.store.path}: {e}", throttle_duration_sec=10.0)
+
+    def _now_ns(self) -> int | None:
+        """The node's clock for stamp checks; None where it says nothing (lock-step before the first /clock,
+        or lock-step on the wall clock, whose stamps count from 0)."""
+        if self.mode == "lockstep" and not self.get_parameter("use_sim_time").value:
+            return None
+        now = self.get_clock().now().nanoseconds
+        return now if now > 0 else None
 
     # -- gains ----------------------------------------------------------------------------------------------
     def _validate(self, params: list[Parameter]):
@@ -78,7 +139,10 @@ class Controller(Node):
         if "mode" in new and new["mode"] != self.mode:
             return reject("mode is fixed at start-up")
         for name, now in (("steer_limit_deg", math.degrees(self.pi.steer_limit_rad)),
-                          ("dither_deg", math.degrees(self.dither_rad)), ("dither_offset", self.dither_offset)):
+                          ("dither_deg", math.degrees(self.dither_rad)), ("dither_offset", self.dither_offset),
+                          ("max_stamp_skew_s", self.max_skew_ns * 1e-9), ("max_apply_ahead_s", self.max_ahead_ns * 1e-9),
+                          ("state_dir", str(self.store.path.parent) if self.store else ""),
+                          ("restore_gains", self.get_parameter("restore_gains").value)):
             if name in new and new[name] != now:
                 return reject(f"{name} is fixed at start-up")
         kp, ti = self.pi.gains
@@ -89,7 +153,7 @@ class Controller(Node):
         if self._mirroring or not any(p.name in ("kp", "ti") for p in params):
             return
         kp, ti = self.get_parameter("kp").value, self.get_parameter("ti").value
-        self.scheduled.append((-1, kp, ti, "parameter"))       # next sample
+        self.scheduled.append((-1, kp, ti, "parameter", None))      # next sample
         self.scheduled.sort(key=lambda s: s[0])
 
     def _on_gains(self, msg: JointState) -> None:
@@ -99,34 +163,56 @@ class Controller(Node):
             self.rejected += 1
             self.get_logger().error(f"gains message rejected: {e}")
             return
-        if g["applied"] != 1.0:
+        if g["applied"] not in (0.0, 1.0):
+            problem = f"applied = {g['applied']!r} is neither 0 nor 1"
+        elif g["applied"] != 1.0:
             return                                              # a log-only proposal
-        problem = gains_problem(g["kp"], g["ti"])
-        if problem is None and not math.isfinite(g["apply_at_s"]):
-            problem = f"apply_at_s = {g['apply_at_s']!r} is not finite"
+        else:
+            problem = gains_problem(g["kp"], g["ti"]) or self._apply_time_problem(g["apply_at_s"])
+        if problem is None and len(self.scheduled) >= MAX_SCHEDULED:
+            problem = f"{len(self.scheduled)} swaps already wait for their apply time"
         if problem:
             self.rejected += 1
             kp, ti = self.pi.gains
             self.get_logger().error(f"gains from the tuner rejected: {problem}; keeping kp = {kp:.5g}, Ti = {ti:.5g} s")
             return
-        self.scheduled.append((round(g["apply_at_s"] * 1e9), g["kp"], g["ti"], "tuner"))
+        self.scheduled.append((round(g["apply_at_s"] * 1e9), g["kp"], g["ti"], "tuner", self.timeline.last))
         self.scheduled.sort(key=lambda s: s[0])
+
+    def _apply_time_problem(self, at_s: float) -> str | None:
+        if not math.isfinite(at_s):
+            return f"apply_at_s = {at_s!r} is not finite"
+        if at_s < 0:
+            return f"apply_at_s = {at_s:.6g} is negative"
+        loop = self.timeline.last if self.timeline.last is not None else (self._now_ns() or 0)
+        ahead = at_s - loop * 1e-9
+        if ahead > self.max_ahead_ns * 1e-9:
+            return (f"apply_at_s = {at_s:.6g} lies {ahead:.4g} s after the loop's time {loop * 1e-9:.6g} s "
+                    f"(max_apply_ahead_s {self.max_ahead_ns * 1e-9:g})")
+        return None
 
     def _take_scheduled(self, stamp: int) -> None:
         while self.scheduled and self.scheduled[0][0] <= stamp:
-            at, kp, ti, source = self.scheduled.pop(0)
-            if 0 <= at and stamp - at >= round(self.pi.ts_s * 1e9):
-                self.get_logger().warning(f"gains arrived {(stamp - at) * 1e-9:.3f} s after their apply time")
+            at, kp, ti, source, arrived = self.scheduled.pop(0)
+            # Late only if the loop had passed the apply time when the message came (not when it came early
+            # and the next sample's stamp lies a little after the apply time).
+            if 0 <= at and arrived is not None and arrived - at >= round(self.pi.ts_s * 1e9):
+                self.get_logger().warning(f"gains arrived {(arrived - at) * 1e-9:.3f} s after their apply time")
             self.pi.set_gains(kp, ti)
             self.applied.append((stamp, kp, ti, source))
             self.pub_gains.publish(named_vector(stamp, ("kp", "ti"), (kp, ti), source))
             if source != "parameter":
-                self._mirroring = True
-                try:
-                    self.set_parameters([Parameter("kp", value=kp), Parameter("ti", value=ti)])
-                finally:
-                    self._mirroring = False
+                self._mirror(kp, ti)
+            self._keep(kp, ti)
             self.get_logger().info(f"gains from {source}: kp = {kp:.5g}, Ti = {ti:.5g} s")
+
+    def _mirror(self, kp: float, ti: float) -> None:
+        """The kp and ti parameters follow the gains in force (without scheduling them again)."""
+        self._mirroring = True
+        try:
+            self.set_parameters([Parameter("kp", value=kp), Parameter("ti", value=ti)])
+        finally:
+            self._mirroring = False
 
     # -- control --------------------------------------------------------------------------------------------
     def _on_reference(self, raw: bytes) -> None:
@@ -142,9 +228,20 @@ class Controller(Node):
 
     def _on_yaw_rate(self, raw: bytes) -> None:
         stamp, y = imu_yaw_rate(raw)
-        if self._answered is not None and stamp <= self._answered[0]:
-            if stamp == self._answered[0]:
-                self._publish(stamp, self._answered[1])         # a re-sent sample: same answer
+        problem = stamp_problem(stamp, self._now_ns(), self.max_skew_ns)
+        if problem:
+            self.get_logger().error(f"yaw-rate sample rejected: {problem}", throttle_duration_sec=1.0)
+            return
+        kind = self.timeline.classify(stamp)
+        if kind == "restart":
+            self.get_logger().warning(
+                f"the loop's time went back from {self.timeline.last * 1e-9:.3f} s to {stamp * 1e-9:.3f} s "
+                "(a restarted plant?): the PI starts again from rest at the gains in force")
+            self._restart()
+        elif kind == "repeat":
+            self._publish(stamp, self._answered[1])             # a re-sent sample: same answer
+            return
+        elif kind == "stale":
             return
         if not math.isfinite(y):
             self.get_logger().error(f"yaw rate not finite at {stamp * 1e-9:.3f} s: holding the steer",
@@ -158,6 +255,16 @@ class Controller(Node):
         else:
             self._waiting[stamp] = y
 
+    def _restart(self) -> None:
+        new_time = self.timeline.last - self.timeline.restart_ns   # requests before this belong to the new time
+        self.timeline.restart()
+        self.pi.reset()
+        self._answered = None
+        self._requests = {s: r for s, r in self._requests.items() if s < new_time}
+        self._waiting.clear()
+        self._samples = 0
+        self.scheduled = [s for s in self.scheduled if s[0] < 0]   # parameter swaps only: apply times belong to the old time
+
     def _answer(self, stamp: int, y: float | None, r: float) -> None:
         self._take_scheduled(stamp)
         if y is None:                                           # no measurement: hold, do not integrate
@@ -169,6 +276,7 @@ class Controller(Node):
             u += self.dither_rad if self._prbs[(self.dither_offset + k) % PRBS_PERIOD] == 1 else -self.dither_rad
         self._samples += 1
         self._answered = (stamp, u)
+        self.timeline.answered(stamp)
         for d in (self._requests, self._waiting):
             for s in [s for s in d if s <= stamp]:
                 del d[s]

@@ -68,7 +68,7 @@ class Graph:
             self.nodes["reference"] = Reference(parameter_overrides=_overrides(
                 {"mode": cfg.mode, **cfg.reference}, sim), **kw)
             self.nodes["controller"] = Controller(parameter_overrides=_overrides(
-                {"mode": cfg.mode, **cfg.controller}, sim), **kw)
+                {"mode": cfg.mode, "state_dir": "", **cfg.controller}, sim), **kw)   # keeps no gains unless asked
             if cfg.tuner is not None:
                 self.nodes["tuner"] = Tuner(parameter_overrides=_overrides(dict(cfg.tuner), sim), **kw)
             if cfg.record is not None:

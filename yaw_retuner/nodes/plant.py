@@ -7,7 +7,8 @@ Lock-step: sample k (stamp k·Ts) is published (and /clock every `clock_every` s
 time then moves in steps of clock_every·Ts, while every message carries its exact sample stamp); the twin advances when the steer stamped k
 arrives, then sample k+1 follows — deterministic and as fast as the graph answers. A steady-clock watchdog
 re-sends sample k if no steer came (a dropped best-effort message must not stall the loop). Real time: a
-50 Hz timer advances with the latest steer (zero-order hold) and publishes with the wall-clock stamp.
+50 Hz timer advances with the latest steer (zero-order hold) and publishes sample k stamped t0 + k·Ts, t0 the
+wall-clock time of sample 0 (re-anchored if the timer falls behind by more than RESYNC_SAMPLES).
 
 Changes (parameters, or the `events` list "T_S NAME VALUE": mu, mass_delta, speed, actuator_lag,
 sensor_delay, tyre, noise) take effect from the next published sample; that sample's stamp is the stamp
@@ -37,6 +38,7 @@ from .fastcdr import named_vector_raw
 from .runner import run_node
 
 THETA_NAMES = TRUTH_NAMES
+RESYNC_SAMPLES = 3          # real time: re-anchor the stamp grid when the timer is this many samples off it
 _PLANT_PARAMS = ("mu", "mass_delta", "speed", "actuator_lag", "sensor_delay", "tyre")
 
 
@@ -70,7 +72,8 @@ class Plant(Node):
         self.cars = Cars(self._plants({}))
         self.noise_std = std
         self.rng = np.random.default_rng(seed)
-        self.k, self.finished, self.resends = 0, False, 0
+        self.k, self.finished, self.resends, self.resyncs = 0, False, 0, 0
+        self._t0: int | None = None                         # real time: wall-clock stamp of sample 0
         self._pending: dict[str, float] = {}
         self._last_u, self._y_meas = 0.0, None
         self._stamp: int | None = None                      # of the sample last published (None: none yet)
@@ -163,8 +166,11 @@ class Plant(Node):
 
     def _publish_theta(self) -> None:
         names, values = truth_vector(self.plant, self.noise_std)
-        self.pub_theta.publish(named_vector(self.k * self.ts_ns if self.mode == "lockstep" else self._now_ns(),
-                                            names, values))
+        if self.mode == "lockstep":
+            stamp = self.k * self.ts_ns
+        else:                                               # the stamp the next sample will carry
+            stamp = self._now_ns() if self._t0 is None else self._t0 + self.k * self.ts_ns
+        self.pub_theta.publish(named_vector(stamp, names, values))
 
     # -- sampling -----------------------------------------------------------------------------------------
     def _now_ns(self) -> int:
@@ -239,8 +245,24 @@ class Plant(Node):
     def _publish_sample_realtime(self) -> None:
         self._apply_changes(self.k * self.ts_ns * 1e-9)
         self._y_meas = float(self.cars.measured()[0]) + self.noise_std * self.rng.standard_normal()
-        self._stamp = self._now_ns()
+        self._stamp = self._realtime_stamp()
         self._publish_sample(self._stamp)
+
+    def _realtime_stamp(self) -> int:
+        """Sample k is stamped t0 + k·Ts: the time the twin has simulated, on the wall clock. A timer that fires
+        late (it does, by ~16 ms around a parameter service call) then no longer bends the grid the tuner
+        checks; only when the grid falls more than RESYNC_SAMPLES behind the wall clock (ticks were skipped)
+        is it re-anchored, and the gap it leaves is a real one."""
+        now = self._now_ns()
+        if self._t0 is None or abs(now - (self._t0 + self.k * self.ts_ns)) > RESYNC_SAMPLES * self.ts_ns:
+            if self._t0 is not None:
+                self.resyncs += 1
+                self.get_logger().warning(
+                    f"sample {self.k}: the timer is {(now - self._t0 - self.k * self.ts_ns) * 1e-9:+.3f} s off its "
+                    "grid; stamps re-anchored to the wall clock (the windows across this gap are rejected)",
+                    throttle_duration_sec=5.0)
+            self._t0 = now - self.k * self.ts_ns
+        return self._t0 + self.k * self.ts_ns
 
 
 def main(args=None) -> int:

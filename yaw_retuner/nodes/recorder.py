@@ -16,7 +16,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
 
 from ..bags import BagError, BagWriter, qos_yaml
-from .common import QOS, TOPICS, TYPES, float_param, param_or, string_param
+from .common import QOS, TOPICS, TYPES, deep, float_param, param_or, string_param
 from .runner import StartupError, run_node
 
 DEFAULT_TOPICS = tuple(k for k in TOPICS if k != "clock")
@@ -60,7 +60,7 @@ class Recorder(Node):
         for k in keys:
             self.writer.add_topic(TOPICS[k], TYPES[k], _qos_text(QOS[k]))
             self.create_subscription(message_class(TYPES[k]), TOPICS[k],
-                                     lambda data, topic=TOPICS[k]: self._write(topic, data), QOS[k], raw=True)
+                                     lambda data, topic=TOPICS[k]: self._write(topic, data), deep(QOS[k]), raw=True)
         self.create_timer(flush_s, self._flush, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f"recording {', '.join(self.counts)} to {self.path}")
 

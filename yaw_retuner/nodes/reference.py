@@ -9,7 +9,10 @@ the E3 data set does). Lock-step: each /clock at
 t publishes the requests of all samples up to t + lookahead (the driver profile does not depend on the
 plant, and the controller picks the request whose stamp matches its sample), so the plant may publish
 /clock less often than every sample. A repeated /clock (the plant's watchdog: the loop is waiting) re-sends
-the pending requests and doubles the lookahead. Real time: a 50 Hz timer.
+the requests of the next samples (at most RESEND_MAX, so that the controller's queue still holds the one it
+waits for), and doubles the lookahead only if the loop waits for a sample not sent yet (up to MAX_LOOKAHEAD).
+A reference that starts while the loop runs begins at the loop's sample; a /clock that goes back (a
+restarted plant counts from 0) starts the drive again. Real time: a 50 Hz timer.
 """
 from __future__ import annotations
 
@@ -21,17 +24,19 @@ from geometry_msgs.msg import TwistStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
-
 from sensor_msgs.msg import JointState
 
 from ..core.driver import (MAX_LATERAL_FRACTION, PROFILES, Driver, DriverProfile, nominal_yaw_gain,
                            plausible_request, plausible_steer_rms)
+from ..core.loop_state import RESTART_NS
 from ..core.vehicle import NOMINAL, NOMINAL_MU
 from .common import MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, TOPICS, accept, float_param, int_param, \
     ns_to_time, reject, stamp_ns, string_param
 from .runner import run_node
 
 _PROFILE_PARAMS = ("profile", "amplitude_deg", "frequency_hz", "period_s")
+RESEND_MAX = QOS_COMMAND.depth // 2
+MAX_LOOKAHEAD = 1000
 
 
 class Reference(Node):
@@ -74,7 +79,7 @@ class Reference(Node):
         if "mode" in new and new["mode"] != self.mode:
             return reject("mode is fixed at start-up")
         for name in ("seed", "lookahead"):
-            if name in new and new[name] != getattr(self, name):
+            if name in new and new[name] != self.get_parameter(name).value:
                 return reject(f"{name} is fixed at start-up")
         try:
             self._profile(new)
@@ -126,9 +131,19 @@ class Reference(Node):
     def _on_clock(self, msg: ClockMsg) -> None:
         t = stamp_ns(msg.clock)
         k = t // self.ts_ns
-        if t == self.last_clock:                        # the loop is waiting: re-send, and look further ahead
-            self.lookahead = min(2 * self.lookahead, 100_000)
-            for j in sorted(s for s in self.sent if s >= k):
+        if self.last_clock is None:                     # started (or restarted) while the loop runs: from k on
+            self.next_k = max(self.next_k, k)
+        elif t < self.last_clock - RESTART_NS:          # the plant started again from 0: so does the drive
+            self.get_logger().warning(f"/clock went back from {self.last_clock * 1e-9:.3f} s to {t * 1e-9:.3f} s "
+                                      "(a restarted plant?): the drive starts again")
+            self.driver = Driver(self._profile({}), NOMINAL.ts_s, np.random.default_rng(self.seed))
+            self.next_k, self.sent = k, {}
+        elif t == self.last_clock:
+            if k >= self.next_k:                        # it waits for a sample not sent yet: look further ahead
+                self.lookahead = min(2 * self.lookahead, max(MAX_LOOKAHEAD, self.get_parameter("lookahead").value))
+            # The loop is waiting (the plant's watchdog): re-send the requests of the next samples, few enough
+            # that the controller's reliable queue (depth QOS_COMMAND.depth) still holds them all on arrival.
+            for j in sorted(s for s in self.sent if k <= s <= k + self.lookahead)[:RESEND_MAX]:
                 self._request(j * self.ts_ns, self.sent[j])
         self.last_clock = t
         for old in [j for j in self.sent if j < k]:

@@ -1,38 +1,52 @@
 """Start-up and shut-down of one node as a process (`ros2 run yaw_retuner <node>`).
 
 A bad parameter or model is reported on stderr with exit code 2 before the node spins; SIGINT and
-SIGTERM stop it cleanly with exit code 0.
+SIGTERM stop it cleanly with exit code 0, at any moment from start-up on.
+
+Why the node spins in bounded waits: rclpy's C handler (installed by `rclpy.init`, chained to Python's)
+shuts the context down and wakes the executor through a guard condition from a thread of its own. The
+Python handler this module installs used to do nothing, leaving the stop to that wake-up alone, and two
+windows lost it: a signal that came before `rclpy.init` had installed rclpy's handler (during the context's
+start-up) reached only the no-op, and a wake-up that came while the executor was between two waits (the
+context still valid at its check, the guard condition already consumed) left the next wait without end.
+Now the Python handler records the request, and the executor never waits longer than `STOP_POLL_S`, so
+the request is seen within that time whichever way the signal went.
 """
 from __future__ import annotations
 
 import signal
 import sys
+import threading
 from typing import Callable
 
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 
-__all__ = ["run_node", "StartupError"]
+__all__ = ["run_node", "StartupError", "STOP_POLL_S"]
+
+STOP_POLL_S = 0.2        # longest wait of the executor: a stop request is seen within this
+_stop = threading.Event()
 
 
 class StartupError(ValueError):
     """A node cannot start with the configuration it was given."""
 
 
-def _stop_quietly(signum, frame) -> None:
-    """Python's part of SIGINT/SIGTERM: nothing. rclpy's own handler shuts the context down, and spin
-    returns through ExternalShutdownException; a KeyboardInterrupt raised at a random point (inside a
-    finaliser, say) would print a traceback instead."""
+def _request_stop(signum, frame) -> None:
+    """Python's part of SIGINT/SIGTERM: record the request (the spin loop ends at its next check). No
+    KeyboardInterrupt: raised at a random point (inside a finaliser, say) it would print a traceback."""
+    _stop.set()
 
 
 def run_node(factory: Callable[..., Node], args=None) -> int:
-    signal.signal(signal.SIGINT, _stop_quietly)          # before rclpy.init, which chains to these
-    signal.signal(signal.SIGTERM, _stop_quietly)
+    _stop.clear()
+    signal.signal(signal.SIGINT, _request_stop)          # before rclpy.init, which chains to these
+    signal.signal(signal.SIGTERM, _request_stop)
     rclpy.init(args=args)
-    node = None
+    node = executor = None
     try:
         try:
             node = factory()
@@ -40,7 +54,10 @@ def run_node(factory: Callable[..., Node], args=None) -> int:
             name = getattr(factory, "__name__", "node").lower()
             print(f"yaw_retuner {name}: error: {e}", file=sys.stderr)
             return 2
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not _stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=STOP_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except _rclpy.RCLError:
@@ -49,6 +66,8 @@ def run_node(factory: Callable[..., Node], args=None) -> int:
         if rclpy.ok():
             raise
     finally:
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

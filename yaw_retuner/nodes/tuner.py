@@ -26,8 +26,8 @@ from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
 from ..resources import shipped_model
 from ..tuning import APPLY_MODES, TUNER_SETTINGS, WindowTuner
-from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, int_param, named_vector, \
-    read_named, reject, string_param
+from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, deep, float_param, int_param, \
+    named_vector, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, named_vector_raw
 from .runner import StartupError, run_node
 
@@ -77,11 +77,12 @@ class Tuner(Node):
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains"], QOS_COMMAND)
         self.pub_status = self.create_publisher(DiagnosticArray, TOPICS["tuner_status"], QOS_COMMAND)
         self.pub_plant = self.create_publisher(JointState, TOPICS["plant_estimate"], QOS_COMMAND)
-        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR, raw=True)
-        self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND, raw=True)
+        # Deep queues: a window is 250 samples, and none may be dropped when they come in a burst.
+        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, deep(QOS_SENSOR), raw=True)
+        self.create_subscription(JointState, TOPICS["steer"], self._on_steer, deep(QOS_COMMAND), raw=True)
         self.create_subscription(JointState, TOPICS["gains_applied"], self._on_applied, QOS_LATCHED)
         if self.core.takes_speed:                    # the measured speed, never the ground truth
-            self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, QOS_SENSOR)
+            self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, deep(QOS_SENSOR))
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
         self.get_logger().info(f"model {self.predictor.path} ({self.predictor.experiment}, "

@@ -1,0 +1,154 @@
+"""The loop against hostile or broken input (issue 14, points 1-3): every field of a gains message range-checked,
+stamps far from the clock refused, a plant that restarts from sample 0 followed, gains kept across restarts."""
+import math
+
+import pytest
+import yaml
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import Imu
+
+from yaw_retuner.core.loop_state import GainStore, Timeline, stamp_problem
+from yaw_retuner.nodes.common import QOS_COMMAND, QOS_SENSOR, TOPICS, named_vector, read_named
+from yaw_retuner.nodes.controller import MAX_SCHEDULED
+from yaw_retuner.nodes.graph import Graph, GraphConfig
+from yaw_retuner.nodes.plant import Plant
+from yaw_retuner.nodes.tuner import GAIN_NAMES
+
+TS_NS = 20_000_000
+
+
+def _hostile(g: Graph, topic: str, msg_type, qos: QoSProfile):
+    """A node of some other process on the domain, publishing on `topic`, matched before the loop starts."""
+    node = Node("hostile", context=g.context)
+    pub = node.create_publisher(msg_type, topic, qos)
+    g.executor.add_node(node)
+    g.nodes["hostile"] = node
+    g.spin_for(0.05)
+    assert pub.get_subscription_count() >= 1
+    return pub
+
+
+def _spin_until(g: Graph, cond, wall_s: float = 30.0) -> None:
+    import time
+    t0 = time.perf_counter()
+    while not cond():
+        g.executor.spin_once(timeout_sec=0.01)
+        assert time.perf_counter() - t0 < wall_s, "condition not reached"
+
+
+# -- the pure parts ---------------------------------------------------------------------------------------------
+def test_read_named_refuses_fewer_values_than_names_and_says_so():
+    msg = named_vector(0, ("kp", "ti"), (0.3, 0.1))
+    msg.name = ["kp", "ti", "applied", "apply_at_s"]
+    with pytest.raises(ValueError, match=r"4 names \(kp, ti, applied, apply_at_s\) but 2 values"):
+        read_named(msg, ("kp", "ti", "applied", "apply_at_s"))
+
+
+@pytest.mark.parametrize("stamp,now,problem", [(5 * 10**9, 5 * 10**9 + 10**8, False), (10**15, 10**9, True),
+                                               (0, 2 * 10**9, True), (10**15, None, False)])
+def test_stamp_problem_is_the_distance_to_the_clock(stamp, now, problem):
+    assert (stamp_problem(stamp, now, 10**9) is not None) == problem
+
+
+def test_timeline_tells_a_restart_from_a_stale_sample():
+    t = Timeline(restart_ns=10**9)
+    assert t.classify(0) == "new"
+    t.answered(50 * 10**9)
+    assert t.classify(50 * 10**9) == "repeat"
+    assert t.classify(49_600_000_000) == "stale"
+    assert t.classify(0) == "restart"
+    assert t.classify(50 * 10**9 + TS_NS) == "new"
+
+
+def test_gain_store_round_trip_is_a_ros_parameter_file(tmp_path):
+    store = GainStore(tmp_path / "state")
+    assert store.load() is None
+    store.save(0.31686, 0.11492)
+    doc = yaml.safe_load(store.path.read_text())
+    assert doc == {"controller": {"ros__parameters": {"kp": 0.31686, "ti": 0.11492}}}
+    assert store.load() == (0.31686, 0.11492)
+    store.path.write_text("controller: [1, 2")
+    with pytest.raises(ValueError, match="not a gains file"):
+        store.load()
+
+
+# -- point 1: one message must not kill the controller ---------------------------------------------------------
+@pytest.mark.parametrize("apply_at_s,why", [(1e300, "lies"), (math.inf, "not finite"), (-5.0, "negative"),
+                                            (1e6, "lies")])
+def test_a_gains_message_with_an_absurd_apply_time_is_refused_and_the_loop_goes_on(apply_at_s, why, capfd):
+    cfg = GraphConfig(duration_s=3.0, tuner=None, log_level="warn")
+    with Graph(cfg) as g:
+        pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
+        c = g.nodes["controller"]
+        before = c.pi.gains
+        pub.publish(named_vector(0, GAIN_NAMES, (0.4, 0.2, 1.0, 0.0, apply_at_s)))
+        g.run(wall_timeout_s=60)
+        assert c.rejected == 1 and c.scheduled == []
+        assert c.pi.gains == before and [src for *_, src in c.applied] == ["initial"]
+        assert len(g.nodes["monitor"].arrays()["steer"]["stamp_ns"]) == 150     # every sample answered
+    err = capfd.readouterr().err
+    assert "gains from the tuner rejected: apply_at_s" in err and why in err
+
+
+def test_the_queue_of_scheduled_swaps_is_bounded_and_applied_is_zero_or_one(capfd):
+    cfg = GraphConfig(duration_s=1.0, tuner=None, log_level="error")
+    with Graph(cfg) as g:
+        pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
+        c = g.nodes["controller"]
+        for i in range(MAX_SCHEDULED + 10):
+            pub.publish(named_vector(0, GAIN_NAMES, (0.4, 0.2, 1.0, 0.0, 30.0 + i)))
+        pub.publish(named_vector(0, GAIN_NAMES, (0.4, 0.2, 2.0, 0.0, 0.5)))
+        short = named_vector(0, GAIN_NAMES[:2], (0.4, 0.2))
+        short.name = list(GAIN_NAMES)
+        pub.publish(short)
+        _spin_until(g, lambda: len(c.scheduled) + c.rejected >= MAX_SCHEDULED + 12)
+        assert len(c.scheduled) == MAX_SCHEDULED and c.rejected == 12
+    err = capfd.readouterr().err
+    assert "swaps already wait" in err and "neither 0 nor 1" in err and "5 names" in err
+
+
+# -- point 2: a sample stamped far ahead must not stop the loop -------------------------------------------------
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_yaw_rate_stamped_far_in_the_future_is_refused_and_never_poisons_the_controller(mode, capfd):
+    cfg = GraphConfig(duration_s=2.0 if mode == "lockstep" else 1.0, mode=mode, tuner=None, log_level="error")
+    with Graph(cfg) as g:
+        pub = _hostile(g, TOPICS["yaw_rate"], Imu, QOS_SENSOR)
+        c, plant = g.nodes["controller"], g.nodes["plant"]
+        _spin_until(g, lambda: c.timeline.last is not None)           # the loop runs, the clock is known
+        bad = Imu()
+        bad.header.stamp.sec = int(c.timeline.last * 1e-9) + 1_000_000
+        for _ in range(3):
+            pub.publish(bad)
+            g.spin_for(0.01)
+        g.run(wall_timeout_s=60)
+        steer = g.nodes["monitor"].arrays()["steer"]["stamp_ns"]
+        assert steer.max() < bad.header.stamp.sec * 10**9            # never answered
+        if mode == "lockstep":
+            assert len(steer) == 100 and plant.finished
+        else:                                                         # the samples after it were answered
+            assert len(steer) >= 0.8 * plant.k and steer.max() >= plant._stamp - 5 * TS_NS
+    assert "yaw-rate sample rejected: stamped" in capfd.readouterr().err
+
+
+# -- point 3 (in one process): a plant that starts again from sample 0 ------------------------------------------
+def test_a_restarted_plant_is_followed_by_the_controller_the_reference_and_the_tuner(tmp_path):
+    cfg = GraphConfig(duration_s=10.0, log_level="error", tuner={"hop": 250},
+                      controller={"state_dir": str(tmp_path)})
+    with Graph(cfg) as g:
+        old = g.nodes["plant"]
+        _spin_until(g, lambda: old.k >= 300)
+        g.executor.remove_node(old)                                   # the plant dies in the middle of a sample
+        old.destroy_node()
+        new = Plant(parameter_overrides=[Parameter("duration_s", value=6.0), Parameter("wait_subscribers", value=3),
+                                         Parameter("wait_steer_subscribers", value=3)], context=g.context)
+        g.nodes["plant"] = new
+        g.executor.add_node(new)
+        g.run(wall_timeout_s=60)
+        assert new.finished and new.k == 300
+        c, tuner = g.nodes["controller"], g.nodes["tuner"]
+        assert c.timeline.restarts == 1
+        assert tuner.core.pairer.restarts == 1
+        assert tuner.counts["windows"] >= 1                           # windows of the new drive came out
+        assert g.nodes["reference"].next_k >= 300
