@@ -1,4 +1,5 @@
-"""Commands of the run-time issue: `demo` (all nodes in one process, one executor).
+"""Run-time commands: `demo` (all nodes in one process, one executor), `replay` (a bag through the tuner
+offline) and `play` (a bag published again, as ros2 bag play does).
 
 rclpy and torch are imported inside the command, so the other commands start without them.
 """
@@ -58,6 +59,19 @@ def add_parsers(sub) -> None:
     r.add_argument("--out", help="output directory (default: BAG_replay next to the bag)")
     r.add_argument("--hop", type=_positive_int, help="samples between windows (default: the online tuner's)")
     r.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("play", help="publish a recorded bag on its topics again, as ros2 bag play does",
+                       description="Publishes the bag's messages of the loop's topics (their recorded bytes, stamps "
+                                   "included) in receive order, at --rate times the recorded pace, each topic with its "
+                                   "QoS. Use it to feed a running tuner (ros2 run yaw_retuner tuner) from a recording.")
+    p.add_argument("bag", help="bag directory (metadata.yaml + .mcap) or a .mcap file")
+    p.add_argument("--rate", type=_finite, default=1.0, help="times the recorded pace (default 1; 0: as fast as it can)")
+    p.add_argument("--topics", nargs="+", metavar="TOPIC",
+                   help="only these topics (e.g. /yaw_rate /steer /speed /controller/gains; default: every loop topic)")
+    p.add_argument("--wait-subscribers", type=_nonneg_int, default=0, metavar="N",
+                   help="start once every played topic has N subscribers (default 0: at once)")
+    p.add_argument("--wait-timeout", type=_finite, default=30.0, metavar="S", help="how long to wait for them (default 30)")
+    p.set_defaults(func=cmd_play)
 
 
 BANDWIDTH_HZ = 1.0
@@ -208,3 +222,25 @@ def cmd_replay(args) -> int:
                   if s["online_rms_kp_error_pct"] is not None else ""))
     print(f"wrote {out / 'replay.json'} and {out / 'replay.png'}")
     return 1 if result["problems"] else 0
+
+
+def cmd_play(args) -> int:
+    from pathlib import Path
+    if not 0 <= args.rate <= 1000:
+        raise CliError(f"--rate must lie in [0, 1000], got {args.rate:g}")
+    if not 0 < args.wait_timeout <= 3600:
+        raise CliError(f"--wait-timeout must lie in (0, 3600] s, got {args.wait_timeout:g}")
+    bag = Path(args.bag)
+    if not bag.exists():
+        raise CliError(f"{bag} does not exist")
+    import sys
+    from .bags.errors import BagError
+    from .nodes.player import play_bag
+    try:
+        res = play_bag(bag, rate=args.rate, topics=args.topics, wait_subscribers=args.wait_subscribers,
+                       wait_timeout_s=args.wait_timeout,
+                       warn=lambda p: print(f"yaw-retuner play: warning: {p}", file=sys.stderr))
+    except (BagError, OSError, ValueError, TimeoutError) as e:
+        raise CliError(str(e)) from None
+    print(f"{bag}: {res['published']} messages on {res['topics']} topics in {res['wall_s']:.2f} s")
+    return 0

@@ -1,7 +1,9 @@
 """The run-time tuner without ROS: samples in, checked windows through the network, decisions out.
 
-When the controller's gains change (a swap applied at sample s), the samples before s are dropped: a
-window then never mixes two controllers (the E2 windows it was trained on have one), and the next window
+When the controller's gains change (a swap applied at sample s), the samples before s are dropped once the
+first sample from s on comes, and any older one that arrives after that is ignored (the topics are not
+ordered among each other: the decisions do not depend on which came first). A window then never mixes
+two controllers (the E2 windows it was trained on have one), and the next window
 is the first 250 samples under the new gains.
 
 With `merge_tolerance` > 0, an accepted window whose kp and Ti both agree with the previous accepted
@@ -61,6 +63,8 @@ class WindowTuner:
         self.takes_speed = bool(getattr(predictor, "takes_speed", False))
         self.speed_range = predictor.label_bounds.get("speed") if self.takes_speed else None
         self.current: tuple[float, float] | None = None       # gains in force in the controller
+        self._swap_ns: int | None = None                      # stamp of the last swap: older samples are not used
+        self._pending_swaps: list[int] = []                   # swaps announced, no sample under them yet
         self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0}
 
     def settings(self) -> dict[str, float]:
@@ -79,9 +83,16 @@ class WindowTuner:
         sample = self.pairer.add(stamp_ns, name, value)
         if self.pairer.restarts != restarts:             # the plant's time started again: a new drive
             self.buffer.clear()
-            self._last = None
+            self._last = self._swap_ns = None
+            self._pending_swaps = []
         if sample is None:
             return None
+        t = sample[0]
+        if self._swap_ns is not None and t < self._swap_ns:
+            return None                                  # under older gains, after their window was dropped
+        while self._pending_swaps and t >= self._pending_swaps[0]:
+            self._swap_ns = self._pending_swaps.pop(0)   # the first sample under the new gains: drop the older
+            self.buffer.drop_before(self._swap_ns)
         self.buffer.push(*sample)
         if not self.buffer.due(self.hop):
             return None
@@ -92,7 +103,14 @@ class WindowTuner:
         changed = self.current is not None and gains != self.current
         self.current = gains
         if changed:
-            self.buffer.drop_before(stamp_ns)
+            # Dropped when the first sample under the new gains comes: a swap's message may overtake the last
+            # samples under the old gains (the topics are not ordered among each other), and those may still
+            # complete a window that ends before the swap.
+            self._pending_swaps = sorted(self._pending_swaps + [int(stamp_ns)])
+            last = self.buffer.last_stamp
+            while self._pending_swaps and last is not None and last >= self._pending_swaps[0]:
+                self._swap_ns = self._pending_swaps.pop(0)
+                self.buffer.drop_before(self._swap_ns)
 
     def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
         self.counts["windows"] += 1

@@ -66,11 +66,12 @@ class SamplePairer:
     """Joins steer u_k and yaw rate y_k that carry the same stamp; emits pairs in stamp order.
 
     The controller stamps its steer with the stamp of the yaw rate it answered, so both halves of a sample
-    share one stamp. A half whose partner never comes (a dropped message) is discarded once `horizon` newer
-    stamps are pending; the buffer then sees a stamp gap.
+    share one stamp. A half whose partner never comes (a dropped message) is discarded once a newer sample
+    completes, or `horizon` newer stamps are pending; the buffer then sees a stamp gap. The horizon is a
+    window's length: a bag played fast lets one topic run a few dozen samples ahead of the other.
     """
 
-    def __init__(self, horizon: int = 16, restart_ns: int = RESTART_NS) -> None:
+    def __init__(self, horizon: int = 256, restart_ns: int = RESTART_NS) -> None:
         self.horizon = int(horizon)
         self.restart_ns = int(restart_ns)
         self._pending: OrderedDict[int, dict[str, float]] = OrderedDict()
@@ -123,6 +124,11 @@ class SampleBuffer:
         self._next = (i + 1) % self.size
         self.count += 1
         self.since_window += 1
+
+    @property
+    def last_stamp(self) -> int | None:
+        """Stamp of the newest sample held (None: empty)."""
+        return int(self._stamps[(self._next - 1) % self.size]) if self.count else None
 
     @property
     def full(self) -> bool:

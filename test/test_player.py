@@ -1,0 +1,87 @@
+"""A recorded session played into a running tuner (issue 14, point 6): at the recorded pace and faster, the
+tuner in another process sees every sample and reproduces every window of the online run, bit for bit."""
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from yaw_retuner.bags import read_bag
+from yaw_retuner.nodes.common import QOS_COMMAND, TOPICS, deep
+from yaw_retuner.nodes.graph import Graph, GraphConfig
+from yaw_retuner.nodes.player import load_messages
+from yaw_retuner.nodes.tuner import Tuner
+
+TUNER_INPUTS = ("/yaw_rate", "/steer", "/controller/gains")
+
+
+@pytest.fixture(scope="module")
+def online_bag(tmp_path_factory):
+    bag = tmp_path_factory.mktemp("online") / "bag"
+    cfg = GraphConfig(duration_s=40.0, tuner={"hop": 250}, record=str(bag), log_level="error",
+                      plant={"events": ["13 mu 0.4", "26 mass_delta 200"]})
+    with Graph(cfg) as g:
+        g.run(wall_timeout_s=120)
+    return bag
+
+
+def _online_windows(bag) -> dict[int, tuple[float, float]]:
+    g = read_bag(bag).topics["/tuner/gains"].arrays()
+    return {int(s): (kp, ti) for s, kp, ti in zip(g["stamp_ns"], g["position.kp"], g["position.ti"])}
+
+
+def test_the_player_publishes_the_recorded_bytes_in_receive_order(online_bag):
+    msgs, types, problems = load_messages(online_bag, TUNER_INPUTS)
+    assert {t for _, t, _ in msgs} == set(TUNER_INPUTS) and problems == []
+    assert all(a[0] <= b[0] for a, b in zip(msgs, msgs[1:]))
+    assert types["/yaw_rate"] == "sensor_msgs/msg/Imu"
+    assert sum(t == "/yaw_rate" for _, t, _ in msgs) >= 2000
+
+
+@pytest.mark.parametrize("rate", [1.0, 2.0, 4.0])
+def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online_bag, rate):
+    online = _online_windows(online_bag)
+    assert len(online) >= 7
+    domain = 30 + (os.getpid() + int(rate)) % 60
+    context = Context()
+    rclpy.init(context=context, domain_id=domain, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    tuner = Tuner(parameter_overrides=[rclpy.parameter.Parameter("hop", value=250)], context=context)
+    listen = Node("listen", context=context)
+    got: dict[int, tuple[float, float]] = {}
+    listen.create_subscription(JointState, TOPICS["gains"],
+                               lambda m: got.__setitem__(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                                         (m.position[0], m.position[1])), deep(QOS_COMMAND))
+    ex = SingleThreadedExecutor(context=context)
+    ex.add_node(tuner)
+    ex.add_node(listen)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    player = subprocess.Popen([sys.executable, "-m", "yaw_retuner.cli", "play", str(online_bag), "--rate", str(rate),
+                               "--topics", *TUNER_INPUTS, "--wait-subscribers", "1"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        t0 = time.monotonic()
+        while player.poll() is None and time.monotonic() - t0 < 120:
+            ex.spin_once(timeout_sec=0.01)
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < 1.0:
+            ex.spin_once(timeout_sec=0.01)
+        out = player.communicate(timeout=10)[0]
+        assert player.returncode == 0, out
+        assert tuner.core.pairer.dropped == 0, f"the tuner lost samples: {out}"
+        assert got == online, (f"{len(got)} windows against {len(online)} online ({out.strip()}); missing "
+                               f"{sorted(set(online) - set(got))}, extra {sorted(set(got) - set(online))}, counts "
+                               f"{tuner.counts}")
+    finally:
+        if player.poll() is None:
+            player.kill()
+            player.communicate()
+        ex.shutdown()
+        tuner.destroy_node()
+        listen.destroy_node()
+        rclpy.try_shutdown(context=context)
