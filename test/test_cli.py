@@ -40,7 +40,7 @@ def test_rule_json_agrees_with_an_independent_implementation(mu, dm, vx):
 
 
 def test_rule_infeasible_is_reported():
-    proc = run("rule", "--mu", 0.01, "--mass-delta", 0, "--compact")
+    proc = run("rule", "--mu", 0.05, "--mass-delta", 0, "--compact")    # the lowest friction of the plant's range
     assert proc.returncode == 1
     out = json.loads(proc.stdout)
     assert out["feasible"] is False and out["kp"] is None and out["ti"] is None
@@ -120,7 +120,7 @@ def test_interrupted_dataset_leaves_no_file_and_keeps_an_old_one(tmp_path):
     out.write_bytes(b"previous result")
     # SIGINT as a terminal delivers it, whatever this suite inherited (a background job ignores it).
     proc = subprocess.Popen(CLI + ["dataset", "--experiment", "e1", "--scenarios", "400000", "--seed", "1",
-                                   "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                   "--out", str(out), "--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     err_parts = []
     reader = threading.Thread(target=lambda: err_parts.extend(iter(lambda: proc.stderr.read(64), "")), daemon=True)

@@ -19,21 +19,36 @@ from . import __version__
 from .core import DEFAULT_SPEC, NOMINAL, E1Spec, LoopShapingSpec, generate_e1
 from .core.analysis import loop_margins_tf
 from .core.car import MODELS, SENSOR_DELAYS, TYRES, Plants, transfer_functions
-from .core.plant_config import theta_problem
+from .core.plant_config import range_problem, theta_problem
 from .core.rule import MIN_CROSSOVER_HZ, tune_transfer_functions
-from .cli_common import CliError, _finite, _nonneg_int, _positive_int
+from .cli_common import CliError, _finite, _nonneg_int, _positive_int, check_memory, check_output_file
 from .cli_learning import _inspect_model, cmd_evaluate, cmd_predict, cmd_train
 from .cli_runtime import add_parsers as add_runtime_parsers
 from .core.datasets import DatasetError, check_writable, load_npz, save_npz
 
 PROG = "yaw-retuner"
+# Arrays of 8-byte samples per window sample while a data set is generated (u, y, the clean y, the reference,
+# the simulator's states and the workers' copies): measured peak ≈ 7 for E3, so 10 leaves room.
+BYTES_PER_SAMPLE = 10
 EXPERIMENTS = ("e1", "e2", "e3")
 
 
 def _vehicle(speed: float):
-    if speed <= 0:
-        raise CliError(f"--speed must be > 0 m/s, got {speed}")
+    problem = range_problem("speed", speed)
+    if problem:
+        raise CliError(f"--speed: {problem}")
     return NOMINAL.with_speed(speed)
+
+
+def _plant_ranges(args) -> None:
+    """The plant node's own ranges, for every plant argument given."""
+    for name, flag in (("mu", "--mu"), ("mass_delta", "--mass-delta"), ("actuator_lag", "--actuator-lag"),
+                       ("sensor_delay", "--sensor-delay")):
+        value = getattr(args, name, None)
+        if value is not None:
+            problem = range_problem(name, value)
+            if problem:
+                raise CliError(f"{flag}: {problem}")
 
 
 def _spec(args) -> LoopShapingSpec:
@@ -50,6 +65,7 @@ def _none_if_nan(x) -> float | None:
 
 def cmd_rule(args) -> int:
     params, spec = _vehicle(args.speed), _spec(args)
+    _plant_ranges(args)
     if args.plant == "paper" and (args.actuator_lag or args.sensor_delay or args.tyre != "linear"):
         raise CliError("--actuator-lag, --sensor-delay and --tyre describe the real car: add --plant car")
     try:
@@ -104,11 +120,9 @@ def cmd_dataset(args) -> int:
         raise CliError(f"--dither-deg must lie in [0, 5], got {args.dither_deg}")
     if args.dither_deg and args.experiment == "e1":
         raise CliError("--dither-deg applies to the closed-loop experiments e2 and e3 only")
-    out = Path(args.out)
-    try:
-        check_writable(out)
-    except DatasetError as e:
-        raise CliError(f"--out: {e}") from None
+    out = check_output_file(args.out, force=args.force)
+    window = 250
+    check_memory(args.scenarios * window * 8 * BYTES_PER_SAMPLE, f"--scenarios {args.scenarios}")
     t0 = time.perf_counter()
     if args.experiment == "e1":
         spec, gen = E1Spec(vehicle=params), generate_e1
@@ -151,11 +165,14 @@ def cmd_inspect(args) -> int:
     except DatasetError as e:
         raise CliError(str(e)) from None
     summary = {"file": str(args.file), "arrays": {k: list(v.shape) for k, v in arrays.items()}}
+    not_numbers = [k for k, v in arrays.items() if not (np.issubdtype(v.dtype, np.number) or v.dtype == bool)]
+    if not_numbers:
+        summary["not_numeric"] = not_numbers
     for key in ("kp", "ti", "mu", "mass_delta"):
-        if key in arrays and arrays[key].size:
+        if key in arrays and arrays[key].size and key not in not_numbers:
             v = arrays[key].astype(float)
             summary[key] = {"min": float(np.min(v)), "median": float(np.median(v)), "max": float(np.max(v))}
-    if "y" in arrays and arrays["y"].ndim == 2:
+    if "y" in arrays and arrays["y"].ndim == 2 and "y" not in not_numbers:
         summary["y_rms_median"] = float(np.median(np.sqrt(np.mean(arrays["y"] ** 2, axis=1))))
     summary["meta"] = meta
     if args.json:
@@ -163,17 +180,19 @@ def cmd_inspect(args) -> int:
         return 0
     print(f"{args.file}")
     print("  arrays: " + ", ".join(f"{k} {'x'.join(map(str, v))}" for k, v in summary["arrays"].items()))
+    if not_numbers:
+        print(f"  not numbers (a data set holds none such): {', '.join(not_numbers)}")
     for key, unit in (("kp", ""), ("ti", " s"), ("mu", ""), ("mass_delta", " kg")):
         if key in summary:
             s = summary[key]
             print(f"  {key:<10} min {s['min']:.4g}  median {s['median']:.4g}  max {s['max']:.4g}{unit}")
     if "y_rms_median" in summary:
         print(f"  median rms of y: {summary['y_rms_median']:.4g} rad/s")
-    spec = meta.get("spec", {})
+    spec = meta.get("spec") if isinstance(meta.get("spec"), dict) else {}
     if spec:
         noise = f"SNR {spec['snr_db']} dB" if "snr_db" in spec else f"noise σ {spec.get('noise_std')} rad/s"
         print(f"  experiment {spec.get('experiment')} v{spec.get('spec_version')}, seed {meta.get('seed')}, "
-              f"N = {spec.get('window')}, {noise}, speed {spec.get('vehicle', {}).get('speed_mps')} m/s")
+              f"N = {spec.get('window')}, {noise}, speed {(spec.get('vehicle') if isinstance(spec.get('vehicle'), dict) else {}).get('speed_mps')} m/s")
     return 0
 
 
@@ -227,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="e2, e3: amplitude of a PRBS dither added to the steer [deg] (default 0: none)")
     d.add_argument("--workers", type=_positive_int, default=2,
                    help="e3: processes that simulate (default 2; the file is the same for any number)")
+    d.add_argument("--force", action="store_true", help="replace OUT if it exists")
     d.set_defaults(func=cmd_dataset)
 
     t = sub.add_parser("train", help="train a WaveNet or CNN on an E1 dataset (90/10 split)",
@@ -282,6 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--windows", required=True)
     pr.add_argument("--out", required=True)
     pr.add_argument("--threads", type=_positive_int, default=1)
+    pr.add_argument("--force", action="store_true", help="replace OUT if it exists")
     pr.set_defaults(func=cmd_predict)
 
     ev = sub.add_parser("evaluate", help="the paper's Table II on E1 (default), or the sim-to-real table (--experiment e3)",
@@ -329,7 +350,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG} {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"{PROG} {args.command}: interrupted; nothing was written", file=sys.stderr)
+        note = getattr(args, "interrupt_note", "nothing was written")
+        print(f"{PROG} {args.command}: interrupted; {note}", file=sys.stderr)
         return 130
 
 

@@ -54,3 +54,46 @@ def ensure_output_dir(path: str) -> Path:
     except OSError as e:
         raise CliError(f"output directory {p} is not writable: {e.strerror or e}") from None
     return p
+
+
+MAX_THREADS = 256          # more threads than this crashed torch's thread pool (train --threads 100000: a segfault)
+
+
+def check_threads(n: int, flag: str = "--threads") -> int:
+    if not 1 <= n <= MAX_THREADS:
+        raise CliError(f"{flag} must lie in [1, {MAX_THREADS}], got {n}")
+    return n
+
+
+def check_output_file(path: str | os.PathLike, inputs: dict[str, str | os.PathLike | None] | None = None,
+                      force: bool = True, flag: str = "--out") -> Path:
+    """Before any work: `path` may be written (a regular file or nothing there, in a writable directory), is
+    none of the command's inputs, and exists only if `force` (the same policy in every command)."""
+    from .core.datasets import DatasetError, check_writable
+    p = Path(path)
+    try:
+        check_writable(p)
+    except DatasetError as e:
+        raise CliError(f"{flag}: {e}") from None
+    for name, other in (inputs or {}).items():
+        if other is None:
+            continue
+        o = Path(other)
+        same = (p.exists() and o.exists() and os.path.samefile(p, o)) or p.resolve() == o.resolve()
+        if same:
+            raise CliError(f"{flag}: {p} is also the input {name}: refusing to overwrite an input")
+    if p.exists() and not force:
+        raise CliError(f"{flag}: {p} exists; --force replaces it")
+    return p
+
+
+def check_memory(need_bytes: float, what: str) -> None:
+    """Refuse a request whose arrays alone would not fit in the memory available."""
+    from .core.datasets import DatasetError, memory_limit_bytes
+    try:
+        limit = memory_limit_bytes()
+    except DatasetError as e:
+        raise CliError(str(e)) from None
+    if need_bytes > limit:
+        raise CliError(f"{what} would need about {need_bytes / 1e9:.3g} GB of memory; {limit / 1e9:.3g} GB are "
+                       "available")

@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from .cli_common import CliError, ensure_output_dir
+from .cli_common import CliError, check_memory, check_output_file, check_threads, ensure_output_dir
 from .core import E1Spec, generate_e1
 from .core.datasets import DatasetError, check_writable, load_npz, save_npz
 
@@ -18,14 +18,19 @@ def cmd_train(args) -> int:
     from .learning.checkpoint import CheckpointError
     from .learning.models import CNNConfig, WaveNetConfig
     from .learning.train import TrainConfig, TrainingError, train
-    out = Path(args.out)
-    try:
-        check_writable(out)
-    except DatasetError as e:
-        raise CliError(f"--out: {e}") from None
     from .learning.checkpoint import resume_path
+    inputs = {"--data": args.data, "--init": args.init}
+    out = check_output_file(args.out, inputs)
+    check_output_file(resume_path(out), inputs, flag="--out's checkpoint")
     if not (args.resume or args.force) and (out.exists() or resume_path(out).exists()):
         raise CliError(f"--out: {out} (or its checkpoint) exists; --resume continues it, --force starts over")
+    check_threads(args.threads)
+    for flag, value, lo, hi in (("--lr", args.lr, 1e-7, 1.0), ("--epochs", args.epochs, 1, 100_000),
+                                ("--batch", args.batch, 1, 65_536), ("--channels", args.channels or 4, 1, 256)):
+        if not lo <= value <= hi:
+            raise CliError(f"{flag} must lie in [{lo:g}, {hi:g}], got {value:g}")
+    # Ctrl-C from here on: the files hold the last finished epoch (see the message in cli.main).
+    args.interrupt_note = (f"{out} and {resume_path(out)} hold the last finished epoch, if any (--resume continues)")
     if args.arch == "wavenet":
         model_cfg = WaveNetConfig(channels=args.channels or 4, interleave=not args.two_channel,
                                   readout=args.readout, separate=args.separate, speed_input=args.speed_input)
@@ -49,39 +54,88 @@ def cmd_train(args) -> int:
     return 0
 
 
+MAX_STEER_RAD = 1.6          # |u| beyond this is no steering angle (π/2 and more)
+MAX_YAW_RATE = 10.0          # rad/s; a car never turns at more than ~3 rad/s
+
+
+def _real_array(arrays: dict, key: str, path, shape: tuple | None = None, ndim: int | None = None):
+    """arrays[key] as float64, refused with one line unless real numbers (not bool, complex, strings), finite,
+    of the shape asked for."""
+    import numpy as np
+    v = arrays[key]
+    if v.dtype == bool or not (np.issubdtype(v.dtype, np.integer) or np.issubdtype(v.dtype, np.floating)):
+        raise CliError(f"{path}: {key} must hold real numbers, holds {v.dtype}")
+    if ndim is not None and v.ndim != ndim or shape is not None and v.shape != shape:
+        raise CliError(f"{path}: {key} has shape {v.shape}, expected {shape or f'{ndim} dimensions'}")
+    v = v.astype(np.float64)
+    if not np.all(np.isfinite(v)):
+        raise CliError(f"{path}: {key} holds {int(np.count_nonzero(~np.isfinite(v)))} values that are not finite (NaN or inf)")
+    return v
+
+
 def cmd_predict(args) -> int:
+    import numpy as np
     from .learning.normalise import NormalisationError
     from .learning.predictor import CheckpointError, Predictor
+    check_threads(args.threads)
+    out_path = check_output_file(args.out, {"--windows": args.windows, "--model": args.model}, force=args.force)
     try:
-        check_writable(args.out)
         arrays, meta = load_npz(args.windows, required=("u", "y"))
-        spec = meta.get("spec", {})
-        # Windows made by `yaw-retuner dataset` say what they are: the model must match them.
-        predictor = Predictor(args.model, experiment=spec.get("experiment"),
-                              ts_s=spec.get("vehicle", {}).get("ts_s"), window=spec.get("window"),
-                              threads=min(args.threads, os.cpu_count() or 1))
-    except (DatasetError, CheckpointError) as e:
+    except DatasetError as e:
         raise CliError(str(e)) from None
-    speed = arrays.get("speed")
+    u = _real_array(arrays, "u", args.windows, ndim=2)
+    y = _real_array(arrays, "y", args.windows, shape=u.shape)
+    if u.shape[0] == 0:
+        raise CliError(f"{args.windows}: no windows (u has shape {u.shape})")
+    for key, v, limit, unit in (("u", u, MAX_STEER_RAD, "rad"), ("y", y, MAX_YAW_RATE, "rad/s")):
+        if np.max(np.abs(v)) > limit:
+            raise CliError(f"{args.windows}: |{key}| reaches {np.max(np.abs(v)):.3g} {unit}, beyond any car's "
+                           f"({limit:g} {unit}): not steer / yaw-rate windows in SI units")
+    m = u.shape[0]
+    labels = {k: _real_array(arrays, k, args.windows, shape=(m,)) for k in ("kp", "ti") if k in arrays}
+    speed = _real_array(arrays, "speed", args.windows, shape=(m,)) if "speed" in arrays else None
+    spec = meta.get("spec") if isinstance(meta.get("spec"), dict) else {}
+    vehicle = spec.get("vehicle") if isinstance(spec.get("vehicle"), dict) else {}
+    try:
+        # Windows made by `yaw-retuner dataset` say what they are: the model must match them.
+        predictor = Predictor(args.model, experiment=spec.get("experiment"), ts_s=vehicle.get("ts_s"),
+                              window=spec.get("window"), threads=min(args.threads, os.cpu_count() or 1))
+    except (CheckpointError, ValueError) as e:
+        raise CliError(str(e)) from None
     if predictor.takes_speed and speed is None:
         raise CliError(f"{args.windows}: {args.model} was trained over speeds: the windows need `speed` (M,) [m/s]")
     t0 = time.perf_counter()
     try:
-        out = predictor.predict_plant(arrays["u"], arrays["y"], speed=speed if predictor.takes_speed else None)
-    except NormalisationError as e:
+        out = predictor.predict_plant(u, y, speed=speed if predictor.takes_speed else None)
+    except (NormalisationError, ValueError) as e:
         raise CliError(f"{args.windows}: {e}") from None
     dt = time.perf_counter() - t0
     kp, ti = out["kp"], out["ti"]
-    save_npz(args.out, out, {"model": str(args.model), "windows": str(args.windows),
-                             "experiment": predictor.experiment})
-    summary = {"out": str(args.out), "windows": int(len(kp)), "seconds": dt,
-               "ms_per_window": dt / len(kp) * 1e3}
-    if "kp" in arrays and "ti" in arrays and arrays["kp"].shape == kp.shape:
+    summary = {"out": str(out_path), "windows": int(len(kp)), "seconds": dt, "ms_per_window": dt / len(kp) * 1e3}
+    if len(labels) == 2:
         from .learning.train import relative_rms_pct
-        summary["kp_rms_pct"] = relative_rms_pct(arrays["kp"], kp)
-        summary["ti_rms_pct"] = relative_rms_pct(arrays["ti"], ti)
+        summary["kp_rms_pct"] = relative_rms_pct(labels["kp"], kp)
+        summary["ti_rms_pct"] = relative_rms_pct(labels["ti"], ti)
+    try:
+        save_npz(out_path, out, {"model": str(args.model), "windows": str(args.windows),
+                                 "experiment": predictor.experiment})
+    except (DatasetError, OSError) as e:
+        raise CliError(f"--out: cannot write {out_path}: {e}") from None
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def _check_model(path: str, experiments: tuple[str, ...], use: str) -> None:
+    """Before any output exists: the file is a model trained on one of `experiments`."""
+    from .learning.checkpoint import CheckpointError, load_checkpoint
+    if not Path(path).is_file():
+        raise CliError(f"no such model file: {path}")
+    try:
+        exp = load_checkpoint(path)["experiment"].get("experiment")
+    except CheckpointError as e:
+        raise CliError(str(e)) from None
+    if exp not in experiments:
+        raise CliError(f"{path} was trained on {exp}; {use} needs a model of {' or '.join(experiments)}")
 
 
 def cmd_evaluate_e3(args) -> int:
@@ -100,10 +154,11 @@ def cmd_evaluate_e3(args) -> int:
             raise CliError(str(e)) from None
     for name, path in given:
         if path:
-            if not Path(path).is_file():
-                raise CliError(f"no such model file: {path}")
+            _check_model(path, ("e2", "e3"), "the sim-to-real table (closed-loop windows)")
             models[name] = path
     methods = tuple(m for m in METHODS if m.lower() not in args.skip)
+    if not models and not methods:
+        raise CliError("nothing to evaluate: every method skipped and no model given")
     names = [g.name for g in GROUPS]
     groups = GROUPS
     if args.groups:
@@ -134,6 +189,14 @@ def cmd_evaluate(args) -> int:
     from .learning.checkpoint import CheckpointError
     if "gb-ext" in args.skip or args.groups is not None:
         raise CliError("gb-ext and --groups belong to --experiment e3")
+    models = {}
+    for name, path in (("CNN", args.cnn), ("WN", args.wavenet), ("WN-paper", args.wavenet_paper)):
+        if path:
+            _check_model(path, ("e1",), "Table II (E1 windows)")
+            models[name] = path
+    baselines = tuple(b for b in ("GB", "BB", "VRFT") if b.lower() not in args.skip)
+    if not models and not baselines:
+        raise CliError("nothing to evaluate: every baseline skipped and no model given")
     out = Path(args.out or "results/e1")
     if out.exists() and not out.is_dir():
         raise CliError(f"--out: {out} exists and is not a directory")
@@ -144,13 +207,6 @@ def cmd_evaluate(args) -> int:
         probe.unlink()
     except OSError as e:
         raise CliError(f"--out: cannot write to {out}: {e}") from None
-    models = {}
-    for name, path in (("CNN", args.cnn), ("WN", args.wavenet), ("WN-paper", args.wavenet_paper)):
-        if path:
-            if not Path(path).is_file():
-                raise CliError(f"no such model file: {path}")
-            models[name] = path
-    baselines = tuple(b for b in ("GB", "BB", "VRFT") if b.lower() not in args.skip)
     if args.test:
         try:
             test, meta = load_npz(args.test, required=("u", "y", "kp", "ti", "mu", "mass_delta"))

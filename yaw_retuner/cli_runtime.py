@@ -81,7 +81,14 @@ def default_events(duration_s: float) -> list[str]:
     return [f"{duration_s / 3:g} mu 0.4", f"{2 * duration_s / 3:g} mass_delta 200"]
 
 
+def _check_hop(hop: int | None) -> None:
+    from .tuning import MIN_HOP
+    if hop is not None and hop < MIN_HOP:
+        raise CliError(f"--hop must be at least {MIN_HOP} samples, got {hop}")
+
+
 def cmd_demo(args) -> int:
+    _check_hop(args.hop)
     if not 0 < args.steer_deg <= 30:
         raise CliError(f"--steer-deg must lie in (0, 30] deg, got {args.steer_deg:g}")
     if not 0 < args.bandwidth_hz <= 10:
@@ -120,6 +127,9 @@ def cmd_demo(args) -> int:
             experiment = str(load_checkpoint(args.model)["experiment"]["experiment"])
         except (CheckpointError, KeyError, TypeError) as e:
             raise CliError(f"--model: {e}") from None
+        if experiment not in ("e2", "e3"):
+            raise CliError(f"--model: {args.model} was trained on {experiment}, open-loop windows; the tuner in the "
+                           "loop needs a model of closed-loop windows (e2 or e3)")
     out = ensure_output_dir(args.out)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
@@ -186,8 +196,10 @@ def cmd_replay(args) -> int:
     bag = Path(args.bag)
     if not bag.exists():
         raise CliError(f"{bag} does not exist")
-    if args.model and not os.path.isfile(args.model):
-        raise CliError(f"model file {args.model} does not exist")
+    _check_hop(args.hop)
+    if args.model:
+        from .cli_learning import _check_model
+        _check_model(args.model, ("e2", "e3"), "the replay of a closed-loop session")
     out = ensure_output_dir(args.out or str(bag.with_name(bag.name.removesuffix(".mcap") + "_replay")))
 
     def predictor(path):

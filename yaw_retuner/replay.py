@@ -81,6 +81,11 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
     online_model = cfg.get("model")
     use = model or (online_model if online_model and Path(online_model).is_file() else None)
     predictor = predictor_factory(use)
+    if model and online_model and Path(online_model).is_file() and Path(online_model).resolve() != Path(model).resolve():
+        online_exp = predictor_factory(online_model).experiment
+        if predictor.experiment != online_exp:
+            raise ReplayError(f"--model {model} was trained on {predictor.experiment}; the session ran a model of "
+                              f"{online_exp} ({online_model}): their windows are not comparable")
     try:
         checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s, **cfg.get("checks", {}))
         tuner = WindowTuner(predictor, checks, hop=hop or cfg.get("hop", 250),

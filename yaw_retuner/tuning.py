@@ -24,9 +24,10 @@ import numpy as np
 from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, SpeedTrack, WindowChecks, check_estimate,
                           check_speed, check_window, relative_change, should_apply)
 
-__all__ = ["WindowResult", "WindowTuner", "APPLY_MODES", "TUNER_SETTINGS"]
+__all__ = ["WindowResult", "WindowTuner", "APPLY_MODES", "TUNER_SETTINGS", "MIN_HOP"]
 
 APPLY_MODES = ("live", "log_only")
+MIN_HOP = 10          # samples between windows: below it the network runs nearly every sample (0.2 s at 50 Hz)
 # Besides hop, apply mode and the checks:
 TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay", "merge_tolerance")
 
@@ -51,6 +52,8 @@ class WindowTuner:
                  merge_tolerance: float = 0.0) -> None:
         if apply_mode not in APPLY_MODES:
             raise ValueError(f"apply_mode must be one of {', '.join(APPLY_MODES)}, got {apply_mode!r}")
+        if not MIN_HOP <= int(hop):
+            raise ValueError(f"hop must be at least {MIN_HOP} samples, got {hop}")
         if checks.window != predictor.window:
             raise ValueError(f"window {checks.window} differs from the model's {predictor.window}")
         self.predictor, self.checks = predictor, checks

@@ -203,6 +203,11 @@ def require_topics(bag: Bag, names: Iterable[str], min_messages: int = 1) -> dic
         elif bag.topics[name].count < min_messages:
             lacking.append(f"{name} ({bag.topics[name].count} messages)")
     if lacking:
-        present = ", ".join(f"{n} ({t.count})" for n, t in bag.topics.items()) or "no topics"
+        if not bag.topics:                   # nothing readable at all: say why, not which topics are missing
+            files = ", ".join(f.name for f in bag.files) or str(bag.path)
+            if bag.files and all(f.stat().st_size == 0 for f in bag.files):
+                raise MissingTopics(f"bag {bag.path}: {files} is empty (0 bytes)")
+            raise MissingTopics(f"bag {bag.path}: no message could be read ({'; '.join(bag.problems) or files})")
+        present = ", ".join(f"{n} ({t.count})" for n, t in bag.topics.items())
         raise MissingTopics(f"bag {bag.path} lacks {', '.join(lacking)}; it has {present}")
     return {name: bag.topics[name] for name in names}

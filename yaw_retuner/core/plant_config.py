@@ -12,16 +12,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .car import MODELS, TYRES, Plants
+from .car import MAX_SENSOR_DELAY, MODELS, SPEED_RANGE, TYRES, Plants
 from .vehicle import NOMINAL, discrete_matrices
 
-__all__ = ["NOISE_RMS_REF", "EVENT_NAMES", "TRUTH_NAMES", "PlantEvent", "parse_events", "snr_to_std", "std_to_snr",
+__all__ = ["NOISE_RMS_REF", "PLANT_RANGES", "range_problem", "EVENT_NAMES", "TRUTH_NAMES", "PlantEvent", "parse_events", "snr_to_std", "std_to_snr",
            "theta_problem", "truth_vector", "PlantHistory"]
 
 NOISE_RMS_REF = 0.0345          # rad/s
 EVENT_NAMES = ("mu", "mass_delta", "speed", "noise_std", "noise_snr_db", "actuator_lag", "sensor_delay", "tyre")
 # /plant/theta: the whole ground truth, as numbers (tyre: index in TYRES; model: index in MODELS).
 TRUTH_NAMES = ("mu", "mass_delta", "speed", "noise_std", "actuator_lag", "sensor_delay", "tyre", "model")
+# What a plant may be: the plant node's parameter ranges, and the ranges the commands and events accept.
+PLANT_RANGES = {"mu": (0.05, 3.0), "mass_delta": (0.0, 2000.0), "speed": SPEED_RANGE, "actuator_lag": (0.0, 0.1),
+                "sensor_delay": (0, MAX_SENSOR_DELAY), "noise_std": (0.0, 1.0), "noise_snr_db": (-20.0, 200.0)}
+UNITS = {"mass_delta": " kg", "speed": " m/s", "actuator_lag": " s", "noise_std": " rad/s", "noise_snr_db": " dB"}
+
+
+def range_problem(name: str, value) -> str | None:
+    """None if `value` lies in the plant's range for `name` (PLANT_RANGES), else why not."""
+    lo, hi = PLANT_RANGES[name]
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
+        return f"{name} must lie in [{lo:g}, {hi:g}]{UNITS.get(name, '')}, got {value!r}"
+    return None
 
 
 def snr_to_std(snr_db: float) -> float:
@@ -60,6 +72,9 @@ def parse_events(items: list[str]) -> list[PlantEvent]:
             raise ValueError(f"event {text!r}: the sensor delay is a whole number of samples")
         if not (math.isfinite(tf) and tf >= 0 and (name == "tyre" or math.isfinite(vf))):
             raise ValueError(f"event {text!r}: TIME_S must be finite and >= 0, VALUE finite")
+        problem = None if name == "tyre" else range_problem(name, vf)
+        if problem:
+            raise ValueError(f"event {text!r}: {problem}")
         events.append(PlantEvent(tf, name, int(vf) if name == "sensor_delay" else vf))
     return sorted(events, key=lambda e: e.time_s)
 

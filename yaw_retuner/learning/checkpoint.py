@@ -50,12 +50,31 @@ def load_checkpoint(path: str | os.PathLike, required: tuple[str, ...] = REQUIRE
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, ValueError, OSError) as e:
-        raise CheckpointError(f"{path}: not a readable model file ({type(e).__name__}: {str(e)[:200]})") from e
+        # torch's message goes on to explain how to switch the safe loading off: never pass that on.
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        if "weights_only" in first or "Weights only load failed" in first:
+            first = "it holds objects other than tensors and plain values, which are never loaded"
+        raise CheckpointError(f"{path}: not a readable model file ({type(e).__name__}: {first[:160]})") from e
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a yaw_retuner model file")
     if obj.get("version") != VERSION:
-        raise CheckpointError(f"{path}: model file version {obj.get('version')}, this program reads {VERSION}")
+        raise CheckpointError(f"{path}: model file version {obj.get('version')!r}, this program reads {VERSION}")
     missing = [k for k in required if k not in obj]
     if missing:
         raise CheckpointError(f"{path}: model file lacks {', '.join(missing)}")
+    for key in required:
+        want = _TYPES.get(key)
+        if want is not None and not isinstance(obj[key], want):
+            raise CheckpointError(f"{path}: model file's {key} is a {type(obj[key]).__name__}, not a "
+                                  f"{want.__name__ if isinstance(want, type) else 'dict'}")
+    for key, sub in _NEEDS.items():
+        if key in required:
+            lacking = [k for k in sub if k not in obj[key]]
+            if lacking:
+                raise CheckpointError(f"{path}: model file's {key} lacks {', '.join(lacking)}")
     return obj
+
+
+_TYPES = {"model": dict, "config": dict, "normalisation": dict, "experiment": dict, "metrics": dict,
+          "label_bounds": dict}
+_NEEDS = {"config": ("arch",), "experiment": ("experiment", "window")}

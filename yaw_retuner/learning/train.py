@@ -160,6 +160,10 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
             raise TrainingError(f"--resume: {e}") from e
         if state["experiment"] != spec:
             raise TrainingError(f"--resume: {ckpt_path} was trained on another experiment spec than {data}")
+        asked, held = config_to_dict(model_cfg)["arch"], state["config"].get("arch")
+        if asked != held:
+            raise TrainingError(f"--resume: {ckpt_path} holds a {held}, not the {asked} asked for "
+                                f"(--arch {held}, or --force to start a {asked} over)")
         model_cfg = config_from_dict(state["config"])
         cfg = TrainConfig(**{**state["train"], "epochs": cfg.epochs, "threads": cfg.threads,
                              "precision": cfg.precision or state["train"].get("precision")})
@@ -290,7 +294,13 @@ def train(data: str, out: str, model_cfg, cfg: TrainConfig, resume: bool = False
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += loss.item() * len(idx)
+            value = loss.item()
+            if not math.isfinite(value):
+                kept = f"{out} keeps the best finished epoch" if offset + epoch > 0 and Path(out).exists() else \
+                    "no model was written"
+                raise TrainingError(f"the training loss became {value} in epoch {offset + epoch + 1} (a learning rate "
+                                    f"of {cfg.lr:g} too high?); {kept}")
+            total += value * len(idx)
             count += len(idx)
             if (i // cfg.batch) % 20 == 0:
                 bar.set_postfix(loss=f"{total / count:.4f}")

@@ -30,7 +30,7 @@ from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
 from ..core.rule import tune
 from ..core.signals import PRBS_PERIOD, prbs_sequence
 from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU
-from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param, int_param, \
+from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, deep, float_param, int_param, \
     named_vector, ns_to_time, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, twist_yaw_rate
 from .runner import run_node
@@ -91,7 +91,8 @@ class Controller(Node):
         self.pub_steer = self.create_publisher(JointState, TOPICS["steer"], QOS_COMMAND)
         self._steer_msg = named_vector(0, ("steer",), (0.0,), "base_link")
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains_applied"], QOS_LATCHED)
-        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, QOS_SENSOR, raw=True)
+        # A second of samples queued: a callback held up (a parameter call, a swap) must not lose any.
+        self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, deep(QOS_SENSOR, 50), raw=True)
         self.create_subscription(TwistStamped, TOPICS["reference"], self._on_reference, QOS_COMMAND, raw=True)
         self.create_subscription(JointState, TOPICS["gains"], self._on_gains, QOS_COMMAND)
         self.add_on_set_parameters_callback(self._validate)

@@ -27,9 +27,9 @@ from geometry_msgs.msg import TwistStamped
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 
-from ..core.car import ACTUATOR_LAG_RANGE, MAX_SENSOR_DELAY, MODELS, SPEED_RANGE, TYRES, Cars, Plants
+from ..core.car import ACTUATOR_LAG_RANGE, MODELS, TYRES, Cars, Plants
 from ..core.e2 import DEFAULT_NOISE_STD
-from ..core.plant_config import (NOISE_RMS_REF, TRUTH_NAMES, PlantEvent, parse_events, snr_to_std, std_to_snr,
+from ..core.plant_config import (NOISE_RMS_REF, PLANT_RANGES, TRUTH_NAMES, PlantEvent, parse_events, snr_to_std, std_to_snr,
                                  theta_problem, truth_vector)
 from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU
 from .common import (MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param,
@@ -48,15 +48,16 @@ class Plant(Node):
         self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES)
         self.model = string_param(self, "plant", "paper", "paper: the paper's Euler twin; car: the sampled "
                                   "continuous car with actuator, latency and tyres (fixed at start-up)", MODELS)
-        float_param(self, "mu", NOMINAL_MU, 0.05, 3.0, "tyre-road friction coefficient")
-        float_param(self, "mass_delta", NOMINAL_MASS_DELTA, 0.0, 2000.0, "extra mass [kg]")
-        float_param(self, "speed", NOMINAL.speed_mps, *SPEED_RANGE, "longitudinal speed [m/s]")
-        float_param(self, "actuator_lag", 0.0, 0.0, 0.1, "car: steering-actuator time constant [s] (family "
+        R = PLANT_RANGES
+        float_param(self, "mu", NOMINAL_MU, *R["mu"], "tyre-road friction coefficient")
+        float_param(self, "mass_delta", NOMINAL_MASS_DELTA, *R["mass_delta"], "extra mass [kg]")
+        float_param(self, "speed", NOMINAL.speed_mps, *R["speed"], "longitudinal speed [m/s]")
+        float_param(self, "actuator_lag", 0.0, *R["actuator_lag"], "car: steering-actuator time constant [s] (family "
                     f"{ACTUATOR_LAG_RANGE[0]:g}-{ACTUATOR_LAG_RANGE[1]:g})")
-        int_param(self, "sensor_delay", 0, 0, MAX_SENSOR_DELAY, "car: yaw-rate latency [samples] (family 0-2)")
+        int_param(self, "sensor_delay", 0, *R["sensor_delay"], "car: yaw-rate latency [samples] (family 0-2)")
         string_param(self, "tyre", "linear", "car: tyre model", TYRES)
-        std = float_param(self, "noise_std", DEFAULT_NOISE_STD, 0.0, 1.0, "yaw-rate sensor noise σ [rad/s]")
-        float_param(self, "noise_snr_db", min(std_to_snr(std), 200.0), -20.0, 200.0,
+        std = float_param(self, "noise_std", DEFAULT_NOISE_STD, *R["noise_std"], "yaw-rate sensor noise σ [rad/s]")
+        float_param(self, "noise_snr_db", min(std_to_snr(std), 200.0), *R["noise_snr_db"],
                     f"sets noise_std = {NOISE_RMS_REF} rad/s · 10^(−SNR/20)")
         seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the sensor noise")
         self.duration_s = float_param(self, "duration_s", 0.0, 0.0, 1e7, "stop after this sim time (0: never)")

@@ -25,7 +25,7 @@ from ..core.vehicle import NOMINAL
 from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
 from ..resources import shipped_model
-from ..tuning import APPLY_MODES, TUNER_SETTINGS, WindowTuner
+from ..tuning import APPLY_MODES, MIN_HOP, TUNER_SETTINGS, WindowTuner
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, deep, float_param, int_param, \
     named_vector, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, named_vector_raw
@@ -43,7 +43,7 @@ class Tuner(Node):
         path = string_param(self, "model", "", "model file (empty: the shipped closed-loop WaveNet)")
         experiment = string_param(self, "experiment", "e2", "experiment the model must have been trained on")
         window = int_param(self, "window", 250, 2, 100_000, "samples per window")
-        hop = int_param(self, "hop", 250, 1, 100_000, "samples between two windows")
+        hop = int_param(self, "hop", 250, MIN_HOP, 100_000, "samples between two windows")
         apply_mode = string_param(self, "apply_mode", "live", "apply the gains or only publish them", APPLY_MODES)
         hysteresis = float_param(self, "hysteresis", 0.01, 0.0, 1.0, "relative change needed to apply")
         bound_tolerance = float_param(self, "bound_tolerance", 0.02, 0.0, 1.0,
