@@ -152,3 +152,27 @@ def test_a_restarted_plant_is_followed_by_the_controller_the_reference_and_the_t
         assert tuner.core.pairer.restarts == 1
         assert tuner.counts["windows"] >= 1                           # windows of the new drive came out
         assert g.nodes["reference"].next_k >= 300
+
+
+# -- point 5: the lateness warning is about when the gains arrived, not about the next sample's stamp -----------
+def test_the_late_gains_warning_fires_only_for_gains_that_came_after_their_apply_time(capfd):
+    import rclpy
+    from rclpy.context import Context
+    from yaw_retuner.nodes.controller import Controller
+    context = Context()
+    rclpy.init(context=context, domain_id=199, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        c = Controller(parameter_overrides=[Parameter("state_dir", value="")], context=context)
+        c._answer(500_000_000, 0.0, 0.0)                      # the loop is at 0.5 s
+        c._on_gains(named_vector(0, GAIN_NAMES, (0.4, 0.2, 1.0, 0.0, 1.0)))     # early: for 1.0 s
+        c._answer(1_060_000_000, 0.0, 0.0)                    # samples 1.00-1.04 s lost: applied at 1.06 s
+        assert c.applied[-1][0] == 1_060_000_000
+        assert "after their apply time" not in capfd.readouterr().err
+        c._answer(2_000_000_000, 0.0, 0.0)
+        c._on_gains(named_vector(0, GAIN_NAMES, (0.5, 0.2, 1.0, 0.0, 1.5)))     # late: for 1.5 s, at 2.0 s
+        c._answer(2_020_000_000, 0.0, 0.0)
+        assert c.applied[-1][1] == 0.5
+        assert "gains arrived 0.500 s after their apply time" in capfd.readouterr().err
+        c.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

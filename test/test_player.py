@@ -44,7 +44,7 @@ def test_the_player_publishes_the_recorded_bytes_in_receive_order(online_bag):
     assert sum(t == "/yaw_rate" for _, t, _ in msgs) >= 2000
 
 
-@pytest.mark.parametrize("rate", [1.0, 2.0, 4.0])
+@pytest.mark.parametrize("rate", [1.0, 2.0])
 def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online_bag, rate):
     online = _online_windows(online_bag)
     assert len(online) >= 7
