@@ -82,3 +82,20 @@ def test_shipped_e3_wavenet_meets_its_recorded_metric_on_fresh_family_windows():
     assert relative_rms_pct(fresh["kp"], est["kp"]) <= 1.15 * rec["val_kp_rms_pct"]
     assert relative_rms_pct(fresh["kp"] / fresh["ti"], est["kp"] / est["ti"]) <= 1.15 * rec["val_ki_rms_pct"]
     assert np.sqrt(np.mean((est["mu"] - fresh["mu"]) ** 2)) <= 1.15 * rec["val_mu_rms"]
+
+
+def test_the_numpy_forward_pass_of_the_e3_wavenet_takes_the_speed_channel():
+    """The fast path of a model with a speed channel: the speed is one more, constant input row."""
+    from yaw_retuner.core.e3 import generate_e3
+    fast, eager = Predictor(MODELS / "e3_wavenet.pt"), Predictor(MODELS / "e3_wavenet.pt", optimise=False)
+    assert fast._numpy is not None and fast.takes_speed
+    d = generate_e3(24, seed=424_244)
+    for i in range(0, 24, 3):
+        a = fast.predict_plant(d["u"][i], d["y"][i], speed=d["speed"][i])
+        b = eager.predict_plant(d["u"][i], d["y"][i], speed=d["speed"][i])
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=2e-5, atol=1e-6, err_msg=k)
+    a = fast.predict_plant(d["u"], d["y"], speed=d["speed"])            # batched, chunked
+    b = eager.predict_plant(d["u"], d["y"], speed=d["speed"])
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=2e-5, atol=1e-6, err_msg=k)

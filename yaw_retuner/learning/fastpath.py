@@ -6,7 +6,8 @@ arithmetic. Here each dilated causal convolution is one matrix product over the 
 its input (im2col), and a tap whose shift is at least the sequence length — it only ever sees the causal
 zero padding — is dropped, which turns the layers with dilation ≥ T into 1×1 convolutions. The
 arithmetic is the same as `models.WaveNet.forward` (float32); the PyTorch model stays the reference and a
-test checks both agree on every shipped WaveNet.
+test checks both agree on every shipped WaveNet. A speed given as a constant input channel (the models of
+the real-car family) is one more input row; FiLM conditioning is not implemented here (PyTorch runs it).
 """
 from __future__ import annotations
 
@@ -35,6 +36,11 @@ class _Net:
 
     def __init__(self, state: dict[str, np.ndarray], cfg) -> None:
         self.interleave, self.readout, self.c = cfg.interleave, cfg.readout, cfg.channels
+        speed_input = getattr(cfg, "speed_input", "none")
+        if speed_input not in ("none", "channel"):
+            raise ValueError(f"the NumPy forward pass knows no speed input {speed_input!r} (only a channel)")
+        self.speed_channel = speed_input == "channel"
+        self.cin = (1 if cfg.interleave else 2) + self.speed_channel
         self.length = cfg.window * (2 if cfg.interleave else 1)
         c = self.c
         convs = [("input.", 1)] + [(f"layers.{i}.dilated.", 2 ** i) for i in range(cfg.layers)]
@@ -64,8 +70,7 @@ class _Net:
         if plan is not None:
             return plan
         c, t, pad = self.c, self.length, self.pad
-        cin = 1 if self.interleave else 2
-        xp = np.zeros((b, cin, pad + t), np.float32)
+        xp = np.zeros((b, self.cin, pad + t), np.float32)
         hs = [np.zeros((b, c, pad + t), np.float32) for _ in range(2)]
         sources = [xp] + [hs[i % 2] for i in range(len(self.convs) - 1)]
         stacks, views = [], []
@@ -84,13 +89,15 @@ class _Net:
         self._plans[b] = plan
         return plan
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:              # x (B, 2, N) → (B, outputs)
+    def __call__(self, x: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:   # x (B, 2, N), v (B,) → (B, outputs)
         b, _, n = x.shape
         c, pad = self.c, self.pad
         with self._lock:
             pl = self._plan(b)
             xin = x.transpose(0, 2, 1).reshape(b, 1, 2 * n) if self.interleave else x
-            pl["xp"][:, :, pad:] = xin
+            pl["xp"][:, :xin.shape[1], pad:] = xin
+            if self.speed_channel:                            # the constant channel (zero in the causal padding)
+                pl["xp"][:, -1, pad:] = v[:, None]
             hs, stacks, views = pl["hs"], pl["stacks"], pl["views"]
             a, z, rs, skips = pl["a"], pl["z"], pl["rs"], pl["skips"]
             f, g, zc = a[:, :c], a[:, c:], z[:, :c]
@@ -117,7 +124,8 @@ class _Net:
 
 
 class NumpyWaveNet:
-    """Built from a `WaveNet` or `ParallelWaveNets` (torch module); call with float32 (B, 2, N)."""
+    """Built from a `WaveNet` or `ParallelWaveNets` (torch module); call with float32 (B, 2, N), and for a
+    model with a speed channel the standardised speeds (B,)."""
 
     def __init__(self, model) -> None:
         state = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.state_dict().items()}
@@ -132,10 +140,14 @@ class NumpyWaveNet:
         else:
             self.nets = [_Net(state, cfg)]
         self.window = cfg.window
+        self.takes_speed = self.nets[0].speed_channel
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
+    def __call__(self, x: np.ndarray, speed: np.ndarray | None = None) -> np.ndarray:
         x = np.asarray(x, np.float32)
         if x.ndim != 3 or x.shape[1] != 2 or x.shape[2] != self.window:
             raise ValueError(f"expected (B, 2, {self.window}), got {x.shape}")
-        outs = [net(x) for net in self.nets]
+        if (speed is not None) != self.takes_speed:
+            raise ValueError("a speed is given iff the model takes one")
+        v = None if speed is None else np.broadcast_to(np.asarray(speed, np.float32), (x.shape[0],))
+        outs = [net(x, v) for net in self.nets]
         return outs[0] if len(outs) == 1 else np.concatenate(outs, axis=1)

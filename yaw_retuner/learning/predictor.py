@@ -45,11 +45,11 @@ class Predictor:
         self._forward = self.model
         self._numpy = None
         self.takes_speed = self.normaliser.takes_speed
-        if optimise and not self.takes_speed:          # the fast paths know the speed-free networks only
-            if self.config.arch == "wavenet":
-                self._numpy = NumpyWaveNet(self.model)
-            else:
-                self._forward = self._traced()
+        speed_input = getattr(self.config, "speed_input", "none")
+        if optimise and self.config.arch == "wavenet" and speed_input in ("none", "channel"):
+            self._numpy = NumpyWaveNet(self.model)
+        elif optimise and not self.takes_speed:          # the traced path: the speed-free CNN
+            self._forward = self._traced()
         self.path = str(path)
         self.spec = ck["experiment"]
         self.metrics = ck["metrics"]
@@ -104,8 +104,12 @@ class Predictor:
             raise NormalisationError(f"{self.path} was trained at one speed: it takes no speed")
         if self._numpy is not None:
             step = NUMPY_CHUNK // 2 if self.sign_average else NUMPY_CHUNK
-            return np.concatenate([self._z(xn[i:i + step], self._numpy, np.concatenate)
-                                   for i in range(0, len(xn), step)])
+            if not self.takes_speed:
+                return np.concatenate([self._z(xn[i:i + step], self._numpy, np.concatenate)
+                                       for i in range(0, len(xn), step)])
+            vs = np.broadcast_to(np.asarray(self.normaliser.speed(speed), np.float32), (len(xn),))
+            return np.concatenate([self._z(xn[i:i + step], lambda xs, vi=vs[i:i + step]: self._numpy(
+                xs, np.tile(vi, len(xs) // len(vi))), np.concatenate) for i in range(0, len(xn), step)])
         x = torch.from_numpy(xn)
         v = None
         if self.takes_speed:
