@@ -1,11 +1,13 @@
 """How often the demo's re-tuning meets the 2 % criterion: the demo scenario over many seeds.
 
-    .venv/bin/python benchmarks/demo_seeds.py [--seeds 16] [--bandwidths 1.0 0.5] [--model FILE]
-                                              [--max-lateral-accel 0.4] [--json FILE]
+    .venv/bin/python benchmarks/demo_seeds.py [--scenario paper|car] [--seeds 16] [--bandwidths 1.0 0.5]
+                                              [--model FILE] [--max-lateral-accel 0.4] [--json FILE]
 
-For each seed (driver and sensor noise) and steering bandwidth: the first window fully after the friction
-drop and after the load change (their errors against R(Θ true)), and the share of all windows of constant Θ
-within 2 % on both gains. The integration test checks one of these runs (seed 0, 1 Hz); this shows the spread.
+For each seed (driver and sensor noise) and steering bandwidth: the first window fully after each change
+(the friction drop, the load change, and on the car the speed change; their errors against R(Θ true), and
+the phase margin the gains achieve there), and the share of all windows of constant Θ within 2 % on both
+gains. The criterion of a change: kp and Ti within 2 %, and on the car a phase margin within 80 ± 2°. The
+integration test checks one of these runs (seed 0, 1 Hz); this shows the spread.
 """
 from __future__ import annotations
 
@@ -17,22 +19,34 @@ import numpy as np
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from yaw_retuner.cli_runtime import default_events  # noqa: E402
+from yaw_retuner.cli_runtime import SCENARIOS, car_controller_start, default_events  # noqa: E402
+from yaw_retuner.resources import shipped_model  # noqa: E402
 from yaw_retuner.demo_report import summarise  # noqa: E402
 from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 
 
-def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, lateral: float = 0.4) -> dict:
-    cfg = GraphConfig(duration_s=60.0, log_level="error", plant={"events": default_events(60.0), "seed": seed},
+def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, lateral: float = 0.4,
+        scenario: str = "paper") -> dict:
+    sc = SCENARIOS[scenario]
+    plant = {"events": default_events(60.0, scenario), "seed": seed}
+    controller = {}
+    if scenario != "paper":
+        plant.update(plant=sc["plant"], tyre=sc["tyre"], actuator_lag=sc["actuator_lag"],
+                     sensor_delay=sc["sensor_delay"])
+        controller = car_controller_start(20.0, sc["actuator_lag"], sc["sensor_delay"])
+    model = model or ("" if scenario == "paper" else str(shipped_model(sc["model"])))
+    experiment = "e2" if scenario == "paper" else "e3"
+    cfg = GraphConfig(duration_s=60.0, log_level="error", plant=plant, controller=controller,
                       reference={"profile": "random", "seed": seed, "amplitude_deg": 2.0, "frequency_hz": bandwidth,
                                  "max_lateral_accel": lateral},
-                      tuner={"model": model, **(tuner or {})})
+                      tuner={"model": model, "experiment": experiment, **(tuner or {})})
     with Graph(cfg) as g:
         g.run(wall_timeout_s=300)
         s = summarise(g.nodes["monitor"].arrays(), dict(g.nodes["tuner"].counts))
     firsts = [max(abs(c["first_window"]["kp_error_pct"]), abs(c["first_window"]["ti_error_pct"]))
               if c["first_window"] else None for c in s["changes"]]
-    return {"seed": seed, "first_window_max_error_pct": firsts,
+    margins = [c["first_window"]["phase_margin_deg"] if c["first_window"] else None for c in s["changes"]]
+    return {"seed": seed, "first_window_max_error_pct": firsts, "first_window_phase_margin_deg": margins,
             "steady_within": s["windows_theta_constant_within_tolerance"], "steady": s["windows_theta_constant"],
             "rejected": s["tuner"].get("rejected", 0), "windows": s["tuner"].get("windows", 0),
             "peak_lateral_accel_mu_g": s["peak_lateral_accel_mu_g_max"]}
@@ -40,6 +54,7 @@ def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, late
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", choices=tuple(SCENARIOS), default="paper")
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--bandwidths", type=float, nargs="+", default=[1.0, 0.5])
     ap.add_argument("--model", default="")
@@ -53,11 +68,20 @@ def main() -> None:
     out = {}
     for bw in args.bandwidths:
         tuner = {} if args.merge_tolerance is None else {"merge_tolerance": args.merge_tolerance}
-        runs = [one(s, bw, args.model, tuner, args.max_lateral_accel) for s in range(args.seeds)]
+        runs = [one(s, bw, args.model, tuner, args.max_lateral_accel, args.scenario) for s in range(args.seeds)]
         firsts = np.array([r["first_window_max_error_pct"] for r in runs], dtype=float)   # (seeds, changes)
+        margins = np.array([r["first_window_phase_margin_deg"] for r in runs], dtype=float)
+        names = ["friction drop", "load change", "speed change"][:firsts.shape[1]]
+        ok = firsts <= 2
+        if args.scenario != "paper":
+            ok &= np.abs(margins - 80.0) <= 2.0
         out[f"{bw:g} Hz"] = {
-            "first_window_within_2pct": {"friction drop": int(np.sum(firsts[:, 0] <= 2)),
-                                         "load change": int(np.sum(firsts[:, 1] <= 2)), "of": args.seeds},
+            "scenario": args.scenario,
+            "first_window_within_2pct": {**{n: int(np.sum(firsts[:, i] <= 2)) for i, n in enumerate(names)},
+                                         "of": args.seeds},
+            "first_window_meets_the_criterion": {**{n: int(np.sum(ok[:, i])) for i, n in enumerate(names)},
+                                                 "all changes": int(np.sum(ok.all(axis=1))), "of": args.seeds},
+            "first_window_phase_margin_deg_median": np.nanmedian(margins, axis=0).round(2).tolist(),
             "first_window_max_error_pct_median": np.median(firsts, axis=0).round(2).tolist(),
             "steady_windows_within_2pct": f"{sum(r['steady_within'] for r in runs)}/{sum(r['steady'] for r in runs)}",
             "windows_rejected_by_the_tuner": f"{sum(r['rejected'] for r in runs)}/{sum(r['windows'] for r in runs)}",

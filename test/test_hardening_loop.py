@@ -2,6 +2,8 @@
 stamps far from the clock refused, a plant that restarts from sample 0 followed, gains kept across restarts."""
 import math
 
+import numpy as np
+
 import pytest
 import yaml
 from rclpy.node import Node
@@ -176,3 +178,19 @@ def test_the_late_gains_warning_fires_only_for_gains_that_came_after_their_apply
         c.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+# -- point 5: real time across processes: the plant's stamps are its sample grid, whatever its timer does -------
+def test_the_real_time_plant_stamps_a_perfect_grid_even_when_its_timer_fires_late():
+    import time as _time
+    cfg = GraphConfig(duration_s=1.5, mode="realtime", tuner=None, log_level="error")
+    with Graph(cfg) as g:
+        hog = Node("hog", context=g.context)          # a callback that holds the executor 15 ms, every 0.1 s
+        hog.create_timer(0.1, lambda: _time.sleep(0.015))
+        g.executor.add_node(hog)
+        g.nodes["hog"] = hog
+        g.run(wall_timeout_s=30)
+        stamps = g.nodes["monitor"].arrays()["yaw_rate"]["stamp_ns"]
+    steps = np.diff(stamps)
+    assert len(stamps) >= 60 and g.nodes["plant"].resyncs == 0
+    assert np.all(steps == TS_NS), np.unique(steps)

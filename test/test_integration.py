@@ -141,3 +141,21 @@ def test_a_speed_change_is_scored_at_the_new_speed(tmp_path):
     assert w["kp_rule"] == pytest.approx(float(at25.kp[0]), rel=1e-12)
     assert w["ti_rule"] == pytest.approx(float(at25.ti[0]), rel=1e-12)
     assert w["kp_error_pct"] == pytest.approx((w["kp"] / w["kp_rule"] - 1) * 100, rel=1e-9)
+
+
+def test_the_real_car_scenario_runs_the_family_model_on_the_car(tmp_path):
+    """`demo --scenario car`: Pacejka tyres, 20 ms of actuator lag, one sample of latency, the E3 model, and a
+    friction drop, a load change and a speed change; the window across the speed change is refused."""
+    import json
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "-m", "yaw_retuner.cli", "demo", "--scenario", "car", "--duration", "40",
+                           "--no-record", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((tmp_path / "summary.json").read_text())
+    c = s["config"]
+    assert (c["scenario"], c["plant"], c["tyre"], c["actuator_lag"], c["sensor_delay"]) == ("car", "car", "pacejka",
+                                                                                              0.02, 1)
+    assert c["model"].endswith("e3_wavenet.pt") and c["events"] == ["10 mu 0.4", "20 mass_delta 200", "30 speed 28"]
+    assert [ch["speed"] for ch in s["changes"]][-1] == 28
+    assert "speed changes by" in proc.stderr            # the window over the speed change is refused, and said so

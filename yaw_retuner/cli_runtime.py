@@ -29,16 +29,20 @@ def add_parsers(sub) -> None:
     d.add_argument("--event", action="append", metavar="'T NAME VALUE'",
                    help="a plant change instead of the default two (repeatable), e.g. --event '20 mu 0.4'; NAME is "
                    "mu, mass_delta, speed, actuator_lag, sensor_delay, tyre or noise_std")
-    d.add_argument("--plant", choices=("paper", "car"), default="paper",
-                   help="paper: the paper's Euler twin (default); car: the continuous car with actuator, latency, tyres")
+    d.add_argument("--scenario", choices=tuple(SCENARIOS), default="paper",
+                   help="paper (default): the paper's twin, a friction drop then a load change, the E2 model; car: a "
+                   "real car's drive — Pacejka tyres, 20 ms actuator lag, 1 sample of latency, a friction drop, a "
+                   "load change and 20 -> 28 m/s, the E3 model (flags below override a scenario's plant)")
+    d.add_argument("--plant", choices=("paper", "car"), default=None,
+                   help="paper: the paper's Euler twin; car: the continuous car with actuator, latency, tyres")
     d.add_argument("--mu", type=_finite, default=1.0, help="road friction at the start (default 1.0, dry)")
     d.add_argument("--mass-delta", type=_finite, default=0.0, help="extra mass at the start [kg] (default 0)")
     d.add_argument("--speed", type=_finite, default=20.0, help="speed at the start [m/s] (10-35; default 20)")
-    d.add_argument("--actuator-lag", type=_finite, default=0.0, metavar="S",
-                   help="car: steering-actuator time constant [s] (default 0)")
-    d.add_argument("--sensor-delay", type=_nonneg_int, default=0, metavar="SAMPLES",
-                   help="car: yaw-rate latency [samples] (default 0)")
-    d.add_argument("--tyre", choices=("linear", "pacejka"), default="linear", help="car: tyre model (default linear)")
+    d.add_argument("--actuator-lag", type=_finite, default=None, metavar="S",
+                   help="car: steering-actuator time constant [s] (the scenario's)")
+    d.add_argument("--sensor-delay", type=_nonneg_int, default=None, metavar="SAMPLES",
+                   help="car: yaw-rate latency [samples] (the scenario's)")
+    d.add_argument("--tyre", choices=("linear", "pacejka"), default=None, help="car: tyre model (the scenario's)")
     d.add_argument("--max-lateral-accel", type=_finite, default=0.4, metavar="F",
                    help="plausible driving: the driver's request peaks near F·μg and never passes it (0: off; "
                    "default 0.4, so that windows stay within 0.5 μg)")
@@ -77,8 +81,40 @@ def add_parsers(sub) -> None:
 BANDWIDTH_HZ = 1.0
 
 
-def default_events(duration_s: float) -> list[str]:
+def default_events(duration_s: float, scenario: str = "paper") -> list[str]:
+    if scenario == "car":
+        t = duration_s
+        return [f"{t / 4:g} mu 0.4", f"{t / 2:g} mass_delta 200", f"{3 * t / 4:g} speed 28"]
     return [f"{duration_s / 3:g} mu 0.4", f"{2 * duration_s / 3:g} mass_delta 200"]
+
+
+# The demo's scenarios: the plant, its start and the tuner model (the events: default_events).
+SCENARIOS = {
+    "paper": {"plant": "paper", "tyre": "linear", "actuator_lag": 0.0, "sensor_delay": 0, "model": "e2_wavenet.pt"},
+    "car": {"plant": "car", "tyre": "pacejka", "actuator_lag": 0.02, "sensor_delay": 1, "model": "e3_wavenet.pt"},
+}
+
+
+def resolve_scenario(args) -> None:
+    """Fill the plant flags left out with the scenario's values, in place."""
+    sc = SCENARIOS[args.scenario]
+    for key in ("plant", "tyre", "actuator_lag", "sensor_delay"):
+        if getattr(args, key) is None:
+            setattr(args, key, sc[key])
+    if not args.model and args.scenario != "paper":
+        from .resources import shipped_model
+        try:
+            args.model = str(shipped_model(sc["model"]))
+        except FileNotFoundError as e:
+            raise CliError(str(e)) from None
+
+
+def car_controller_start(speed: float, actuator_lag: float, sensor_delay: int) -> dict:
+    """The car demo's controller starts from R of the same car on a dry, unloaded road."""
+    from .core.car import Plants
+    from .core.rule import tune_plants
+    g = tune_plants(Plants.make(1.0, 0.0, speed, actuator_lag, sensor_delay))
+    return {"kp": float(g.kp[0]), "ti": float(g.ti[0])}
 
 
 def _check_hop(hop: int | None) -> None:
@@ -89,6 +125,7 @@ def _check_hop(hop: int | None) -> None:
 
 def cmd_demo(args) -> int:
     _check_hop(args.hop)
+    resolve_scenario(args)
     if not 0 < args.steer_deg <= 30:
         raise CliError(f"--steer-deg must lie in (0, 30] deg, got {args.steer_deg:g}")
     if not 0 < args.bandwidth_hz <= 10:
@@ -97,7 +134,7 @@ def cmd_demo(args) -> int:
         raise CliError(f"--duration must lie in (0, 86400] s, got {args.duration:g}")
     from .core.car import Plants
     from .core.plant_config import parse_events, theta_problem
-    events = args.event if args.event else default_events(args.duration)
+    events = args.event if args.event else default_events(args.duration, args.scenario)
     if not 0 <= args.max_lateral_accel <= 0.5:
         raise CliError(f"--max-lateral-accel must lie in [0, 0.5], got {args.max_lateral_accel:g}")
     if not 10 <= args.speed <= 35:
@@ -109,10 +146,8 @@ def cmd_demo(args) -> int:
         parse_events(events)
         Plants.make(args.mu, args.mass_delta, args.speed, args.actuator_lag, args.sensor_delay, args.tyre,
                     model=args.plant)
-        if args.plant == "car":              # the controller starts from R of the same car on a dry, unloaded road
-            from .core.rule import tune_plants
-            g = tune_plants(Plants.make(1.0, 0.0, args.speed, args.actuator_lag, args.sensor_delay))
-            controller = {"kp": float(g.kp[0]), "ti": float(g.ti[0])}
+        if args.plant == "car":
+            controller = car_controller_start(args.speed, args.actuator_lag, args.sensor_delay)
         problem = theta_problem(args.mu, args.mass_delta, args.speed) if args.plant == "paper" else None
         if problem:
             raise ValueError(problem)
@@ -157,7 +192,7 @@ def cmd_demo(args) -> int:
             arrays = g.nodes["monitor"].arrays()
             tuner = g.nodes["tuner"]
             steps = g.nodes["plant"].k
-            extra = {"config": {"duration_s": args.duration, "seed": args.seed, "events": events,
+            extra = {"config": {"scenario": args.scenario, "duration_s": args.duration, "seed": args.seed, "events": events,
                                 "plant": args.plant, "mu": args.mu, "mass_delta": args.mass_delta,
                                 "speed": args.speed, "actuator_lag": args.actuator_lag,
                                 "sensor_delay": args.sensor_delay, "tyre": args.tyre,
@@ -203,12 +238,11 @@ def cmd_replay(args) -> int:
     out = ensure_output_dir(args.out or str(bag.with_name(bag.name.removesuffix(".mcap") + "_replay")))
 
     def predictor(path):
-        import torch
         from .core.vehicle import NOMINAL
         from .learning.predictor import Predictor
         from .resources import shipped_model
-        torch.set_num_threads(1)                 # as the tuner node: identical arithmetic, identical gains
-        return Predictor(path or shipped_model(), ts_s=NOMINAL.ts_s)
+        # One thread, as the tuner node: identical arithmetic, identical gains.
+        return Predictor(path or shipped_model(), ts_s=NOMINAL.ts_s, threads=1)
 
     try:
         result = replay_bag(bag, predictor, model=args.model, hop=args.hop)

@@ -9,11 +9,11 @@ marked applied, for the sample `apply_delay` steps after the window; in `log_onl
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from dataclasses import replace
 
-import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import TwistStamped
 from rclpy.node import Node
@@ -60,11 +60,10 @@ class Tuner(Node):
         float_param(self, "max_saturated_fraction", 0.0, 0.0, 1.0, "share of samples at the limit")
         float_param(self, "max_speed_change", WindowChecks.max_speed_change, 0.0, 1.0,
                     "models over speeds: most the measured speed may change within a window, relative to its mean")
-        threads = int_param(self, "threads", 1, 1, 64, "torch threads")
-        torch.set_num_threads(threads)
+        threads = int_param(self, "threads", 1, 1, 64, "threads of the network's arithmetic")
         try:
             self.predictor = Predictor(path or shipped_model(), experiment=experiment, ts_s=NOMINAL.ts_s,
-                                       window=window)
+                                       window=window, threads=min(threads, os.cpu_count() or 1))
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
         checks = WindowChecks(window=window, ts_s=NOMINAL.ts_s, **self._check_values({}))
