@@ -162,9 +162,12 @@ def test_the_late_gains_warning_fires_only_for_gains_that_came_after_their_apply
     from rclpy.context import Context
     from yaw_retuner.nodes.controller import Controller
     context = Context()
-    rclpy.init(context=context, domain_id=199, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    # Log levels are process-wide: an earlier graph of the suite may have set them to "error".
+    rclpy.init(args=["--ros-args", "--log-level", "info"], context=context, domain_id=199,
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     try:
         c = Controller(parameter_overrides=[Parameter("state_dir", value="")], context=context)
+        c.get_logger().set_level(rclpy.logging.LoggingSeverity.INFO)
         c._answer(500_000_000, 0.0, 0.0)                      # the loop is at 0.5 s
         c._on_gains(named_vector(0, GAIN_NAMES, (0.4, 0.2, 1.0, 0.0, 1.0)))     # early: for 1.0 s
         c._answer(1_060_000_000, 0.0, 0.0)                    # samples 1.00-1.04 s lost: applied at 1.06 s

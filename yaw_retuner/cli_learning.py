@@ -83,6 +83,14 @@ def cmd_predict(args) -> int:
         arrays, meta = load_npz(args.windows, required=("u", "y"))
     except DatasetError as e:
         raise CliError(str(e)) from None
+    spec = meta.get("spec") if isinstance(meta.get("spec"), dict) else {}
+    vehicle = spec.get("vehicle") if isinstance(spec.get("vehicle"), dict) else {}
+    try:
+        # Windows made by `yaw-retuner dataset` say what they are: the model must match them.
+        predictor = Predictor(args.model, experiment=spec.get("experiment"), ts_s=vehicle.get("ts_s"),
+                              window=spec.get("window"), threads=min(args.threads, os.cpu_count() or 1))
+    except (CheckpointError, ValueError) as e:
+        raise CliError(str(e)) from None
     u = _real_array(arrays, "u", args.windows, ndim=2)
     y = _real_array(arrays, "y", args.windows, shape=u.shape)
     if u.shape[0] == 0:
@@ -94,14 +102,6 @@ def cmd_predict(args) -> int:
     m = u.shape[0]
     labels = {k: _real_array(arrays, k, args.windows, shape=(m,)) for k in ("kp", "ti") if k in arrays}
     speed = _real_array(arrays, "speed", args.windows, shape=(m,)) if "speed" in arrays else None
-    spec = meta.get("spec") if isinstance(meta.get("spec"), dict) else {}
-    vehicle = spec.get("vehicle") if isinstance(spec.get("vehicle"), dict) else {}
-    try:
-        # Windows made by `yaw-retuner dataset` say what they are: the model must match them.
-        predictor = Predictor(args.model, experiment=spec.get("experiment"), ts_s=vehicle.get("ts_s"),
-                              window=spec.get("window"), threads=min(args.threads, os.cpu_count() or 1))
-    except (CheckpointError, ValueError) as e:
-        raise CliError(str(e)) from None
     if predictor.takes_speed and speed is None:
         raise CliError(f"{args.windows}: {args.model} was trained over speeds: the windows need `speed` (M,) [m/s]")
     t0 = time.perf_counter()
