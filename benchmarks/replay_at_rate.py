@@ -52,9 +52,13 @@ def play_once(bag: Path, rate: float, domain: int) -> dict:
     try:
         while player.poll() is None:
             ex.spin_once(timeout_sec=0.01)
-        t1 = time.monotonic()
-        while time.monotonic() - t1 < 1.0:
+        # Until the tuner has taken nothing for a second: played fast, it still works through its queue.
+        seen, quiet = -1, time.monotonic()
+        while time.monotonic() - quiet < 1.0:
             ex.spin_once(timeout_sec=0.01)
+            taken = tuner.core.buffer.count + tuner.core.pairer.dropped + len(tuner.core.pairer._pending)
+            if taken != seen:
+                seen, quiet = taken, time.monotonic()
         out = player.communicate()[0].strip()
         return {"got": got, "dropped": tuner.core.pairer.dropped, "player": out}
     finally:

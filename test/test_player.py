@@ -44,7 +44,7 @@ def test_the_player_publishes_the_recorded_bytes_in_receive_order(online_bag):
     assert sum(t == "/yaw_rate" for _, t, _ in msgs) >= 2000
 
 
-@pytest.mark.parametrize("rate", [1.0, 2.0])
+@pytest.mark.parametrize("rate", [1.0, 4.0])
 def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online_bag, rate):
     online = _online_windows(online_bag)
     assert len(online) >= 7
@@ -68,9 +68,13 @@ def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online
         t0 = time.monotonic()
         while player.poll() is None and time.monotonic() - t0 < 120:
             ex.spin_once(timeout_sec=0.01)
-        t1 = time.monotonic()
-        while time.monotonic() - t1 < 1.0:
+        # Until the tuner has taken nothing for a second: played fast, it still works through its queue.
+        seen, quiet = -1, time.monotonic()
+        while time.monotonic() - quiet < 1.0:
             ex.spin_once(timeout_sec=0.01)
+            taken = tuner.core.buffer.count + tuner.core.pairer.dropped + len(tuner.core.pairer._pending)
+            if taken != seen:
+                seen, quiet = taken, time.monotonic()
         out = player.communicate(timeout=10)[0]
         assert player.returncode == 0, out
         assert tuner.core.pairer.dropped == 0, f"the tuner lost samples: {out}"

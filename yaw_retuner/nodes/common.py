@@ -51,7 +51,7 @@ QOS_COMMAND = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, histo
 QOS_LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 QOS_CLOCK = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
-SUBSCRIBER_DEPTH = 1000       # a window-collecting subscriber holds 4 windows: a burst (a bag played fast) fits
+SUBSCRIBER_DEPTH = 5000       # a window-collecting subscriber holds 20 windows: a burst (a bag played fast) fits
 
 
 def deep(qos: QoSProfile, depth: int = SUBSCRIBER_DEPTH) -> QoSProfile:
