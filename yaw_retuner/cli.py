@@ -11,7 +11,6 @@ import math
 import signal
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -24,7 +23,7 @@ from .core.rule import MIN_CROSSOVER_HZ, tune_transfer_functions
 from .cli_common import CliError, _finite, _nonneg_int, _positive_int, check_memory, check_output_file
 from .cli_learning import _inspect_model, cmd_evaluate, cmd_predict, cmd_train
 from .cli_runtime import add_parsers as add_runtime_parsers
-from .core.datasets import DatasetError, check_writable, load_npz, save_npz
+from .core.datasets import DatasetError, load_npz, save_npz
 
 PROG = "yaw-retuner"
 # Arrays of 8-byte samples per window sample while a data set is generated (u, y, the clean y, the reference,

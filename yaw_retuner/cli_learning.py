@@ -10,9 +10,9 @@ import sys
 import time
 from pathlib import Path
 
-from .cli_common import CliError, check_memory, check_output_file, check_threads, ensure_output_dir
+from .cli_common import CliError, check_output_file, check_threads, ensure_output_dir
 from .core import E1Spec, generate_e1
-from .core.datasets import DatasetError, check_writable, load_npz, save_npz
+from .core.datasets import DatasetError, load_npz, save_npz
 
 def cmd_train(args) -> int:
     from .learning.checkpoint import CheckpointError
