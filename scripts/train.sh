@@ -19,17 +19,20 @@ esac
 mkdir -p data models
 data="data/${exp}_train.npz"
 [ -f "$data" ] || $Y dataset --experiment "$exp" --scenarios 40000 --seed "$seed" --out "$data"
+# bf16 only where the CPU computes it natively (emulated, it was 2-4x slower than fp32 on an AVX-512F CPU).
+prec=fp32
+grep -qwE 'avx512_bf16|amx_bf16' /proc/cpuinfo 2>/dev/null && prec=bf16
 case "$which" in
   wavenet-paper) out="models/${exp}_wavenet_paper.pt"; args=(--arch wavenet --channels 4 --readout last) ;;
   wavenet)       out="models/${exp}_wavenet.pt"; args=(--arch wavenet --channels 12 --two-channel --readout mean --fresh-windows) ;;
   cnn)           out="models/${exp}_cnn.pt"; args=(--arch cnn)
-                 # E2: the mean readout, fresh windows, 80 epochs in bf16 (a CPU without bf16: add --precision fp32)
-                 [ "$exp" = e2 ] && args+=(--readout mean --fresh-windows --epochs 80 --precision bf16) ;;
+                 # E2: the mean readout, fresh windows, 80 epochs (bf16 where the CPU has it)
+                 [ "$exp" = e2 ] && args+=(--readout mean --fresh-windows --epochs 80 --precision "$prec") ;;
   *) usage ;;
 esac
 # E3: the window's measured speed as a constant input channel (measured against FiLM: README), log ki as the second gain, the plant as auxiliary outputs,
-# fresh windows every epoch, bf16.
-[ "$exp" = e3 ] && args+=(--speed-input channel --target ki --aux --fresh-windows --precision bf16)
+# fresh windows every epoch.
+[ "$exp" = e3 ] && args+=(--speed-input channel --target ki --aux --fresh-windows --precision "$prec")
 [ "$exp" = e3 ] && [ "$which" = cnn ] && args+=(--readout mean --epochs 80)
 resume=(--force)                       # no checkpoint: start over (replaces a shipped model)
 [ -f "$out.ckpt" ] && resume=(--resume)
