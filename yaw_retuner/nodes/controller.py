@@ -38,6 +38,7 @@ from .runner import run_node
 KP_RANGE = (1e-3, 10.0)
 TI_RANGE = (1e-3, 10.0)     # s
 MAX_SCHEDULED = 16          # swaps waiting for their apply time at once
+MAX_REQUESTS = 5000         # lock-step requests held ahead of their samples (the reference sends ≤ 1,000 ahead)
 
 
 def gains_problem(kp: float, ti: float) -> str | None:
@@ -223,6 +224,10 @@ class Controller(Node):
             return
         self._latest_r = r
         if self.mode == "lockstep":
+            if len(self._requests) >= MAX_REQUESTS and stamp not in self._requests:
+                self.get_logger().error(f"reference at {stamp * 1e-9:.3f} s dropped: {MAX_REQUESTS} requests already "
+                                        "wait for their samples", throttle_duration_sec=1.0)
+                return
             self._requests[stamp] = r
             if stamp in self._waiting:
                 self._answer(stamp, self._waiting.pop(stamp), r)
