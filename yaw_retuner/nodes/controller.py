@@ -142,9 +142,8 @@ class Controller(Node):
             return reject("mode is fixed at start-up")
         for name, now in (("steer_limit_deg", math.degrees(self.pi.steer_limit_rad)),
                           ("dither_deg", math.degrees(self.dither_rad)), ("dither_offset", self.dither_offset),
-                          ("max_stamp_skew_s", self.max_skew_ns * 1e-9), ("max_apply_ahead_s", self.max_ahead_ns * 1e-9),
-                          ("state_dir", str(self.store.path.parent) if self.store else ""),
-                          ("restore_gains", self.get_parameter("restore_gains").value)):
+                          *((n, self.get_parameter(n).value) for n in
+                            ("max_stamp_skew_s", "max_apply_ahead_s", "state_dir", "restore_gains"))):
             if name in new and new[name] != now:
                 return reject(f"{name} is fixed at start-up")
         kp, ti = self.pi.gains
