@@ -85,6 +85,9 @@ class Controller(Node):
         self.applied: list[tuple[int, float, float, str]] = [(0, kp, ti, source)]
         self.rejected = 0
         self.timeline = Timeline()
+        # Stamp checks against the node's clock: in real time, or in lock-step on sim time (decided here, not per
+        # sample; _param_set follows a change of use_sim_time).
+        self._clock_says_time = self.mode != "lockstep" or bool(self.get_parameter("use_sim_time").value)
         self._requests: dict[int, float] = {}
         self._waiting: dict[int, float] = {}
         self._latest_r, self._answered = 0.0, None         # (stamp, u) of the last sample answered
@@ -130,7 +133,7 @@ class Controller(Node):
     def _now_ns(self) -> int | None:
         """The node's clock for stamp checks; None where it says nothing (lock-step before the first /clock,
         or lock-step on the wall clock, whose stamps count from 0)."""
-        if self.mode == "lockstep" and not self.get_parameter("use_sim_time").value:
+        if not self._clock_says_time:
             return None
         now = self.get_clock().now().nanoseconds
         return now if now > 0 else None
@@ -151,6 +154,8 @@ class Controller(Node):
         return reject(problem) if problem else accept()
 
     def _param_set(self, params: list[Parameter]) -> None:
+        if any(p.name == "use_sim_time" for p in params):
+            self._clock_says_time = self.mode != "lockstep" or bool(self.get_parameter("use_sim_time").value)
         if self._mirroring or not any(p.name in ("kp", "ti") for p in params):
             return
         kp, ti = self.get_parameter("kp").value, self.get_parameter("ti").value
