@@ -24,7 +24,6 @@ from std_msgs.msg import String
 from yaw_retuner.bags import (BagError, BagNotFound, BagWriteError, BagWriter, MessageTypeNotFound,
                               MissingTopics, NotAnMcapFile, message_definition, qos_yaml, read_bag,
                               require_topics, type_hash)
-from yaw_retuner.bags.cdr import CdrDecoder
 
 T0 = 1_700_000_000_000_000_000
 DT = 10_000_000
@@ -86,13 +85,25 @@ TOPICS = {"/imu": ("sensor_msgs/msg/Imu", _imu), "/tuner/gains": ("sensor_msgs/m
 
 
 def wire_bytes(type_name: str, msg) -> bytes:
-    """What a raw subscription hands the recorder: serialize_message minus its estimate padding."""
+    """What a raw subscription hands the recorder: serialize_message minus its estimate padding.
+
+    The message's end is the one length that rosbags (which refuses any size mismatch) accepts.
+    """
+    from rosbags.serde import SerdeError
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
     data = serialize_message(msg)
-    return data[:CdrDecoder(type_name, message_definition(type_name)).decode_with_end(data)[1]]
+    for end in range(len(data), max(0, len(data) - 16), -1):
+        try:
+            store.deserialize_cdr(data[:end], type_name)
+        except SerdeError:
+            continue
+        return data[:end]
+    raise AssertionError(f"no prefix of serialize_message's {len(data)} bytes is one {type_name}")
 
 
 def plain(value):
-    """rclpy / rosbags / mcap_ros2 message -> the nested dicts and lists that read_bag returns."""
+    """rclpy / rosbags / mcap_ros2 message (or a list of them) -> nested dicts and lists."""
     if hasattr(value, "get_fields_and_field_types"):
         return {k: plain(getattr(value, k)) for k in value.get_fields_and_field_types()}
     if dataclasses.is_dataclass(value):
@@ -134,7 +145,7 @@ def test_our_reader_round_trips_every_field(recorded):
     for topic, msgs in originals.items():
         data = bag.topics[topic]
         assert (data.type, data.count) == (TOPICS[topic][0], N)
-        assert data.messages == [plain(m) for m in msgs]
+        assert plain(data.messages) == [plain(m) for m in msgs]
         np.testing.assert_array_equal(data.log_time_ns, T0 + np.arange(N) * DT + list(TOPICS).index(topic))
         np.testing.assert_array_equal(data.publish_time_ns, T0 + np.arange(N) * DT)
 
@@ -249,8 +260,8 @@ def test_reads_a_bag_written_by_rosbags(tmp_path):
             joints.append(joint)
     bag = read_bag(tmp_path / "rb")
     assert bag.problems == []
-    assert bag.topics["/imu"].messages == [plain(m) for m in imus]
-    assert bag.topics["/tuner/gains"].messages == [plain(m) for m in joints]
+    assert plain(bag.topics["/imu"].messages) == [plain(m) for m in imus]
+    assert plain(bag.topics["/tuner/gains"].messages) == [plain(m) for m in joints]
     np.testing.assert_array_equal(bag.topics["/tuner/gains"].arrays()["position.kp"], np.arange(40.0))
 
 
@@ -266,7 +277,7 @@ def _assert_prefix_of_originals(bag, originals):
     for topic, msgs in originals.items():
         data = bag.topics[topic]
         assert data.count <= N
-        assert data.messages == [plain(m) for m in msgs[:data.count]], topic
+        assert plain(data.messages) == [plain(m) for m in msgs[:data.count]], topic
 
 
 def test_truncated_mcap_reads_up_to_the_cut(recorded, tmp_path):
@@ -349,7 +360,7 @@ def test_flushed_but_never_closed_bag_reads_up_to_the_flush(tmp_path):
     shutil.copytree(tmp_path / "live", snapshot)                         # what a SIGKILL would leave
     writer.close()
     bag = read_bag(snapshot)
-    assert bag.topics["/imu"].messages == [plain(m) for m in msgs[:20]]
+    assert plain(bag.topics["/imu"].messages) == [plain(m) for m in msgs[:20]]
     assert len(bag.problems) == 1 and "without a summary and footer" in bag.problems[0]
     assert read_bag(tmp_path / "live").topics["/imu"].count == 30
 
@@ -363,7 +374,8 @@ def test_sigkilled_writer_leaves_everything_up_to_the_last_flush(tmp_path):
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, timeout=60)
     assert done.returncode == -signal.SIGKILL, done.stderr.decode()
     bag = read_bag(tmp_path / "killed")
-    assert bag.topics["/imu"].count == 25 and bag.topics["/imu"].messages[0] == bag.topics["/imu"].messages[-1]
+    first, last = bag.topics["/imu"].messages[0], bag.topics["/imu"].messages[-1]
+    assert bag.topics["/imu"].count == 25 and plain(first) == plain(last)
     assert len(bag.problems) == 1 and "not closed cleanly" in bag.problems[0]
 
 
@@ -374,7 +386,7 @@ def test_trailing_bytes_of_serialize_message_are_ignored(tmp_path):
     with BagWriter(tmp_path / "padded") as writer:
         writer.add_topic("/tuner/gains", "sensor_msgs/msg/JointState")
         writer.write("/tuner/gains", data, T0)
-    assert read_bag(tmp_path / "padded").topics["/tuner/gains"].messages == [plain(msg)]
+    assert plain(read_bag(tmp_path / "padded").topics["/tuner/gains"].messages) == [plain(msg)]
 
 
 def test_writer_refuses_what_it_cannot_honour(tmp_path):

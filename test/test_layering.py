@@ -37,9 +37,10 @@ def test_identification_is_torch_and_ros_free_and_torch_stays_in_learning():
         assert "torch" not in _imports(f), f"{rel} imports torch"
 
 
-def test_bags_stand_alone_without_rclpy_torch_or_other_bag_libraries():
+def test_bags_stand_alone_without_rclpy_or_torch():
+    # The bag layer uses the bag libraries (mcap, mcap_ros2, rosbags' parser), never rclpy or torch.
     for f in sorted((PKG / "bags").rglob("*.py")):
-        assert not _imports(f) & {"rclpy", "torch", "rosbags", "mcap_ros2"}, f"{f.relative_to(PKG)}"
+        assert not _imports(f) & {"rclpy", "torch"}, f"{f.relative_to(PKG)}"
 
 
 def test_every_subpackage_is_a_regular_package():

@@ -32,9 +32,9 @@ def _tuner_config(bag) -> dict:
     t = bag.topics.get("/tuner/status")
     if t is None or not t.messages:
         return {}
-    status = t.messages[-1]["status"][0]
-    values = {kv["key"]: kv["value"] for kv in status["values"]}
-    cfg = {"model": status["hardware_id"]}
+    status = t.messages[-1].status[0]
+    values = {kv.key: kv.value for kv in status.values}
+    cfg = {"model": status.hardware_id}
     try:
         if "hop" in values:
             cfg["hop"] = int(values["hop"])

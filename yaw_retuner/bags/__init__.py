@@ -2,7 +2,7 @@
 
 `BagWriter` records already-serialised CDR messages the way rosbag2 Jazzy's MCAP storage plugin
 does, so `ros2 bag`, Foxglove, rosbags and mcap_ros2 read the result; `read_bag` is our own
-reader (the `mcap` package's record reader plus a CDR decoder from the bag's schemas), which
+reader (a record scan of our own, mcap_ros2's CDR decoder on the bag's own schemas), which
 survives truncated and unfinished recordings.
 """
 from .errors import (BagError, BagNotFound, BagWriteError, DefinitionError, MessageTypeNotFound,

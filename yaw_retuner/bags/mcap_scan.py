@@ -19,10 +19,10 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metad
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from .errors import NotAnMcapFile
-from .mcap_file import MAGIC
 
 __all__ = ["McapContents", "scan_mcap"]
 
+MAGIC = b"\x89MCAP0\r\n"
 _READ_ERRORS = (McapError, struct.error, ValueError, UnicodeDecodeError, MemoryError, zlib.error)
 
 

@@ -1,14 +1,12 @@
 """rosbag2 Jazzy metadata: `metadata.yaml` (version 9) and the QoS profile strings.
 
-The YAML is emitted by hand in the layout yaml-cpp gives rosbag2 (2-space indent, sequences
-indented under their key, `""` for empty strings, `~` for null), so that `ros2 bag info`, rosbags
-and a reviewer diffing against a real recording all see the familiar file.
+The YAML is written by PyYAML's `safe_dump` in rosbag2's key order; `ros2 bag info`, rosbags and
+mcap readers parse it like the file rosbag2 itself writes (yaml-cpp's layout differs only in
+indentation and quoting).
 """
 from __future__ import annotations
 
-import json
 import os
-import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -29,58 +27,12 @@ _CHOICES = {
     "durability": ("volatile", "transient_local", "system_default", "best_available", "unknown"),
     "liveliness": ("automatic", "manual_by_topic", "system_default", "best_available", "unknown"),
 }
-_PLAIN = re.compile(r"^[A-Za-z_/][A-Za-z0-9_/.\-]*$")
-_RESERVED = {"true", "false", "yes", "no", "on", "off", "null", "y", "n", "~"}
-
-
-def _scalar(value: object) -> str:
-    if value is None:
-        return "~"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    text = str(value)
-    if _PLAIN.match(text) and text.lower() not in _RESERVED:
-        return text
-    return json.dumps(text, ensure_ascii=False)   # a JSON string is a valid double-quoted YAML scalar
-
-
-def _inline(value: object) -> str | None:
-    """A scalar or an empty collection on one line; None when the value needs a block."""
-    if isinstance(value, Mapping):
-        return None if value else "{}"
-    if isinstance(value, (list, tuple)):
-        return None if value else "[]"
-    return _scalar(value)
-
-
-def _emit(value: Mapping | Sequence, indent: int, lines: list[str], first: str | None = None) -> None:
-    """Append block lines; `first` replaces the indent of the first line (a list item's "- ")."""
-    pad = " " * indent
-    items = value.items() if isinstance(value, Mapping) else ((None, v) for v in value)
-    for i, (key, item) in enumerate(items):
-        prefix = first if (i == 0 and first is not None) else pad
-        inline = _inline(item)
-        if key is None and inline is None:
-            _emit(item, indent + 2, lines, first=prefix + "- ")  # type: ignore[arg-type]
-        elif key is None:
-            lines.append(f"{prefix}- {inline}")
-        elif inline is None:
-            lines.append(f"{prefix}{_scalar(key)}:")
-            _emit(item, indent + 2, lines)  # type: ignore[arg-type]
-        else:
-            lines.append(f"{prefix}{_scalar(key)}: {inline}")
 
 
 def dump_yaml(value: object) -> str:
-    """Block-style YAML like yaml-cpp's emitter (no trailing newline, as YAML::Dump)."""
-    inline = _inline(value)
-    if inline is not None:
-        return inline
-    lines: list[str] = []
-    _emit(value, 0, lines)  # type: ignore[arg-type]
-    return "\n".join(lines)
+    """Block-style YAML in the key order given, no line folding, no trailing newline."""
+    return yaml.safe_dump(value, sort_keys=False, allow_unicode=True, default_flow_style=False,
+                          width=2 ** 31 - 1).rstrip("\n")
 
 
 def qos_yaml(reliability: str = "reliable", durability: str = "volatile", depth: int = 10,

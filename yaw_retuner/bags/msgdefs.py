@@ -16,7 +16,8 @@ from pathlib import Path
 
 from .errors import DefinitionError, MessageTypeNotFound
 
-__all__ = ["PRIMITIVE_TYPES", "message_definition", "search_prefixes", "split_type_name", "type_hash"]
+__all__ = ["PRIMITIVE_TYPES", "message_definition", "normalise_type", "search_prefixes", "split_type_name",
+           "type_hash"]
 
 SEPARATOR = "=" * 80
 PRIMITIVE_TYPES = frozenset({
@@ -36,6 +37,12 @@ def split_type_name(type_name: str) -> tuple[str, str, str]:
         raise DefinitionError(f"message type {type_name!r} is not of the form pkg/msg/Type or pkg/Type")
     pkg, namespace, name = match.groups()
     return pkg, namespace or "msg", name
+
+
+def normalise_type(name: str) -> str:
+    """`pkg/Type` or `pkg/msg/Type` -> `pkg/msg/Type`."""
+    pkg, namespace, type_ = split_type_name(name)
+    return f"{pkg}/{namespace}/{type_}"
 
 
 def search_prefixes() -> list[Path]:

@@ -1,24 +1,29 @@
-"""Read a rosbag2 MCAP bag into decoded messages, with neither rclpy, mcap_ros2 nor rosbags.
+"""Read a rosbag2 MCAP bag into decoded messages, without rclpy.
 
-Reading is forgiving where a recording can plausibly be damaged (a killed recorder, a copy cut
+Records come from our own scan of the file (`mcap_scan`, which recovers more of a damaged file
+than the library readers); messages are decoded by mcap_ros2's CDR decoder and their fields
+described by rosbags' parser, both from the schemas stored in the bag itself, so a bag stays
+readable without the interface packages that recorded it. Reading is forgiving where a recording can plausibly be damaged (a killed recorder, a copy cut
 short, a lost metadata.yaml): it reads what is intact and says in `Bag.problems` what it
 skipped. It raises `BagError` only when there is nothing to read at all.
 """
 from __future__ import annotations
 
-from collections.abc import Iterable
+import struct
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import yaml
+from mcap.exceptions import McapError
+from mcap_ros2.decoder import DecoderFactory
 
-from .cdr import CdrDecoder
-from .errors import BagError, BagNotFound, DefinitionError, MissingTopics
+from .errors import BagError, BagNotFound, MissingTopics
 from .mcap_scan import McapContents, scan_mcap
 from .metadata import METADATA_FILE, load_metadata
-from .msgspec import normalise_type
-from .topic import TopicData
+from .msgdefs import normalise_type
+from .topic import TopicData, schema_fields
 
 __all__ = ["Bag", "read_bag", "require_topics"]
 
@@ -93,10 +98,17 @@ def _embedded_metadata(contents: McapContents) -> dict | None:
     return None
 
 
+# What a malformed schema or message makes mcap_ros2 raise: its own error, its parser's and CDR reader's.
+_SCHEMA_ERRORS = (BagError, McapError, UnicodeDecodeError, ValueError, KeyError, IndexError, TypeError)
+_DECODE_ERRORS = (McapError, struct.error, UnicodeDecodeError, ValueError, KeyError, IndexError,
+                  TypeError, OverflowError, MemoryError)
+
+
 def _decode_file(path: Path, contents: McapContents, bag: Bag,
                  raw: dict[str, tuple[list, list, list]], failures: dict[str, list[str]]) -> None:
     """Decode one file's messages into `raw[topic]` = (messages, log times, publish times)."""
-    decoders: dict[int, CdrDecoder | None] = {}
+    factory = DecoderFactory()
+    decoders: dict[int, Callable[[bytes], object] | None] = {}
     for channel in contents.channels.values():
         schema = contents.schemas.get(channel.schema_id)
         type_name = schema.name if schema else "?"
@@ -117,9 +129,10 @@ def _decode_file(path: Path, contents: McapContents, bag: Bag,
         decoder = None
         if why is None:
             try:
-                decoder = CdrDecoder(schema.name, schema.data.decode("utf-8"))   # type: ignore[union-attr]
-                bag.topics[channel.topic].definition = decoder.types
-            except (BagError, UnicodeDecodeError) as exc:
+                bag.topics[channel.topic].definition = schema_fields(
+                    normalise_type(schema.name), schema.data.decode("utf-8"))   # type: ignore[union-attr]
+                decoder = factory.decoder_for(channel.message_encoding, schema)
+            except _SCHEMA_ERRORS as exc:
                 why = f"its schema cannot be used ({exc})"
         if why is not None:
             bag.problems.append(f"{path.name}: cannot decode {channel.topic}: {why}")
@@ -135,9 +148,9 @@ def _decode_file(path: Path, contents: McapContents, bag: Bag,
             failures.setdefault(channel.topic, []).append("no decoder")
             continue
         try:
-            decoded = decoder.decode(message.data)
-        except DefinitionError as exc:
-            failures.setdefault(channel.topic, []).append(str(exc))
+            decoded = decoder(message.data)
+        except _DECODE_ERRORS as exc:
+            failures.setdefault(channel.topic, []).append(f"{type(exc).__name__}: {exc}")
             continue
         msgs, logs, pubs = raw[channel.topic]
         msgs.append(decoded)

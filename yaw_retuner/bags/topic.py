@@ -10,13 +10,65 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .msgspec import Field
+from rosbags.typesys import TypesysError, get_types_from_msg
+from rosbags.typesys.base import Nodetype
 
-__all__ = ["TopicData"]
+from .errors import DefinitionError
+from .msgdefs import PRIMITIVE_TYPES
+
+__all__ = ["Field", "TopicData", "schema_fields"]
 
 _FLOAT = {"float32", "float64"}
 _INT = {"byte", "char", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64"}
 _HEADER = "std_msgs/msg/Header"
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field: `base` is a primitive or a full `pkg/msg/Type`; `kind` is scalar, array or sequence.
+
+    `size` is the length of a fixed array (kind "array") and None otherwise; a bounded sequence
+    `T[<=N]` is serialised like an unbounded one, so it is a plain "sequence" here.
+    """
+
+    name: str
+    base: str
+    kind: str
+    size: int | None = None
+
+    @property
+    def is_primitive(self) -> bool:
+        return self.base in PRIMITIVE_TYPES or self.base == "wstring"
+
+
+def _base(desc: tuple) -> str:
+    node, value = desc
+    return value[0] if node == Nodetype.BASE else value
+
+
+def schema_fields(schema_name: str, text: str) -> dict[str, list[Field]]:
+    """The fields of every type an `ros2msg` schema defines (parsed by rosbags), keyed by `pkg/msg/Type`."""
+    try:
+        types = get_types_from_msg(text, schema_name)
+    except (TypesysError, ValueError) as exc:
+        raise DefinitionError(f"schema of {schema_name} cannot be parsed: {exc}") from exc
+    out: dict[str, list[Field]] = {}
+    for name, (_, fields) in types.items():
+        out[name] = []
+        for fname, (node, value) in fields:
+            if node in (Nodetype.BASE, Nodetype.NAME):
+                out[name].append(Field(fname, _base((node, value)), "scalar"))
+            elif node == Nodetype.ARRAY:
+                out[name].append(Field(fname, _base(value[0]), "array", int(value[1])))
+            else:
+                out[name].append(Field(fname, _base(value[0]), "sequence"))
+    for name, fields in out.items():
+        for f in fields:
+            if not f.is_primitive and f.base not in out:
+                raise DefinitionError(
+                    f"schema of {schema_name}: {name}.{f.name} has type {f.base}, which the schema "
+                    f"does not define (defined: {', '.join(sorted(out))})")
+    return out
 
 
 def _dtype(base: str) -> type | None:
@@ -49,12 +101,13 @@ def _leaves(types: dict[str, list[Field]], type_name: str,
 class TopicData:
     """Messages of one topic in file order, with their log (receive) and publish times in ns.
 
+    The messages are mcap_ros2's decoded objects (fields as attributes: `msg.header.stamp.sec`).
     `definition` maps type names to fields (from the bag's own schema); `arrays()` needs it.
     """
 
     name: str
     type: str
-    messages: list[dict] = field(default_factory=list, repr=False)
+    messages: list = field(default_factory=list, repr=False)
     log_time_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
     publish_time_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
     definition: dict[str, list[Field]] = field(default_factory=dict, repr=False)
@@ -78,8 +131,8 @@ class TopicData:
             for msg in self.messages:
                 value = msg
                 for key in path:
-                    value = value[key]
-                values.append(value)
+                    value = getattr(value, key)
+                values.append(list(value) if isinstance(value, bytes) else value)
             column = np.array(values, dtype=dtype)
             out[".".join(path)] = column if n else column.reshape((0,) + column.shape[1:])
         fields = {f.name: f for f in self.definition.get(self.type, [])}
@@ -96,9 +149,9 @@ class TopicData:
     def _named_columns(self, vector_fields: list[str]) -> dict[str, np.ndarray]:
         columns: dict[str, np.ndarray] = {}
         for i, msg in enumerate(self.messages):
-            labels = msg["name"]
+            labels = msg.name
             for vf in vector_fields:
-                values = msg[vf]
+                values = getattr(msg, vf)
                 if len(values) != len(labels):
                     continue          # e.g. JointState.velocity left empty
                 for label, value in zip(labels, values):

@@ -5,8 +5,12 @@ What matches rosbag2's MCAP storage plugin: the file `<bag>/<bag>_0.mcap`; heade
 one schema per type (encoding `ros2msg`, data = `message_definition`); one channel per topic
 (message encoding `cdr`, metadata `offered_qos_profiles` and `topic_type_hash`); a `rosbag2`
 metadata record holding `serialized_metadata` on close; and `metadata.yaml` version 9.
-For a recorder that may be killed: chunks are written as they fill, `flush()` closes the open
-chunk and rewrites metadata.yaml, and metadata.yaml is replaced atomically.
+The MCAP file is written by `mcap.writer.Writer` (uncompressed chunks with CRCs, rosbag2's
+default). For a recorder that may be killed: chunks are written as they fill, `flush()` closes the
+open chunk (`Writer.flush`) and rewrites metadata.yaml, and metadata.yaml is replaced atomically,
+so a hard kill loses at most the open chunk. The library puts a topic's schema and channel records
+into the next chunk, so a killed recording names a topic in its MCAP once that topic has a message
+on disk; metadata.yaml names every registered topic from the first flush on.
 """
 from __future__ import annotations
 
@@ -15,11 +19,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
 
+from mcap.writer import CompressionType, Writer
+
 from .errors import BagWriteError
-from .mcap_file import McapFileWriter
 from .metadata import dump_yaml, metadata_dict, parse_qos, write_metadata
-from .msgdefs import message_definition, type_hash
-from .msgspec import normalise_type
+from .msgdefs import message_definition, normalise_type, type_hash
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "BagWriter"]
 
@@ -48,7 +52,8 @@ class BagWriter:
         self._count = 0
         self._closed = False
         self._file = open(self.mcap_path, "xb")
-        self._mcap = McapFileWriter(self._file, profile="ros2", library=library, chunk_size=chunk_size)
+        self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.NONE)
+        self._mcap.start(profile="ros2", library=library)
         self._file.flush()
         write_metadata(self.path, self._info())
 
@@ -95,8 +100,9 @@ class BagWriter:
             digest = type_hash(full_type)
             if full_type not in self._schemas:
                 text = message_definition(full_type)
-                self._schemas[full_type] = self._mcap.add_schema(full_type, "ros2msg", text.encode("utf-8"))
-            channel = self._mcap.add_channel(
+                self._schemas[full_type] = self._mcap.register_schema(full_type, "ros2msg",
+                                                                       text.encode("utf-8"))
+            channel = self._mcap.register_channel(
                 name, "cdr", self._schemas[full_type],
                 {"offered_qos_profiles": qos_text, "topic_type_hash": digest})
             self._topics[name] = {"type": full_type, "channel": channel, "qos": profiles,
@@ -116,7 +122,8 @@ class BagWriter:
             if info is None:
                 raise BagWriteError(f"topic {topic} was not added (known: {', '.join(self._topics) or 'none'})")
             info["count"] += 1
-            self._mcap.add_message(info["channel"], log_time_ns, publish, bytes(data), info["count"])
+            self._mcap.add_message(info["channel"], log_time=log_time_ns, data=bytes(data),
+                                   publish_time=publish, sequence=info["count"])
             self._start = log_time_ns if self._count == 0 else min(self._start, log_time_ns)
             self._end = max(self._end, log_time_ns)
             self._count += 1
@@ -125,7 +132,7 @@ class BagWriter:
         """Put every message written so far on disk and rewrite metadata.yaml to match."""
         with self._lock:
             self._check_open()
-            self._mcap.flush_chunk()
+            self._mcap.flush()
             write_metadata(self.path, self._info())
 
     def close(self) -> None:
