@@ -25,6 +25,9 @@
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-control-pip</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
+  <!-- the bag reader: mcap_ros2 decodes CDR, rosbags parses the schemas (pip keys, as mcap) -->
+  <exec_depend>python3-mcap-ros2-support-pip</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>ament_index_python</test_depend>
