@@ -87,7 +87,7 @@ def test_a_gains_message_with_an_absurd_apply_time_is_refused_and_the_loop_goes_
         before = c.pi.gains
         pub.publish(named_vector(0, GAIN_NAMES, (0.4, 0.2, 1.0, 0.0, apply_at_s)))
         g.run(wall_timeout_s=60)
-        assert c.rejected == 1 and c.scheduled == []
+        assert c.rejected == 1 and len(c.scheduled) == 0
         assert c.pi.gains == before and [src for *_, src in c.applied] == ["initial"]
         assert len(g.nodes["monitor"].arrays()["steer"]["stamp_ns"]) == 150     # every sample answered
     err = capfd.readouterr().err

@@ -125,17 +125,25 @@ def test_windows_of_constant_plant_stay_within_half_the_grip(run):
     assert all(w["peak_lateral_accel_mu_g"] <= 0.5 for w in s["windows"] if w["theta_constant"])
 
 
-def test_a_speed_change_is_scored_at_the_new_speed(tmp_path):
+def test_a_speed_change_is_scored_at_the_new_speed_and_a_one_speed_model_refuses_it(tmp_path):
     import json
     import subprocess
     import sys
     from yaw_retuner.core.car import Plants
     from yaw_retuner.core.rule import tune_plants
-    proc = subprocess.run([sys.executable, "-m", "yaw_retuner.cli", "demo", "--out", str(tmp_path), "--duration", "12",
-                           "--event", "0 speed 25", "--no-record"], capture_output=True, text=True, timeout=300)
+    demo = [sys.executable, "-m", "yaw_retuner.cli", "demo", "--duration", "12", "--event", "0 speed 25", "--no-record"]
+    # The paper's twin with the E2 model, trained at 20 m/s only: every window at 25 m/s is refused.
+    proc = subprocess.run(demo + ["--out", str(tmp_path / "e2")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    s = json.loads((tmp_path / "summary.json").read_text())
-    at25 = tune_plants(Plants.make(1.0, 0.0, 25.0, model="paper"))
+    s = json.loads((tmp_path / "e2" / "summary.json").read_text())
+    assert s["windows"] == [] and "the model knows the plant at 20 m/s only" in proc.stderr
+    # The car with the family model: scored against R of the car at 25 m/s.
+    proc = subprocess.run(demo + ["--scenario", "car", "--out", str(tmp_path / "car")], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((tmp_path / "car" / "summary.json").read_text())
+    c = s["config"]
+    at25 = tune_plants(Plants.make(1.0, 0.0, 25.0, c["actuator_lag"], c["sensor_delay"], model="car"))
     assert s["windows"] and all(w["speed"] == 25.0 for w in s["windows"])
     w = s["windows"][-1]
     assert w["kp_rule"] == pytest.approx(float(at25.kp[0]), rel=1e-12)

@@ -151,7 +151,7 @@ def test_parameters_are_validated_through_the_parameter_service():
             r = _set(g, helper, "/plant", [Parameter("sensor_delay", value=1)])[0]
             assert not r.successful and "plant:=car" in r.reason
             r = _set(g, helper, "/plant", [Parameter("mode", value="realtime")])[0]
-            assert not r.successful and "fixed" in r.reason
+            assert not r.successful and "read-only" in r.reason
             r = _set(g, helper, "/controller", [Parameter("kp", value=-1.0)])[0]
             assert not r.successful
             r = _set(g, helper, "/controller", [Parameter("ti", value=50.0)])[0]
@@ -334,7 +334,7 @@ def test_tuner_log_only_publishes_without_applying(context):
 def test_a_noise_free_plant_starts_and_measures_the_clean_yaw_rate():
     with Graph(GraphConfig(duration_s=1.0, tuner=None, plant={"noise_std": 0.0})) as g:
         g.run(wall_timeout_s=60)
-        assert g.nodes["plant"].get_parameter("noise_snr_db").value == 200.0
+        assert g.nodes["plant"].noise_std == 0.0 and not g.nodes["plant"].has_parameter("noise_snr_db")
         a = g.nodes["monitor"].arrays()
     n = len(a["yaw_rate"]["yaw_rate"])
     nominal = tune(1.0, 0.0)

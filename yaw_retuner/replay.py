@@ -15,7 +15,7 @@ from .bags import BagError, read_bag, require_topics
 from .core.plant_config import PlantHistory
 from .core.window import CHECK_SETTINGS, WindowChecks
 from .demo_report import score_windows
-from .tuning import TUNER_SETTINGS, WindowTuner
+from .tuning import TUNER_SETTINGS, TunerSettings, WindowTuner
 
 __all__ = ["replay_bag", "ReplayError"]
 
@@ -88,8 +88,8 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
                               f"{online_exp} ({online_model}): their windows are not comparable")
     try:
         checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s, **cfg.get("checks", {}))
-        tuner = WindowTuner(predictor, checks, hop=hop or cfg.get("hop", 250),
-                            apply_mode=cfg.get("apply_mode", "live"), **cfg.get("tuner", {}))
+        tuner = WindowTuner(predictor, checks, hop=hop or cfg.get("hop", TunerSettings.hop),
+                            apply_mode=cfg.get("apply_mode", TunerSettings.apply_mode), **cfg.get("tuner", {}))
     except ValueError as e:
         raise ReplayError(f"the recorded tuner settings are not usable: {e}") from e
     gains = bag.topics.get("/tuner/gains")

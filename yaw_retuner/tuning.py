@@ -24,12 +24,31 @@ import numpy as np
 from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, SpeedTrack, WindowChecks, check_estimate,
                           check_speed, check_window, relative_change, should_apply)
 
-__all__ = ["WindowResult", "WindowTuner", "APPLY_MODES", "TUNER_SETTINGS", "MIN_HOP"]
+__all__ = ["WindowResult", "WindowTuner", "TunerSettings", "APPLY_MODES", "TUNER_SETTINGS", "MIN_HOP"]
 
 APPLY_MODES = ("live", "log_only")
 MIN_HOP = 10          # samples between windows: below it the network runs nearly every sample (0.2 s at 50 Hz)
 # Besides hop, apply mode and the checks:
 TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay", "merge_tolerance")
+
+
+@dataclass(frozen=True)
+class TunerSettings:
+    """How the tuner decides, besides the window checks: the defaults of the node's parameters, of the replay
+    and of `WindowTuner`, kept here once."""
+
+    hop: int = 250                  # samples between two windows
+    apply_mode: str = "live"        # live: gains are applied; log_only: only published
+    hysteresis: float = 0.01        # relative change needed to apply
+    bound_tolerance: float = 0.02   # relative margin around the training labels' (and speeds') range
+    apply_delay: int = 5            # samples from a window's end to the swap
+    merge_tolerance: float = 0.0    # > 0: agreeing consecutive estimates publish their geometric mean
+
+    def __post_init__(self) -> None:
+        if self.apply_mode not in APPLY_MODES:
+            raise ValueError(f"apply_mode must be one of {', '.join(APPLY_MODES)}, got {self.apply_mode!r}")
+        if not MIN_HOP <= int(self.hop):
+            raise ValueError(f"hop must be at least {MIN_HOP} samples, got {self.hop}")
 
 
 @dataclass(frozen=True)
@@ -47,13 +66,11 @@ class WindowResult:
 
 
 class WindowTuner:
-    def __init__(self, predictor, checks: WindowChecks, hop: int = 250, apply_mode: str = "live",
-                 hysteresis: float = 0.01, bound_tolerance: float = 0.02, apply_delay: int = 5,
-                 merge_tolerance: float = 0.0) -> None:
-        if apply_mode not in APPLY_MODES:
-            raise ValueError(f"apply_mode must be one of {', '.join(APPLY_MODES)}, got {apply_mode!r}")
-        if not MIN_HOP <= int(hop):
-            raise ValueError(f"hop must be at least {MIN_HOP} samples, got {hop}")
+    def __init__(self, predictor, checks: WindowChecks, hop: int = TunerSettings.hop,
+                 apply_mode: str = TunerSettings.apply_mode, hysteresis: float = TunerSettings.hysteresis,
+                 bound_tolerance: float = TunerSettings.bound_tolerance, apply_delay: int = TunerSettings.apply_delay,
+                 merge_tolerance: float = TunerSettings.merge_tolerance) -> None:
+        TunerSettings(hop, apply_mode, hysteresis, bound_tolerance, apply_delay, merge_tolerance)   # checks them
         if checks.window != predictor.window:
             raise ValueError(f"window {checks.window} differs from the model's {predictor.window}")
         self.predictor, self.checks = predictor, checks
@@ -65,6 +82,7 @@ class WindowTuner:
         self.speeds = SpeedTrack(keep=2 * checks.window)
         self.takes_speed = bool(getattr(predictor, "takes_speed", False))
         self.speed_range = predictor.label_bounds.get("speed") if self.takes_speed else None
+        self.trained_speed = getattr(predictor, "trained_speed", None)
         self.current: tuple[float, float] | None = None       # gains in force in the controller
         self._swap_ns: int | None = None                      # stamp of the last swap: older samples are not used
         self._pending_swaps: list[int] = []                   # swaps announced, no sample under them yet
@@ -124,6 +142,11 @@ class WindowTuner:
         if reason is None and self.takes_speed:
             speed, reason = check_speed(self.speeds.at(stamps), self.checks,
                                         None if self.speed_range is None else tuple(self.speed_range),
+                                        self.bound_tolerance)
+        elif reason is None and self.trained_speed is not None:
+            measured = self.speeds.at(stamps)
+            if not np.all(np.isnan(measured)):          # a speed is measured: it must be the model's
+                _, reason = check_speed(measured, self.checks, (self.trained_speed, self.trained_speed),
                                         self.bound_tolerance)
         plant = None
         if reason is None:

@@ -1,8 +1,11 @@
-"""Run-time configuration of the plant (node): noise level, scheduled changes, what a plant may be, and the
-ground truth it publishes — what a run is scored against afterwards (`PlantHistory`).
+"""The plant's configuration, one carrier from the command line and the node parameters to the simulator and
+the scoring: `PlantConfig` (model, μ, ΔM, speed, actuator lag, latency, tyres, sensor noise σ, Ts), what a
+plant may be (`PLANT_RANGES`), the changes scheduled during a run (`PlantEvent`, `PlantChanges`), and the
+ground truth published — what a run is scored against afterwards (`PlantHistory`).
 
-Noise (docs/design.md, "Noise at run time"): white, fixed σ; `noise_snr_db` means σ = 0.0345 rad/s ·
-10^(−SNR/20), 0.0345 rad/s being the median clean rms of E1 windows.
+Noise (docs/design.md, "Noise at run time"): white, fixed σ (`noise_std`, the one quantity). An SNR is only
+a way to give it: `noise_snr_db` means σ = 0.0345 rad/s · 10^(−SNR/20), 0.0345 rad/s being the median clean
+rms of E1 windows, and becomes σ where it is read.
 """
 from __future__ import annotations
 
@@ -13,12 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from .car import MAX_SENSOR_DELAY, MODELS, SPEED_RANGE, TYRES, Plants
-from .vehicle import NOMINAL, discrete_matrices
+from .vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU, VehicleParams, discrete_matrices
 
-__all__ = ["NOISE_RMS_REF", "PLANT_RANGES", "range_problem", "EVENT_NAMES", "TRUTH_NAMES", "PlantEvent", "parse_events", "snr_to_std", "std_to_snr",
-           "theta_problem", "truth_vector", "PlantHistory"]
+__all__ = ["NOISE_RMS_REF", "DEFAULT_NOISE_STD", "PLANT_RANGES", "range_problem", "EVENT_NAMES", "TRUTH_NAMES",
+           "PlantConfig", "PlantEvent", "PlantChanges", "parse_events", "snr_to_std", "std_to_snr", "theta_problem",
+           "truth_vector", "PlantHistory"]
 
 NOISE_RMS_REF = 0.0345          # rad/s
+DEFAULT_NOISE_STD = 0.0011      # rad/s: median σ of E1 windows, a realistic yaw-rate sensor
 EVENT_NAMES = ("mu", "mass_delta", "speed", "noise_std", "noise_snr_db", "actuator_lag", "sensor_delay", "tyre")
 # /plant/theta: the whole ground truth, as numbers (tyre: index in TYRES; model: index in MODELS).
 TRUTH_NAMES = ("mu", "mass_delta", "speed", "noise_std", "actuator_lag", "sensor_delay", "tyre", "model")
@@ -75,11 +80,134 @@ def parse_events(items: list[str]) -> list[PlantEvent]:
         problem = None if name == "tyre" else range_problem(name, vf)
         if problem:
             raise ValueError(f"event {text!r}: {problem}")
+        if name == "noise_snr_db":                  # one quantity: the SNR is a way to give σ
+            name, vf = "noise_std", snr_to_std(float(vf))
         events.append(PlantEvent(tf, name, int(vf) if name == "sensor_delay" else vf))
     return sorted(events, key=lambda e: e.time_s)
 
 
-def theta_problem(mu: float, mass_delta: float, speed_mps: float) -> str | None:
+@dataclass(frozen=True)
+class PlantConfig:
+    """What the plant is: the one carrier of its configuration.
+
+    The demo's and the rule's flags, the plant node's parameters (declared from these defaults), the other
+    nodes' sample time, the simulator (`plants()`, `params()`), /plant/theta (`truth()`) and the scoring all
+    read it. `model` "paper" is the paper's Euler twin (no actuator, no latency, linear tyres); "car" the
+    continuous car of the real-car family.
+    """
+
+    model: str = "paper"
+    mu: float = NOMINAL_MU
+    mass_delta: float = NOMINAL_MASS_DELTA
+    speed: float = NOMINAL.speed_mps
+    actuator_lag: float = 0.0
+    sensor_delay: int = 0
+    tyre: str = "linear"
+    noise_std: float = DEFAULT_NOISE_STD
+    ts_s: float = NOMINAL.ts_s
+
+    CHANGEABLE = ("mu", "mass_delta", "speed", "actuator_lag", "sensor_delay", "tyre", "noise_std")
+
+    def problem(self) -> str | None:
+        """None if this plant can be run, else why not."""
+        if self.model not in MODELS:
+            return f"plant model must be one of {', '.join(MODELS)}, got {self.model!r}"
+        if self.tyre not in TYRES:
+            return f"tyre must be one of {', '.join(TYRES)}, got {self.tyre!r}"
+        if not (isinstance(self.ts_s, (int, float)) and math.isfinite(self.ts_s) and 0 < self.ts_s <= 0.1):
+            return f"ts_s must lie in (0, 0.1] s, got {self.ts_s!r}"
+        if isinstance(self.sensor_delay, bool) or not isinstance(self.sensor_delay, int):
+            return f"sensor_delay must be a whole number of samples, got {self.sensor_delay!r}"
+        for name in ("mu", "mass_delta", "speed", "actuator_lag", "sensor_delay", "noise_std"):
+            problem = range_problem(name, getattr(self, name))
+            if problem:
+                return problem
+        if self.model == "paper":
+            if self.actuator_lag or self.sensor_delay or self.tyre != "linear":
+                return ("actuator_lag, sensor_delay and tyre describe the real car: use the car model "
+                        "(plant:=car, --plant car)")
+            return theta_problem(self.mu, self.mass_delta, self.speed, self.ts_s)
+        return None
+
+    def checked(self) -> PlantConfig:
+        """self, or ValueError with the reason it cannot be run."""
+        problem = self.problem()
+        if problem:
+            raise ValueError(problem)
+        return self
+
+    def changed(self, **values) -> PlantConfig:
+        """A checked copy with `values` (names of CHANGEABLE; `noise_snr_db` gives σ) over these."""
+        if "noise_snr_db" in values:
+            values["noise_std"] = snr_to_std(float(values.pop("noise_snr_db")))
+        unknown = sorted(set(values) - set(self.CHANGEABLE))
+        if unknown:
+            raise ValueError(f"cannot change {', '.join(unknown)} during a run (changeable: "
+                             f"{', '.join(self.CHANGEABLE)})")
+        if "sensor_delay" in values and float(values["sensor_delay"]) == int(values["sensor_delay"]):
+            values["sensor_delay"] = int(values["sensor_delay"])
+        return dataclasses.replace(self, **values).checked()
+
+    def params(self) -> VehicleParams:
+        """The vehicle's constants at this speed and sample time."""
+        return dataclasses.replace(NOMINAL, speed_mps=float(self.speed), ts_s=float(self.ts_s))
+
+    def plants(self) -> Plants:
+        """This plant as a one-plant `Plants` for the simulator and the rule."""
+        return Plants.make(self.mu, self.mass_delta, self.speed, self.actuator_lag, self.sensor_delay, self.tyre,
+                           model=self.model)
+
+    def truth(self) -> tuple[tuple[str, ...], tuple[float, ...]]:
+        """Names and values of /plant/theta."""
+        return truth_vector(self.plants(), self.noise_std)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PlantConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown plant settings {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        return cls(**d).checked()
+
+
+class PlantChanges:
+    """The changes a running plant has been asked for: scheduled events, and values set but not yet in force.
+
+    A change takes effect at the next sample (`take(t)`), so a sample never mixes two plants.
+    """
+
+    def __init__(self, events: list[PlantEvent] | None = None) -> None:
+        self.events: list[PlantEvent] = sorted(events or [], key=lambda e: e.time_s)
+        self.pending: dict[str, float | str] = {}
+
+    def schedule(self, events: list[PlantEvent]) -> None:
+        """Replace the events still to come."""
+        self.events = sorted(events, key=lambda e: e.time_s)
+
+    def set(self, name: str, value: float | str) -> None:
+        """A value for the next sample (`noise_snr_db` is kept as σ)."""
+        if name == "noise_snr_db":
+            name, value = "noise_std", snr_to_std(float(value))
+        self.pending[name] = value
+
+    def due(self, t_s: float) -> list[PlantEvent]:
+        """The events whose time has come at t_s, removed from the schedule."""
+        n = 0
+        while n < len(self.events) and self.events[n].time_s <= t_s + 1e-12:
+            n += 1
+        due, self.events = self.events[:n], self.events[n:]
+        return due
+
+    def take(self) -> dict[str, float | str]:
+        """The values set since the last take (empty: nothing changes)."""
+        pending, self.pending = self.pending, {}
+        return pending
+
+
+def theta_problem(mu: float, mass_delta: float, speed_mps: float, ts_s: float = NOMINAL.ts_s) -> str | None:
     """None if the discretised twin is usable for (mu, ΔM, speed), else why not.
 
     Forward Euler makes the twin unstable for very high friction or low speed; a plant that diverges by
@@ -91,11 +219,12 @@ def theta_problem(mu: float, mass_delta: float, speed_mps: float) -> str | None:
             return f"{name} must be finite, got {v!r}"
     if mu <= 0 or speed_mps <= 0 or mass_delta < 0:
         return f"need mu > 0, speed > 0, mass_delta >= 0; got {mu}, {speed_mps}, {mass_delta}"
-    a, _ = discrete_matrices(float(mu), float(mass_delta), dataclasses.replace(NOMINAL, speed_mps=float(speed_mps)))
+    a, _ = discrete_matrices(float(mu), float(mass_delta), dataclasses.replace(
+        NOMINAL, speed_mps=float(speed_mps), ts_s=float(ts_s)))
     rho = float(np.max(np.abs(np.linalg.eigvals(a))))
     if rho >= 1.0:
         return (f"the discretised twin is unstable for mu = {mu:g}, mass_delta = {mass_delta:g} kg, speed = "
-                f"{speed_mps:g} m/s (spectral radius {rho:.4f} >= 1 at Ts = {NOMINAL.ts_s} s)")
+                f"{speed_mps:g} m/s (spectral radius {rho:.4f} >= 1 at Ts = {ts_s} s)")
     return None
 
 

@@ -190,6 +190,8 @@ def check_speed(speed: np.ndarray, checks: WindowChecks, trained: tuple[float, f
         return math.nan, (f"speed changes by {change * 100:.1f} % within the window (limit "
                           f"{checks.max_speed_change * 100:.3g} %): the plant is time-varying")
     if trained is not None and not (trained[0] * (1 - tolerance) <= mean <= trained[1] * (1 + tolerance)):
+        if trained[0] == trained[1]:
+            return math.nan, f"speed {mean:.3g} m/s: the model knows the plant at {trained[0]:.3g} m/s only"
         return math.nan, (f"speed {mean:.3g} m/s outside the model's trained range [{trained[0]:.3g}, "
                           f"{trained[1]:.3g}] m/s")
     return mean, None

@@ -58,6 +58,9 @@ class Predictor:
         self.ts_s = float(self.spec["vehicle"]["ts_s"])
         self.experiment = str(self.spec["experiment"])
         self.sign_average = sign_symmetric(self.spec)
+        # A model of one speed (E1, E2) knows only the plant at the speed it was trained at; one of the family
+        # takes the speed as an input and checks it against its trained range (label_bounds["speed"]).
+        self.trained_speed = None if self.takes_speed else float(self.spec["vehicle"]["speed_mps"])
         if experiment is not None and experiment != self.experiment:
             raise CheckpointError(f"{path}: trained on experiment {self.experiment}, expected {experiment}")
         if ts_s is not None and abs(ts_s - self.ts_s) > 1e-12:

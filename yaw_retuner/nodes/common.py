@@ -96,23 +96,34 @@ def read_named(msg: JointState, names: Iterable[str]) -> dict[str, float]:
     return {n: float(table[n]) for n in names}
 
 
-def float_param(node: Node, name: str, default: float, lo: float, hi: float, text: str, step: float = 0.0):
-    d = ParameterDescriptor(description=text, floating_point_range=[FloatingPointRange(
+def _descriptor(text: str, read_only: bool, **ranges) -> ParameterDescriptor:
+    # read_only: set at start-up (launch arguments, --ros-args -p, overrides), refused by rclpy afterwards.
+    return ParameterDescriptor(description=text, read_only=read_only, **ranges)
+
+
+def float_param(node: Node, name: str, default: float, lo: float, hi: float, text: str, step: float = 0.0,
+                read_only: bool = False):
+    d = _descriptor(text, read_only, floating_point_range=[FloatingPointRange(
         from_value=float(lo), to_value=float(hi), step=float(step))])
     return node.declare_parameter(name, float(default), d).value
 
 
-def int_param(node: Node, name: str, default: int, lo: int, hi: int, text: str):
-    d = ParameterDescriptor(description=text, integer_range=[IntegerRange(from_value=lo, to_value=hi, step=1)])
+def int_param(node: Node, name: str, default: int, lo: int, hi: int, text: str, read_only: bool = False):
+    d = _descriptor(text, read_only, integer_range=[IntegerRange(from_value=lo, to_value=hi, step=1)])
     return node.declare_parameter(name, int(default), d).value
 
 
-def string_param(node: Node, name: str, default: str, text: str, choices: tuple[str, ...] | None = None):
-    value = node.declare_parameter(name, default, ParameterDescriptor(
-        description=text + (f" (one of {', '.join(choices)})" if choices else ""))).value
+def string_param(node: Node, name: str, default: str, text: str, choices: tuple[str, ...] | None = None,
+                 read_only: bool = False):
+    value = node.declare_parameter(name, default, _descriptor(
+        text + (f" (one of {', '.join(choices)})" if choices else ""), read_only)).value
     if choices and value not in choices:
         raise ValueError(f"parameter {name} must be one of {', '.join(choices)}, got {value!r}")
     return value
+
+
+def bool_param(node: Node, name: str, default: bool, text: str, read_only: bool = False) -> bool:
+    return bool(node.declare_parameter(name, bool(default), _descriptor(text, read_only)).value)
 
 
 def param_or(node: Node, name: str, default):

@@ -5,7 +5,8 @@ lock-step the request r_k with the same stamp is awaited (a re-sent y_k gets the
 not stepped twice); in real time the latest request is used. New gains come from the tuner's topic (only
 those marked applied, at the sample their `apply_at_s` names) or from `ros2 param set` (next sample); both
 are validated, a bad one is logged and the last good gains stay. The swap is bumpless in kp and Ti
-(core.pi.PIController). The controller never waits for the tuner: if the tuner dies, the loop goes on.
+(core.pi.PIController); the schedule, the lock-step pairing and the dither are core.control_loop's. The
+controller never waits for the tuner: if the tuner dies, the loop goes on.
 
 Every field of a gains message is range-checked (an apply time beyond `max_apply_ahead_s` of the loop's
 time is refused; at most MAX_SCHEDULED swaps wait at once), a yaw-rate sample stamped more than
@@ -20,76 +21,65 @@ import sys
 from pathlib import Path
 
 from geometry_msgs.msg import TwistStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
 
+from ..core.control_loop import (KP_RANGE, MAX_REQUESTS, MAX_SCHEDULED, TI_RANGE, Dither, GainSchedule,
+                                 LockstepPairs, Swap, apply_time_problem, gains_problem)
 from ..core.loop_state import GainStore, Timeline, default_state_dir, stamp_problem
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
+from ..core.plant_config import PlantConfig
 from ..core.rule import tune
-from ..core.signals import PRBS_PERIOD, prbs_sequence
-from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU
-from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, deep, float_param, int_param, \
-    named_vector, ns_to_time, read_named, reject, string_param
+from ..core.signals import PRBS_PERIOD
+from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, \
+    int_param, named_vector, ns_to_time, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, twist_yaw_rate
 from .runner import run_node
 
-KP_RANGE = (1e-3, 10.0)
-TI_RANGE = (1e-3, 10.0)     # s
-MAX_SCHEDULED = 16          # swaps waiting for their apply time at once
-MAX_REQUESTS = 5000         # lock-step requests held ahead of their samples (the reference sends ≤ 1,000 ahead)
-
-
-def gains_problem(kp: float, ti: float) -> str | None:
-    """None if (kp, Ti) may reach the PI, else the reason (finite, > 0, inside the declared ranges)."""
-    for name, v, (lo, hi) in (("kp", kp, KP_RANGE), ("ti", ti, TI_RANGE)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v)):
-            return f"{name} = {v!r} is not finite"
-        if not lo <= v <= hi:
-            return f"{name} = {v:.6g} outside [{lo:g}, {hi:g}]"
-    return None
+__all__ = ["Controller", "KP_RANGE", "TI_RANGE", "MAX_SCHEDULED", "MAX_REQUESTS", "gains_problem", "main"]
 
 
 class Controller(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("controller", **kwargs)
-        nominal = tune(NOMINAL_MU, NOMINAL_MASS_DELTA, NOMINAL)
-        self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES)
+        self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES, read_only=True)
+        ts_s = float_param(self, "ts_s", PlantConfig.ts_s, 1e-4, 0.1, "sample time [s]", read_only=True)
+        start = PlantConfig(ts_s=ts_s)                  # default gains: R of the default plant
+        nominal = tune(start.mu, start.mass_delta, start.params())
         kp = float_param(self, "kp", float(nominal.kp), *KP_RANGE, "proportional gain [rad/(rad/s)]")
         ti = float_param(self, "ti", float(nominal.ti), *TI_RANGE, "integral time [s]")
         limit = float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
-                            "steer saturation [deg]")
-        self.dither_rad = math.radians(float_param(self, "dither_deg", 0.0, 0.0, 5.0,
-                                                   "PRBS dither added to the steer [deg] (0: none)"))
-        self.dither_offset = int_param(self, "dither_offset", 0, 0, PRBS_PERIOD - 1, "PRBS phase at sample 0")
+                            "steer saturation [deg]", read_only=True)
+        dither_rad = math.radians(float_param(self, "dither_deg", 0.0, 0.0, 5.0,
+                                              "PRBS dither added to the steer [deg] (0: none)", read_only=True))
+        self.dither = Dither(dither_rad, int_param(self, "dither_offset", 0, 0, PRBS_PERIOD - 1,
+                                                   "PRBS phase at sample 0", read_only=True))
         self.max_skew_ns = round(1e9 * float_param(
             self, "max_stamp_skew_s", 1.0, 0.001, 86_400.0,
-            "refuse a yaw-rate sample stamped further than this from the node's clock [s]"))
+            "refuse a yaw-rate sample stamped further than this from the node's clock [s]", read_only=True))
         self.max_ahead_ns = round(1e9 * float_param(
             self, "max_apply_ahead_s", 60.0, 0.0, 86_400.0,
-            "refuse gains whose apply time lies further than this after the loop's time [s]"))
+            "refuse gains whose apply time lies further than this after the loop's time [s]", read_only=True))
         state_dir = string_param(self, "state_dir", default_state_dir(),
-                                 "directory of controller.yaml, the gains in force kept across restarts (empty: none)")
-        restore = bool(self.declare_parameter("restore_gains", True, ParameterDescriptor(
-            description="start from the gains kept in state_dir, over the kp and ti parameters")).value)
+                                 "directory of controller.yaml, the gains in force kept across restarts (empty: none)",
+                                 read_only=True)
+        restore = bool_param(self, "restore_gains", True,
+                             "start from the gains kept in state_dir, over the kp and ti parameters", read_only=True)
         self.store = GainStore(Path(state_dir)) if state_dir else None
         source = "initial"
         if self.store is not None and restore:
             kp, ti, source = self._restore(kp, ti)
-        self.pi = PIController(kp, ti, NOMINAL.ts_s, math.radians(limit))
-        self._prbs = prbs_sequence()
+        self.pi = PIController(kp, ti, ts_s, math.radians(limit))
         self._samples = 0
-        # (apply_at_ns, kp, ti, source, stamp of the loop when it arrived)
-        self.scheduled: list[tuple[int, float, float, str, int | None]] = []
+        self.scheduled = GainSchedule()
         self.applied: list[tuple[int, float, float, str]] = [(0, kp, ti, source)]
         self.rejected = 0
         self.timeline = Timeline()
         # Stamp checks against the node's clock: in real time, or in lock-step on sim time (decided here, not per
         # sample; _param_set follows a change of use_sim_time).
         self._clock_says_time = self.mode != "lockstep" or bool(self.get_parameter("use_sim_time").value)
-        self._requests: dict[int, float] = {}
-        self._waiting: dict[int, float] = {}
+        self.pairs = LockstepPairs()
         self._latest_r, self._answered = 0.0, None         # (stamp, u) of the last sample answered
         self._mirroring = False
         self.pub_steer = self.create_publisher(JointState, TOPICS["steer"], QOS_COMMAND)
@@ -141,14 +131,6 @@ class Controller(Node):
     # -- gains ----------------------------------------------------------------------------------------------
     def _validate(self, params: list[Parameter]):
         new = {p.name: p.value for p in params}
-        if "mode" in new and new["mode"] != self.mode:
-            return reject("mode is fixed at start-up")
-        for name, now in (("steer_limit_deg", math.degrees(self.pi.steer_limit_rad)),
-                          ("dither_deg", math.degrees(self.dither_rad)), ("dither_offset", self.dither_offset),
-                          *((n, self.get_parameter(n).value) for n in
-                            ("max_stamp_skew_s", "max_apply_ahead_s", "state_dir", "restore_gains"))):
-            if name in new and new[name] != now:
-                return reject(f"{name} is fixed at start-up")
         kp, ti = self.pi.gains
         problem = gains_problem(new.get("kp", kp), new.get("ti", ti))
         return reject(problem) if problem else accept()
@@ -159,8 +141,7 @@ class Controller(Node):
         if self._mirroring or not any(p.name in ("kp", "ti") for p in params):
             return
         kp, ti = self.get_parameter("kp").value, self.get_parameter("ti").value
-        self.scheduled.append((-1, kp, ti, "parameter", None))      # next sample
-        self.scheduled.sort(key=lambda s: s[0])
+        self.scheduled.add(Swap(-1, kp, ti, "parameter"))            # next sample
 
     def _on_gains(self, msg: JointState) -> None:
         try:
@@ -174,36 +155,23 @@ class Controller(Node):
         elif g["applied"] != 1.0:
             return                                              # a log-only proposal
         else:
-            problem = gains_problem(g["kp"], g["ti"]) or self._apply_time_problem(g["apply_at_s"])
-        if problem is None and len(self.scheduled) >= MAX_SCHEDULED:
+            loop = self.timeline.last if self.timeline.last is not None else (self._now_ns() or 0)
+            problem = gains_problem(g["kp"], g["ti"]) or apply_time_problem(g["apply_at_s"], loop, self.max_ahead_ns)
+        if problem is None and self.scheduled.full():
             problem = f"{len(self.scheduled)} swaps already wait for their apply time"
         if problem:
             self.rejected += 1
             kp, ti = self.pi.gains
             self.get_logger().error(f"gains from the tuner rejected: {problem}; keeping kp = {kp:.5g}, Ti = {ti:.5g} s")
             return
-        self.scheduled.append((round(g["apply_at_s"] * 1e9), g["kp"], g["ti"], "tuner", self.timeline.last))
-        self.scheduled.sort(key=lambda s: s[0])
-
-    def _apply_time_problem(self, at_s: float) -> str | None:
-        if not math.isfinite(at_s):
-            return f"apply_at_s = {at_s!r} is not finite"
-        if at_s < 0:
-            return f"apply_at_s = {at_s:.6g} is negative"
-        loop = self.timeline.last if self.timeline.last is not None else (self._now_ns() or 0)
-        ahead = at_s - loop * 1e-9
-        if ahead > self.max_ahead_ns * 1e-9:
-            return (f"apply_at_s = {at_s:.6g} lies {ahead:.4g} s after the loop's time {loop * 1e-9:.6g} s "
-                    f"(max_apply_ahead_s {self.max_ahead_ns * 1e-9:g})")
-        return None
+        self.scheduled.add(Swap(round(g["apply_at_s"] * 1e9), g["kp"], g["ti"], "tuner", self.timeline.last))
 
     def _take_scheduled(self, stamp: int) -> None:
-        while self.scheduled and self.scheduled[0][0] <= stamp:
-            at, kp, ti, source, arrived = self.scheduled.pop(0)
-            # Late only if the loop had passed the apply time when the message came (not when it came early
-            # and the next sample's stamp lies a little after the apply time).
-            if 0 <= at and arrived is not None and arrived - at >= round(self.pi.ts_s * 1e9):
-                self.get_logger().warning(f"gains arrived {(arrived - at) * 1e-9:.3f} s after their apply time")
+        for swap in self.scheduled.due(stamp):
+            kp, ti, source = swap.kp, swap.ti, swap.source
+            late = swap.late_ns(round(self.pi.ts_s * 1e9))
+            if late is not None:
+                self.get_logger().warning(f"gains arrived {late * 1e-9:.3f} s after their apply time")
             self.pi.set_gains(kp, ti)
             self.applied.append((stamp, kp, ti, source))
             self.pub_gains.publish(named_vector(stamp, ("kp", "ti"), (kp, ti), source))
@@ -228,13 +196,12 @@ class Controller(Node):
             return
         self._latest_r = r
         if self.mode == "lockstep":
-            if len(self._requests) >= MAX_REQUESTS and stamp not in self._requests:
-                self.get_logger().error(f"reference at {stamp * 1e-9:.3f} s dropped: {MAX_REQUESTS} requests already "
-                                        "wait for their samples", throttle_duration_sec=1.0)
-                return
-            self._requests[stamp] = r
-            if stamp in self._waiting:
-                self._answer(stamp, self._waiting.pop(stamp), r)
+            stored, y = self.pairs.request(stamp, r)
+            if not stored:
+                self.get_logger().error(f"reference at {stamp * 1e-9:.3f} s dropped: {self.pairs.limit} requests "
+                                        "already wait for their samples", throttle_duration_sec=1.0)
+            elif y is not None:
+                self._answer(stamp, y, r)
 
     def _on_yaw_rate(self, raw: bytes) -> None:
         stamp, y = imu_yaw_rate(raw)
@@ -260,20 +227,19 @@ class Controller(Node):
             return
         if self.mode != "lockstep":
             self._answer(stamp, y, self._latest_r)
-        elif stamp in self._requests:
-            self._answer(stamp, y, self._requests[stamp])
         else:
-            self._waiting[stamp] = y
+            r = self.pairs.sample(stamp, y)
+            if r is not None:
+                self._answer(stamp, y, r)
 
     def _restart(self) -> None:
         new_time = self.timeline.last - self.timeline.restart_ns   # requests before this belong to the new time
         self.timeline.restart()
         self.pi.reset()
         self._answered = None
-        self._requests = {s: r for s, r in self._requests.items() if s < new_time}
-        self._waiting.clear()
+        self.pairs.restart(new_time)
         self._samples = 0
-        self.scheduled = [s for s in self.scheduled if s[0] < 0]   # parameter swaps only: apply times belong to the old time
+        self.scheduled.forget_timed()
 
     def _answer(self, stamp: int, y: float | None, r: float) -> None:
         self._take_scheduled(stamp)
@@ -281,15 +247,12 @@ class Controller(Node):
             u = self._answered[1] if self._answered else 0.0
         else:
             u = self.pi.step(r - y)
-        if self.dither_rad > 0:                                 # as E2: after the PI and its saturation
-            k = stamp // round(self.pi.ts_s * 1e9) if self.mode == "lockstep" else self._samples
-            u += self.dither_rad if self._prbs[(self.dither_offset + k) % PRBS_PERIOD] == 1 else -self.dither_rad
+        # As E2: after the PI and its saturation; lock-step counts samples by stamp, real time by arrival.
+        u += self.dither(stamp // round(self.pi.ts_s * 1e9) if self.mode == "lockstep" else self._samples)
         self._samples += 1
         self._answered = (stamp, u)
         self.timeline.answered(stamp)
-        for d in (self._requests, self._waiting):
-            for s in [s for s in d if s <= stamp]:
-                del d[s]
+        self.pairs.answered(stamp)
         self._publish(stamp, u)
 
     def _publish(self, stamp: int, u: float) -> None:

@@ -4,15 +4,16 @@ real-car family, sampled exactly, with its actuator lag, yaw-rate latency and ty
 simulator of the E3 data set).
 
 Lock-step: sample k (stamp k·Ts) is published (and /clock every `clock_every` samples: the nodes' sim
-time then moves in steps of clock_every·Ts, while every message carries its exact sample stamp); the twin advances when the steer stamped k
-arrives, then sample k+1 follows — deterministic and as fast as the graph answers. A steady-clock watchdog
+time then moves in steps of clock_every·Ts, while every message carries its exact sample stamp); the twin
+advances when the steer stamped k arrives, then sample k+1 follows — deterministic and as fast as the graph answers. A steady-clock watchdog
 re-sends sample k if no steer came (a dropped best-effort message must not stall the loop). Real time: a
 50 Hz timer advances with the latest steer (zero-order hold) and publishes sample k stamped t0 + k·Ts, t0 the
 wall-clock time of sample 0 (re-anchored if the timer falls behind by more than RESYNC_SAMPLES).
 
 Changes (parameters, or the `events` list "T_S NAME VALUE": mu, mass_delta, speed, actuator_lag,
-sensor_delay, tyre, noise) take effect from the next published sample; that sample's stamp is the stamp
-of the new truth on /plant/theta. The state is kept, as on a moving car.
+sensor_delay, tyre, noise_std or noise_snr_db) take effect from the next published sample; that sample's
+stamp is the stamp of the new truth on /plant/theta. The state is kept, as on a moving car. The parameters'
+defaults and checks are core.plant_config.PlantConfig's, and the pending changes core's PlantChanges.
 """
 from __future__ import annotations
 
@@ -24,58 +25,68 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from geometry_msgs.msg import TwistStamped
+from rcl_interfaces.msg import ParameterDescriptor
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 
 from ..core.car import ACTUATOR_LAG_RANGE, MODELS, TYRES, Cars, Plants
-from ..core.e2 import DEFAULT_NOISE_STD
-from ..core.plant_config import (NOISE_RMS_REF, PLANT_RANGES, TRUTH_NAMES, PlantEvent, parse_events, snr_to_std, std_to_snr,
-                                 theta_problem, truth_vector)
-from ..core.vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU
+from ..core.plant_config import (EVENT_NAMES, NOISE_RMS_REF, PLANT_RANGES, TRUTH_NAMES, PlantChanges, PlantConfig,
+                                 PlantEvent, parse_events)
 from .common import (MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param,
                      int_param, named_vector, ns_to_time, param_or, reject, string_param)
 from .fastcdr import named_vector_raw
-from .runner import run_node
+from .runner import StartupError, run_node
 
 THETA_NAMES = TRUTH_NAMES
 RESYNC_SAMPLES = 3          # real time: re-anchor the stamp grid when the timer is this many samples off it
-_PLANT_PARAMS = ("mu", "mass_delta", "speed", "actuator_lag", "sensor_delay", "tyre")
 
 
 class Plant(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("plant", **kwargs)
-        self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES)
-        self.model = string_param(self, "plant", "paper", "paper: the paper's Euler twin; car: the sampled "
-                                  "continuous car with actuator, latency and tyres (fixed at start-up)", MODELS)
+        d = PlantConfig()                                   # the defaults, in one place
+        self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES, read_only=True)
+        model = string_param(self, "plant", d.model, "paper: the paper's Euler twin; car: the sampled "
+                             "continuous car with actuator, latency and tyres", MODELS, read_only=True)
+        ts_s = float_param(self, "ts_s", d.ts_s, 1e-4, 0.1, "sample time [s]", read_only=True)
         R = PLANT_RANGES
-        float_param(self, "mu", NOMINAL_MU, *R["mu"], "tyre-road friction coefficient")
-        float_param(self, "mass_delta", NOMINAL_MASS_DELTA, *R["mass_delta"], "extra mass [kg]")
-        float_param(self, "speed", NOMINAL.speed_mps, *R["speed"], "longitudinal speed [m/s]")
-        float_param(self, "actuator_lag", 0.0, *R["actuator_lag"], "car: steering-actuator time constant [s] (family "
-                    f"{ACTUATOR_LAG_RANGE[0]:g}-{ACTUATOR_LAG_RANGE[1]:g})")
-        int_param(self, "sensor_delay", 0, *R["sensor_delay"], "car: yaw-rate latency [samples] (family 0-2)")
-        string_param(self, "tyre", "linear", "car: tyre model", TYRES)
-        std = float_param(self, "noise_std", DEFAULT_NOISE_STD, *R["noise_std"], "yaw-rate sensor noise σ [rad/s]")
-        float_param(self, "noise_snr_db", min(std_to_snr(std), 200.0), *R["noise_snr_db"],
-                    f"sets noise_std = {NOISE_RMS_REF} rad/s · 10^(−SNR/20)")
-        seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the sensor noise")
-        self.duration_s = float_param(self, "duration_s", 0.0, 0.0, 1e7, "stop after this sim time (0: never)")
-        self.clock_every = int_param(self, "clock_every", 5, 1, 1000, "lock-step: publish /clock every N samples")
+        float_param(self, "mu", d.mu, *R["mu"], "tyre-road friction coefficient")
+        float_param(self, "mass_delta", d.mass_delta, *R["mass_delta"], "extra mass [kg]")
+        float_param(self, "speed", d.speed, *R["speed"], "longitudinal speed [m/s]")
+        float_param(self, "actuator_lag", d.actuator_lag, *R["actuator_lag"], "car: steering-actuator time "
+                    f"constant [s] (family {ACTUATOR_LAG_RANGE[0]:g}-{ACTUATOR_LAG_RANGE[1]:g})")
+        int_param(self, "sensor_delay", d.sensor_delay, *R["sensor_delay"], "car: yaw-rate latency [samples] "
+                  "(family 0-2)")
+        string_param(self, "tyre", d.tyre, "car: tyre model", TYRES)
+        float_param(self, "noise_std", d.noise_std, *R["noise_std"], "yaw-rate sensor noise σ [rad/s] (events may "
+                    f"give it as noise_snr_db: σ = {NOISE_RMS_REF} rad/s · 10^(−SNR/20))")
+        seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the sensor noise", read_only=True)
+        self.duration_s = float_param(self, "duration_s", 0.0, 0.0, 1e7, "stop after this sim time (0: never)",
+                                      read_only=True)
+        self.clock_every = int_param(self, "clock_every", 5, 1, 1000, "lock-step: publish /clock every N samples",
+                                     read_only=True)
         self.wait_subscribers = int_param(self, "wait_subscribers", 1, 0, 100,
-                                          "lock-step: start once this many /yaw_rate subscriptions are matched")
+                                          "lock-step: start once this many /yaw_rate subscriptions are matched",
+                                          read_only=True)
         self.wait_steer = int_param(self, "wait_steer_subscribers", 1, 0, 100,
-                                    "lock-step: ... and this many /steer subscriptions exist (this node's included)")
-        watchdog = float_param(self, "watchdog_s", 0.25, 0.01, 60.0, "lock-step: re-send after this wall time")
-        self.declare_parameter("events", Parameter.Type.STRING_ARRAY)
-        self.events: list[PlantEvent] = parse_events(param_or(self, "events", []))
-        self.ts_ns = round(NOMINAL.ts_s * 1e9)
-        self.cars = Cars(self._plants({}))
-        self.noise_std = std
+                                    "lock-step: ... and this many /steer subscriptions exist (this node's included)",
+                                    read_only=True)
+        watchdog = float_param(self, "watchdog_s", 0.25, 0.01, 60.0, "lock-step: re-send after this wall time",
+                               read_only=True)
+        self.declare_parameter("events", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+            description="plant changes 'TIME_S NAME VALUE' (NAME: " + ", ".join(EVENT_NAMES) + ")"))
+        try:
+            self.config = PlantConfig(model=model, ts_s=ts_s, **{n: self.get_parameter(n).value
+                                                                 for n in PlantConfig.CHANGEABLE}).checked()
+            self.changes = PlantChanges(parse_events(param_or(self, "events", [])))
+        except ValueError as e:
+            raise StartupError(str(e)) from e
+        self.ts_ns = round(ts_s * 1e9)
+        self.cars = Cars(self.config.plants(), self.config.params())
         self.rng = np.random.default_rng(seed)
         self.k, self.finished, self.resends, self.resyncs = 0, False, 0, 0
         self._t0: int | None = None                         # real time: wall-clock stamp of sample 0
-        self._pending: dict[str, float] = {}
+        self._events_given: list[PlantEvent] | None = None  # parsed by _validate, scheduled by _applied
         self._last_u, self._y_meas = 0.0, None
         self._stamp: int | None = None                      # of the sample last published (None: none yet)
         self.pub_y = self.create_publisher(Imu, TOPICS["yaw_rate"], QOS_SENSOR)
@@ -98,7 +109,7 @@ class Plant(Node):
             self.create_timer(watchdog, self._watchdog, clock=steady)
             self._gate = self.create_timer(0.005, self._try_start, clock=steady)
         else:
-            self.create_timer(NOMINAL.ts_s, self._tick)
+            self.create_timer(ts_s, self._tick)
 
     # -- parameters ---------------------------------------------------------------------------------------
     @property
@@ -106,67 +117,49 @@ class Plant(Node):
         """The plant in force (one of `Plants`)."""
         return self.cars.plants
 
-    def _plants(self, new: dict) -> Plants:
-        """The plant the parameters describe, with `new` values over the current ones; ValueError if unusable."""
-        v = {n: new.get(n, self.get_parameter(n).value) for n in _PLANT_PARAMS}
-        if self.model == "paper":
-            if v["actuator_lag"] or v["sensor_delay"] or v["tyre"] != "linear":
-                raise ValueError("actuator_lag, sensor_delay and tyre belong to the car: start with plant:=car")
-            problem = theta_problem(v["mu"], v["mass_delta"], v["speed"])
-            if problem:
-                raise ValueError(problem)
-        return Plants.make(v["mu"], v["mass_delta"], v["speed"], v["actuator_lag"], v["sensor_delay"], v["tyre"],
-                           model=self.model)
+    @property
+    def noise_std(self) -> float:
+        return self.config.noise_std
 
     def _validate(self, params: list[Parameter]):
         new = {p.name: p.value for p in params}
-        if "mode" in new and new["mode"] != self.mode:
-            return reject("mode is fixed at start-up")
-        if "plant" in new and new["plant"] != self.model:
-            return reject("plant is fixed at start-up")
-        if "clock_every" in new:
-            return reject("clock_every is fixed at start-up")
-        if "events" in new:
-            try:
-                parse_events(new["events"] or [])
-            except ValueError as e:
-                return reject(str(e))
         try:
-            self._plants(new)
+            if "events" in new:
+                self._events_given = parse_events(new.pop("events") or [])
+            # The plant these values would make, over the values in force and those already waiting.
+            asked = {n: v for n, v in new.items() if n in PlantConfig.CHANGEABLE}
+            self.config.changed(**{**self.changes.pending, **asked})
         except ValueError as e:
             return reject(str(e))
         return accept()
 
     def _applied(self, params: list[Parameter]) -> None:
         for p in params:
-            if p.name in _PLANT_PARAMS + ("noise_std",):
-                self._pending[p.name] = p.value
-            elif p.name == "noise_snr_db":
-                self._pending["noise_std"] = snr_to_std(float(p.value))
+            if p.name in PlantConfig.CHANGEABLE:
+                self.changes.set(p.name, p.value)
             elif p.name == "events":
-                self.events = parse_events(p.value or [])
+                self.changes.schedule(self._events_given or [])
 
     def _apply_changes(self, t_s: float) -> None:
-        while self.events and self.events[0].time_s <= t_s + 1e-12:
-            ev = self.events.pop(0)
+        for ev in self.changes.due(t_s):
             result = self.set_parameters([Parameter(ev.name, value=ev.value)])[0]
             if not result.successful:
                 self.get_logger().error(f"event at {ev.time_s:g} s rejected: {result.reason}")
-        if not self._pending:
+        changes = self.changes.take()
+        if not changes:
             return
-        p, self._pending = self._pending, {}
-        self.noise_std = float(p.pop("noise_std", self.noise_std))
-        if p:
-            self.cars.set_plants(self._plants({}))
+        self.config = self.config.changed(**changes)
+        if set(changes) - {"noise_std"}:                     # the sensor's noise alone leaves the dynamics
+            self.cars.set_plants(self.config.plants())
         self._publish_theta()
-        q = self.plant
+        c = self.config
         self.get_logger().info(
-            f"t = {t_s:.2f} s: mu = {q.mu[0]:g}, mass_delta = {q.mass_delta[0]:g} kg, speed = {q.speed[0]:g} m/s, "
-            f"actuator_lag = {q.actuator_lag[0]:g} s, sensor_delay = {q.sensor_delay[0]}, tyre = "
-            f"{'pacejka' if q.pacejka[0] else 'linear'}, noise_std = {self.noise_std:g} rad/s")
+            f"t = {t_s:.2f} s: mu = {c.mu:g}, mass_delta = {c.mass_delta:g} kg, speed = {c.speed:g} m/s, "
+            f"actuator_lag = {c.actuator_lag:g} s, sensor_delay = {c.sensor_delay}, tyre = {c.tyre}, "
+            f"noise_std = {c.noise_std:g} rad/s")
 
     def _publish_theta(self) -> None:
-        names, values = truth_vector(self.plant, self.noise_std)
+        names, values = self.config.truth()
         if self.mode == "lockstep":
             stamp = self.k * self.ts_ns
         else:                                               # the stamp the next sample will carry

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
 
@@ -42,10 +43,13 @@ def default_bag_name() -> str:
 class Recorder(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("recorder", **kwargs)
-        path = string_param(self, "path", "", "bag directory to create (empty: ./rosbag2_<date>-<time>)")
-        self.declare_parameter("topics", Parameter.Type.STRING_ARRAY)
+        path = string_param(self, "path", "", "bag directory to create (empty: ./rosbag2_<date>-<time>)",
+                            read_only=True)
+        self.declare_parameter("topics", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+            description=f"topics to record, by key or name (default: {', '.join(DEFAULT_TOPICS)})", read_only=True))
         keys = param_or(self, "topics", list(DEFAULT_TOPICS)) or list(DEFAULT_TOPICS)
-        flush_s = float_param(self, "flush_s", 1.0, 0.01, 3600.0, "flush the bag to disk this often [s]")
+        flush_s = float_param(self, "flush_s", 1.0, 0.01, 3600.0, "flush the bag to disk this often [s]",
+                              read_only=True)
         unknown = [k for k in keys if k not in TOPICS and k not in TOPICS.values()]
         if unknown:
             raise StartupError(f"unknown topics {unknown}; known: {', '.join(TOPICS.values())}")

@@ -29,6 +29,7 @@ from sensor_msgs.msg import JointState
 from ..core.driver import (MAX_LATERAL_FRACTION, PROFILES, Driver, DriverProfile, nominal_yaw_gain,
                            plausible_request, plausible_steer_rms)
 from ..core.loop_state import RESTART_NS
+from ..core.plant_config import PlantConfig
 from ..core.vehicle import NOMINAL, NOMINAL_MU
 from .common import MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, TOPICS, accept, float_param, int_param, \
     ns_to_time, reject, stamp_ns, string_param
@@ -42,20 +43,22 @@ MAX_LOOKAHEAD = 1000
 class Reference(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("reference", **kwargs)
-        self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES)
+        self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES, read_only=True)
+        self.ts_s = float_param(self, "ts_s", PlantConfig.ts_s, 1e-4, 0.1, "sample time [s]", read_only=True)
         string_param(self, "profile", "random", "steer profile", PROFILES)
         float_param(self, "amplitude_deg", 2.0, 0.0, 30.0, "steer amplitude (rms for random) [deg]")
         float_param(self, "frequency_hz", 0.5, 0.01, 10.0, "sine frequency / random-steer bandwidth [Hz]")
         float_param(self, "period_s", 10.0, 0.1, 1e4, "step and double-lane-change period [s]")
-        self.seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the random steer")
-        self.lookahead = int_param(self, "lookahead", 10, 1, 100_000, "lock-step: samples published ahead of /clock")
+        self.seed = int_param(self, "seed", 0, 0, 2**31 - 1, "seed of the random steer", read_only=True)
+        self.lookahead = int_param(self, "lookahead", 10, 1, 100_000, "lock-step: samples published ahead of /clock",
+                                   read_only=True)
         float_param(self, "max_lateral_accel", 0.4, 0.0, MAX_LATERAL_FRACTION,
                     "plausible driving: the request peaks near this share of mu g and never passes it (0: off)")
-        self.ts_ns = round(NOMINAL.ts_s * 1e9)
+        self.ts_ns = round(self.ts_s * 1e9)
         self.mu, self.speed = NOMINAL_MU, NOMINAL.speed_mps          # what the driver feels, until /plant/theta
         self.gain = nominal_yaw_gain(NOMINAL)
         self._plausible({})
-        self.driver = Driver(self._profile({}), NOMINAL.ts_s, np.random.default_rng(self.seed))
+        self.driver = Driver(self._profile({}), self.ts_s, np.random.default_rng(self.seed))
         self.next_k, self.last_clock = 0, None
         self.sent: dict[int, float] = {}                # recent requests by sample, for re-sending
         self.pub = self.create_publisher(TwistStamped, TOPICS["reference"], QOS_COMMAND)
@@ -67,7 +70,7 @@ class Reference(Node):
         if self.mode == "lockstep":
             self.create_subscription(ClockMsg, TOPICS["clock"], self._on_clock, QOS_CLOCK)
         else:
-            self.create_timer(NOMINAL.ts_s, self._tick)
+            self.create_timer(self.ts_s, self._tick)
 
     def _profile(self, new: dict) -> DriverProfile:
         v = {n: new.get(n, self.get_parameter(n).value) for n in _PROFILE_PARAMS}
@@ -76,11 +79,6 @@ class Reference(Node):
 
     def _validate(self, params: list[Parameter]):
         new = {p.name: p.value for p in params}
-        if "mode" in new and new["mode"] != self.mode:
-            return reject("mode is fixed at start-up")
-        for name in ("seed", "lookahead"):
-            if name in new and new[name] != self.get_parameter(name).value:
-                return reject(f"{name} is fixed at start-up")
         try:
             self._profile(new)
         except ValueError as e:
@@ -93,7 +91,7 @@ class Reference(Node):
         if any(p.name in _PROFILE_PARAMS for p in params):
             k = self.driver.k                  # keep time and the random stream: only the shape changes
             rng = self.driver.rng if hasattr(self.driver, "rng") else np.random.default_rng(self.seed)
-            self.driver = Driver(self._profile({}), NOMINAL.ts_s, rng)
+            self.driver = Driver(self._profile({}), self.ts_s, rng)
             self.driver.k = k
 
     def _on_theta(self, msg: JointState) -> None:
@@ -136,7 +134,7 @@ class Reference(Node):
         elif t < self.last_clock - RESTART_NS:          # the plant started again from 0: so does the drive
             self.get_logger().warning(f"/clock went back from {self.last_clock * 1e-9:.3f} s to {t * 1e-9:.3f} s "
                                       "(a restarted plant?): the drive starts again")
-            self.driver = Driver(self._profile({}), NOMINAL.ts_s, np.random.default_rng(self.seed))
+            self.driver = Driver(self._profile({}), self.ts_s, np.random.default_rng(self.seed))
             self.next_k, self.sent = k, {}
         elif t == self.last_clock:
             if k >= self.next_k:                        # it waits for a sample not sent yet: look further ahead

@@ -20,19 +20,17 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
 
-from ..core.pi import DEFAULT_STEER_LIMIT_RAD
-from ..core.vehicle import NOMINAL
+from ..core.plant_config import PlantConfig
 from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
 from ..resources import shipped_model
-from ..tuning import APPLY_MODES, MIN_HOP, TUNER_SETTINGS, WindowTuner
+from ..tuning import APPLY_MODES, MIN_HOP, TUNER_SETTINGS, TunerSettings, WindowTuner
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, deep, float_param, int_param, \
     named_vector, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, named_vector_raw
 from .runner import StartupError, run_node
 
 GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")
-_FIXED = ("model", "experiment", "window", "threads")
 _CHECK_PARAMS = ("min_steer_rms_deg", "min_steer_frequency_hz", "steer_limit_deg", "max_saturated_fraction",
                  "max_speed_change")
 
@@ -40,33 +38,41 @@ _CHECK_PARAMS = ("min_steer_rms_deg", "min_steer_frequency_hz", "steer_limit_deg
 class Tuner(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("tuner", **kwargs)
-        path = string_param(self, "model", "", "model file (empty: the shipped closed-loop WaveNet)")
-        experiment = string_param(self, "experiment", "e2", "experiment the model must have been trained on")
-        window = int_param(self, "window", 250, 2, 100_000, "samples per window")
-        hop = int_param(self, "hop", 250, MIN_HOP, 100_000, "samples between two windows")
-        apply_mode = string_param(self, "apply_mode", "live", "apply the gains or only publish them", APPLY_MODES)
-        hysteresis = float_param(self, "hysteresis", 0.01, 0.0, 1.0, "relative change needed to apply")
-        bound_tolerance = float_param(self, "bound_tolerance", 0.02, 0.0, 1.0,
-                                      "relative margin around the training labels' range")
-        apply_delay = int_param(self, "apply_delay", 5, 1, 10_000, "samples from window end to swap")
-        merge_tolerance = float_param(self, "merge_tolerance", 0.0, 0.0, 1.0,
+        path = string_param(self, "model", "", "model file (empty: the shipped closed-loop WaveNet)", read_only=True)
+        experiment = string_param(self, "experiment", "e2", "experiment the model must have been trained on",
+                                  read_only=True)
+        window = int_param(self, "window", WindowChecks.window, 2, 100_000, "samples per window", read_only=True)
+        ts_s = float_param(self, "ts_s", PlantConfig.ts_s, 1e-4, 0.1, "sample time [s]; the model's must match",
+                           read_only=True)
+        d, c = TunerSettings(), WindowChecks()                # the defaults, in one place
+        hop = int_param(self, "hop", d.hop, MIN_HOP, 100_000, "samples between two windows")
+        apply_mode = string_param(self, "apply_mode", d.apply_mode, "apply the gains or only publish them",
+                                  APPLY_MODES)
+        hysteresis = float_param(self, "hysteresis", d.hysteresis, 0.0, 1.0, "relative change needed to apply")
+        bound_tolerance = float_param(self, "bound_tolerance", d.bound_tolerance, 0.0, 1.0,
+                                      "relative margin around the training labels' range (and a one-speed "
+                                      "model's speed)")
+        apply_delay = int_param(self, "apply_delay", d.apply_delay, 1, 10_000, "samples from window end to swap")
+        merge_tolerance = float_param(self, "merge_tolerance", d.merge_tolerance, 0.0, 1.0,
                                       "publish the geometric mean with the previous window's estimate when both "
                                       "gains agree within this (relative); 0: each window alone")
-        float_param(self, "min_steer_rms_deg", 0.1, 0.0, 30.0, "least steer rms of a window [deg]")
-        float_param(self, "min_steer_frequency_hz", WindowChecks.min_steer_frequency_hz, 0.0, 25.0,
+        float_param(self, "min_steer_rms_deg", math.degrees(c.min_steer_rms_rad), 0.0, 30.0,
+                    "least steer rms of a window [deg]")
+        float_param(self, "min_steer_frequency_hz", c.min_steer_frequency_hz, 0.0, 25.0,
                     "least rms frequency of a window's steer, rms(du)/(2 pi Ts rms(u)) [Hz]")
-        float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
+        float_param(self, "steer_limit_deg", math.degrees(c.steer_limit_rad), 0.1, 45.0,
                     "the controller's steer limit [deg]")
-        float_param(self, "max_saturated_fraction", 0.0, 0.0, 1.0, "share of samples at the limit")
-        float_param(self, "max_speed_change", WindowChecks.max_speed_change, 0.0, 1.0,
+        float_param(self, "max_saturated_fraction", c.max_saturated_fraction, 0.0, 1.0,
+                    "share of samples at the limit")
+        float_param(self, "max_speed_change", c.max_speed_change, 0.0, 1.0,
                     "models over speeds: most the measured speed may change within a window, relative to its mean")
-        threads = int_param(self, "threads", 1, 1, 64, "threads of the network's arithmetic")
+        threads = int_param(self, "threads", 1, 1, 64, "threads of the network's arithmetic", read_only=True)
         try:
-            self.predictor = Predictor(path or shipped_model(), experiment=experiment, ts_s=NOMINAL.ts_s,
+            self.predictor = Predictor(path or shipped_model(), experiment=experiment, ts_s=ts_s,
                                        window=window, threads=min(threads, os.cpu_count() or 1))
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
-        checks = WindowChecks(window=window, ts_s=NOMINAL.ts_s, **self._check_values({}))
+        checks = WindowChecks(window=window, ts_s=ts_s, **self._check_values({}))
         self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay,
                                 merge_tolerance)
         self.counts = self.core.counts
@@ -80,8 +86,9 @@ class Tuner(Node):
         self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, deep(QOS_SENSOR), raw=True)
         self.create_subscription(JointState, TOPICS["steer"], self._on_steer, deep(QOS_COMMAND), raw=True)
         self.create_subscription(JointState, TOPICS["gains_applied"], self._on_applied, QOS_LATCHED)
-        if self.core.takes_speed:                    # the measured speed, never the ground truth
-            self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, deep(QOS_SENSOR))
+        # The measured speed, never the ground truth: a model of the family takes it as an input, a model of one
+        # speed refuses windows driven at another.
+        self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, deep(QOS_SENSOR))
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
         self.get_logger().info(f"model {self.predictor.path} ({self.predictor.experiment}, "
@@ -89,8 +96,6 @@ class Tuner(Node):
 
     def _validate(self, params: list[Parameter]):
         for p in params:
-            if p.name in _FIXED and p.value != self.get_parameter(p.name).value:
-                return reject(f"{p.name} is fixed at start-up")
             if p.name == "apply_mode" and p.value not in APPLY_MODES:
                 return reject(f"apply_mode must be one of {', '.join(APPLY_MODES)}")
         return accept()
