@@ -17,10 +17,9 @@ import numpy as np
 from . import __version__
 from .core import DEFAULT_SPEC, NOMINAL, E1Spec, LoopShapingSpec, generate_e1
 from .core.analysis import loop_margins_tf
-from .core.car import MODELS, SENSOR_DELAYS, TYRES, Plants, transfer_functions
-from .core.plant_config import range_problem, theta_problem
+from .core.car import MODELS, SENSOR_DELAYS, TYRES, transfer_functions
 from .core.rule import MIN_CROSSOVER_HZ, tune_transfer_functions
-from .cli_common import CliError, _finite, _nonneg_int, _positive_int, check_memory, check_output_file
+from .cli_common import CliError, _finite, _nonneg_int, _positive_int, check_memory, check_output_file, plant_config
 from .cli_learning import _inspect_model, cmd_evaluate, cmd_predict, cmd_train
 from .cli_runtime import add_parsers as add_runtime_parsers
 from .core.datasets import DatasetError, load_npz, save_npz
@@ -30,24 +29,6 @@ PROG = "yaw-retuner"
 # the simulator's states and the workers' copies): measured peak ≈ 7 for E3, so 10 leaves room.
 BYTES_PER_SAMPLE = 10
 EXPERIMENTS = ("e1", "e2", "e3")
-
-
-def _vehicle(speed: float):
-    problem = range_problem("speed", speed)
-    if problem:
-        raise CliError(f"--speed: {problem}")
-    return NOMINAL.with_speed(speed)
-
-
-def _plant_ranges(args) -> None:
-    """The plant node's own ranges, for every plant argument given."""
-    for name, flag in (("mu", "--mu"), ("mass_delta", "--mass-delta"), ("actuator_lag", "--actuator-lag"),
-                       ("sensor_delay", "--sensor-delay")):
-        value = getattr(args, name, None)
-        if value is not None:
-            problem = range_problem(name, value)
-            if problem:
-                raise CliError(f"{flag}: {problem}")
 
 
 def _spec(args) -> LoopShapingSpec:
@@ -63,25 +44,17 @@ def _none_if_nan(x) -> float | None:
 
 
 def cmd_rule(args) -> int:
-    params, spec = _vehicle(args.speed), _spec(args)
-    _plant_ranges(args)
-    if args.plant == "paper" and (args.actuator_lag or args.sensor_delay or args.tyre != "linear"):
-        raise CliError("--actuator-lag, --sensor-delay and --tyre describe the real car: add --plant car")
+    spec = _spec(args)
+    cfg = plant_config(args)
     try:
-        plants = Plants.make(args.mu, args.mass_delta, params.speed_mps, args.actuator_lag, args.sensor_delay,
-                             args.tyre, model=args.plant)
-        if args.plant == "paper":
-            problem = theta_problem(args.mu, args.mass_delta, params.speed_mps)
-            if problem:
-                raise ValueError(problem)
-        score_tf = transfer_functions(plants, params)
-        res = tune_transfer_functions(score_tf, spec, reduce=args.plant == "car")
+        score_tf = transfer_functions(cfg.plants(), cfg.params())
+        res = tune_transfer_functions(score_tf, spec, reduce=cfg.model == "car")
     except ValueError as e:
         raise CliError(str(e)) from None
     feasible = bool(res.feasible[0])
-    out = {"plant": args.plant, "mu": args.mu, "mass_delta": args.mass_delta, "speed": params.speed_mps,
-           "actuator_lag": args.actuator_lag, "sensor_delay": args.sensor_delay, "tyre": args.tyre,
-           "ts": params.ts_s, "target_crossover_hz": spec.crossover_hz,
+    out = {"plant": cfg.model, "mu": cfg.mu, "mass_delta": cfg.mass_delta, "speed": cfg.speed,
+           "actuator_lag": cfg.actuator_lag, "sensor_delay": cfg.sensor_delay, "tyre": cfg.tyre,
+           "ts": cfg.ts_s, "target_crossover_hz": spec.crossover_hz,
            "target_phase_margin_deg": spec.phase_margin_deg, "feasible": feasible,
            "kp": _none_if_nan(res.kp[0]), "ti": _none_if_nan(res.ti[0]),
            "ki": _none_if_nan(res.kp[0] / res.ti[0]) if feasible else None,
@@ -114,7 +87,7 @@ def _progress(total: int, desc: str):
 def cmd_dataset(args) -> int:
     if args.experiment == "e3" and args.speed is not None:
         raise CliError("--speed: e3 draws each window's speed from the family's range (10-35 m/s)")
-    params = _vehicle(NOMINAL.speed_mps if args.speed is None else args.speed)
+    params = plant_config(args).params()            # the vehicle at the data set's speed and Ts
     if not 0.0 <= args.dither_deg <= 5.0:
         raise CliError(f"--dither-deg must lie in [0, 5], got {args.dither_deg}")
     if args.dither_deg and args.experiment == "e1":

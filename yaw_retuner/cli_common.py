@@ -97,3 +97,33 @@ def check_memory(need_bytes: float, what: str) -> None:
     if need_bytes > limit:
         raise CliError(f"{what} would need about {need_bytes / 1e9:.3g} GB of memory; {limit / 1e9:.3g} GB are "
                        "available")
+
+
+PLANT_FLAGS = {"model": "--plant", "mu": "--mu", "mass_delta": "--mass-delta", "speed": "--speed",
+               "actuator_lag": "--actuator-lag", "sensor_delay": "--sensor-delay", "tyre": "--tyre"}
+
+
+def plant_config(args, **given):
+    """The `PlantConfig` the plant flags describe (`given` over `args`; flags left out keep its defaults).
+
+    The ranges are the plant node's, each reported under its flag; a paper twin given the car's
+    actuator, latency or tyres is refused, as is an unstable discretisation of the twin.
+    """
+    from .core.plant_config import PlantConfig, range_problem
+    values = {}
+    for name, flag in PLANT_FLAGS.items():
+        value = given[name] if name in given else getattr(args, name if name != "model" else "plant", None)
+        if value is None:
+            continue
+        if name not in ("model", "tyre"):
+            problem = range_problem(name, value)
+            if problem:
+                raise CliError(f"{flag}: {problem}")
+        values[name] = value
+    config = PlantConfig(**values)
+    if config.model == "paper" and (config.actuator_lag or config.sensor_delay or config.tyre != "linear"):
+        raise CliError("--actuator-lag, --sensor-delay and --tyre describe the real car: add --plant car")
+    try:
+        return config.checked()
+    except ValueError as e:
+        raise CliError(str(e)) from None
