@@ -4,8 +4,8 @@
 
 Lock-step: the demo graph (plant, reference, controller, tuner on sim time; no monitor), one process, one
 executor; steps/s = samples / wall time of `Graph.run` (target >= 5,000, i.e. 100 x real time).
-Tuner: a long lock-step run with hop 25 in log-only mode gives many windows; p50/p99 of the network call and of the whole
-window (checks + network + publish), single torch thread. Real time: the same graph at 50 Hz; CPU = process
+Tuner: a long lock-step run with hop 25 in log-only mode gives many windows; p50/p99 of the network call and of the
+whole window (checks + network + publish), single torch thread. Real time: the same graph at 50 Hz; CPU = process
 CPU time / wall time (all threads), in % of one core. Run on an idle machine.
 """
 from __future__ import annotations

@@ -82,7 +82,8 @@ def main() -> None:
         net.update(inference_p50_ms=float(np.median(single) * 1e3), inference_batched_ms=batched_ms)
         net["plant"] = {k: float(np.sqrt(np.mean((est[k] - d[k]) ** 2))) for k in p.normaliser.aux}
         if "sensor_delay" in est:
-            net["plant"]["sensor_delay_correct_share"] = float(np.mean(np.round(est["sensor_delay"]) == d["sensor_delay"]))
+            net["plant"]["sensor_delay_correct_share"] = float(
+                np.mean(np.round(est["sensor_delay"]) == d["sensor_delay"]))
         row = {"network": net}
         n = min(args.graybox_windows, args.windows)
         if n:
@@ -93,7 +94,8 @@ def main() -> None:
             sub = _figures(est["kp"][:n], est["ti"][:n], plants.subset(np.arange(n)))
             row["ratio_network_to_graybox"] = {k: sub[k] / gb[k] for k in ("kp_rms_pct", "ki_rms_pct", "ti_rms_pct")}
         out["tyres"][tyre] = row
-        print(f"{tyre}: network kp {net['kp_rms_pct']:.2f} %, ki {net['ki_rms_pct']:.2f} %, Ti {net['ti_rms_pct']:.2f} %, "
+        print(f"{tyre}: network kp {net['kp_rms_pct']:.2f} %, ki {net['ki_rms_pct']:.2f} %, "
+              f"Ti {net['ti_rms_pct']:.2f} %, "
               f"within spec {100 * net['meets_spec_share']:.1f} %, PM median {net['pm_median_deg']:.1f}°, worst "
               f"{net['pm_worst_deg']:.1f}°, inference p50 {net['inference_p50_ms']:.3f} ms (batched "
               f"{net['inference_batched_ms']:.3f} ms); plant {net['plant']}")

@@ -158,7 +158,7 @@ def test_arrays_flatten_leaves_stamps_and_named_vectors(recorded):
     assert imu["angular_velocity_covariance"].shape == (N, 9)
     assert imu["stamp_ns"].dtype == np.int64
     np.testing.assert_array_equal(imu["stamp_ns"], [(1_700_000_000 + i // 100) * 10**9 + (i % 100) * DT
-                                                     for i in range(N)])
+                                                    for i in range(N)])
     gains = bag.topics["/tuner/gains"].arrays()
     for j, name in enumerate(GAINS):
         expected = [m.position[j] if len(m.name) > j else np.nan for m in originals["/tuner/gains"]]

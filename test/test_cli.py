@@ -120,8 +120,8 @@ def test_interrupted_dataset_leaves_no_file_and_keeps_an_old_one(tmp_path):
     out.write_bytes(b"previous result")
     # SIGINT as a terminal delivers it, whatever this suite inherited (a background job ignores it).
     proc = subprocess.Popen(CLI + ["dataset", "--experiment", "e1", "--scenarios", "400000", "--seed", "1",
-                                   "--out", str(out), "--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                                   "--out", str(out), "--force"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     err_parts = []
     reader = threading.Thread(target=lambda: err_parts.extend(iter(lambda: proc.stderr.read(64), "")), daemon=True)
     reader.start()

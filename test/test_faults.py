@@ -16,7 +16,7 @@ def test_the_loop_goes_on_with_the_last_applied_gains_when_the_tuner_process_is_
                              text=True, env=env)
     # Graph listeners: controller + monitor + the external tuner, so that the first window is whole.
     cfg = GraphConfig(duration_s=200.0, tuner=None, plant={"events": ["10 mu 0.4"], "wait_subscribers": 3,
-                                                         "wait_steer_subscribers": 3}, log_level="warn")
+                                                           "wait_steer_subscribers": 3}, log_level="warn")
     try:
         with Graph(cfg) as g:
             c, plant = g.nodes["controller"], g.nodes["plant"]

@@ -36,7 +36,8 @@ def clean_error(proc, *words):
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory):
     d = tmp_path_factory.mktemp("ws")
-    assert run("dataset", "--experiment", "e1", "--scenarios", 300, "--seed", 3, "--out", d / "train.npz").returncode == 0
+    assert run("dataset", "--experiment", "e1", "--scenarios", 300, "--seed", 3, "--out",
+               d / "train.npz").returncode == 0
     assert run("dataset", "--experiment", "e1", "--scenarios", 20, "--seed", 4, "--out", d / "w.npz").returncode == 0
     proc = run("train", "--arch", "wavenet", "--data", d / "train.npz", "--out", d / "m.pt", "--epochs", 1,
                "--two-channel", "--channels", 4, "--readout", "mean", "--threads", 1, "--quiet")
@@ -72,7 +73,8 @@ def test_an_output_that_is_not_a_regular_file_is_refused_and_left_as_it_is(tmp_p
 # -- 8: an output that is an input ------------------------------------------------------------------------------
 def test_an_output_that_is_one_of_the_inputs_is_refused(ws):
     before = (ws / "train.npz").read_bytes()
-    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", ws / "train.npz", "--force", "--epochs", 1),
+    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", ws / "train.npz", "--force",
+                    "--epochs", 1),
                 "also the input --data")
     assert (ws / "train.npz").read_bytes() == before
     clean_error(run("predict", "--model", ws / "m.pt", "--windows", ws / "w.npz", "--out", ws / "w.npz", "--force"),
@@ -83,9 +85,11 @@ def test_an_output_that_is_one_of_the_inputs_is_refused(ws):
 
 # -- 9: resource limits -----------------------------------------------------------------------------------------
 def test_sizes_are_checked_up_front_from_the_arguments_and_the_npz_headers(tmp_path, ws):
-    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", tmp_path / "m.pt", "--threads", 100000), "--threads")
+    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", tmp_path / "m.pt",
+                    "--threads", 100000), "--threads")
     t0 = time.monotonic()
-    clean_error(run("dataset", "--experiment", "e1", "--scenarios", 100_000_000, "--seed", 1, "--out", tmp_path / "d.npz"),
+    clean_error(run("dataset", "--experiment", "e1", "--scenarios", 100_000_000, "--seed", 1,
+                    "--out", tmp_path / "d.npz"),
                 "GB of memory")
     assert time.monotonic() - t0 < 30 and not (tmp_path / "d.npz").exists()
     forged = io.BytesIO()
@@ -93,7 +97,8 @@ def test_sizes_are_checked_up_front_from_the_arguments_and_the_npz_headers(tmp_p
     with zipfile.ZipFile(tmp_path / "forged.npz", "w") as z:
         z.writestr("u.npy", forged.getvalue() + b"\0" * 64)
         z.writestr("y.npy", forged.getvalue() + b"\0" * 64)
-    clean_error(run("predict", "--model", ws / "m.pt", "--windows", tmp_path / "forged.npz", "--out", tmp_path / "o.npz"),
+    clean_error(run("predict", "--model", ws / "m.pt", "--windows", tmp_path / "forged.npz",
+                    "--out", tmp_path / "o.npz"),
                 "truncated or forged")
     n = 200_000_000 // 8                                          # 200 MB of zeros, deflated to ~0.2 MB
     with zipfile.ZipFile(tmp_path / "bomb.npz", "w", compression=zipfile.ZIP_DEFLATED) as z:
@@ -127,9 +132,12 @@ def test_predict_refuses_bad_windows_before_writing_anything(tmp_path, ws, array
 
 
 def test_bad_arguments_of_every_command_are_one_line(tmp_path, ws):
-    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", tmp_path / "m.pt", "--lr", -1), "--lr")
-    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", tmp_path / "m.pt", "--lr", 1e10), "--lr")
-    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", tmp_path / "m.pt", "--channels", 100000), "--channels")
+    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", tmp_path / "m.pt",
+                    "--lr", -1), "--lr")
+    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", tmp_path / "m.pt",
+                    "--lr", 1e10), "--lr")
+    clean_error(run("train", "--arch", "wavenet", "--data", ws / "train.npz", "--out", tmp_path / "m.pt",
+                    "--channels", 100000), "--channels")
     clean_error(run("dataset", "--experiment", "e2", "--scenarios", 3, "--seed", 1, "--out", tmp_path / "d.npz",
                     "--speed", 1e300), "--speed")
     clean_error(run("dataset", "--experiment", "e2", "--scenarios", 3, "--seed", 1, "--out", tmp_path / "d.npz",

@@ -84,8 +84,8 @@ def _sippy_poly(tf):
 
 
 @pytest.mark.parametrize("structure,orders_key,orders", [("oe", "OE_orders", [2, 2, 0]),
-                                                          ("armax", "ARMAX_orders", [2, 2, 2, 0]),
-                                                          ("bj", "BJ_orders", [2, 2, 2, 2, 0])])
+                                                         ("armax", "ARMAX_orders", [2, 2, 2, 0]),
+                                                         ("bj", "BJ_orders", [2, 2, 2, 2, 0])])
 def test_cross_check_with_sippy(e1, structure, orders_key, orders):
     """SIPPY (independent) fits the same structures: ARX must agree exactly, and our prediction-error
     minimum must be at least as low as SIPPY's on the same criterion."""

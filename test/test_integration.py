@@ -163,7 +163,7 @@ def test_the_real_car_scenario_runs_the_family_model_on_the_car(tmp_path):
     s = json.loads((tmp_path / "summary.json").read_text())
     c = s["config"]
     assert (c["scenario"], c["plant"], c["tyre"], c["actuator_lag"], c["sensor_delay"]) == ("car", "car", "pacejka",
-                                                                                              0.02, 1)
+                                                                                            0.02, 1)
     assert c["model"].endswith("e3_wavenet.pt") and c["events"] == ["10 mu 0.4", "20 mass_delta 200", "30 speed 28"]
     assert [ch["speed"] for ch in s["changes"]][-1] == 28
     assert "speed changes by" in proc.stderr            # the window over the speed change is refused, and said so

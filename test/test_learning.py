@@ -61,10 +61,10 @@ def test_parallel_wavenets_are_two_single_output_nets():
 
 def test_cnn_layers_as_in_the_paper():
     m = CNN(CNNConfig())
-    convs = [l for l in m.features if isinstance(l, torch.nn.Conv2d)]
+    convs = [layer for layer in m.features if isinstance(layer, torch.nn.Conv2d)]
     assert [c.out_channels for c in convs] == [96, 48, 96]
     assert [tuple(c.kernel_size) for c in convs] == [(2, 2), (120, 1), (20, 1)]
-    assert sum(isinstance(l, torch.nn.BatchNorm2d) for l in m.features) == 3
+    assert sum(isinstance(layer, torch.nn.BatchNorm2d) for layer in m.features) == 3
     assert m.fc.in_features == 96 * (250 - 1 - 119 - 19)
     assert m(torch.randn(4, 2, 250)).shape == (4, 2)
 
@@ -75,7 +75,7 @@ def test_cnn_one_dimensional_forward_is_the_paper_image_network(train_mode, read
     """forward() runs the 2-D convolutions as 1-D ones: the same numbers as the Conv2d stack on the image."""
     torch.manual_seed(3)
     m = CNN(CNNConfig(filters=(6, 5, 4), kernels=(2, 30, 7), dropout=0.0, readout=readout))
-    for bn in (l for l in m.features if isinstance(l, torch.nn.BatchNorm2d)):   # non-trivial running stats
+    for bn in (layer for layer in m.features if isinstance(layer, torch.nn.BatchNorm2d)):   # non-trivial running stats
         bn.running_mean.uniform_(-0.5, 0.5)
         bn.running_var.uniform_(0.5, 2.0)
     m.train(train_mode)

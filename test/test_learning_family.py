@@ -61,7 +61,8 @@ def e3_data(tmp_path_factory):
     spec = E3Spec()
     d = generate_e3(400, 9, spec)
     path = tmp_path_factory.mktemp("e3") / "e3.npz"
-    save_npz(path, {k: v for k, v in d.items() if k not in ("y_clean", "reference")}, {"spec": spec.to_dict(), "seed": 9})
+    save_npz(path, {k: v for k, v in d.items() if k not in ("y_clean", "reference")},
+             {"spec": spec.to_dict(), "seed": 9})
     return path, d
 
 

@@ -254,7 +254,8 @@ def _feed(tuner, context, samples):
     ex.add_node(tuner)
     ex.add_node(inj)
     t0 = time.perf_counter()
-    while pu.get_subscription_count() < 1 or py.get_subscription_count() < 1 or inj.count_publishers(TOPICS["gains"]) < 1:
+    while (pu.get_subscription_count() < 1 or py.get_subscription_count() < 1
+           or inj.count_publishers(TOPICS["gains"]) < 1):
         ex.spin_once(timeout_sec=0.01)
         assert time.perf_counter() - t0 < 10
     for s, u, y in samples:
@@ -313,7 +314,8 @@ def test_tuner_window_checks_change_at_run_time(context):
         assert not tuner.set_parameters([Parameter("min_steer_frequency_hz", value=-1.0)])[0].successful
         got = _feed(tuner, context, list(zip(np.arange(250) * TS_NS, u, y)))
         assert got == [] and tuner.counts["rejected"] == 1
-        tuner.set_parameters([Parameter("min_steer_rms_deg", value=0.2), Parameter("min_steer_frequency_hz", value=0.5)])
+        tuner.set_parameters([Parameter("min_steer_rms_deg", value=0.2),
+                              Parameter("min_steer_frequency_hz", value=0.5)])
         assert tuner.core.checks.min_steer_rms_rad == pytest.approx(np.radians(0.2))
     finally:
         tuner.destroy_node()

@@ -123,7 +123,8 @@ class _Listener:
         fed = False
         while not got:
             self.ex.spin_once(timeout_sec=0.05)
-            if feed is not None and not fed and self.node.count_subscribers("/steer") >= 1 and time.monotonic() - t0 > 1:
+            if (feed is not None and not fed and self.node.count_subscribers("/steer") >= 1
+                    and time.monotonic() - t0 > 1):
                 feed(self)
                 fed = True
             if proc.poll() is not None:

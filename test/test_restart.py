@@ -115,7 +115,8 @@ def test_every_node_killed_and_restarted_in_turn_the_loop_resumes_and_the_gains_
     # the log says it.)
     assert kept is not None and any(src == "tuner" and (kp, ti) == kept for src, kp, ti in watch.gains), \
         (kept, watch.gains)
-    assert f"controller.yaml: kp = {kept[0]:.5g}, Ti = {kept[1]:.5g} s" in logs["controller"], logs["controller"][-2000:]
+    assert f"controller.yaml: kp = {kept[0]:.5g}, Ti = {kept[1]:.5g} s" in logs["controller"], \
+        logs["controller"][-2000:]
 
 
 @pytest.mark.parametrize("attempt", range(3))
@@ -177,8 +178,8 @@ sys.exit(runner.run_node(Reference))
 """
 
 
-@pytest.mark.parametrize("script", [_SIGNAL_DURING_INIT, _SHUTDOWN_WITHOUT_WAKE], ids=["signal-during-init",
-                                                                                      "shutdown-without-wake"])
+@pytest.mark.parametrize("script", [_SIGNAL_DURING_INIT, _SHUTDOWN_WITHOUT_WAKE],
+                         ids=["signal-during-init", "shutdown-without-wake"])
 def test_a_stop_is_never_lost(tmp_path, script):
     env = dict(os.environ, ROS_DOMAIN_ID=str(150 + os.getpid() % 50), ROS_HOME=str(tmp_path))
     p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,

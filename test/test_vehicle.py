@@ -24,7 +24,8 @@ def test_nominal_matrices_reference_values():
     # Hand-computed from Table I (Cf = 1.42e5, Cr = 2.93e5 N/rad), vx = 20 m/s, Ts = 0.02 s.
     ac, bc = continuous_matrices(1.0, 0.0)
     assert_allclose(ac, [[-(4.35e5) / (1729 * 20), (1.16 * 2.93e5 - 1.49 * 1.42e5) / (1729 * 400) - 1],
-                         [(1.16 * 2.93e5 - 1.49 * 1.42e5) / 2483, -(1.49 ** 2 * 1.42e5 + 1.16 ** 2 * 2.93e5) / (2483 * 20)]])
+                         [(1.16 * 2.93e5 - 1.49 * 1.42e5) / 2483,
+                          -(1.49 ** 2 * 1.42e5 + 1.16 ** 2 * 2.93e5) / (2483 * 20)]])
     assert_allclose(ac[0, 0], -12.5795257, rtol=1e-7)
     assert_allclose(ac[1, 1], -14.2874547, rtol=1e-8)
     assert_allclose(bc, [1.42e5 / (1729 * 20), 1.42e5 * 1.49 / 2483])

@@ -59,7 +59,8 @@ def cmd_rule(args) -> int:
            "kp": _none_if_nan(res.kp[0]), "ti": _none_if_nan(res.ti[0]),
            "ki": _none_if_nan(res.kp[0] / res.ti[0]) if feasible else None,
            "controller_phase_deg": _none_if_nan(res.controller_phase_deg[0]),
-           "crossover_reduced": bool(res.crossover_reduced[0]), "design_crossover_hz": _none_if_nan(res.crossover_hz[0]),
+           "crossover_reduced": bool(res.crossover_reduced[0]),
+           "design_crossover_hz": _none_if_nan(res.crossover_hz[0]),
            "phase_margin_deg": None, "crossover_hz": None, "gain_crossovers": None, "closed_loop_stable": None}
     if args.plant == "paper":
         for key in ("actuator_lag", "sensor_delay", "tyre"):
@@ -164,7 +165,8 @@ def cmd_inspect(args) -> int:
     if spec:
         noise = f"SNR {spec['snr_db']} dB" if "snr_db" in spec else f"noise σ {spec.get('noise_std')} rad/s"
         print(f"  experiment {spec.get('experiment')} v{spec.get('spec_version')}, seed {meta.get('seed')}, "
-              f"N = {spec.get('window')}, {noise}, speed {(spec.get('vehicle') if isinstance(spec.get('vehicle'), dict) else {}).get('speed_mps')} m/s")
+              f"N = {spec.get('window')}, {noise}, speed "
+              f"{(spec.get('vehicle') if isinstance(spec.get('vehicle'), dict) else {}).get('speed_mps')} m/s")
     return 0
 
 
@@ -195,7 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--actuator-lag", type=_finite, default=0.0, metavar="S",
                    help="car: steering-actuator time constant [s] (family 0-0.03; default 0)")
     r.add_argument("--sensor-delay", type=_nonneg_int, default=0, metavar="SAMPLES",
-                   help=f"car: yaw-rate latency in samples of 20 ms (family {SENSOR_DELAYS[0]}-{SENSOR_DELAYS[-1]}; default 0)")
+                   help=f"car: yaw-rate latency in samples of 20 ms (family {SENSOR_DELAYS[0]}-{SENSOR_DELAYS[-1]}; "
+                        "default 0)")
     r.add_argument("--tyre", choices=TYRES, default="linear",
                    help="car: tyre model (R designs for the zero-slip linearisation either way; default linear)")
     r.add_argument("--crossover-hz", type=_finite, default=DEFAULT_SPEC.crossover_hz, help="target crossover [Hz]")
@@ -277,7 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--force", action="store_true", help="replace OUT if it exists")
     pr.set_defaults(func=cmd_predict)
 
-    ev = sub.add_parser("evaluate", help="the paper's Table II on E1 (default), or the sim-to-real table (--experiment e3)",
+    ev = sub.add_parser("evaluate",
+                        help="the paper's Table II on E1 (default), or the sim-to-real table (--experiment e3)",
                         description="e1: GB, BB, VRFT and the given models on the same E1 test windows (the paper's "
                                     "Table II, Figs. 5-7). e3: every method on fresh closed-loop windows of each plant "
                                     "group of the real-car family, scored on the true plant. Writes a results folder "

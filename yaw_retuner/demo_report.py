@@ -39,7 +39,8 @@ def score_windows(truth: PlantHistory, start_ns, end_ns, kp, ti) -> list[dict]:
             "tyre": TYRES[int(plants.pacejka[i])], "theta_constant": bool(constant[i]),
             "kp_rule": r["kp_rule"], "ti_rule": r["ti_rule"], "crossover_rule_hz": r["crossover_rule_hz"],
             "crossover_reduced": r["crossover_reduced"],
-            "kp_error_pct": _pct(r["kp_error"]), "ti_error_pct": _pct(r["ti_error"]), "ki_error_pct": _pct(r["ki_error"]),
+            "kp_error_pct": _pct(r["kp_error"]), "ti_error_pct": _pct(r["ti_error"]),
+            "ki_error_pct": _pct(r["ki_error"]),
             "phase_margin_deg": r["phase_margin_deg"], "crossover_hz": r["crossover_hz"], "stable": r["stable"]})
     return rows
 
@@ -68,7 +69,8 @@ def window_table(arrays: dict) -> list[dict]:
             "kp": float(g["kp"][i]), "ti": float(g["ti"][i]), "applied": bool(g["applied"][i] == 1.0),
             "apply_at_s": float(g["apply_at_s"][i]), **sc,
             "peak_lateral_accel_mu_g": peak,
-            "tracking_rms_rad_s": float(np.sqrt(np.mean((r_at - y["yaw_rate"][sel_y]) ** 2))) if sel_y.any() else math.nan,
+            "tracking_rms_rad_s": (float(np.sqrt(np.mean((r_at - y["yaw_rate"][sel_y]) ** 2))) if sel_y.any()
+                                   else math.nan),
         })
     return rows
 
@@ -82,10 +84,11 @@ def summarise(arrays: dict, tuner_counts: dict | None = None, tolerance_pct: flo
         t = th["stamp_ns"][j] * 1e-9
         first = next((w for w in windows if w["window_start_s"] >= t - 1e-9 and w["theta_constant"]), None)
         entry = {"time_s": t, **{k: float(th[k][j]) for k in ("mu", "mass_delta", "speed", "actuator_lag",
-                                                                "sensor_delay") if k in th},
+                                                              "sensor_delay") if k in th},
                  "first_window": first}
         if first is not None:
-            entry["within_tolerance"] = bool(max(abs(first["kp_error_pct"]), abs(first["ti_error_pct"])) <= tolerance_pct)
+            entry["within_tolerance"] = bool(max(abs(first["kp_error_pct"]), abs(first["ti_error_pct"]))
+                                             <= tolerance_pct)
         changes.append(entry)
     steady = [w for w in windows if w["theta_constant"]]
     return {
@@ -125,8 +128,8 @@ def human_summary(summary: dict) -> str:
     lines.append(f"windows with constant Θ within {summary['tolerance_pct']:g} % of R(Θ true): "
                  f"{summary['windows_theta_constant_within_tolerance']}/{summary['windows_theta_constant']}")
     if summary.get("peak_lateral_accel_mu_g_max") is not None:
-        lines.append(f"peak lateral acceleration vx·|r|/(μg): {summary['peak_lateral_accel_mu_g_max']:.2f} in windows of "
-                     f"constant plant, {summary['peak_lateral_accel_mu_g_max_all_windows']:.2f} in all")
+        lines.append(f"peak lateral acceleration vx·|r|/(μg): {summary['peak_lateral_accel_mu_g_max']:.2f} "
+                     f"in windows of constant plant, {summary['peak_lateral_accel_mu_g_max_all_windows']:.2f} in all")
     return "\n".join(lines)
 
 

@@ -60,7 +60,8 @@ def _events(bag) -> list[tuple]:
     v = bag.topics.get("/speed")
     if v is not None and v.count:
         va = v.arrays()
-        rows += [(int(t), int(s), "v", float(x)) for t, s, x in zip(v.log_time_ns, va["stamp_ns"], va["twist.linear.x"])]
+        rows += [(int(t), int(s), "v", float(x))
+                 for t, s, x in zip(v.log_time_ns, va["stamp_ns"], va["twist.linear.x"])]
     g = bag.topics.get("/controller/gains")
     if g is not None and g.count:
         ga = g.arrays()
@@ -81,7 +82,8 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
     online_model = cfg.get("model")
     use = model or (online_model if online_model and Path(online_model).is_file() else None)
     predictor = predictor_factory(use)
-    if model and online_model and Path(online_model).is_file() and Path(online_model).resolve() != Path(model).resolve():
+    if (model and online_model and Path(online_model).is_file()
+            and Path(online_model).resolve() != Path(model).resolve()):
         online_exp = predictor_factory(online_model).experiment
         if predictor.experiment != online_exp:
             raise ReplayError(f"--model {model} was trained on {predictor.experiment}; the session ran a model of "
@@ -97,7 +99,7 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
     if gains is not None and gains.count:
         g = gains.arrays()
         online = {int(s): (kp, ti, ap) for s, kp, ti, ap in zip(g["stamp_ns"], g["position.kp"], g["position.ti"],
-                                                                 g["position.applied"])}
+                                                                g["position.applied"])}
     theta = bag.topics.get("/plant/theta")
     problems = list(bag.problems)
     truth = None
@@ -171,7 +173,8 @@ def _summary(rows: list[dict], counts: dict, n_online: int) -> dict:
         "matched_online": len(both),
         "online_gains_messages": n_online,
         "online_without_replay": n_online - len(both),
-        "identical_to_online": bool(both) and all(r["kp"] == r["online_kp"] and r["ti"] == r["online_ti"] for r in both),
+        "identical_to_online": bool(both) and all(r["kp"] == r["online_kp"] and r["ti"] == r["online_ti"]
+                                                  for r in both),
         "max_abs_diff_kp": max((abs(r["kp"] - r["online_kp"]) for r in both), default=None),
         "max_abs_diff_ti": max((abs(r["ti"] - r["online_ti"]) for r in both), default=None),
         "windows_theta_constant": len(steady),

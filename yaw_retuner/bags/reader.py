@@ -3,9 +3,9 @@
 Records come from our own scan of the file (`mcap_scan`, which recovers more of a damaged file
 than the library readers); messages are decoded by mcap_ros2's CDR decoder and their fields
 described by rosbags' parser, both from the schemas stored in the bag itself, so a bag stays
-readable without the interface packages that recorded it. Reading is forgiving where a recording can plausibly be damaged (a killed recorder, a copy cut
-short, a lost metadata.yaml): it reads what is intact and says in `Bag.problems` what it
-skipped. It raises `BagError` only when there is nothing to read at all.
+readable without the interface packages that recorded it. Reading is forgiving where a recording can plausibly be
+damaged (a killed recorder, a copy cut short, a lost metadata.yaml): it reads what is intact and says in `Bag.problems`
+what it skipped. It raises `BagError` only when there is nothing to read at all.
 """
 from __future__ import annotations
 

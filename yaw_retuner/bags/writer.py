@@ -100,8 +100,7 @@ class BagWriter:
             digest = type_hash(full_type)
             if full_type not in self._schemas:
                 text = message_definition(full_type)
-                self._schemas[full_type] = self._mcap.register_schema(full_type, "ros2msg",
-                                                                       text.encode("utf-8"))
+                self._schemas[full_type] = self._mcap.register_schema(full_type, "ros2msg", text.encode("utf-8"))
             channel = self._mcap.register_channel(
                 name, "cdr", self._schemas[full_type],
                 {"offered_qos_profiles": qos_text, "topic_type_hash": digest})

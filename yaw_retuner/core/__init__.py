@@ -8,7 +8,8 @@ from .vehicle import (MASS_DELTA_RANGE, MU_RANGE, NOMINAL, NOMINAL_MASS_DELTA, N
                       advance, discrete_matrices, frequency_response, simulate_open_loop, steady_state_gain)
 
 __all__ = [
-    "LoopMargins", "closed_loop_poles", "loop_margins", "ClosedLoopRun", "simulate_closed_loop", "E1Spec", "generate_e1", "DEFAULT_STEER_LIMIT_RAD",
+    "LoopMargins", "closed_loop_poles", "loop_margins", "ClosedLoopRun", "simulate_closed_loop", "E1Spec",
+    "generate_e1", "DEFAULT_STEER_LIMIT_RAD",
     "PIController", "pi_frequency_response", "pi_update", "validate_gains", "DEFAULT_SPEC", "LoopShapingSpec",
     "RuleResult", "tune", "tune_from_response", "MASS_DELTA_RANGE", "MU_RANGE", "NOMINAL", "NOMINAL_MASS_DELTA",
     "NOMINAL_MU", "Twin", "VehicleParams", "advance", "discrete_matrices", "frequency_response",

@@ -151,7 +151,8 @@ class SampleBuffer:
         n = min(self.count, self.size)
         stamps, u, y = self.take()
         keep = stamps[self.size - n:] >= stamp_ns
-        kept = [(s, a, b) for s, a, b, k in zip(stamps[self.size - n:], u[self.size - n:], y[self.size - n:], keep) if k]
+        kept = [(s, a, b) for s, a, b, k in zip(stamps[self.size - n:], u[self.size - n:], y[self.size - n:], keep)
+                if k]
         self.clear()
         for sample in kept:
             self.push(int(sample[0]), float(sample[1]), float(sample[2]))
@@ -218,14 +219,16 @@ def check_window(stamps_ns: np.ndarray, u: np.ndarray, y: np.ndarray, checks: Wi
                 f"after sample {k}")
     rms = float(np.std(u))
     if rms < checks.min_steer_rms_rad:
-        return f"too little excitation: steer rms {math.degrees(rms):.3g} deg < {math.degrees(checks.min_steer_rms_rad):.3g} deg"
+        return (f"too little excitation: steer rms {math.degrees(rms):.3g} deg < "
+                f"{math.degrees(checks.min_steer_rms_rad):.3g} deg")
     f = steer_frequency_hz(u, checks.ts_s)
     if f < checks.min_steer_frequency_hz:
         return (f"too little excitation near the crossover: steer rms frequency {f:.3g} Hz < "
                 f"{checks.min_steer_frequency_hz:.3g} Hz")
     sat = float(np.mean(np.abs(u) >= checks.steer_limit_rad * (1 - 1e-9)))
     if sat > checks.max_saturated_fraction:
-        return f"steer saturated in {sat * 100:.1f} % of the window (limit {math.degrees(checks.steer_limit_rad):.3g} deg)"
+        return (f"steer saturated in {sat * 100:.1f} % of the window "
+                f"(limit {math.degrees(checks.steer_limit_rad):.3g} deg)")
     return None
 
 

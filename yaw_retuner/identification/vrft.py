@@ -3,8 +3,8 @@
 Reference model M(z) = (1 − p)/(z − p) with p = 1 − ωc Ts: ωc/(s + ωc) discretised by forward Euler like
 the twin — unit DC gain, one pole at ωc, one sample of delay like the plant. Its ideal loop M/(1 − M) =
 ωcTs/(z − 1) crosses over at 3.52 Hz; with p = exp(−ωc Ts) (zero-order hold) it would cross at 2.84 Hz and
-VRFT's kp would sit 17 % below the rule's by construction. From one open-loop window: virtual reference r̄ = M^-1 y (non-causal by one
-sample, fine offline), virtual error ē = r̄ − y; the PI is linear in θ = (kp, kp/Ti):
+VRFT's kp would sit 17 % below the rule's by construction. From one open-loop window: virtual reference r̄ = M^-1 y
+(non-causal by one sample, fine offline), virtual error ē = r̄ − y; the PI is linear in θ = (kp, kp/Ti):
 C = θ1 + θ2 β(z), β = (Ts/2)(z + 1)/(z − 1); θ minimises ||L (u − C ē)||² with the prefilter L = M (1 − M).
 """
 from __future__ import annotations

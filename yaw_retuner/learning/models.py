@@ -74,8 +74,9 @@ class CNNConfig:
     kernels: tuple[int, int, int] = (2, 120, 20)     # along time; the first spans both signals too
     dropout: float = 0.2
     outputs: int = 2
-    readout: str = "flatten"     # paper: the fully connected layer sees every time step; "mean": it sees the
-                                 # time average of the last feature map (for stationary, unaligned windows)
+    # paper: the fully connected layer sees every time step; "mean": it sees the time average of the last feature map
+    # (for stationary, unaligned windows)
+    readout: str = "flatten"
     speed_input: str = "none"    # "none" (E1, E2), "channel" or "film" (models of the real-car family)
 
 
@@ -183,7 +184,8 @@ class CNN(nn.Module):
         def act(h, bn, gb):
             h = bn(h.unsqueeze(-1)).squeeze(-1)
             return F.relu(h if gb is None else h * (1.0 + gb[0]) + gb[1])
-        h = act(F.conv1d(x, conv1.weight.squeeze(1).transpose(1, 2), conv1.bias), bn1, film[0])   # (f1, 1, k1, w) → (f1, w, k1)
+        h = act(F.conv1d(x, conv1.weight.squeeze(1).transpose(1, 2), conv1.bias),   # (f1, 1, k1, w) → (f1, w, k1)
+                bn1, film[0])
         h = act(F.conv1d(h, conv2.weight.squeeze(-1), conv2.bias), bn2, film[1])
         h = act(F.conv1d(h, conv3.weight.squeeze(-1), conv3.bias), bn3, film[2])
         h = h.flatten(1) if self.cfg.readout == "flatten" else h.mean(dim=-1)

@@ -16,9 +16,9 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
                        qos_profile_sensor_data)
 from sensor_msgs.msg import JointState
 
-__all__ = ["TOPICS", "TYPES", "QOS", "deep", "QOS_SENSOR", "QOS_COMMAND", "QOS_LATCHED", "QOS_CLOCK", "MODES", "stamp_ns", "ns_to_time",
-           "named_vector", "read_named", "float_param", "int_param", "string_param", "param_or",
-           "accept", "reject"]
+__all__ = ["TOPICS", "TYPES", "QOS", "deep", "QOS_SENSOR", "QOS_COMMAND", "QOS_LATCHED", "QOS_CLOCK", "MODES",
+           "stamp_ns", "ns_to_time", "named_vector", "read_named", "float_param", "int_param", "string_param",
+           "param_or", "accept", "reject"]
 
 TOPICS = {
     "clock": "/clock",                       # rosgraph_msgs/Clock, lock-step only
@@ -61,7 +61,8 @@ def deep(qos: QoSProfile, depth: int = SUBSCRIBER_DEPTH) -> QoSProfile:
 
 
 QOS = {"clock": QOS_CLOCK, "yaw_rate": QOS_SENSOR, "speed": QOS_SENSOR, "theta": QOS_LATCHED, "reference": QOS_COMMAND,
-       "steer": QOS_COMMAND, "gains_applied": QOS_LATCHED, "gains": QOS_COMMAND, "plant_estimate": QOS_COMMAND, "tuner_status": QOS_COMMAND}
+       "steer": QOS_COMMAND, "gains_applied": QOS_LATCHED, "gains": QOS_COMMAND, "plant_estimate": QOS_COMMAND,
+       "tuner_status": QOS_COMMAND}
 
 
 def stamp_ns(t) -> int:

@@ -5,10 +5,10 @@ simulator of the E3 data set).
 
 Lock-step: sample k (stamp k·Ts) is published (and /clock every `clock_every` samples: the nodes' sim
 time then moves in steps of clock_every·Ts, while every message carries its exact sample stamp); the twin
-advances when the steer stamped k arrives, then sample k+1 follows — deterministic and as fast as the graph answers. A steady-clock watchdog
-re-sends sample k if no steer came (a dropped best-effort message must not stall the loop). Real time: a
-50 Hz timer advances with the latest steer (zero-order hold) and publishes sample k stamped t0 + k·Ts, t0 the
-wall-clock time of sample 0 (re-anchored if the timer falls behind by more than RESYNC_SAMPLES).
+advances when the steer stamped k arrives, then sample k+1 follows — deterministic and as fast as the graph answers. A
+steady-clock watchdog re-sends sample k if no steer came (a dropped best-effort message must not stall the loop).
+Real time: a 50 Hz timer advances with the latest steer (zero-order hold) and publishes sample k stamped t0 + k·Ts, t0
+the wall-clock time of sample 0 (re-anchored if the timer falls behind by more than RESYNC_SAMPLES).
 
 Changes (parameters, or the `events` list "T_S NAME VALUE": mu, mass_delta, speed, actuator_lag,
 sensor_delay, tyre, noise_std or noise_snr_db) take effect from the next published sample; that sample's

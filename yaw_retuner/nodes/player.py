@@ -65,8 +65,8 @@ class BagPlayer:
             raise ValueError(f"rate must be ≥ 0, got {rate!r}")
         self.rate = float(rate)
         self.messages, types, self.problems = load_messages(path, topics)
-        self.publishers = {t: node.create_publisher(message_class(ty), t, deep(QOS[_KEYS[t]])) for t, ty in types.items()
-                           if any(topic == t for _, topic, _ in self.messages)}
+        self.publishers = {t: node.create_publisher(message_class(ty), t, deep(QOS[_KEYS[t]]))
+                           for t, ty in types.items() if any(topic == t for _, topic, _ in self.messages)}
         self.published = 0
 
     def wait_for_subscribers(self, count: int, timeout_s: float, spin: Callable[[float], None]) -> None:

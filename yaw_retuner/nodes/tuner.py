@@ -164,7 +164,8 @@ class Tuner(Node):
                               hardware_id=self.predictor.path)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
         st.values += [KeyValue(key="kp", value=repr(kp)), KeyValue(key="ti", value=repr(ti)),
-                      KeyValue(key="hop", value=str(self.core.hop)), KeyValue(key="apply_mode", value=self.core.apply_mode)]
+                      KeyValue(key="hop", value=str(self.core.hop)),
+                      KeyValue(key="apply_mode", value=self.core.apply_mode)]
         st.values += self._settings_kv
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
