@@ -11,7 +11,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/models", sorted(glob("models/*.pt") + glob("models/*.md"))),
+        ("share/" + package_name + "/models",
+         sorted(glob("models/*.pt") + glob("models/*.json") + glob("models/*.md"))),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

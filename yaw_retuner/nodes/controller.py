@@ -27,6 +27,7 @@ from sensor_msgs.msg import Imu, JointState
 
 from ..core.control_loop import (KP_RANGE, MAX_REQUESTS, MAX_SCHEDULED, TI_RANGE, Dither, GainSchedule,
                                  LockstepPairs, Swap, apply_time_problem, gains_problem)
+from ..core.envelope import ENVELOPE_FILE, GainEnvelope, limit_step
 from ..core.loop_state import GainStore, Timeline, default_state_dir, stamp_problem
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
 from ..core.plant_config import PlantConfig
@@ -35,7 +36,8 @@ from ..core.signals import PRBS_PERIOD
 from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, \
     int_param, named_vector, ns_to_time, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, twist_yaw_rate
-from .runner import run_node
+from ..resources import shipped_model
+from .runner import StartupError, run_node
 
 __all__ = ["Controller", "KP_RANGE", "TI_RANGE", "MAX_SCHEDULED", "MAX_REQUESTS", "gains_problem", "main"]
 
@@ -66,6 +68,18 @@ class Controller(Node):
                                  read_only=True)
         restore = bool_param(self, "restore_gains", True,
                              "start from the gains kept in state_dir, over the kp and ti parameters", read_only=True)
+        envelope = string_param(self, "gain_envelope", "", "tuner gains outside what the rule gives the family at the "
+                                "measured speed are refused: the envelope file ('': the shipped one; 'none': off)",
+                                read_only=True)
+        self.envelope_margin = float_param(self, "envelope_margin", 0.25, 0.0, 10.0,
+                                           "relative widening of the envelope's bounds", read_only=True)
+        self.max_gain_ratio = float_param(self, "max_gain_ratio", 4.0, 0.0, 1e6, "one tuner swap moves each gain by "
+                                          "at most this factor (0: no limit)", read_only=True)
+        try:
+            self.envelope = None if envelope == "none" else GainEnvelope.load(envelope or shipped_model(ENVELOPE_FILE))
+        except (ValueError, FileNotFoundError) as e:
+            raise StartupError(f"gain_envelope: {e}") from e
+        self._speed: float | None = None                    # measured, for the envelope
         self.store = GainStore(Path(state_dir)) if state_dir else None
         source = "initial"
         if self.store is not None and restore:
@@ -75,6 +89,7 @@ class Controller(Node):
         self.scheduled = GainSchedule()
         self.applied: list[tuple[int, float, float, str]] = [(0, kp, ti, source)]
         self.rejected = 0
+        self.limited = 0                                    # tuner swaps cut to max_gain_ratio
         self.timeline = Timeline()
         # Stamp checks against the node's clock: in real time, or in lock-step on sim time (decided here, not per
         # sample; _param_set follows a change of use_sim_time).
@@ -89,6 +104,7 @@ class Controller(Node):
         self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, deep(QOS_SENSOR, 50), raw=True)
         self.create_subscription(TwistStamped, TOPICS["reference"], self._on_reference, QOS_COMMAND, raw=True)
         self.create_subscription(JointState, TOPICS["gains"], self._on_gains, QOS_COMMAND)
+        self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, QOS_SENSOR)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
         if source != "initial":
@@ -157,6 +173,8 @@ class Controller(Node):
         else:
             loop = self.timeline.last if self.timeline.last is not None else (self._now_ns() or 0)
             problem = gains_problem(g["kp"], g["ti"]) or apply_time_problem(g["apply_at_s"], loop, self.max_ahead_ns)
+        if problem is None and self.envelope is not None:
+            problem = self.envelope.problem(g["kp"], g["ti"], self._speed, self.envelope_margin)
         if problem is None and self.scheduled.full():
             problem = f"{len(self.scheduled)} swaps already wait for their apply time"
         if problem:
@@ -169,6 +187,13 @@ class Controller(Node):
     def _take_scheduled(self, stamp: int) -> None:
         for swap in self.scheduled.due(stamp):
             kp, ti, source = swap.kp, swap.ti, swap.source
+            if source == "tuner":
+                kp, ti, limited = limit_step(self.pi.gains, (kp, ti), self.max_gain_ratio)
+                if limited:
+                    self.get_logger().warning(
+                        f"tuner gains kp = {swap.kp:.5g}, Ti = {swap.ti:.5g} s limited to kp = {kp:.5g}, "
+                        f"Ti = {ti:.5g} s (max_gain_ratio {self.max_gain_ratio:g} per swap)")
+                    self.limited += 1
             late = swap.late_ns(round(self.pi.ts_s * 1e9))
             if late is not None:
                 self.get_logger().warning(f"gains arrived {late * 1e-9:.3f} s after their apply time")
@@ -187,6 +212,10 @@ class Controller(Node):
             self.set_parameters([Parameter("kp", value=kp), Parameter("ti", value=ti)])
         finally:
             self._mirroring = False
+
+    def _on_speed(self, msg: TwistStamped) -> None:
+        v = msg.twist.linear.x
+        self._speed = float(v) if math.isfinite(v) and v > 0 else None
 
     # -- control --------------------------------------------------------------------------------------------
     def _on_reference(self, raw: bytes) -> None:

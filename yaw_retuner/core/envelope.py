@@ -1,0 +1,143 @@
+"""The gains rule R can produce for the plant family, per speed: the controller's own check on what it is sent.
+
+Whatever a tuner proposes, gains the rule would never give any plant of the family at the measured speed are
+not a re-tuning but a fault (or an attack): one message of kp = 10, Ti = 0.001 makes the steer swing between
+its limits every sample. The envelope is R over a grid of the family — the paper's twin (μ, ΔM) and the real
+car (μ, ΔM, actuator lag, latency), each over the ranges its data sets draw from — at speeds 10 to 35 m/s.
+It takes ~1 min to compute, so it is computed once (`yaw-retuner envelope`) and shipped as
+models/gain_envelope.json; a test recomputes rows of it. At run time the controller takes the rows that
+bracket the measured speed (the lower bounds' minimum, the upper bounds' maximum) and widens them by a
+stated margin; before any speed is measured, the envelope over all speeds.
+
+A second, independent limit: one swap moves each gain by at most a factor (`limit_step`), so that even gains
+inside the envelope cannot jump from one corner of it to the other in one step; a larger change takes
+several swaps.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .car import ACTUATOR_LAG_RANGE, SENSOR_DELAYS, SPEED_RANGE, Plants
+from .rule import tune_plants
+from .vehicle import MASS_DELTA_RANGE, MU_RANGE
+
+__all__ = ["ENVELOPE_FILE", "ENVELOPE_SPEEDS", "GainEnvelope", "compute_envelope", "limit_step"]
+
+ENVELOPE_FILE = "gain_envelope.json"
+ENVELOPE_SPEEDS = tuple(float(v) for v in np.arange(SPEED_RANGE[0], SPEED_RANGE[1] + 0.5, 1.0))
+FORMAT = "yaw_retuner.gain_envelope"
+
+
+def _grid(model: str, speed: float, points: int) -> Plants:
+    mu = np.linspace(*MU_RANGE, points)
+    dm = np.linspace(*MASS_DELTA_RANGE, max(3, points // 2))
+    if model == "paper":
+        m, d = np.meshgrid(mu, dm, indexing="ij")
+        return Plants.make(m.ravel(), d.ravel(), np.full(m.size, speed), model="paper")
+    lag = np.linspace(*ACTUATOR_LAG_RANGE, 4)
+    m, d, a, s = np.meshgrid(mu, dm, lag, np.array(SENSOR_DELAYS), indexing="ij")
+    return Plants.make(m.ravel(), d.ravel(), np.full(m.size, speed), a.ravel(), s.ravel().astype(int), model="car")
+
+
+@dataclass(frozen=True)
+class GainEnvelope:
+    """Per speed (ascending), the range of kp and of Ti [s] that R gives over the family."""
+
+    speed: np.ndarray
+    kp_lo: np.ndarray
+    kp_hi: np.ndarray
+    ti_lo: np.ndarray
+    ti_hi: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.speed)
+        if n == 0 or any(len(a) != n for a in (self.kp_lo, self.kp_hi, self.ti_lo, self.ti_hi)):
+            raise ValueError("an envelope needs one kp and Ti range per speed, and at least one speed")
+        arrays = np.array([self.speed, self.kp_lo, self.kp_hi, self.ti_lo, self.ti_hi], dtype=float)
+        if not np.all(np.isfinite(arrays)) or np.any(arrays <= 0):
+            raise ValueError("an envelope's speeds and bounds must be finite and > 0")
+        if np.any(np.diff(self.speed) <= 0):
+            raise ValueError("an envelope's speeds must increase")
+        if np.any(self.kp_lo > self.kp_hi) or np.any(self.ti_lo > self.ti_hi):
+            raise ValueError("an envelope's lower bounds must not exceed its upper bounds")
+
+    def bounds(self, speed: float | None, margin: float) -> tuple[float, float, float, float]:
+        """(kp_lo, kp_hi, ti_lo, ti_hi) at `speed` (None: over all speeds), each widened by the factor
+        (1 + margin). Between two rows, the wider of the two; outside the table, the nearest rows'."""
+        if speed is None or not math.isfinite(speed):
+            rows = np.arange(len(self.speed))
+        else:
+            j = int(np.searchsorted(self.speed, speed))
+            rows = np.array(sorted({min(max(j - 1, 0), len(self.speed) - 1), min(j, len(self.speed) - 1)}))
+            if speed in self.speed:
+                rows = np.flatnonzero(self.speed == speed)
+        f = 1.0 + margin
+        return (float(self.kp_lo[rows].min()) / f, float(self.kp_hi[rows].max()) * f,
+                float(self.ti_lo[rows].min()) / f, float(self.ti_hi[rows].max()) * f)
+
+    def problem(self, kp: float, ti: float, speed: float | None, margin: float) -> str | None:
+        """None if (kp, Ti) lies in the envelope at `speed` widened by `margin`, else why not."""
+        kp_lo, kp_hi, ti_lo, ti_hi = self.bounds(speed, margin)
+        where = "at any speed" if speed is None else f"at {speed:.3g} m/s"
+        if not kp_lo <= kp <= kp_hi:
+            return (f"kp = {kp:.4g} outside [{kp_lo:.4g}, {kp_hi:.4g}], what the rule gives the family {where} "
+                    f"(margin {margin:.0%})")
+        if not ti_lo <= ti <= ti_hi:
+            return (f"Ti = {ti:.4g} s outside [{ti_lo:.4g}, {ti_hi:.4g}] s, what the rule gives the family "
+                    f"{where} (margin {margin:.0%})")
+        return None
+
+    def to_dict(self) -> dict:
+        return {"format": FORMAT, "version": 1, "speed": self.speed.tolist(), "kp_lo": self.kp_lo.tolist(),
+                "kp_hi": self.kp_hi.tolist(), "ti_lo": self.ti_lo.tolist(), "ti_hi": self.ti_hi.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GainEnvelope:
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise ValueError(f"not a gain envelope (format {d.get('format') if isinstance(d, dict) else d!r})")
+        try:
+            return cls(*(np.asarray(d[k], dtype=float) for k in ("speed", "kp_lo", "kp_hi", "ti_lo", "ti_hi")))
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"gain envelope lacks or garbles {e}") from None
+
+    @classmethod
+    def load(cls, path: str | Path) -> GainEnvelope:
+        """From a JSON file; ValueError (with the file's name) if it is unreadable or not an envelope."""
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValueError) as e:
+            raise ValueError(f"{path}: {e}") from None
+
+
+def compute_envelope(speeds=ENVELOPE_SPEEDS, points: int = 9) -> GainEnvelope:
+    """R over the family's grid (`points` values of μ, about half as many of ΔM) at each speed."""
+    rows = []
+    for v in speeds:
+        kp, ti = [], []
+        for model in ("paper", "car"):
+            g = tune_plants(_grid(model, float(v), points))
+            ok = g.feasible & np.isfinite(g.kp) & np.isfinite(g.ti)
+            kp.append(g.kp[ok])
+            ti.append(g.ti[ok])
+        kp_all, ti_all = np.concatenate(kp), np.concatenate(ti)
+        rows.append((float(v), kp_all.min(), kp_all.max(), ti_all.min(), ti_all.max()))
+    a = np.array(rows)
+    return GainEnvelope(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])
+
+
+def limit_step(current: tuple[float, float], proposed: tuple[float, float],
+               max_ratio: float) -> tuple[float, float, bool]:
+    """(kp, Ti) moved from `current` towards `proposed` by at most the factor `max_ratio` per gain (0: no
+    limit), and whether a gain was limited. A proposal beyond the limit is reached over several swaps: the
+    tuner proposes it again from the gains then in force."""
+    if max_ratio <= 0:
+        return proposed[0], proposed[1], False
+    out = []
+    for old, new in zip(current, proposed):
+        out.append(min(max(new, old / max_ratio), old * max_ratio))
+    return out[0], out[1], (out[0], out[1]) != (proposed[0], proposed[1])
