@@ -169,6 +169,42 @@ def test_latency_delays_the_reading_by_whole_samples():
     assert_allclose(runs[2][2:], runs[0][:-2], rtol=0, atol=0)
 
 
+def test_the_twin_transfer_function_is_python_controls_wherever_it_is_used():
+    # One expansion of the twin's N/D (vehicle.twin_polynomials) serves the gray-box fit, the loop poles and
+    # margins and the "paper" plants; checked against python-control's Euler sampling of the textbook car.
+    import control
+    from yaw_retuner.core.analysis import closed_loop_poles, closed_loop_poles_tf
+    from yaw_retuner.core.car import twin_transfer_functions
+    from yaw_retuner.core.vehicle import twin_polynomials
+    from yaw_retuner.identification.graybox import twin_transfer_function
+    rows = [(mu, dm, vx) for mu in (0.3, 1.1) for dm in (0.0, 300.0) for vx in (10.0, 20.0, 35.0)]
+    rows.append((0.7, 150.0, 20.0))
+    r = np.array(rows)
+    a, b = discrete_matrices(r[:, 0], r[:, 1], speed=r[:, 2])
+    num, den = twin_polynomials(a, b)
+    paper = transfer_functions(Plants.make(r[:, 0], r[:, 1], r[:, 2], model="paper"))
+    twin = twin_transfer_functions(a, b, NOMINAL.ts_s)
+    for tf in (paper, twin):
+        assert np.array_equal(tf.num[:, :3], num) and np.array_equal(tf.den[:, :3], den)
+        assert not tf.num[:, 3].any() and not tf.den[:, 3].any() and not tf.delay.any()     # times z/z
+    for i, (mu, dm, vx) in enumerate(rows):
+        ac, bc, cc = car_continuous(mu, dm, vx)
+        ref = control.ss2tf(control.sample_system(control.ss(ac, bc, cc, [[0.0]]), NOMINAL.ts_s, method="euler"))
+        rn, rd = np.asarray(ref.num[0][0]), np.asarray(ref.den[0][0])
+        assert_allclose(den[i], rd / rd[0], rtol=0, atol=1e-12)
+        assert_allclose(num[i, 1:], rn[-2:] / rd[0], rtol=0, atol=1e-12)
+        assert num[i, 0] == 0.0 and (rn.size == 2 or abs(rn[0]) < 1e-12)
+        bz, az = twin_transfer_function(mu, dm, NOMINAL.with_speed(vx))
+        assert np.array_equal(bz, num[i]) and np.array_equal(az, den[i])
+    kp, ti = np.linspace(0.2, 0.8, len(rows)), np.linspace(0.05, 0.5, len(rows))
+    poles = np.sort_complex(closed_loop_poles(kp, ti, a, b, NOMINAL.ts_s))
+    poles_tf = closed_loop_poles_tf(kp, ti, paper)
+    at_zero = np.argmin(np.abs(poles_tf), axis=1)                      # z/z: one more root, at 0
+    assert_allclose(poles_tf[np.arange(len(rows)), at_zero], 0.0, atol=1e-12)
+    rest = np.sort_complex(np.array([np.delete(p, j) for p, j in zip(poles_tf, at_zero)]))
+    assert_allclose(poles, rest, atol=1e-12)
+
+
 def test_paper_model_steps_exactly_like_the_euler_twin():
     from yaw_retuner.core.vehicle import advance
     a, b = discrete_matrices(0.55, 120.0)

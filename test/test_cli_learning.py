@@ -28,7 +28,8 @@ def assert_clean_error(proc, *words):
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory):
     d = tmp_path_factory.mktemp("ws")
-    assert run("dataset", "--experiment", "e1", "--scenarios", 400, "--seed", 3, "--out", d / "train.npz").returncode == 0
+    assert run("dataset", "--experiment", "e1", "--scenarios", 400, "--seed", 3,
+               "--out", d / "train.npz").returncode == 0
     assert run("dataset", "--experiment", "e1", "--scenarios", 50, "--seed", 4, "--out", d / "test.npz").returncode == 0
     proc = run("train", "--arch", "wavenet", "--data", d / "train.npz", "--out", d / "m.pt", "--epochs", 1,
                "--two-channel", "--channels", 4, "--readout", "mean", "--threads", 1, "--quiet")

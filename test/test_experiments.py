@@ -5,6 +5,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from yaw_retuner.core import E1Spec, generate_e1, tune
+from yaw_retuner.core.experiments import spec_from_dict
 
 from reference import lfsr9, paper_matrices
 
@@ -82,3 +83,40 @@ def test_spec_is_serialisable():
     d = E1Spec().to_dict()
     assert json.loads(json.dumps(d))["prbs_taps"] == [9, 5]
     assert d["vehicle"]["speed_mps"] == 20.0 and d["rule"]["phase_margin_deg"] == 80.0
+
+
+def test_every_spec_round_trips_through_json_with_its_tuples_and_nested_specs():
+    import json
+    from yaw_retuner.core.driver import DriverProfile
+    from yaw_retuner.core.e2 import E2Spec
+    from yaw_retuner.core.e3 import E3Spec
+    from yaw_retuner.core.rule import LoopShapingSpec
+    from yaw_retuner.core.specs import dict_to_spec
+    from yaw_retuner.core.vehicle import VehicleParams
+    specs = (E1Spec(mu_range=(0.4, 0.9), rule=LoopShapingSpec(3.0, 70.0)), E2Spec(bandwidth_hz_range=(0.5, 1.0)),
+             E3Spec(sensor_delays=(0, 2), vehicle=VehicleParams(speed_mps=25.0)))
+    for spec in specs:
+        d = json.loads(json.dumps(spec.to_dict()))
+        back = spec_from_dict(d)
+        assert back == spec and back.to_dict() == d
+        assert all(isinstance(getattr(back, k), tuple) for k, v in d.items() if isinstance(v, list))
+        assert isinstance(back.vehicle, VehicleParams) and isinstance(back.rule, LoopShapingSpec)
+    assert E3Spec().to_dict()["tyres"] == {"linear": 0.5, "pacejka": 0.5}       # derived, ignored on reading
+    profile = DriverProfile("sine", frequency_hz=0.8)
+    assert dict_to_spec(DriverProfile, json.loads(json.dumps(profile.to_dict()))) == profile
+
+
+def test_a_spec_with_unknown_keys_is_refused_naming_them_and_the_known_ones():
+    from yaw_retuner.core.e3 import E3Spec
+    d = E1Spec().to_dict()
+    d["snr"] = 20.0
+    with pytest.raises(ValueError, match=r"E1Spec: unknown key snr \(known: experiment, .*snr_db"):
+        spec_from_dict(d)
+    d = E3Spec().to_dict()
+    d["vehicle"]["mass"] = 1500.0
+    with pytest.raises(ValueError, match=r"E3Spec\.vehicle: unknown key mass \(known: mass_kg"):
+        spec_from_dict(d)
+    d = E3Spec().to_dict()
+    d["rule"] = 80.0
+    with pytest.raises(ValueError, match=r"E3Spec\.rule: expected a dict"):
+        spec_from_dict(d)

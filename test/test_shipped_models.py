@@ -99,3 +99,14 @@ def test_the_numpy_forward_pass_of_the_e3_wavenet_takes_the_speed_channel():
     b = eager.predict_plant(d["u"], d["y"], speed=d["speed"])
     for k in a:
         np.testing.assert_allclose(a[k], b[k], rtol=2e-5, atol=1e-6, err_msg=k)
+
+
+def test_the_specs_in_the_shipped_model_files_read_back_as_stored():
+    """The one spec reader (core.specs) takes the metadata of every shipped model and writes it back unchanged."""
+    from yaw_retuner.core.experiments import spec_from_dict
+    files = sorted(MODELS.glob("*.pt"))
+    assert len(files) >= len(SHIPPED)
+    for f in files:
+        stored = Predictor(f).spec
+        spec = spec_from_dict(stored)
+        assert spec.experiment == stored["experiment"] and spec.to_dict() == stored, f.name

@@ -11,7 +11,7 @@ from yaw_retuner.sim2real import GROUPS, run_sim2real, write_sim2real
 
 
 @pytest.mark.parametrize("mu, dm, vx, tau, d", [(0.55, 120.0, 25.0, 0.018, 1), (0.9, 30.0, 12.0, 0.0, 2),
-                                                 (0.35, 260.0, 33.0, 0.027, 0)])
+                                                (0.35, 260.0, 33.0, 0.027, 0)])
 def test_extended_graybox_recovers_a_noise_free_car_from_a_running_loop(mu, dm, vx, tau, d):
     rng = np.random.default_rng(1)
     ref = 0.05 * np.convolve(rng.standard_normal(500), np.ones(15) / 15, mode="same")[None]

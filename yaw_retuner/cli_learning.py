@@ -13,6 +13,8 @@ from pathlib import Path
 from .cli_common import CliError, check_output_file, check_threads, ensure_output_dir
 from .core import E1Spec, generate_e1
 from .core.datasets import DatasetError, load_npz, save_npz
+from .files import prepare_output_dir
+
 
 def cmd_train(args) -> int:
     from .learning.checkpoint import CheckpointError
@@ -69,7 +71,8 @@ def _real_array(arrays: dict, key: str, path, shape: tuple | None = None, ndim: 
         raise CliError(f"{path}: {key} has shape {v.shape}, expected {shape or f'{ndim} dimensions'}")
     v = v.astype(np.float64)
     if not np.all(np.isfinite(v)):
-        raise CliError(f"{path}: {key} holds {int(np.count_nonzero(~np.isfinite(v)))} values that are not finite (NaN or inf)")
+        raise CliError(f"{path}: {key} holds {int(np.count_nonzero(~np.isfinite(v)))} values that are not finite "
+                       "(NaN or inf)")
     return v
 
 
@@ -197,16 +200,10 @@ def cmd_evaluate(args) -> int:
     baselines = tuple(b for b in ("GB", "BB", "VRFT") if b.lower() not in args.skip)
     if not models and not baselines:
         raise CliError("nothing to evaluate: every baseline skipped and no model given")
-    out = Path(args.out or "results/e1")
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out: {out} exists and is not a directory")
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("")
-        probe.unlink()
+        out = prepare_output_dir(args.out or "results/e1")
     except OSError as e:
-        raise CliError(f"--out: cannot write to {out}: {e}") from None
+        raise CliError(f"--out: {e}") from None
     if args.test:
         try:
             test, meta = load_npz(args.test, required=("u", "y", "kp", "ti", "mu", "mass_delta"))

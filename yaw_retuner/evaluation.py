@@ -18,6 +18,7 @@ import numpy as np
 
 from .core import discrete_matrices, loop_margins, tune, tune_from_response
 from .core.experiments import E1Spec, e1_windows
+from .files import atomic_write_text, prepare_output_dir
 
 __all__ = ["PAPER_TABLE", "MethodResult", "run_baseline", "run_model", "evaluate", "write_results"]
 
@@ -200,16 +201,17 @@ def _plots(res: dict, out: Path) -> list[str]:
 
 
 def write_results(res: dict, out: Path) -> list[str]:
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(_table(res))
+    """Table, figures and their data in `out`; each text file appears whole or not at all."""
+    out = prepare_output_dir(out)
+    atomic_write_text(out / "table.md", _table(res), perm=0o666)
     files = ["table.md"] + _plots(res, out)
     summary = {k: v for k, v in res.items() if k != "methods"}
     summary["methods"] = {n: {k: v for k, v in m.items() if not k.startswith("_")} for n, m in res["methods"].items()}
-    (out / "results.json").write_text(json.dumps(summary, indent=2, default=float))
+    atomic_write_text(out / "results.json", json.dumps(summary, indent=2, default=float), perm=0o666)
     for key, fname in (("_errors_kp", "fig5a_errors_kp.json"), ("_errors_ti", "fig5b_errors_ti.json"),
                        ("_pm", "fig6_phase_margin.json"), ("_seconds", "fig7_time.json")):
         data = {n: [None if not np.isfinite(v) else float(v) for v in m[key]] for n, m in res["methods"].items()}
         unit = {"_errors_kp": "1 - kp/kp_hat", "_errors_ti": "1 - Ti/Ti_hat", "_pm": "deg", "_seconds": "s"}[key]
-        (out / fname).write_text(json.dumps({"unit": unit, "values": data}))
+        atomic_write_text(out / fname, json.dumps({"unit": unit, "values": data}), perm=0o666)
     return files + ["results.json", "fig5a_errors_kp.json", "fig5b_errors_ti.json", "fig6_phase_margin.json",
                     "fig7_time.json"]

@@ -71,7 +71,8 @@ def _true_plants(d: dict, spec: E3Spec) -> Plants:
                        model=spec.plant_model)
 
 
-def _baseline(name: str, d: dict, spec: E3Spec, val: dict | None, limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _baseline(name: str, d: dict, spec: E3Spec, val: dict | None,
+              limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """kp, Ti, seconds per window of a baseline on the first `limit` windows (NaN beyond)."""
     from .core import tune
     from .core.car import transfer_functions
@@ -93,7 +94,7 @@ def _baseline(name: str, d: dict, spec: E3Spec, val: dict | None, limit: int) ->
             tf = transfer_functions(Plants.make(f.mu, f.mass_delta, v, f.actuator_lag, f.sensor_delay), spec.vehicle)
             g = tune_transfer_functions(tf, spec.rule)
             k, t = float(g.kp[0]), float(g.ti[0])
-        elif name == "BB":                                 # the identified model's response, fed to R (reduced crossover)
+        elif name == "BB":            # the identified model's response, fed to R (reduced crossover)
             f = blackbox_fit(u, y, val["u"][i], val["y"][i])
             g = tune_transfer_functions(_poly_as_tf(f.model, ts), spec.rule)
             k, t = float(g.kp[0]), float(g.ti[0])
@@ -147,11 +148,13 @@ def _figures(kp, ti, secs, plants: Plants, spec: E3Spec) -> dict:
     return {
         "windows": int(scored.sum()), "failed": int((tried & ~scored).sum()),
         "kp_rms_pct": rms(s.kp_error), "ki_rms_pct": rms(s.ki_error), "ti_rms_pct": rms(s.ti_error),
-        "pm_median_deg": q(pm, np.median), "pm_p5_deg": q(pm, lambda a: np.percentile(a, 5)), "pm_worst_deg": q(pm, np.min),
+        "pm_median_deg": q(pm, np.median), "pm_p5_deg": q(pm, lambda a: np.percentile(a, 5)),
+        "pm_worst_deg": q(pm, np.min),
         "crossover_median_hz": q(fc, np.median), "crossover_p5_hz": q(fc, lambda a: np.percentile(a, 5)),
         "crossover_p95_hz": q(fc, lambda a: np.percentile(a, 95)),
         "crossover_rule_median_hz": q(s.crossover_rule_hz[scored], np.median),
-        "within_3deg_share": float(np.mean(np.abs(s.phase_margin_deg[scored] - SPEC_PM_DEG) <= 3.0)) if scored.any() else None,
+        "within_3deg_share": (float(np.mean(np.abs(s.phase_margin_deg[scored] - SPEC_PM_DEG) <= 3.0))
+                              if scored.any() else None),
         "unstable": int((~s.stable[scored]).sum()),
         "seconds_median": float(np.nanmedian(secs)) if np.isfinite(secs).any() else None,
         "_kp_error": s.kp_error, "_ki_error": s.ki_error, "_pm": s.phase_margin_deg}
@@ -200,7 +203,8 @@ def table(res: dict) -> str:
             ts = "–" if t is None else (f"{t * 1e3:.2f} ms" if t >= 1e-3 else f"{t * 1e6:.0f} µs")
             n = f" ({m['windows']} windows)" if mname == "BB" else ""
             lines.append(
-                f"| {label} | {mname}{n} | {_fmt(m['kp_rms_pct'])} | {_fmt(m['ki_rms_pct'])} | {_fmt(m['ti_rms_pct'])} | "
+                f"| {label} | {mname}{n} | {_fmt(m['kp_rms_pct'])} | {_fmt(m['ki_rms_pct'])} | "
+                f"{_fmt(m['ti_rms_pct'])} | "
                 f"{_fmt(m['pm_median_deg'])} / {_fmt(m['pm_p5_deg'])} / {_fmt(m['pm_worst_deg'])} | "
                 f"{_fmt(m['crossover_median_hz'], digits=2)} [{_fmt(m['crossover_p5_hz'], digits=2)}, "
                 f"{_fmt(m['crossover_p95_hz'], digits=2)}] ({_fmt(m['crossover_rule_median_hz'], digits=2)}) | "
@@ -245,7 +249,8 @@ def _plots(res: dict, out: Path) -> list[str]:
 
 def write_sim2real(res: dict, out: Path) -> list[str]:
     from .core.datasets import atomic_write_text
-    out.mkdir(parents=True, exist_ok=True)
+    from .files import prepare_output_dir
+    out = prepare_output_dir(out)
     files = _plots(res, out)
     atomic_write_text(out / "table.md", table(res))
     clean = json.loads(json.dumps({k: v for k, v in res.items() if k != "groups"}))
@@ -254,4 +259,3 @@ def write_sim2real(res: dict, out: Path) -> list[str]:
                                        for m, md in gd["methods"].items()}} for g, gd in res["groups"].items()}
     atomic_write_text(out / "results.json", json.dumps(clean, indent=1))
     return files + ["table.md", "results.json"]
-

@@ -6,12 +6,12 @@ indentation and quoting).
 """
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import yaml
 
+from ..files import atomic_write_text
 from .errors import BagError
 
 __all__ = ["METADATA_FILE", "dump_yaml", "load_metadata", "metadata_dict", "parse_qos", "qos_yaml",
@@ -101,10 +101,7 @@ def metadata_dict(file_name: str, topics: Sequence[Mapping[str, object]], start_
 
 def write_metadata(bag_dir: Path, info: Mapping[str, object]) -> None:
     """Write metadata.yaml atomically (temp file + os.replace): a reader never sees half a file."""
-    target = bag_dir / METADATA_FILE
-    tmp = bag_dir / (METADATA_FILE + ".tmp")
-    tmp.write_text(dump_yaml({"rosbag2_bagfile_information": info}) + "\n", "utf-8")
-    os.replace(tmp, target)
+    atomic_write_text(bag_dir / METADATA_FILE, dump_yaml({"rosbag2_bagfile_information": info}) + "\n", perm=0o666)
 
 
 def load_metadata(path: Path) -> dict:

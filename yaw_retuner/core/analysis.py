@@ -10,8 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .car import TransferFunctions
+from .car import TransferFunctions, twin_transfer_functions
 from .pi import pi_frequency_response
+from .vehicle import twin_polynomials
 
 __all__ = ["LoopMargins", "loop_margins", "loop_margins_tf", "closed_loop_poles", "closed_loop_poles_tf",
            "twin_transfer_functions"]
@@ -32,9 +33,8 @@ class LoopMargins:
 def closed_loop_poles(kp, ti, a: np.ndarray, b: np.ndarray, ts_s: float) -> np.ndarray:
     """Poles (..., 3) of the loop Tustin PI + twin, from (z−1)D(z) + kp((1+α)z + α−1)N(z), α = Ts/(2Ti)."""
     kp, ti = np.asarray(kp, float), np.asarray(ti, float)
-    a11, a12, a21, a22 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 0], a[..., 1, 1]
-    d1, d0 = -(a11 + a22), a11 * a22 - a12 * a21
-    n1, n0 = b[..., 1], a21 * b[..., 0] - a11 * b[..., 1]
+    num, den = twin_polynomials(a, b)
+    d1, d0, n1, n0 = den[..., 1], den[..., 2], num[..., 1], num[..., 2]
     al = ts_s / (2.0 * ti)
     c2 = d1 - 1.0 + kp * (1 + al) * n1
     c1 = d0 - d1 + kp * ((1 + al) * n0 + (al - 1) * n1)
@@ -45,17 +45,6 @@ def closed_loop_poles(kp, ti, a: np.ndarray, b: np.ndarray, ts_s: float) -> np.n
     comp[..., 1, 0] = 1.0
     comp[..., 2, 1] = 1.0
     return np.linalg.eigvals(comp)
-
-
-def twin_transfer_functions(a: np.ndarray, b: np.ndarray, ts_s: float) -> TransferFunctions:
-    """Two-state discrete plants (M, 2, 2), (M, 2) with y = x2 as `TransferFunctions` (times z/z)."""
-    a = np.asarray(a, float).reshape(-1, 2, 2)
-    b = np.asarray(b, float).reshape(-1, 2)
-    a11, a12, a21, a22 = a[:, 0, 0], a[:, 0, 1], a[:, 1, 0], a[:, 1, 1]
-    zero = np.zeros(len(a))
-    num = np.stack([zero, b[:, 1], a21 * b[:, 0] - a11 * b[:, 1], zero], axis=-1)
-    den = np.stack([np.ones(len(a)), -(a11 + a22), a11 * a22 - a12 * a21, zero], axis=-1)
-    return TransferFunctions(num, den, np.zeros(len(a), np.int64), ts_s)
 
 
 def closed_loop_poles_tf(kp, ti, tf: TransferFunctions) -> np.ndarray:

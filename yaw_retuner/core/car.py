@@ -21,11 +21,11 @@ from dataclasses import dataclass, fields
 import numpy as np
 from scipy.linalg import expm
 
-from .vehicle import NOMINAL, VehicleParams, continuous_matrices
+from .vehicle import NOMINAL, VehicleParams, continuous_matrices, twin_polynomials
 
 __all__ = ["SPEED_RANGE", "ACTUATOR_LAG_RANGE", "SENSOR_DELAYS", "TYRES", "MODELS", "PACEJKA_SHAPE", "GRAVITY",
-           "MAX_SENSOR_DELAY", "Plants", "sampled_matrices", "TransferFunctions", "PhaseCurve", "transfer_functions", "Cars",
-           "pacejka_forces", "pacejka_rates"]
+           "MAX_SENSOR_DELAY", "Plants", "sampled_matrices", "TransferFunctions", "PhaseCurve", "transfer_functions",
+           "twin_transfer_functions", "Cars", "pacejka_forces", "pacejka_rates"]
 
 SPEED_RANGE = (10.0, 35.0)            # m/s
 ACTUATOR_LAG_RANGE = (0.0, 0.030)     # s
@@ -172,7 +172,9 @@ class TransferFunctions:
         return TransferFunctions(self.num[index], self.den[index], self.delay[index], self.ts_s)
 
     def _pick(self, index):
-        return (self.num, self.den, self.delay) if index is None else (self.num[index], self.den[index], self.delay[index])
+        if index is None:
+            return self.num, self.den, self.delay
+        return self.num[index], self.den[index], self.delay[index]
 
     def rational(self, omega, index=None) -> np.ndarray:
         """N/D at e^{jωTs}, the plant without its latency."""
@@ -234,9 +236,23 @@ def _polyval(coef: np.ndarray, z):
     return acc
 
 
+def twin_transfer_functions(a: np.ndarray, b: np.ndarray, ts_s: float, delay=None) -> TransferFunctions:
+    """Two-state discrete plants (M, 2, 2), (M, 2) with y = x2 — the paper's twin — as `TransferFunctions`:
+    `twin_polynomials` times z/z, the degree of the three-state car (delay: (M,) samples, default 0)."""
+    a = np.asarray(a, float).reshape(-1, 2, 2)
+    b = np.asarray(b, float).reshape(-1, 2)
+    num, den = twin_polynomials(a, b)
+    pad = np.zeros((len(a), 1))
+    delay = np.zeros(len(a), np.int64) if delay is None else np.array(delay, np.int64)
+    return TransferFunctions(np.concatenate([num, pad], axis=1), np.concatenate([den, pad], axis=1), delay, ts_s)
+
+
 def transfer_functions(plants: Plants, params: VehicleParams = NOMINAL) -> TransferFunctions:
-    """The sampled plants as z^−d N/D, with N(z) = det(zI − A + B C) − det(zI − A) for C = [0, 1, 0]."""
+    """The sampled plants as z^−d N/D, with N(z) = det(zI − A + B C) − det(zI − A) for C = [0, 1, 0];
+    the "paper" model (the twin, δ only recording u) by `twin_polynomials`."""
     ad, bd = sampled_matrices(plants, params)
+    if plants.model == "paper":
+        return twin_transfer_functions(ad[:, :2, :2], bd[:, :2], params.ts_s, plants.sensor_delay)
     den = _charpoly3(ad)
     a_fb = ad.copy()
     a_fb[:, :, 1] -= bd                                           # A − B C
@@ -266,7 +282,8 @@ def _tyre_constants(plants: Plants, params: VehicleParams) -> _TyreConstants:
     fzf = m * GRAVITY * params.lr_m / wheelbase
     fzr = m * GRAVITY * params.lf_m / wheelbase
     v = plants.speed
-    return _TyreConstants(bf=params.cf_n_per_rad / (PACEJKA_SHAPE * fzf), br=params.cr_n_per_rad / (PACEJKA_SHAPE * fzr),
+    return _TyreConstants(bf=params.cf_n_per_rad / (PACEJKA_SHAPE * fzf),
+                          br=params.cr_n_per_rad / (PACEJKA_SHAPE * fzr),
                           lf_v=params.lf_m / v, lr_v=params.lr_m / v,
                           pf=plants.mu * fzf / (m * v), pr=plants.mu * fzr / (m * v),
                           qf=params.lf_m * plants.mu * fzf / params.jz_kgm2,

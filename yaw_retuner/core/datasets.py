@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from ..files import atomic_file
+from ..files import atomic_write_text as _atomic_write_text
 
 __all__ = ["DatasetError", "check_writable", "save_npz", "load_npz", "atomic_write_text", "npz_bytes",
            "memory_limit_bytes"]
@@ -25,8 +27,9 @@ def check_writable(path: str | os.PathLike) -> Path:
     if path.is_dir():
         raise DatasetError(f"{path} is a directory, not a file name")
     if os.path.lexists(path) and (path.is_symlink() or not path.is_file()):
-        kind = "symbolic link" if path.is_symlink() else "FIFO" if path.is_fifo() else \
-            "device" if path.is_char_device() or path.is_block_device() else "socket" if path.is_socket() else "special file"
+        kind = ("symbolic link" if path.is_symlink() else "FIFO" if path.is_fifo()
+                else "device" if path.is_char_device() or path.is_block_device()
+                else "socket" if path.is_socket() else "special file")
         raise DatasetError(f"{path} exists and is a {kind}, not a regular file: refusing to replace it")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
@@ -89,17 +92,8 @@ def npz_bytes(path: str | os.PathLike) -> int:
 def save_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray], meta: dict) -> Path:
     """Write arrays + meta to `path` via a temporary file in the same directory: all or nothing."""
     path = check_writable(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            _write_npz(f, {"meta": np.array(json.dumps(meta, sort_keys=True)), **arrays})
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)       # mkstemp makes 0600; a dataset is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path, "wb", perm=0o666) as f:        # a dataset is an ordinary file: 0666 less the umask
+        _write_npz(f, {"meta": np.array(json.dumps(meta, sort_keys=True)), **arrays})
     return path
 
 
@@ -152,15 +146,6 @@ def load_npz(path: str | os.PathLike, required: tuple[str, ...] = ()) -> tuple[d
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write a text file via a temporary file in the same directory: a reader never sees half of it."""
-    path = check_writable(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """`files.atomic_write_text` after `check_writable`: a reader never sees half of it, and a directory,
+    FIFO or device in its place is refused with a clear error rather than replaced."""
+    return _atomic_write_text(check_writable(path), text)

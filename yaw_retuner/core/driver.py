@@ -11,10 +11,11 @@ the reference node uses M = 1, the E2 dataset many — the same arithmetic eithe
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
+from .specs import spec_to_dict
 from .vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU, VehicleParams, steady_state_gain
 
 __all__ = ["PROFILES", "DriverProfile", "Driver", "nominal_yaw_gain", "PEAK_TO_RMS", "MAX_LATERAL_FRACTION",
@@ -47,7 +48,7 @@ class DriverProfile:
             raise ValueError("double lane change: period must exceed two lane changes plus 1 s of straight")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return spec_to_dict(self)
 
 
 def nominal_yaw_gain(params: VehicleParams = NOMINAL, speed=None):

@@ -11,7 +11,7 @@ so a seed reproduces a file exactly.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -19,13 +19,14 @@ import numpy as np
 from .closed_loop import simulate_closed_loop
 from .driver import Driver, DriverProfile, nominal_yaw_gain
 from .pi import DEFAULT_STEER_LIMIT_RAD
+from .plant_config import DEFAULT_NOISE_STD
 from .rule import DEFAULT_SPEC, LoopShapingSpec, tune
 from .signals import PRBS_PERIOD, prbs_windows
+from .specs import dict_to_spec, spec_to_dict
 from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams, discrete_matrices
 
 __all__ = ["E2Spec", "generate_e2", "DEFAULT_NOISE_STD"]
 
-DEFAULT_NOISE_STD = 0.0011      # rad/s: median σ of E1 windows, a realistic yaw-rate sensor
 _CHUNK = 4096
 
 
@@ -46,19 +47,11 @@ class E2Spec:
     rule: LoopShapingSpec = DEFAULT_SPEC
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        for k in ("steer_amplitude_deg_range", "bandwidth_hz_range", "mu_range", "mass_delta_range"):
-            d[k] = list(d[k])
-        return d
+        return spec_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "E2Spec":
-        d = dict(d)
-        d["vehicle"] = VehicleParams(**d["vehicle"])
-        d["rule"] = LoopShapingSpec(**d["rule"])
-        for k in ("steer_amplitude_deg_range", "bandwidth_hz_range", "mu_range", "mass_delta_range"):
-            d[k] = tuple(d[k])
-        return cls(**d)
+        return dict_to_spec(cls, d)
 
 
 def generate_e2(scenarios: int, seed: int, spec: E2Spec = E2Spec(),

@@ -23,7 +23,7 @@ import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -37,6 +37,7 @@ from .e2 import DEFAULT_NOISE_STD
 from .pi import DEFAULT_STEER_LIMIT_RAD
 from .rule import DEFAULT_SPEC, LoopShapingSpec, tune_transfer_functions
 from .signals import PRBS_PERIOD, prbs_windows
+from .specs import dict_to_spec, spec_to_dict
 from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams
 
 __all__ = ["E3Spec", "generate_e3"]
@@ -68,24 +69,14 @@ class E3Spec:
     vehicle: VehicleParams = field(default_factory=lambda: NOMINAL)
     rule: LoopShapingSpec = DEFAULT_SPEC
 
-    _TUPLES = ("request_fraction_range", "bandwidth_hz_range", "speed_range", "actuator_lag_range",
-               "sensor_delays", "mu_range", "mass_delta_range")
-
     def to_dict(self) -> dict:
-        d = asdict(self)
-        for k in self._TUPLES:
-            d[k] = list(d[k])
-        d["tyres"] = {"linear": 1.0 - self.pacejka_fraction, "pacejka": self.pacejka_fraction}
-        return d
+        """The fields, and the tyre mix spelt out for readers of the metadata (derived: ignored on reading)."""
+        tyres = {"linear": 1.0 - self.pacejka_fraction, "pacejka": self.pacejka_fraction}
+        return {**spec_to_dict(self), "tyres": tyres}
 
     @classmethod
     def from_dict(cls, d: dict) -> "E3Spec":
-        d = {k: v for k, v in d.items() if k != "tyres"}
-        d["vehicle"] = VehicleParams(**d["vehicle"])
-        d["rule"] = LoopShapingSpec(**d["rule"])
-        for k in cls._TUPLES:
-            d[k] = tuple(d[k])
-        return cls(**d)
+        return dict_to_spec(cls, {k: v for k, v in d.items() if k != "tyres"})
 
 
 def _draw(m: int, seed: int, spec: E3Spec) -> dict[str, np.ndarray]:
@@ -179,8 +170,8 @@ def _single_blas_thread() -> None:
 def generate_e3(scenarios: int, seed: int, spec: E3Spec = E3Spec(), progress: Callable[[int], None] | None = None,
                 workers: int = 1, signal_seed: int | None = None) -> dict[str, np.ndarray]:
     """Arrays u, y, y_clean, reference (M, N); kp, ti (labels), crossover_hz, crossover_reduced, kp_loop,
-    ti_loop, mu, mass_delta, mu_loop, mass_delta_loop, speed, actuator_lag, sensor_delay, pacejka, request_fraction, bandwidth_hz,
-    amplitude_rad (the steer rms), lateral_accel_peak (the window's peak vx·|r| / (μ g)) (M).
+    ti_loop, mu, mass_delta, mu_loop, mass_delta_loop, speed, actuator_lag, sensor_delay, pacejka, request_fraction,
+    bandwidth_hz, amplitude_rad (the steer rms), lateral_accel_peak (the window's peak vx·|r| / (μ g)) (M).
 
     `workers` > 1 simulates chunks in that many processes; the result is the same. `signal_seed` (default
     `seed`) draws the steering and the noise: another one gives new windows of the same plants (a

@@ -6,13 +6,14 @@ chunk size): mu (M), mass_delta (M), PRBS offsets (M), then N(0, 1) noise (M, N)
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
 from .rule import DEFAULT_SPEC, LoopShapingSpec, tune
 from .signals import PRBS_BITS, PRBS_PERIOD, PRBS_TAPS, add_snr_noise, prbs_windows
+from .specs import dict_to_spec, spec_to_dict
 from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams, discrete_matrices, simulate_open_loop
 
 __all__ = ["E1Spec", "generate_e1", "e1_windows", "spec_from_dict", "generator_for"]
@@ -37,19 +38,10 @@ class E1Spec:
 
     @classmethod
     def from_dict(cls, d: dict) -> "E1Spec":
-        d = dict(d)
-        d["vehicle"] = VehicleParams(**d["vehicle"])
-        d["rule"] = LoopShapingSpec(**d["rule"])
-        for k in ("prbs_taps", "mu_range", "mass_delta_range"):
-            d[k] = tuple(d[k])
-        return cls(**d)
+        return dict_to_spec(cls, d)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["prbs_taps"] = list(self.prbs_taps)
-        d["mu_range"] = list(self.mu_range)
-        d["mass_delta_range"] = list(self.mass_delta_range)
-        return d
+        return spec_to_dict(self)
 
 
 def generate_e1(scenarios: int, seed: int, spec: E1Spec = E1Spec(), chunk: int = 8192,

@@ -15,8 +15,8 @@ import numpy as np
 
 __all__ = [
     "VehicleParams", "NOMINAL", "MU_RANGE", "MASS_DELTA_RANGE", "NOMINAL_MU", "NOMINAL_MASS_DELTA",
-    "validate_theta", "continuous_matrices", "discrete_matrices", "advance", "frequency_response",
-    "steady_state_gain", "Twin", "simulate_open_loop",
+    "validate_theta", "continuous_matrices", "discrete_matrices", "advance", "twin_polynomials",
+    "frequency_response", "steady_state_gain", "Twin", "simulate_open_loop",
 ]
 
 MU_RANGE = (0.3, 1.1)
@@ -109,6 +109,21 @@ def advance(a: np.ndarray, b: np.ndarray, x: np.ndarray, u) -> np.ndarray:
     x_next[..., 0] = a[..., 0, 0] * x[..., 0] + a[..., 0, 1] * x[..., 1] + b[..., 0] * u
     x_next[..., 1] = a[..., 1, 0] * x[..., 0] + a[..., 1, 1] * x[..., 1] + b[..., 1] * u
     return x_next
+
+
+def twin_polynomials(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """N, D (..., 3) of C (zI − A)^{-1} B = N(z)/D(z) for the two-state twin, descending powers of z.
+
+    The one place the twin's transfer function is expanded (gray-box fit, loop poles and margins, the
+    "paper" plants of the car family all use it): N = [0, B2, A21 B1 − A11 B2], D = [1, −(A11 + A22),
+    A11 A22 − A12 A21]. Read in powers of z^-1 the same arrays are (b, a) of y = b/a u for `lfilter`.
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    a11, a12, a21, a22 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 0], a[..., 1, 1]
+    b1, b2 = b[..., 0], b[..., 1]
+    num = np.stack(np.broadcast_arrays(np.zeros_like(b2), b2, a21 * b1 - a11 * b2), axis=-1)
+    den = np.stack(np.broadcast_arrays(np.ones_like(a11), -(a11 + a22), a11 * a22 - a12 * a21), axis=-1)
+    return num, den
 
 
 def frequency_response(a: np.ndarray, b: np.ndarray, omega, ts_s: float) -> np.ndarray:

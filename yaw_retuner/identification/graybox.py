@@ -2,7 +2,7 @@
 single-track structure, from Θ0 = (0.7, 150 kg) — what MATLAB's `pem` does on an `idgrey` model.
 
 The model output for a candidate Θ is the twin's response from x0 = 0, computed as the transfer function
-N(z)/D(z) of `discrete_matrices` (so the structure is exactly the twin's), filtered with `lfilter`.
+N(z)/D(z) of `discrete_matrices` (`twin_polynomials`: the structure is exactly the twin's), filtered with `lfilter`.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import lfilter
 
-from ..core.vehicle import NOMINAL, VehicleParams, discrete_matrices
+from ..core.vehicle import NOMINAL, VehicleParams, discrete_matrices, twin_polynomials
 
 __all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "graybox_fit", "CarGrayBoxFit", "CAR_THETA0",
            "car_graybox_fit"]
@@ -32,10 +32,7 @@ class GrayBoxFit:
 
 def twin_transfer_function(mu: float, mass_delta: float, params: VehicleParams = NOMINAL):
     """(b, a) in powers of z^-1 with y = b/a u: b = [0, n1, n0], a = [1, d1, d0] (one-sample delay)."""
-    a_m, b_m = discrete_matrices(mu, mass_delta, params)
-    a11, a12, a21, a22 = a_m[0, 0], a_m[0, 1], a_m[1, 0], a_m[1, 1]
-    return (np.array([0.0, b_m[1], a21 * b_m[0] - a11 * b_m[1]]),
-            np.array([1.0, -(a11 + a22), a11 * a22 - a12 * a21]))
+    return twin_polynomials(*discrete_matrices(mu, mass_delta, params))
 
 
 def graybox_fit(u: np.ndarray, y: np.ndarray, theta0: tuple[float, float] = THETA0,
