@@ -249,7 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--force", action="store_true", help="replace OUT if it exists")
     d.set_defaults(func=cmd_dataset)
 
-    t = sub.add_parser("train", help="train a WaveNet or CNN on an E1 dataset (90/10 split)",
+    t = sub.add_parser("train", help="train a WaveNet or CNN on an E1, E2 or E3 dataset (90/10 split)",
                        description="Adam, checkpoint every epoch to OUT and OUT.ckpt; --resume continues.")
     t.add_argument("--arch", choices=("wavenet", "cnn"), required=True)
     t.add_argument("--data", required=True, help="dataset .npz from `yaw-retuner dataset`")

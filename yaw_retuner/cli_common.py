@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import tempfile
 from pathlib import Path
 
 
@@ -42,18 +41,11 @@ def _nonneg_int(text: str) -> int:
 
 def ensure_output_dir(path: str) -> Path:
     """Create `path` if needed and prove it writable with a probe file, before any work starts."""
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise CliError(f"{p} exists and is not a directory")
+    from .files import prepare_output_dir
     try:
-        p.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=p, prefix=".probe-") as f:
-            f.write(b"\0" * 65536)
-            f.flush()
-            os.fsync(f.fileno())
+        return prepare_output_dir(path)
     except OSError as e:
-        raise CliError(f"output directory {p} is not writable: {e.strerror or e}") from None
-    return p
+        raise CliError(str(e)) from None
 
 
 MAX_THREADS = 256          # more threads than this crashed torch's thread pool (train --threads 100000: a segfault)

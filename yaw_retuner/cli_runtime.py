@@ -8,15 +8,19 @@ from __future__ import annotations
 import json
 import os
 
-from .cli_common import CliError, _finite, _nonneg_int, _positive_int, ensure_output_dir
+from .cli_common import CliError, _finite, _nonneg_int, _positive_int, ensure_output_dir, plant_config
+from .files import atomic_write_text
 
 
 def add_parsers(sub) -> None:
     d = sub.add_parser("demo", help="the closed loop with the learned re-tuner: friction drop, then extra load",
                        description="Runs plant, reference, controller and tuner in one process and one executor "
-                                   "(lock-step by default): mu 1.0 -> 0.4 at a third of the duration, mass_delta "
-                                   "0 -> 200 kg at two thirds, random steering. Writes DIR/summary.json and "
-                                   "DIR/demo.png and prints a short summary.")
+                                   "(lock-step by default), with random steering. The changes, unless --event gives "
+                                   "others: --scenario paper, mu -> 0.4 at a third of the duration and mass_delta "
+                                   "-> 200 kg at two thirds; --scenario car, mu -> 0.4 at a quarter, mass_delta -> "
+                                   "200 kg at half and speed -> 28 m/s at three quarters. The plant starts from "
+                                   "--mu, --mass-delta and --speed. Writes DIR/summary.json and DIR/demo.png and "
+                                   "prints a short summary.")
     d.add_argument("--out", required=True, help="output directory (created if needed)")
     d.add_argument("--duration", type=_finite, default=60.0, help="sim time [s] (default 60)")
     d.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the steering and the sensor noise")
@@ -27,8 +31,8 @@ def add_parsers(sub) -> None:
     d.add_argument("--apply-mode", choices=("live", "log_only"), default="live")
     d.add_argument("--hop", type=_positive_int, default=250, help="samples between tuner windows (default 250)")
     d.add_argument("--event", action="append", metavar="'T NAME VALUE'",
-                   help="a plant change instead of the default two (repeatable), e.g. --event '20 mu 0.4'; NAME is "
-                   "mu, mass_delta, speed, actuator_lag, sensor_delay, tyre or noise_std")
+                   help="a plant change instead of the scenario's (repeatable), e.g. --event '20 mu 0.4'; NAME is "
+                   "mu, mass_delta, speed, actuator_lag, sensor_delay, tyre, noise_std or noise_snr_db")
     d.add_argument("--scenario", choices=tuple(SCENARIOS), default="paper",
                    help="paper (default): the paper's twin, a friction drop then a load change, the E2 model; car: a "
                    "real car's drive — Pacejka tyres, 20 ms actuator lag, 1 sample of latency, a friction drop, a "
@@ -69,12 +73,14 @@ def add_parsers(sub) -> None:
                                    "included) in receive order, at --rate times the recorded pace, each topic with its "
                                    "QoS. Use it to feed a running tuner (ros2 run yaw_retuner tuner) from a recording.")
     p.add_argument("bag", help="bag directory (metadata.yaml + .mcap) or a .mcap file")
-    p.add_argument("--rate", type=_finite, default=1.0, help="times the recorded pace (default 1; 0: as fast as it can)")
+    p.add_argument("--rate", type=_finite, default=1.0,
+                   help="times the recorded pace (default 1; 0: as fast as it can)")
     p.add_argument("--topics", nargs="+", metavar="TOPIC",
                    help="only these topics (e.g. /yaw_rate /steer /speed /controller/gains; default: every loop topic)")
     p.add_argument("--wait-subscribers", type=_nonneg_int, default=0, metavar="N",
                    help="start once every played topic has N subscribers (default 0: at once)")
-    p.add_argument("--wait-timeout", type=_finite, default=30.0, metavar="S", help="how long to wait for them (default 30)")
+    p.add_argument("--wait-timeout", type=_finite, default=30.0, metavar="S",
+                   help="how long to wait for them (default 30)")
     p.set_defaults(func=cmd_play)
 
 
@@ -132,27 +138,17 @@ def cmd_demo(args) -> int:
         raise CliError(f"--bandwidth-hz must lie in (0, 10] Hz, got {args.bandwidth_hz:g}")
     if not 0 < args.duration <= 86400:
         raise CliError(f"--duration must lie in (0, 86400] s, got {args.duration:g}")
-    from .core.car import Plants
-    from .core.plant_config import parse_events, theta_problem
+    from .core.plant_config import parse_events
     events = args.event if args.event else default_events(args.duration, args.scenario)
     if not 0 <= args.max_lateral_accel <= 0.5:
         raise CliError(f"--max-lateral-accel must lie in [0, 0.5], got {args.max_lateral_accel:g}")
-    if not 10 <= args.speed <= 35:
-        raise CliError(f"--speed must lie in [10, 35] m/s, got {args.speed:g}")
-    if args.plant == "paper" and (args.actuator_lag or args.sensor_delay or args.tyre != "linear"):
-        raise CliError("--actuator-lag, --sensor-delay and --tyre describe the real car: add --plant car")
-    controller = {}
+    plant = plant_config(args)              # the one carrier: each range under its flag, the twin's limits
     try:
         parse_events(events)
-        Plants.make(args.mu, args.mass_delta, args.speed, args.actuator_lag, args.sensor_delay, args.tyre,
-                    model=args.plant)
-        if args.plant == "car":
-            controller = car_controller_start(args.speed, args.actuator_lag, args.sensor_delay)
-        problem = theta_problem(args.mu, args.mass_delta, args.speed) if args.plant == "paper" else None
-        if problem:
-            raise ValueError(problem)
     except ValueError as e:
-        raise CliError(str(e)) from None
+        raise CliError(f"--event: {e}") from None
+    controller = (car_controller_start(plant.speed, plant.actuator_lag, plant.sensor_delay) if plant.model == "car"
+                  else {})
     if args.model and not os.path.isfile(args.model):
         raise CliError(f"model file {args.model} does not exist")
     experiment = "e2"                        # the shipped tuner model's; a given model says its own
@@ -178,9 +174,7 @@ def cmd_demo(args) -> int:
         bag = out / default_bag_name()
     cfg = GraphConfig(duration_s=args.duration, mode=args.mode, executor=args.executor, record=bag,
                       log_level="info" if args.verbose else "warn",
-                      plant={"events": events, "seed": args.seed, "plant": args.plant, "mu": args.mu,
-                             "mass_delta": args.mass_delta, "speed": args.speed, "actuator_lag": args.actuator_lag,
-                             "sensor_delay": args.sensor_delay, "tyre": args.tyre},
+                      plant={"events": events, "seed": args.seed, **plant.node_parameters()},
                       reference={"profile": "random", "seed": args.seed, "amplitude_deg": args.steer_deg,
                                  "frequency_hz": args.bandwidth_hz, "max_lateral_accel": args.max_lateral_accel},
                       controller=controller,
@@ -192,10 +186,8 @@ def cmd_demo(args) -> int:
             arrays = g.nodes["monitor"].arrays()
             tuner = g.nodes["tuner"]
             steps = g.nodes["plant"].k
-            extra = {"config": {"scenario": args.scenario, "duration_s": args.duration, "seed": args.seed, "events": events,
-                                "plant": args.plant, "mu": args.mu, "mass_delta": args.mass_delta,
-                                "speed": args.speed, "actuator_lag": args.actuator_lag,
-                                "sensor_delay": args.sensor_delay, "tyre": args.tyre,
+            extra = {"config": {"scenario": args.scenario, "duration_s": args.duration, "seed": args.seed,
+                                "events": events, **plant.node_parameters(),
                                 "max_lateral_accel": args.max_lateral_accel,
                                 "steer_deg": args.steer_deg, "bandwidth_hz": args.bandwidth_hz,
                                 "model": tuner.predictor.path, "apply_mode": args.apply_mode, "hop": args.hop,
@@ -208,16 +200,16 @@ def cmd_demo(args) -> int:
         raise CliError(str(e)) from None
     except KeyboardInterrupt:
         import sys
-        where = f"; the bag {bag} holds the session so far (closed properly)" if bag is not None and bag.exists() else ""
+        where = (f"; the bag {bag} holds the session so far (closed properly)" if bag is not None and bag.exists()
+                 else "")
         print(f"yaw-retuner demo: interrupted: no summary written{where}", file=sys.stderr)
         return 130
     try:
         summary = summarise(arrays, counts, **extra)
     except ValueError as e:
-        raise CliError(f"the run cannot be scored: {e} (another graph on this ROS_DOMAIN_ID? give each its own)") from None
-    tmp = out / ".summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1, allow_nan=True) + "\n")
-    os.replace(tmp, out / "summary.json")
+        raise CliError(f"the run cannot be scored: {e} (another graph on this ROS_DOMAIN_ID? give each its own)") \
+            from None
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1, allow_nan=True) + "\n", perm=0o666)
     plot_run(arrays, summary, out / "demo.png")
     print(human_summary(summary))
     print(f"{steps} samples ({args.duration:g} s sim time) in {wall:.2f} s wall; wrote {out / 'summary.json'} "
@@ -248,9 +240,7 @@ def cmd_replay(args) -> int:
         result = replay_bag(bag, predictor, model=args.model, hop=args.hop)
     except (ReplayError, ValueError, OSError) as e:
         raise CliError(str(e)) from None
-    tmp = out / ".replay.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, out / "replay.json")
+    atomic_write_text(out / "replay.json", json.dumps(result, indent=1) + "\n", perm=0o666)
     from .demo_report import plot_replay
     plot_replay(result, out / "replay.png")
     import sys

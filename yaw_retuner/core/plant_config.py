@@ -157,6 +157,10 @@ class PlantConfig:
         return Plants.make(self.mu, self.mass_delta, self.speed, self.actuator_lag, self.sensor_delay, self.tyre,
                            model=self.model)
 
+    def node_parameters(self) -> dict:
+        """The plant node's parameters for this plant (`plant` is the model's name there)."""
+        return {"plant": self.model, "ts_s": float(self.ts_s), **{k: getattr(self, k) for k in self.CHANGEABLE}}
+
     def truth(self) -> tuple[tuple[str, ...], tuple[float, ...]]:
         """Names and values of /plant/theta."""
         return truth_vector(self.plants(), self.noise_std)
