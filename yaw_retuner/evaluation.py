@@ -88,19 +88,17 @@ def run_baseline(name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec = E1Spec(
 
 def run_model(name: str, path: str, u: np.ndarray, y: np.ndarray) -> MethodResult:
     """A trained network: per-window latency (batch of one) and the batched throughput."""
-    import torch
     from .learning.predictor import Predictor
-    p = Predictor(path, experiment="e1", window=u.shape[1])
+    p = Predictor(path, experiment="e1", window=u.shape[1], threads=1)   # latency per window on one core
     p.predict(u[:1], y[:1])                                        # warm-up outside the timing
     t0 = time.perf_counter()
     kp, ti = p.predict(u, y)                                      # batched: the estimates and their cost
     batched = (time.perf_counter() - t0) / len(u)
     secs = np.empty(len(u))
-    with torch.inference_mode():
-        for i in range(len(u)):
-            t0 = time.perf_counter()
-            p.predict(u[i:i + 1], y[i:i + 1])
-            secs[i] = time.perf_counter() - t0
+    for i in range(len(u)):                                       # the predictor runs in inference mode
+        t0 = time.perf_counter()
+        p.predict(u[i:i + 1], y[i:i + 1])
+        secs[i] = time.perf_counter() - t0
     params = sum(q.numel() for q in p.model.parameters())
     return MethodResult(name, kp, ti, secs, note=Path(path).name,
                         extra={"batched_seconds_per_window": batched, "parameters": params,
@@ -108,8 +106,6 @@ def run_model(name: str, path: str, u: np.ndarray, y: np.ndarray) -> MethodResul
 
 
 def evaluate(test: dict, spec: E1Spec, models: dict[str, str], baselines: tuple[str, ...], seed: int) -> dict:
-    import torch
-    torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     u, y = test["u"], test["y"]
     results: list[MethodResult] = []

@@ -10,9 +10,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rosbags.typesys import TypesysError, get_types_from_msg
-from rosbags.typesys.base import Nodetype
-
 from .errors import DefinitionError
 from .msgdefs import PRIMITIVE_TYPES
 
@@ -42,12 +39,15 @@ class Field:
 
 
 def _base(desc: tuple) -> str:
+    from rosbags.typesys.base import Nodetype
     node, value = desc
     return value[0] if node == Nodetype.BASE else value
 
 
 def schema_fields(schema_name: str, text: str) -> dict[str, list[Field]]:
     """The fields of every type an `ros2msg` schema defines (parsed by rosbags), keyed by `pkg/msg/Type`."""
+    from rosbags.typesys import TypesysError, get_types_from_msg   # imported when a bag is read (~0.2 s)
+    from rosbags.typesys.base import Nodetype
     try:
         types = get_types_from_msg(text, schema_name)
     except (TypesysError, ValueError) as exc:

@@ -139,9 +139,9 @@ class Dither:
         if not (math.isfinite(amplitude_rad) and amplitude_rad >= 0):
             raise ValueError(f"dither amplitude must be finite and >= 0, got {amplitude_rad!r}")
         self.amplitude_rad, self.offset = float(amplitude_rad), int(offset)
-        self._prbs: np.ndarray = prbs_sequence()
+        self._prbs: np.ndarray | None = prbs_sequence() if amplitude_rad > 0 else None
 
     def __call__(self, k: int) -> float:
-        if self.amplitude_rad == 0:
+        if self._prbs is None:
             return 0.0
         return self.amplitude_rad if self._prbs[(self.offset + k) % PRBS_PERIOD] == 1 else -self.amplitude_rad

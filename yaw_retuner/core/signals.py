@@ -4,7 +4,6 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from scipy.signal import max_len_seq
 
 __all__ = ["PRBS_BITS", "PRBS_TAPS", "PRBS_PERIOD", "prbs_sequence", "prbs_windows", "noise_std_for_snr",
            "add_snr_noise"]
@@ -17,7 +16,9 @@ PRBS_PERIOD = 2 ** PRBS_BITS - 1
 @lru_cache(maxsize=None)
 def _mls(bits: int, taps: tuple[int, ...]) -> np.ndarray:
     # The Fibonacci LFSR a_k = XOR of a_{k-t} over the taps t, from the all-ones state: taps (9, 5)
-    # is a_k = a_{k-5} ^ a_{k-9}, polynomial x^9 + x^5 + 1. scipy counts a tap t as bits - t.
+    # is a_k = a_{k-5} ^ a_{k-9}, polynomial x^9 + x^5 + 1. scipy counts a tap t as bits - t. Imported here:
+    # scipy.signal takes ~2 s to import (it loads scipy.stats), which every process would pay at start.
+    from scipy.signal import max_len_seq
     seq, _ = max_len_seq(bits, state=np.ones(bits, dtype=np.int8),
                          taps=[bits - t for t in taps if t != bits])
     out = seq.astype(np.int8)
