@@ -113,7 +113,7 @@ def test_lockstep_is_deterministic(run):
     n = len(again["yaw_rate"]["yaw_rate"])
     np.testing.assert_array_equal(again["yaw_rate"]["yaw_rate"], first["yaw_rate"]["yaw_rate"][:n])
     k = len(again["gains"]["kp"])
-    assert k >= 5
+    assert k >= 4
     np.testing.assert_array_equal(again["gains"]["kp"], first["gains"]["kp"][:k])
     np.testing.assert_array_equal(again["gains"]["ti"], first["gains"]["ti"][:k])
 

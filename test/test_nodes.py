@@ -281,8 +281,8 @@ def _closed_loop_window(n=250, seed=1):
 
 def test_tuner_estimates_a_clean_window_and_rejects_nan_and_gaps(context):
     u, y, data = _closed_loop_window()
-    tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL), Parameter("hop", value=250)],
-                  context=context)
+    tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL), Parameter("hop", value=250),
+                                       Parameter("refined_gains", value=False)], context=context)
     y_nan = y.copy()
     y_nan[100] = np.nan
     stamps = np.arange(750) * TS_NS

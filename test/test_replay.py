@@ -57,7 +57,7 @@ def test_replay_with_the_online_model_reproduces_the_online_gains_exactly(sessio
     r = json.loads((tmp_path / "replay.json").read_text())
     assert (tmp_path / "replay.png").stat().st_size > 10_000
     s = r["summary"]
-    assert s["windows"] == counts["windows"] and s["matched_online"] == len(online["kp"]) >= 5
+    assert s["windows"] == counts["windows"] and s["matched_online"] == len(online["kp"]) >= 4
     assert s["identical_to_online"] and s["max_abs_diff_kp"] == 0.0 and s["max_abs_diff_ti"] == 0.0
     replayed = [(w["kp"], w["ti"]) for w in r["windows"] if w["rejected"] is None]
     assert replayed == list(zip(online["kp"].tolist(), online["ti"].tolist()))

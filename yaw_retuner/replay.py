@@ -41,8 +41,12 @@ def _tuner_config(bag) -> dict:
         if "apply_mode" in values:
             cfg["apply_mode"] = values["apply_mode"]
         cfg["tuner"] = {k: float(values[k]) for k in TUNER_SETTINGS if k in values}
-        if "apply_delay" in cfg["tuner"]:
-            cfg["tuner"]["apply_delay"] = int(cfg["tuner"]["apply_delay"])
+        for k in ("apply_delay", "refine_steps"):
+            if k in cfg["tuner"]:
+                cfg["tuner"][k] = int(cfg["tuner"][k])
+        # A session recorded before the consistency check existed ran without it: replay it so.
+        cfg["tuner"].setdefault("consistency_limit", 0.0)
+        cfg["tuner"]["refined_gains"] = bool(cfg["tuner"].get("refined_gains", 0.0))
         cfg["checks"] = {k: float(values[k]) for k in CHECK_SETTINGS if k in values}
     except ValueError as e:
         raise ReplayError(f"/tuner/status carries a malformed setting: {e}") from e

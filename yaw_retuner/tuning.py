@@ -29,7 +29,8 @@ __all__ = ["WindowResult", "WindowTuner", "TunerSettings", "APPLY_MODES", "TUNER
 APPLY_MODES = ("live", "log_only")
 MIN_HOP = 10          # samples between windows: below it the network runs nearly every sample (0.2 s at 50 Hz)
 # Besides hop, apply mode and the checks:
-TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay", "merge_tolerance")
+TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay", "merge_tolerance", "consistency_limit",
+                  "refine_steps", "noise_std", "refined_gains")
 
 
 @dataclass(frozen=True)
@@ -43,12 +44,26 @@ class TunerSettings:
     bound_tolerance: float = 0.02   # relative margin around the training labels' (and speeds') range
     apply_delay: int = 5            # samples from a window's end to the swap
     merge_tolerance: float = 0.0    # > 0: agreeing consecutive estimates publish their geometric mean
+    # Models of the paper's twin (E2): the window is refused when the twin at the refined Θ̂ leaves more than
+    # this many σ of rms residual (0: no check). 1.25 from benchmarks/consistency.py: ≤ 2 % false refusals.
+    consistency_limit: float = 1.25
+    refine_steps: int = 1           # Gauss-Newton steps of the output error from the Θ̂ of the gains
+    noise_std: float = 0.0          # σ of the yaw-rate sensor [rad/s]; 0: the model's training σ
+    # Publish R(Θ̂) of the refined estimate instead of the network's gains (models of the twin, with the check
+    # on): kp 0.20 % / Ti 0.25 % rms error against 0.62 % / 0.79 % for 2.4 ms more (benchmarks/consistency.py).
+    refined_gains: bool = True
 
     def __post_init__(self) -> None:
         if self.apply_mode not in APPLY_MODES:
             raise ValueError(f"apply_mode must be one of {', '.join(APPLY_MODES)}, got {self.apply_mode!r}")
         if not MIN_HOP <= int(self.hop):
             raise ValueError(f"hop must be at least {MIN_HOP} samples, got {self.hop}")
+        if not (math.isfinite(self.consistency_limit) and self.consistency_limit >= 0):
+            raise ValueError(f"consistency_limit must be finite and >= 0, got {self.consistency_limit!r}")
+        if not 0 <= int(self.refine_steps) <= 10:
+            raise ValueError(f"refine_steps must lie in [0, 10], got {self.refine_steps!r}")
+        if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise ValueError(f"noise_std must be finite and >= 0, got {self.noise_std!r}")
 
 
 @dataclass(frozen=True)
@@ -69,14 +84,22 @@ class WindowTuner:
     def __init__(self, predictor, checks: WindowChecks, hop: int = TunerSettings.hop,
                  apply_mode: str = TunerSettings.apply_mode, hysteresis: float = TunerSettings.hysteresis,
                  bound_tolerance: float = TunerSettings.bound_tolerance, apply_delay: int = TunerSettings.apply_delay,
-                 merge_tolerance: float = TunerSettings.merge_tolerance) -> None:
-        TunerSettings(hop, apply_mode, hysteresis, bound_tolerance, apply_delay, merge_tolerance)   # checks them
+                 merge_tolerance: float = TunerSettings.merge_tolerance,
+                 consistency_limit: float = TunerSettings.consistency_limit,
+                 refine_steps: int = TunerSettings.refine_steps, noise_std: float = TunerSettings.noise_std,
+                 refined_gains: bool = TunerSettings.refined_gains) -> None:
+        TunerSettings(hop, apply_mode, hysteresis, bound_tolerance, apply_delay, merge_tolerance,   # checks them
+                      consistency_limit, refine_steps, noise_std, bool(refined_gains))
         if checks.window != predictor.window:
             raise ValueError(f"window {checks.window} differs from the model's {predictor.window}")
         self.predictor, self.checks = predictor, checks
         self.hop, self.apply_mode, self.hysteresis = int(hop), apply_mode, float(hysteresis)
         self.bound_tolerance, self.apply_delay = float(bound_tolerance), int(apply_delay)
         self.merge_tolerance = float(merge_tolerance)
+        self.consistency_limit, self.refine_steps = float(consistency_limit), int(refine_steps)
+        self.noise_std, self.refined_gains = float(noise_std), bool(refined_gains)
+        # The consistency check simulates the paper's twin: it applies to models of that family (E2).
+        self.checks_consistency = getattr(predictor, "experiment", None) == "e2"
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
         self.pairer, self.buffer = SamplePairer(), SampleBuffer(checks.window)
         self.speeds = SpeedTrack(keep=2 * checks.window)
@@ -133,6 +156,22 @@ class WindowTuner:
                 self._swap_ns = self._pending_swaps.pop(0)
                 self.buffer.drop_before(self._swap_ns)
 
+    def _consistency(self, u: np.ndarray, y: np.ndarray, kp: float, ti: float) -> tuple[dict, str | None]:
+        """The plant estimate (μ̂, ΔM̂, residual/σ) and the reason to refuse the window, if any."""
+        from .core.rule import tune
+        from .identification.consistency import check_consistency, twin_inverse
+        spec = self.predictor.spec
+        sigma = self.noise_std or float(spec["noise_std"])
+        inverse = twin_inverse(float(spec["vehicle"]["speed_mps"]), float(spec["vehicle"]["ts_s"]))
+        c = check_consistency(u, y, kp, ti, sigma, inverse, self.refine_steps)
+        g = tune(c.mu, c.mass_delta, inverse.params)
+        plant = {"mu": c.mu, "mass_delta": c.mass_delta, "residual_ratio": c.ratio, "kp_network": kp,
+                 "ti_network": ti, "kp_refined": float(g.kp), "ti_refined": float(g.ti)}
+        if c.ratio > self.consistency_limit:
+            return plant, (f"the twin at mu {c.mu:.3g}, mass_delta {c.mass_delta:.0f} kg leaves {c.ratio:.2f} sigma "
+                           f"of residual (limit {self.consistency_limit:g}): not a plant of the model's family")
+        return plant, None
+
     def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
         self.counts["windows"] += 1
         reason = check_window(stamps, u, y, self.checks)
@@ -160,13 +199,17 @@ class WindowTuner:
             network_s = time.perf_counter() - t0
             kp, ti = float(kp_a[0]), float(ti_a[0])
             reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
+            if reason is None and self.checks_consistency and self.consistency_limit > 0:
+                plant, reason = self._consistency(u, y, kp, ti)
+                if reason is None and self.refined_gains:
+                    kp, ti = plant["kp_refined"], plant["ti_refined"]
         end = int(stamps[-1])
         apply_at = end + self.apply_delay * round(self.checks.ts_s * 1e9)
         if reason is not None:
             self._last = None
             self.counts["rejected"] += 1
             return WindowResult(int(stamps[0]), end, kp, ti, reason, False, apply_at, f"rejected: {reason}",
-                                network_s)
+                                network_s, plant)
         own = (kp, ti)
         last, self._last = self._last, own
         if self.merge_tolerance > 0 and last is not None and relative_change(last, own) <= self.merge_tolerance:

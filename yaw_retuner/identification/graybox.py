@@ -14,8 +14,8 @@ from scipy.signal import lfilter
 
 from ..core.vehicle import NOMINAL, VehicleParams, discrete_matrices, twin_polynomials
 
-__all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "graybox_fit", "CarGrayBoxFit", "CAR_THETA0",
-           "car_graybox_fit"]
+__all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "graybox_fit", "CarGrayBoxFit",
+           "CAR_THETA0", "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
 _SCALE = np.array([0.1, 100.0])          # typical sizes of mu and mass_delta, for the optimiser
@@ -35,6 +35,25 @@ def twin_transfer_function(mu: float, mass_delta: float, params: VehicleParams =
     return twin_polynomials(*discrete_matrices(mu, mass_delta, params))
 
 
+def unit_impulses(n: int) -> np.ndarray:
+    impulses = np.zeros((2, n))
+    impulses[0, 0] = impulses[1, 1] = 1.0
+    return impulses
+
+
+def output_error(u: np.ndarray, y: np.ndarray, mu: float, mass_delta: float, params: VehicleParams = NOMINAL,
+                 estimate_x0: bool = True, impulses: np.ndarray | None = None) -> np.ndarray:
+    """y − ŷ(Θ): the twin's response to u, with the initial state fitted (variable projection: the free
+    response, spanned by two solutions of the homogeneous difference equation, fitted linearly)."""
+    b, a = twin_transfer_function(mu, mass_delta, params)
+    r = y - lfilter(b, a, u)
+    if estimate_x0:
+        free = lfilter([1.0], a, unit_impulses(len(y)) if impulses is None else impulses, axis=1).T     # (N, 2)
+        coef, *_ = np.linalg.lstsq(free, r, rcond=None)
+        r = r - free @ coef
+    return r
+
+
 def graybox_fit(u: np.ndarray, y: np.ndarray, theta0: tuple[float, float] = THETA0,
                 params: VehicleParams = NOMINAL, estimate_x0: bool = False) -> GrayBoxFit:
     """Minimise sum (y − ŷ(Θ))² over Θ (trust-region reflective least squares), bounded to the twin's
@@ -46,18 +65,10 @@ def graybox_fit(u: np.ndarray, y: np.ndarray, theta0: tuple[float, float] = THET
     """
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
-    n = len(y)
-    impulses = np.zeros((2, n))
-    impulses[0, 0] = impulses[1, 1] = 1.0
+    impulses = unit_impulses(len(y))
 
     def residual(th: np.ndarray) -> np.ndarray:
-        b, a = twin_transfer_function(th[0], th[1], params)
-        r = y - lfilter(b, a, u)
-        if estimate_x0:
-            free = lfilter([1.0], a, impulses, axis=1).T           # (N, 2)
-            coef, *_ = np.linalg.lstsq(free, r, rcond=None)
-            r = r - free @ coef
-        return r
+        return output_error(u, y, th[0], th[1], params, estimate_x0, impulses)
 
     lower = [0.02, 0.0]
     upper = [5.0, 5000.0]

@@ -25,7 +25,7 @@ from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
 from ..resources import shipped_model
 from ..tuning import APPLY_MODES, MIN_HOP, TUNER_SETTINGS, TunerSettings, WindowTuner
-from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, deep, float_param, int_param, \
+from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, int_param, \
     named_vector, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, named_vector_raw
 from .runner import StartupError, run_node
@@ -56,6 +56,16 @@ class Tuner(Node):
         merge_tolerance = float_param(self, "merge_tolerance", d.merge_tolerance, 0.0, 1.0,
                                       "publish the geometric mean with the previous window's estimate when both "
                                       "gains agree within this (relative); 0: each window alone")
+        consistency_limit = float_param(self, "consistency_limit", d.consistency_limit, 0.0, 100.0,
+                                        "models of the paper's twin: refuse a window the twin at the refined "
+                                        "estimate leaves more than this many sigma of rms residual (0: off)")
+        refine_steps = int_param(self, "refine_steps", d.refine_steps, 0, 10,
+                                 "Gauss-Newton steps of the output error from the estimate's plant")
+        noise_std = float_param(self, "noise_std", d.noise_std, 0.0, 1.0,
+                                "yaw-rate sensor noise sigma for the consistency check [rad/s] (0: the model's)")
+        refined_gains = bool_param(self, "refined_gains", d.refined_gains,
+                                   "models of the twin: publish the rule's gains of the refined estimate, not the "
+                                   "network's")
         float_param(self, "min_steer_rms_deg", math.degrees(c.min_steer_rms_rad), 0.0, 30.0,
                     "least steer rms of a window [deg]")
         float_param(self, "min_steer_frequency_hz", c.min_steer_frequency_hz, 0.0, 25.0,
@@ -74,7 +84,7 @@ class Tuner(Node):
             raise StartupError(f"cannot use the model: {e}") from e
         checks = WindowChecks(window=window, ts_s=ts_s, **self._check_values({}))
         self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay,
-                                merge_tolerance)
+                                merge_tolerance, consistency_limit, refine_steps, noise_std, refined_gains)
         self.counts = self.core.counts
         self._settings_kv = self._settings()
         self.inference_s: list[float] = []      # network only, per window
