@@ -100,6 +100,10 @@ class WindowTuner:
         self.noise_std, self.refined_gains = float(noise_std), bool(refined_gains)
         # The consistency check simulates the paper's twin: it applies to models of that family (E2).
         self.checks_consistency = getattr(predictor, "experiment", None) == "e2"
+        if self.checks_consistency:              # built here: its imports take ~2 s, not to be paid mid-run
+            from .identification.consistency import twin_inverse
+            spec = predictor.spec
+            twin_inverse(float(spec["vehicle"]["speed_mps"]), float(spec["vehicle"]["ts_s"]))
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
         self.pairer, self.buffer = SamplePairer(), SampleBuffer(checks.window)
         self.speeds = SpeedTrack(keep=2 * checks.window)
