@@ -87,9 +87,9 @@ def test_the_tuner_refuses_the_lagged_car_and_publishes_the_twins_estimate_other
     assert ok.reason is None and set(ok.plant) == {"mu", "mass_delta", "residual_ratio", "kp_network",
                                                    "ti_network", "kp_refined", "ti_refined"}
     assert abs(ok.plant["mu"] - family["mu"][0]) < 0.05
-    assert (ok.kp, ok.ti) == (ok.plant["kp_refined"], ok.plant["ti_refined"])        # the default publishes R(Θ̂)
-    net = _feed(WindowTuner(p, checks, refined_gains=False), family["u"][0], family["y"][0])
-    assert (net.kp, net.ti) == (ok.plant["kp_network"], ok.plant["ti_network"])
+    assert (ok.kp, ok.ti) == (ok.plant["kp_network"], ok.plant["ti_network"])        # the default: the network's
+    refined = _feed(WindowTuner(p, checks, refined_gains=True), family["u"][0], family["y"][0])
+    assert (refined.kp, refined.ti) == (ok.plant["kp_refined"], ok.plant["ti_refined"])
     bad = [_feed(WindowTuner(p, checks), lagged["u"][i], lagged["y"][i]) for i in range(5)]
     assert sum("not a plant of the model's family" in (r.reason or "") for r in bad) >= 4
     off = _feed(WindowTuner(p, checks, consistency_limit=0.0), lagged["u"][0], lagged["y"][0])

@@ -50,8 +50,10 @@ class TunerSettings:
     refine_steps: int = 1           # Gauss-Newton steps of the output error from the Θ̂ of the gains
     noise_std: float = 0.0          # σ of the yaw-rate sensor [rad/s]; 0: the model's training σ
     # Publish R(Θ̂) of the refined estimate instead of the network's gains (models of the twin, with the check
-    # on): kp 0.20 % / Ti 0.25 % rms error against 0.62 % / 0.79 % for 2.4 ms more (benchmarks/consistency.py).
-    refined_gains: bool = True
+    # on). Off by default: better on E2's windows (kp 0.20 % / Ti 0.25 % rms against 0.62 % / 0.79 %,
+    # benchmarks/consistency.py) but worse on the demo's plausible drive (153 of 288 windows of constant plant
+    # within 2 % over 32 seeds, against 218 for the network: benchmarks/demo_seeds.py).
+    refined_gains: bool = False
 
     def __post_init__(self) -> None:
         if self.apply_mode not in APPLY_MODES:
