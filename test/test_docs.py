@@ -22,7 +22,10 @@ _HEADING = re.compile(r"^\s{0,3}(#{1,6})\s+(?P<text>.*?)\s*#*\s*$")
 _HTML_ANCHOR = re.compile(r"<a\s+(?:name|id)=\"([^\"]+)\"", re.I)
 _SCHEME = re.compile(r"^[a-zA-Z][a-zA-Z0-9+.-]*:")
 _UP_PATH = re.compile(r"(?<![\w./])((?:\.\./)+[\w.\-/]*)")
-_OUTSIDE = ("/work/", "shared/DESIGN", "../shared")
+# An absolute path into a machine's own folders (a workspace, a home): no user has it.
+_ABSOLUTE = re.compile(r"(?<![\w.~])/(?:work|home|root)/[\w.\-/]*")
+# The design document is docs/design.md, spelt so; the same name in another case is some other file.
+_DESIGN_NAME = re.compile(r"\bdesign\.md\b", re.I)
 
 
 def _prose_lines(text: str) -> list[str]:
@@ -96,9 +99,9 @@ def link_problems(path: Path, root: Path = ROOT) -> list[str]:
 def outside_references(path: Path, root: Path = ROOT) -> list[str]:
     """Text of the page (code blocks included) that points outside the repository."""
     text = path.read_text(encoding="utf-8")
-    found = [f"mentions {s!r}" for s in _OUTSIDE if s in text]
-    if "DESIGN.md" in text:
-        found.append("mentions 'DESIGN.md' (the design document is docs/design.md)")
+    found = [f"mentions the absolute path {m.group(0)!r}" for m in _ABSOLUTE.finditer(text)]
+    found += [f"mentions {m.group(0)!r} (the design document is docs/design.md)"
+              for m in _DESIGN_NAME.finditer(text) if m.group(0) != "design.md"]
     for m in _UP_PATH.finditer(text):
         if not (path.parent / m.group(1)).resolve().is_relative_to(root.resolve()):
             found.append(f"{m.group(1)!r} leaves the repository")
@@ -172,7 +175,7 @@ def test_the_link_check_catches_a_missing_file_a_missing_anchor_and_a_link_out_o
 
 def test_the_outside_check_catches_paths_out_of_the_repository(tmp_path):
     page = tmp_path / "README.md"
-    page.write_text("See ../shared/DESIGN.md and /work/main/x, or DESIGN.md; docs/design.md is fine.\n",
+    page.write_text("See ../../elsewhere/Design.md and /home/someone/notes, or Design.MD; docs/design.md is fine.\n",
                     encoding="utf-8")
     found = outside_references(page, root=tmp_path)
-    assert len(found) == 5, found          # /work/, shared/DESIGN, ../shared, DESIGN.md, the ../ path
+    assert len(found) == 4, found          # the absolute path, two other spellings, the ../ path
