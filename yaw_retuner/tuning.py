@@ -102,10 +102,11 @@ class WindowTuner:
         self.noise_std, self.refined_gains = float(noise_std), bool(refined_gains)
         # The consistency check simulates the paper's twin: it applies to models of that family (E2).
         self.checks_consistency = getattr(predictor, "experiment", None) == "e2"
+        self._inverse = None
         if self.checks_consistency:              # built here: its imports take ~2 s, not to be paid mid-run
             from .identification.consistency import twin_inverse
-            spec = predictor.spec
-            twin_inverse(float(spec["vehicle"]["speed_mps"]), float(spec["vehicle"]["ts_s"]))
+            vehicle = predictor.spec["vehicle"]
+            self._inverse = twin_inverse(float(vehicle["speed_mps"]), float(vehicle["ts_s"]))
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
         self.pairer, self.buffer = SamplePairer(), SampleBuffer(checks.window)
         self.speeds = SpeedTrack(keep=2 * checks.window)
@@ -165,12 +166,10 @@ class WindowTuner:
     def _consistency(self, u: np.ndarray, y: np.ndarray, kp: float, ti: float) -> tuple[dict, str | None]:
         """The plant estimate (μ̂, ΔM̂, residual/σ) and the reason to refuse the window, if any."""
         from .core.rule import tune
-        from .identification.consistency import check_consistency, twin_inverse
-        spec = self.predictor.spec
-        sigma = self.noise_std or float(spec["noise_std"])
-        inverse = twin_inverse(float(spec["vehicle"]["speed_mps"]), float(spec["vehicle"]["ts_s"]))
-        c = check_consistency(u, y, kp, ti, sigma, inverse, self.refine_steps)
-        g = tune(c.mu, c.mass_delta, inverse.params)
+        from .identification.consistency import check_consistency
+        sigma = self.noise_std or float(self.predictor.spec["noise_std"])
+        c = check_consistency(u, y, kp, ti, sigma, self._inverse, self.refine_steps)
+        g = tune(c.mu, c.mass_delta, self._inverse.params)
         plant = {"mu": c.mu, "mass_delta": c.mass_delta, "residual_ratio": c.ratio, "kp_network": kp,
                  "ti_network": ti, "kp_refined": float(g.kp), "ti_refined": float(g.ti)}
         if c.ratio > self.consistency_limit:

@@ -69,13 +69,13 @@ class GainEnvelope:
     def bounds(self, speed: float | None, margin: float) -> tuple[float, float, float, float]:
         """(kp_lo, kp_hi, ti_lo, ti_hi) at `speed` (None: over all speeds), each widened by the factor
         (1 + margin). Between two rows, the wider of the two; outside the table, the nearest rows'."""
+        last = len(self.speed) - 1
         if speed is None or not math.isfinite(speed):
-            rows = np.arange(len(self.speed))
-        else:
-            j = int(np.searchsorted(self.speed, speed))
-            rows = np.array(sorted({min(max(j - 1, 0), len(self.speed) - 1), min(j, len(self.speed) - 1)}))
-            if speed in self.speed:
-                rows = np.flatnonzero(self.speed == speed)
+            rows = slice(None)
+        else:                                    # the rows at or just below and at or just above the speed
+            below = min(max(int(np.searchsorted(self.speed, speed, side="right")) - 1, 0), last)
+            above = min(int(np.searchsorted(self.speed, speed, side="left")), last)
+            rows = slice(min(below, above), max(below, above) + 1)
         f = 1.0 + margin
         return (float(self.kp_lo[rows].min()) / f, float(self.kp_hi[rows].max()) * f,
                 float(self.ti_lo[rows].min()) / f, float(self.ti_hi[rows].max()) * f)

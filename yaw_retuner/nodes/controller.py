@@ -33,10 +33,10 @@ from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
 from ..core.plant_config import PlantConfig
 from ..core.rule import tune
 from ..core.signals import PRBS_PERIOD
+from ..resources import shipped_model
 from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, \
     int_param, named_vector, ns_to_time, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, twist_yaw_rate
-from ..resources import shipped_model
 from .runner import StartupError, run_node
 
 __all__ = ["Controller", "KP_RANGE", "TI_RANGE", "MAX_SCHEDULED", "MAX_REQUESTS", "gains_problem", "main"]
