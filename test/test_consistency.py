@@ -85,11 +85,15 @@ def test_the_tuner_refuses_the_lagged_car_and_publishes_the_twins_estimate_other
     checks = WindowChecks(min_steer_frequency_hz=0.0)
     ok = _feed(WindowTuner(p, checks), family["u"][0], family["y"][0])
     assert ok.reason is None and set(ok.plant) == {"mu", "mass_delta", "residual_ratio", "kp_network",
-                                                   "ti_network", "kp_refined", "ti_refined"}
+                                                   "ti_network", "lateral_fraction", "phase_margin_deg",
+                                                   "crossover_hz"}
     assert abs(ok.plant["mu"] - family["mu"][0]) < 0.05
+    assert abs(ok.plant["phase_margin_deg"] - 80) < 3 and abs(ok.plant["crossover_hz"] / 3.5 - 1) < 0.1
     assert (ok.kp, ok.ti) == (ok.plant["kp_network"], ok.plant["ti_network"])        # the default: the network's
     refined = _feed(WindowTuner(p, checks, refined_gains=True), family["u"][0], family["y"][0])
-    assert (refined.kp, refined.ti) == (ok.plant["kp_refined"], ok.plant["ti_refined"])
+    g = tune(refined.plant["mu"], refined.plant["mass_delta"])
+    assert (refined.kp, refined.ti) == (refined.plant["kp_refined"], refined.plant["ti_refined"]) \
+        == (float(g.kp), float(g.ti))
     bad = [_feed(WindowTuner(p, checks), lagged["u"][i], lagged["y"][i]) for i in range(5)]
     assert sum("not a plant of the model's family" in (r.reason or "") for r in bad) >= 4
     off = _feed(WindowTuner(p, checks, consistency_limit=0.0), lagged["u"][0], lagged["y"][0])

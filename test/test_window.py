@@ -190,7 +190,7 @@ def _feed(tuner, speeds, start=0):
         if v is not None:
             tuner.add(stamp, "v", v)
         tuner.add(stamp, "y", 0.01 * rng.standard_normal())
-        res = tuner.add(stamp, "u", 0.02 * np.sin(0.9 * (start + k)))
+        res = tuner.add(stamp, "u", 0.02 * np.sin(0.09 * (start + k)))
     return res
 
 

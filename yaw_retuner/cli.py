@@ -20,7 +20,7 @@ from .core.analysis import loop_margins_tf
 from .core.car import MODELS, SENSOR_DELAYS, TYRES, transfer_functions
 from .core.rule import MIN_CROSSOVER_HZ, tune_transfer_functions
 from .cli_common import CliError, _finite, _nonneg_int, _positive_int, check_memory, check_output_file, plant_config
-from .cli_learning import _inspect_model, cmd_evaluate, cmd_predict, cmd_train
+from .cli_learning import _inspect_model, cmd_calibrate, cmd_evaluate, cmd_predict, cmd_train
 from .cli_runtime import add_parsers as add_runtime_parsers
 from .core.datasets import DatasetError, load_npz, save_npz
 
@@ -303,7 +303,24 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--out", required=True)
     pr.add_argument("--threads", type=_positive_int, default=1)
     pr.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    pr.add_argument("--checks", action="store_true",
+                    help="judge each window with the tuner's own checks (window, bounds, consistency, intervals, "
+                         "margins): adds accepted, reason, kind, the plant estimate and the intervals")
+    pr.add_argument("--intervals", default="", metavar="FILE",
+                    help="with --checks: the interval calibration (default: the model's own, MODEL.intervals.json, "
+                         "if it exists; 'none': no intervals)")
     pr.set_defaults(func=cmd_predict)
+
+    ca = sub.add_parser("calibrate", help="calibrate a twin model's 95 %% intervals on windows of known plants",
+                        description="Split conformal calibration of the intervals the tuner gives kp, Ti, mu and "
+                                    "mass_delta (docs/trust.md). WINDOWS: fresh `yaw-retuner dataset --experiment e2` "
+                                    "windows, never trained on.")
+    ca.add_argument("--model", required=True)
+    ca.add_argument("--windows", required=True)
+    ca.add_argument("--out", required=True, help="calibration JSON (the tuner's default: MODEL.intervals.json)")
+    ca.add_argument("--level", type=_finite, default=0.95, help="coverage level (default 0.95)")
+    ca.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    ca.set_defaults(func=cmd_calibrate)
 
     ev = sub.add_parser("evaluate",
                         help="the paper's Table II on E1 (default), or the sim-to-real table (--experiment e3)",

@@ -110,11 +110,17 @@ def cmd_predict(args) -> int:
     t0 = time.perf_counter()
     try:
         out = predictor.predict_plant(u, y, speed=speed if predictor.takes_speed else None)
+        if args.checks:
+            out = _checked(predictor, args.model, args.intervals, u, y, speed, out)
     except (NormalisationError, ValueError) as e:
         raise CliError(f"{args.windows}: {e}") from None
     dt = time.perf_counter() - t0
     kp, ti = out["kp"], out["ti"]
     summary = {"out": str(out_path), "windows": int(len(kp)), "seconds": dt, "ms_per_window": dt / len(kp) * 1e3}
+    if args.checks:
+        summary["accepted"] = int(out["accepted"].sum())
+        kinds, counts = np.unique(out["kind"][~out["accepted"]], return_counts=True)
+        summary["refused_by"] = {str(k): int(c) for k, c in zip(kinds, counts)}
     if len(labels) == 2:
         from .learning.train import relative_rms_pct
         summary["kp_rms_pct"] = relative_rms_pct(labels["kp"], kp)
@@ -125,6 +131,103 @@ def cmd_predict(args) -> int:
     except (DatasetError, OSError) as e:
         raise CliError(f"--out: cannot write {out_path}: {e}") from None
     print(json.dumps(summary, indent=2))
+    return 0
+
+
+def trust_tuner(predictor, model: str, intervals: str | None):
+    """The tuner's decision code with its default settings, for commands that judge windows offline; the
+    model's interval calibration (`intervals`: a file, '' for the model's own next to it, 'none' for none)."""
+    from .core.window import WindowChecks
+    from .identification.intervals import IntervalError, IntervalCalibration, sidecar_path
+    from .tuning import WindowTuner
+    cal = None
+    if intervals != "none":
+        path = Path(intervals) if intervals else sidecar_path(model)
+        if intervals or path.is_file():
+            try:
+                cal = IntervalCalibration.load(path, model)
+            except IntervalError as e:
+                raise CliError(str(e)) from None
+    checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s)
+    return WindowTuner(predictor, checks, apply_mode="log_only", intervals=cal)
+
+
+PLANT_OUT = ("mu", "mass_delta", "residual_ratio", "kp_low", "kp_high", "ti_low", "ti_high", "mu_low", "mu_high",
+             "mass_delta_low", "mass_delta_high", "lateral_fraction", "phase_margin_deg", "crossover_hz")
+
+
+def _checked(predictor, model: str, intervals: str | None, u, y, speed, out: dict) -> dict:
+    """`predict --checks`: each window through the tuner's `judge` (the same code as the node, every check
+    that needs no history), its decision, reason and plant estimate with intervals."""
+    import numpy as np
+    tuner = trust_tuner(predictor, model, intervals)
+    m, n = u.shape
+    stamps = np.arange(n, dtype=np.int64) * round(predictor.ts_s * 1e9)
+    accepted = np.zeros(m, bool)
+    reason, kind = np.empty(m, dtype=object), np.empty(m, dtype=object)
+    plant = {k: np.full(m, np.nan) for k in PLANT_OUT}
+    kp, ti = np.array(out["kp"], float), np.array(out["ti"], float)
+    for i in range(m):
+        v = tuner.judge(stamps, u[i], y[i], None if speed is None else np.full(n, speed[i]))
+        accepted[i], reason[i], kind[i] = v.reason is None, v.reason or "", v.kind or ""
+        if np.isfinite(v.kp):
+            kp[i], ti[i] = v.kp, v.ti
+        for k, val in (v.plant or {}).items():
+            if k in plant:
+                plant[k][i] = val
+    res = {**out, "kp": kp, "ti": ti, "accepted": accepted, "reason": reason.astype(str), "kind": kind.astype(str)}
+    res.update({k: v for k, v in plant.items() if np.any(np.isfinite(v))})
+    return res
+
+
+def cmd_calibrate(args) -> int:
+    """Calibrate a twin model's 95 % intervals on windows with known plants (identification/intervals.py)."""
+    import numpy as np
+    from .identification.consistency import check_consistency
+    from .identification.intervals import calibrate
+    from .learning.predictor import CheckpointError, Predictor
+    out_path = check_output_file(args.out, {"--windows": args.windows, "--model": args.model}, force=args.force)
+    if not 0.5 <= args.level < 1:
+        raise CliError(f"--level must lie in [0.5, 1), got {args.level}")
+    try:
+        arrays, meta = load_npz(args.windows, required=("u", "y", "kp", "ti", "mu", "mass_delta"))
+    except DatasetError as e:
+        raise CliError(str(e)) from None
+    spec = meta.get("spec") if isinstance(meta.get("spec"), dict) else {}
+    try:
+        predictor = Predictor(args.model, experiment=spec.get("experiment"), threads=1)
+    except (CheckpointError, ValueError) as e:
+        raise CliError(str(e)) from None
+    tuner = trust_tuner(predictor, args.model, "none")
+    if not tuner.checks_consistency:
+        raise CliError(f"{args.model} is a model of {predictor.experiment}: intervals are calibrated for models of "
+                       "the paper's twin (e2), whose consistency check gives each window its scale")
+    u = _real_array(arrays, "u", args.windows, ndim=2)
+    y = _real_array(arrays, "y", args.windows, shape=u.shape)
+    m = u.shape[0]
+    truth = {k: _real_array(arrays, k, args.windows, shape=(m,)) for k in ("kp", "ti", "mu", "mass_delta")}
+    kp, ti = predictor.predict(u, y)
+    sigma = float(predictor.spec["noise_std"])
+    est = {k: np.empty(m) for k in truth}
+    scales = {k: np.empty(m) for k in truth}
+    keep = np.zeros(m, bool)
+    for i in range(m):
+        c = check_consistency(u[i], y[i], kp[i], ti[i], sigma, tuner._inverse, tuner.refine_steps)
+        keep[i] = c.ratio <= tuner.consistency_limit          # the windows the tuner would accept
+        est["kp"][i], est["ti"][i], est["mu"][i], est["mass_delta"][i] = kp[i], ti[i], c.mu, c.mass_delta
+        scales["kp"][i], scales["ti"][i] = c.log_gain_std(tuner._inverse)
+        scales["mu"][i], scales["mass_delta"][i] = np.sqrt(np.maximum(np.diag(c.cov), 0.0))
+    try:
+        cal = calibrate({k: v[keep] for k, v in est.items()}, {k: v[keep] for k, v in truth.items()},
+                        {k: v[keep] for k, v in scales.items()}, args.model,
+                        f"{Path(args.windows).name}: {spec.get('experiment')} windows, seed {meta.get('seed')}",
+                        args.level)
+        cal.save(out_path)
+    except ValueError as e:
+        raise CliError(f"{args.windows}: {e}") from None
+    except OSError as e:
+        raise CliError(f"--out: cannot write {out_path}: {e}") from None
+    print(json.dumps({"out": str(out_path), "windows": m, "used": int(keep.sum()), **cal.to_dict()}, indent=1))
     return 0
 
 

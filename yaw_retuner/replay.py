@@ -15,7 +15,7 @@ from .bags import BagError, read_bag, require_topics
 from .core.plant_config import PlantHistory
 from .core.window import CHECK_SETTINGS, WindowChecks
 from .demo_report import score_windows
-from .tuning import TUNER_SETTINGS, TunerSettings, WindowTuner
+from .tuning import OFF_SETTINGS, TUNER_SETTINGS, TunerSettings, WindowTuner
 
 __all__ = ["replay_bag", "ReplayError"]
 
@@ -44,9 +44,12 @@ def _tuner_config(bag) -> dict:
         for k in ("apply_delay", "refine_steps"):
             if k in cfg["tuner"]:
                 cfg["tuner"][k] = int(cfg["tuner"][k])
-        # A session recorded before the consistency check existed ran without it: replay it so.
-        cfg["tuner"].setdefault("consistency_limit", 0.0)
-        cfg["tuner"]["refined_gains"] = bool(cfg["tuner"].get("refined_gains", 0.0))
+        # A session recorded before a trust check existed ran without it: replay it so.
+        for k, off in OFF_SETTINGS.items():
+            cfg["tuner"].setdefault(k, off)
+        for k in ("refined_gains", "probation"):
+            cfg["tuner"][k] = bool(cfg["tuner"][k])
+        cfg["intervals"] = values.get("intervals", "")
         cfg["checks"] = {k: float(values[k]) for k in CHECK_SETTINGS if k in values}
     except ValueError as e:
         raise ReplayError(f"/tuner/status carries a malformed setting: {e}") from e
@@ -92,10 +95,25 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
         if predictor.experiment != online_exp:
             raise ReplayError(f"--model {model} was trained on {predictor.experiment}; the session ran a model of "
                               f"{online_exp} ({online_model}): their windows are not comparable")
+    problems = list(bag.problems)
+    from .identification.intervals import IntervalCalibration, IntervalError, sidecar_path
+    calibration = None
+    if model and Path(model).resolve() != Path(online_model or "").resolve():
+        if sidecar_path(model).is_file():      # another model: its own calibration, if it has one
+            try:
+                calibration = IntervalCalibration.load(sidecar_path(model), model)
+            except IntervalError as e:
+                problems.append(f"replayed without intervals: {e}")
+    elif cfg.get("intervals"):                 # the online model: the calibration it ran with
+        try:
+            calibration = IntervalCalibration.load(cfg["intervals"], predictor.path)
+        except IntervalError as e:
+            problems.append(f"replayed without intervals, the online tuner had them: {e}")
     try:
         checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s, **cfg.get("checks", {}))
         tuner = WindowTuner(predictor, checks, hop=hop or cfg.get("hop", TunerSettings.hop),
-                            apply_mode=cfg.get("apply_mode", TunerSettings.apply_mode), **cfg.get("tuner", {}))
+                            apply_mode=cfg.get("apply_mode", TunerSettings.apply_mode), intervals=calibration,
+                            **cfg.get("tuner", {}))
     except ValueError as e:
         raise ReplayError(f"the recorded tuner settings are not usable: {e}") from e
     gains = bag.topics.get("/tuner/gains")
@@ -105,7 +123,6 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
         online = {int(s): (kp, ti, ap) for s, kp, ti, ap in zip(g["stamp_ns"], g["position.kp"], g["position.ti"],
                                                                 g["position.applied"])}
     theta = bag.topics.get("/plant/theta")
-    problems = list(bag.problems)
     truth = None
     if theta is not None and theta.count:
         th = theta.arrays()
@@ -137,7 +154,8 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
 
 def _row(res, online) -> dict:
     row = {"stamp_s": res.end_ns * 1e-9, "window_start_s": res.start_ns * 1e-9, "kp": res.kp, "ti": res.ti,
-           "rejected": res.reason, "applied": res.applied, "online_kp": None, "online_ti": None, "online_applied": None,
+           "rejected": res.reason, "kind": res.kind, "reverted": res.reverted, "decision": res.why,
+           "applied": res.applied, "online_kp": None, "online_ti": None, "online_applied": None,
            "plant_estimate": res.plant, "_span": (res.start_ns, res.end_ns)}
     if online is not None:
         row.update(online_kp=float(online[0]), online_ti=float(online[1]), online_applied=bool(online[2] == 1.0))

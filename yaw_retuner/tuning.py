@@ -10,6 +10,14 @@ With `merge_tolerance` > 0, an accepted window whose kp and Ti both agree with t
 window's own estimate within that relative tolerance publishes the geometric mean of the two (README:
 the measured trade-off; off by default).
 
+Trust (docs/trust.md): on models of the paper's twin each window's estimate is checked for consistency
+(the twin at the plant the gains imply must explain the window), gets calibrated 95 % intervals, and its
+gains are checked for phase margin and crossover on the identified plant before they may be applied. An
+applied gain set is on probation: the first window under it must be consistent, without oscillation, and
+must not contradict it beyond the intervals, or the last good gains are published again (a revert).
+`judge` holds every check that needs no history (`yaw-retuner predict --checks` calls it); `evaluate` adds
+the history (probation, merging, hysteresis).
+
 The tuner node and the bag replay both run this class, fed with the same (stamp, steer | yaw rate)
 halves in the same order, so a replay with the online model reproduces the online gains exactly.
 """
@@ -21,16 +29,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .core.rule import DEFAULT_SPEC
 from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, SpeedTrack, WindowChecks, check_estimate,
                           check_speed, check_window, relative_change, should_apply)
 
-__all__ = ["WindowResult", "WindowTuner", "TunerSettings", "APPLY_MODES", "TUNER_SETTINGS", "MIN_HOP"]
+__all__ = ["WindowResult", "WindowTuner", "TunerSettings", "Verdict", "APPLY_MODES", "TUNER_SETTINGS", "MIN_HOP",
+           "OFF_SETTINGS", "oscillation_share", "REVERT_KINDS"]
 
 APPLY_MODES = ("live", "log_only")
 MIN_HOP = 10          # samples between windows: below it the network runs nearly every sample (0.2 s at 50 Hz)
 # Besides hop, apply mode and the checks:
 TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay", "merge_tolerance", "consistency_limit",
-                  "refine_steps", "noise_std", "refined_gains")
+                  "refine_steps", "noise_std", "refined_gains", "max_interval", "friction_limit",
+                  "margin_tolerance_deg", "crossover_tolerance", "oscillation_limit", "probation")
+# The values that switch a trust check off: a session recorded before the check existed is replayed with them.
+OFF_SETTINGS = {"consistency_limit": 0.0, "refined_gains": False, "max_interval": 0.0, "friction_limit": 0.0,
+                "margin_tolerance_deg": 0.0, "oscillation_limit": 0.0, "probation": False}
+# Refusals of a window under gains on probation that revert them (besides a contradiction of their interval).
+REVERT_KINDS = ("consistency", "oscillation")
+GRAVITY = 9.81
 
 
 @dataclass(frozen=True)
@@ -54,6 +71,21 @@ class TunerSettings:
     # benchmarks/consistency.py) but worse on the demo's plausible drive (153 of 288 windows of constant plant
     # within 2 % over 32 seeds, against 218 for the network: benchmarks/demo_seeds.py).
     refined_gains: bool = False
+    # Refuse a window whose 95 % interval on kp or Ti is wider than this (relative half-width; 0: no check).
+    # 0.05 from benchmarks/trust.py: the widest of 2,000 fresh E2 windows is 3.1 %.
+    max_interval: float = 0.05
+    # Refuse a window whose fitted yaw rate needs vx·|r| above this share of μ̂ g (0: no check). Off for models
+    # of the twin: its linear tyres let E2's family reach 4.8 μg, so no share tells it from a car past its grip
+    # (there the consistency check refuses 99.7 %: docs/trust.md). Models trained on plausible driving: 0.9.
+    friction_limit: float = 0.0
+    # Before apply: the gains' phase margin on the identified plant within the spec's ± this [deg] (0: no
+    # check), and their crossover within this relative tolerance of the rule's.
+    margin_tolerance_deg: float = 3.0
+    crossover_tolerance: float = 0.10
+    # Refuse (and, on probation, revert) a window whose steer has more than this share of its power above
+    # half the crossover (0: no check): an oscillating loop. Fresh E2 windows reach 0.67 at most.
+    oscillation_limit: float = 0.8
+    probation: bool = True          # the first window under applied gains may revert them
 
     def __post_init__(self) -> None:
         if self.apply_mode not in APPLY_MODES:
@@ -66,6 +98,11 @@ class TunerSettings:
             raise ValueError(f"refine_steps must lie in [0, 10], got {self.refine_steps!r}")
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
             raise ValueError(f"noise_std must be finite and >= 0, got {self.noise_std!r}")
+        for name, hi in (("max_interval", 1.0), ("friction_limit", 10.0), ("margin_tolerance_deg", 90.0),
+                         ("crossover_tolerance", 1.0), ("oscillation_limit", 1.0)):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= hi):
+                raise ValueError(f"{name} must lie in [0, {hi:g}], got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -79,7 +116,33 @@ class WindowResult:
     apply_at_ns: int
     why: str                  # "applied", "within hysteresis", "log only" or "rejected: …"
     network_s: float
-    plant: dict | None = None  # the model's estimate of the plant (mu, mass_delta, …) where it makes one
+    plant: dict | None = None  # the model's estimate of the plant (mu, mass_delta, …, intervals) where it makes one
+    kind: str | None = None    # which check refused it: window, speed, bounds, consistency, interval, friction,
+    #                            margin, oscillation
+    reverted: bool = False     # kp, Ti are the last good gains, published again: the gains on probation failed
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What `judge` says of one window, without history."""
+
+    kp: float                  # the network's gains (NaN if it did not run), or R(Θ̂) with refined_gains
+    ti: float
+    reason: str | None
+    kind: str | None
+    plant: dict | None
+    network_s: float
+
+
+def oscillation_share(u: np.ndarray, crossover_hz: float, ts_s: float) -> float:
+    """Share of the steer's power (mean removed) at or above half the crossover frequency."""
+    u = np.asarray(u, float)
+    power = np.abs(np.fft.rfft(u - u.mean())) ** 2
+    total = power.sum()
+    if not total > 0:
+        return 0.0
+    f = np.fft.rfftfreq(len(u), ts_s)
+    return float(power[f >= 0.5 * crossover_hz].sum() / total)
 
 
 class WindowTuner:
@@ -89,9 +152,16 @@ class WindowTuner:
                  merge_tolerance: float = TunerSettings.merge_tolerance,
                  consistency_limit: float = TunerSettings.consistency_limit,
                  refine_steps: int = TunerSettings.refine_steps, noise_std: float = TunerSettings.noise_std,
-                 refined_gains: bool = TunerSettings.refined_gains) -> None:
+                 refined_gains: bool = TunerSettings.refined_gains, *, intervals=None,
+                 max_interval: float = TunerSettings.max_interval,
+                 friction_limit: float = TunerSettings.friction_limit,
+                 margin_tolerance_deg: float = TunerSettings.margin_tolerance_deg,
+                 crossover_tolerance: float = TunerSettings.crossover_tolerance,
+                 oscillation_limit: float = TunerSettings.oscillation_limit,
+                 probation: bool = TunerSettings.probation) -> None:
         TunerSettings(hop, apply_mode, hysteresis, bound_tolerance, apply_delay, merge_tolerance,   # checks them
-                      consistency_limit, refine_steps, noise_std, bool(refined_gains))
+                      consistency_limit, refine_steps, noise_std, bool(refined_gains), max_interval, friction_limit,
+                      margin_tolerance_deg, crossover_tolerance, oscillation_limit, bool(probation))
         if checks.window != predictor.window:
             raise ValueError(f"window {checks.window} differs from the model's {predictor.window}")
         self.predictor, self.checks = predictor, checks
@@ -100,6 +170,13 @@ class WindowTuner:
         self.merge_tolerance = float(merge_tolerance)
         self.consistency_limit, self.refine_steps = float(consistency_limit), int(refine_steps)
         self.noise_std, self.refined_gains = float(noise_std), bool(refined_gains)
+        self.max_interval, self.friction_limit = float(max_interval), float(friction_limit)
+        self.margin_tolerance_deg, self.crossover_tolerance = float(margin_tolerance_deg), float(crossover_tolerance)
+        self.oscillation_limit, self.probation = float(oscillation_limit), bool(probation)
+        self.intervals = intervals                            # an IntervalCalibration of this model, or None
+        rule = predictor.spec.get("rule") if isinstance(getattr(predictor, "spec", None), dict) else None
+        self.rule_crossover_hz = float((rule or {}).get("crossover_hz", DEFAULT_SPEC.crossover_hz))
+        self.rule_margin_deg = float((rule or {}).get("phase_margin_deg", DEFAULT_SPEC.phase_margin_deg))
         # The consistency check simulates the paper's twin: it applies to models of that family (E2).
         self.checks_consistency = getattr(predictor, "experiment", None) == "e2"
         self._inverse = None
@@ -114,9 +191,12 @@ class WindowTuner:
         self.speed_range = predictor.label_bounds.get("speed") if self.takes_speed else None
         self.trained_speed = getattr(predictor, "trained_speed", None)
         self.current: tuple[float, float] | None = None       # gains in force in the controller
+        self.good: tuple[float, float] | None = None          # the last gains that passed probation (or the first)
+        self.trial: dict | None = None                        # gains in force on probation: gains, widths, since
+        self._widths: dict[tuple[float, float], tuple[float, float]] = {}   # published gains → their intervals
         self._swap_ns: int | None = None                      # stamp of the last swap: older samples are not used
         self._pending_swaps: list[int] = []                   # swaps announced, no sample under them yet
-        self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0}
+        self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0, "reverted": 0}
 
     def settings(self) -> dict[str, float]:
         """What a replay needs besides hop and apply mode to make the same decisions (TUNER_SETTINGS and
@@ -151,9 +231,16 @@ class WindowTuner:
 
     def controller_changed(self, stamp_ns: int, gains: tuple[float, float]) -> None:
         """The gains in force changed from sample `stamp_ns` on (a /controller/gains message)."""
+        gains = (float(gains[0]), float(gains[1]))
         changed = self.current is not None and gains != self.current
+        if self.good is None:
+            self.good = gains                            # the gains the loop started with: the first good ones
         self.current = gains
         if changed:
+            # Any new gain set is on probation (the tuner's, an operator's, anyone's), unless it is the last
+            # good one coming back (a revert landing).
+            self.trial = None if gains == self.good else {
+                "gains": gains, "widths": self._widths.get(gains, (0.0, 0.0)), "since": int(stamp_ns)}
             # Dropped when the first sample under the new gains comes: a swap's message may overtake the last
             # samples under the old gains (the topics are not ordered among each other), and those may still
             # complete a window that ends before the swap.
@@ -163,65 +250,151 @@ class WindowTuner:
                 self._swap_ns = self._pending_swaps.pop(0)
                 self.buffer.drop_before(self._swap_ns)
 
-    def _consistency(self, u: np.ndarray, y: np.ndarray, kp: float, ti: float) -> tuple[dict, str | None]:
-        """The plant estimate (μ̂, ΔM̂, residual/σ) and the reason to refuse the window, if any."""
-        from .core.rule import tune
+    def _consistency(self, u: np.ndarray, y: np.ndarray, kp: float, ti: float) -> tuple[dict, str | None, str | None]:
+        """The plant estimate (μ̂, ΔM̂, residual/σ, intervals, margins) and the kind and reason to refuse, if any."""
+        from .core.analysis import twin_loop_margin
         from .identification.consistency import check_consistency
         sigma = self.noise_std or float(self.predictor.spec["noise_std"])
-        c = check_consistency(u, y, kp, ti, sigma, self._inverse, self.refine_steps)
-        g = tune(c.mu, c.mass_delta, self._inverse.params)
+        inv = self._inverse
+        c = check_consistency(u, y, kp, ti, sigma, inv, self.refine_steps)
         plant = {"mu": c.mu, "mass_delta": c.mass_delta, "residual_ratio": c.ratio, "kp_network": kp,
-                 "ti_network": ti, "kp_refined": float(g.kp), "ti_refined": float(g.ti)}
+                 "ti_network": ti}
         if c.ratio > self.consistency_limit:
-            return plant, (f"the twin at mu {c.mu:.3g}, mass_delta {c.mass_delta:.0f} kg leaves {c.ratio:.2f} sigma "
-                           f"of residual (limit {self.consistency_limit:g}): not a plant of the model's family")
-        return plant, None
+            return plant, "consistency", (
+                f"the twin at mu {c.mu:.3g}, mass_delta {c.mass_delta:.0f} kg leaves {c.ratio:.2f} sigma "
+                f"of residual (limit {self.consistency_limit:g}): not a plant of the model's family")
+        if self.refined_gains:
+            from .core.rule import tune
+            g = tune(c.mu, c.mass_delta, inv.params)
+            kp, ti = float(g.kp), float(g.ti)
+            plant.update(kp_refined=kp, ti_refined=ti)
+        if self.intervals is not None:
+            s_kp, s_ti = c.log_gain_std(inv)
+            kp_lo, kp_hi, w_kp = self.intervals.gain_interval("kp", kp, s_kp)
+            ti_lo, ti_hi, w_ti = self.intervals.gain_interval("ti", ti, s_ti)
+            mu_lo, mu_hi = self.intervals.plant_interval("mu", c.mu, math.sqrt(max(c.cov[0, 0], 0.0)))
+            dm_lo, dm_hi = self.intervals.plant_interval("mass_delta", c.mass_delta, math.sqrt(max(c.cov[1, 1], 0.0)))
+            plant.update(kp_low=kp_lo, kp_high=kp_hi, ti_low=ti_lo, ti_high=ti_hi, kp_halfwidth=w_kp,
+                         ti_halfwidth=w_ti, mu_low=mu_lo, mu_high=mu_hi, mass_delta_low=dm_lo, mass_delta_high=dm_hi)
+            if self.max_interval > 0 and max(w_kp, w_ti) > self.max_interval:
+                return plant, "interval", (f"the 95 % interval is +-{100 * w_kp:.1f} % on kp, +-{100 * w_ti:.1f} % "
+                                           f"on Ti (limit {100 * self.max_interval:g} %): the window says too little")
+        lateral = float(np.max(np.abs(c.fitted))) * inv.params.speed_mps / (max(c.mu, 1e-6) * GRAVITY)
+        plant["lateral_fraction"] = lateral
+        if self.friction_limit > 0 and lateral > self.friction_limit:
+            return plant, "friction", (f"vx|r| reaches {lateral:.2f} of mu g (limit {self.friction_limit:g}): past "
+                                       "the tyres' linear range")
+        if self.margin_tolerance_deg > 0:
+            pm, fc = twin_loop_margin(kp, ti, *inv.matrices(c.mu, c.mass_delta), inv.params.ts_s)
+            plant.update(phase_margin_deg=pm, crossover_hz=fc)
+            if not (abs(pm - self.rule_margin_deg) <= self.margin_tolerance_deg
+                    and abs(fc / self.rule_crossover_hz - 1) <= self.crossover_tolerance):
+                return plant, "margin", (
+                    f"on the identified plant the gains give {pm:.1f} deg at {fc:.2f} Hz, the spec "
+                    f"{self.rule_margin_deg:g} +- {self.margin_tolerance_deg:g} deg at {self.rule_crossover_hz:g} Hz "
+                    f"+- {100 * self.crossover_tolerance:g} %")
+        return plant, None, None
+
+    def judge(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray, speeds: np.ndarray | None = None) -> Verdict:
+        """Every check of one window that needs no history, in order; `speeds` per sample (NaN: not measured),
+        else the speeds this tuner received."""
+        network_s = 0.0
+        if self.oscillation_limit > 0 and np.all(np.isfinite(u)) and len(u) == self.checks.window:
+            share = oscillation_share(u, self.rule_crossover_hz, self.checks.ts_s)
+            if share > self.oscillation_limit:
+                return Verdict(math.nan, math.nan, f"{100 * share:.0f} % of the steer's power lies above "
+                               f"{0.5 * self.rule_crossover_hz:g} Hz (limit {100 * self.oscillation_limit:g} %): "
+                               "the loop oscillates", "oscillation", None, network_s)
+        reason = check_window(stamps, u, y, self.checks)
+        if reason is not None:
+            return Verdict(math.nan, math.nan, reason, "window", None, network_s)
+        measured = self.speeds.at(stamps) if speeds is None else np.asarray(speeds, float)
+        speed = None
+        if self.takes_speed:
+            speed, reason = check_speed(measured, self.checks,
+                                        None if self.speed_range is None else tuple(self.speed_range),
+                                        self.bound_tolerance)
+        elif self.trained_speed is not None and not np.all(np.isnan(measured)):
+            _, reason = check_speed(measured, self.checks, (self.trained_speed, self.trained_speed),
+                                    self.bound_tolerance)       # a speed is measured: it must be the model's
+        if reason is not None:
+            return Verdict(math.nan, math.nan, reason, "speed", None, network_s)
+        plant = None
+        t0 = time.perf_counter()
+        if self.takes_speed:
+            est = self.predictor.predict_plant(u, y, speed=speed)
+            kp_a, ti_a = est.pop("kp"), est.pop("ti")
+            plant = {k: float(v[0]) for k, v in est.items()} or None
+        else:
+            kp_a, ti_a = self.predictor.predict(u, y)
+        network_s = time.perf_counter() - t0
+        kp, ti = float(kp_a[0]), float(ti_a[0])
+        reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
+        if reason is not None:
+            return Verdict(kp, ti, reason, "bounds", plant, network_s)
+        if self.checks_consistency and self.consistency_limit > 0:
+            plant, kind, reason = self._consistency(u, y, kp, ti)
+            if reason is None and self.refined_gains:
+                kp, ti = plant["kp_refined"], plant["ti_refined"]
+            return Verdict(kp, ti, reason, kind, plant, network_s)
+        if plant and "mu" in plant and self.friction_limit > 0 and speed is not None:
+            lateral = float(np.max(np.abs(y))) * speed / (max(plant["mu"], 1e-6) * GRAVITY)
+            plant["lateral_fraction"] = lateral
+            if lateral > self.friction_limit:
+                return Verdict(kp, ti, f"vx|r| reaches {lateral:.2f} of the estimated mu g (limit "
+                               f"{self.friction_limit:g}): past the tyres' linear range", "friction", plant, network_s)
+        return Verdict(kp, ti, None, None, plant, network_s)
+
+    def _probation(self, v: Verdict) -> str | None:
+        """For a window under gains on probation: why to revert them, or None (then they pass, or, where the
+        window said nothing about them, stay on probation)."""
+        trial = self.trial
+        if v.kind in REVERT_KINDS:
+            return v.reason
+        if v.reason is not None:
+            return None                                  # the window says nothing (excitation, gaps, …): wait
+        self.trial = None
+        widths = (v.plant or {}).get("kp_halfwidth"), (v.plant or {}).get("ti_halfwidth")
+        if widths[0] is not None:
+            for name, new, old, w_new, w_old in (("kp", v.kp, trial["gains"][0], widths[0], trial["widths"][0]),
+                                                 ("Ti", v.ti, trial["gains"][1], widths[1], trial["widths"][1])):
+                if abs(math.log(new / old)) > w_new + w_old:
+                    return (f"the window under them estimates {name} {new:.4g}, outside the interval of the "
+                            f"applied {old:.4g} (+-{100 * (w_new + w_old):.1f} % together)")
+        self.good = trial["gains"]
+        return None
 
     def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
         self.counts["windows"] += 1
-        reason = check_window(stamps, u, y, self.checks)
-        kp = ti = math.nan
-        network_s = 0.0
-        speed = None
-        if reason is None and self.takes_speed:
-            speed, reason = check_speed(self.speeds.at(stamps), self.checks,
-                                        None if self.speed_range is None else tuple(self.speed_range),
-                                        self.bound_tolerance)
-        elif reason is None and self.trained_speed is not None:
-            measured = self.speeds.at(stamps)
-            if not np.all(np.isnan(measured)):          # a speed is measured: it must be the model's
-                _, reason = check_speed(measured, self.checks, (self.trained_speed, self.trained_speed),
-                                        self.bound_tolerance)
-        plant = None
-        if reason is None:
-            t0 = time.perf_counter()
-            if self.takes_speed:
-                est = self.predictor.predict_plant(u, y, speed=speed)
-                kp_a, ti_a = est.pop("kp"), est.pop("ti")
-                plant = {k: float(v[0]) for k, v in est.items()} or None
-            else:
-                kp_a, ti_a = self.predictor.predict(u, y)
-            network_s = time.perf_counter() - t0
-            kp, ti = float(kp_a[0]), float(ti_a[0])
-            reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
-            if reason is None and self.checks_consistency and self.consistency_limit > 0:
-                plant, reason = self._consistency(u, y, kp, ti)
-                if reason is None and self.refined_gains:
-                    kp, ti = plant["kp_refined"], plant["ti_refined"]
+        v = self.judge(stamps, u, y)
+        kp, ti, reason, plant = v.kp, v.ti, v.reason, v.plant
         end = int(stamps[-1])
         apply_at = end + self.apply_delay * round(self.checks.ts_s * 1e9)
+        if (self.probation and self.apply_mode == "live" and self.trial is not None and self.good is not None
+                and int(stamps[0]) >= self.trial["since"]):
+            cause = self._probation(v)
+            if cause is not None:
+                bad, self.trial, self._last = self.trial["gains"], None, None
+                self.counts["reverted"] += 1
+                self.counts["published"] += 1
+                self.counts["applied"] += 1
+                return WindowResult(int(stamps[0]), end, self.good[0], self.good[1], None, True, apply_at,
+                                    f"reverted kp {bad[0]:.4g}, Ti {bad[1]:.4g} to the last good gains: {cause}",
+                                    v.network_s, plant, v.kind, True)
         if reason is not None:
             self._last = None
             self.counts["rejected"] += 1
             return WindowResult(int(stamps[0]), end, kp, ti, reason, False, apply_at, f"rejected: {reason}",
-                                network_s, plant)
+                                v.network_s, plant, v.kind)
         own = (kp, ti)
         last, self._last = self._last, own
         if self.merge_tolerance > 0 and last is not None and relative_change(last, own) <= self.merge_tolerance:
             kp, ti = math.sqrt(kp * last[0]), math.sqrt(ti * last[1])
         apply = self.apply_mode == "live" and (self.current is None or
                                                should_apply(self.current, (kp, ti), self.hysteresis))
+        if apply and plant and "kp_halfwidth" in plant:
+            self._widths = {(kp, ti): (plant["kp_halfwidth"], plant["ti_halfwidth"])}
         self.counts["published"] += 1
         self.counts["applied"] += int(apply)
         why = "applied" if apply else ("log only" if self.apply_mode != "live" else "within hysteresis")
-        return WindowResult(int(stamps[0]), end, kp, ti, None, apply, apply_at, why, network_s, plant)
+        return WindowResult(int(stamps[0]), end, kp, ti, None, apply, apply_at, why, v.network_s, plant)

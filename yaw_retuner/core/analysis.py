@@ -7,15 +7,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from .car import TransferFunctions, twin_transfer_functions
 from .pi import pi_frequency_response
-from .vehicle import twin_polynomials
+from .vehicle import frequency_response, twin_polynomials
 
 __all__ = ["LoopMargins", "loop_margins", "loop_margins_tf", "closed_loop_poles", "closed_loop_poles_tf",
-           "twin_transfer_functions"]
+           "twin_transfer_functions", "twin_loop_margin"]
 
 
 @dataclass(frozen=True)
@@ -129,3 +130,42 @@ def loop_margins(kp, ti, a: np.ndarray, b: np.ndarray, ts_s: float, grid_points:
                           twin_transfer_functions(a, b, ts_s), grid_points)
     return LoopMargins(*(np.asarray(v).reshape(shape)[()] for v in
                          (res.phase_margin_deg, res.crossover_hz, res.stable, res.crossovers)))
+
+
+@lru_cache(maxsize=8)
+def _log_grid(ts_s: float, points: int) -> np.ndarray:
+    return np.log(np.geomspace(1e-3, math.pi / ts_s * (1 - 1e-9), points))
+
+
+def twin_loop_margin(kp: float, ti: float, a: np.ndarray, b: np.ndarray, ts_s: float, points: int = 128,
+                     iterations: int = 4) -> tuple[float, float]:
+    """(phase margin [deg], crossover [Hz]) of the PI on one two-state twin, at the crossover with the smallest
+    margin; (NaN, NaN) if |L| never crosses 1. The tuner's check before apply, so it is cheap: the loop of
+    `loop_margins` on a coarser grid, each crossing refined by regula falsi in log ω (Illinois), which on
+    these smooth curves meets `loop_margins` to ~1e-4 deg (test_analysis)."""
+
+    def log_mag(w):
+        return np.log(np.abs(pi_frequency_response(kp, ti, w, ts_s) * frequency_response(a, b, w, ts_s)))
+
+    x = _log_grid(float(ts_s), int(points))
+    f = log_mag(np.exp(x))
+    cross = np.flatnonzero(np.sign(f[:-1]) != np.sign(f[1:]))
+    if cross.size == 0:
+        return math.nan, math.nan
+    lo, hi, flo, fhi = x[cross], x[cross + 1], f[cross], f[cross + 1]
+    side = np.zeros(cross.size)
+    for _ in range(iterations):
+        mid = hi - fhi * (hi - lo) / (fhi - flo)
+        fm = log_mag(np.exp(mid))
+        left = np.sign(fm) == np.sign(flo)
+        # Illinois: halve the stale end's value when the same end stays twice
+        fhi = np.where(left & (side == 1), fhi / 2, fhi)
+        flo = np.where(~left & (side == -1), flo / 2, flo)
+        lo, flo = np.where(left, mid, lo), np.where(left, fm, flo)
+        hi, fhi = np.where(left, hi, mid), np.where(left, fhi, fm)
+        side = np.where(left, 1, -1)
+    w = np.exp(np.where(np.abs(flo) < np.abs(fhi), lo, hi))
+    pm = np.degrees(np.angle(pi_frequency_response(kp, ti, w, ts_s) * frequency_response(a, b, w, ts_s))) + 180.0
+    pm = np.where(pm > 180.0, pm - 360.0, pm)
+    k = int(np.argmin(np.abs(pm)))
+    return float(pm[k]), float(w[k] / (2 * math.pi))

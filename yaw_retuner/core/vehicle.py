@@ -15,7 +15,7 @@ import numpy as np
 
 __all__ = [
     "VehicleParams", "NOMINAL", "MU_RANGE", "MASS_DELTA_RANGE", "NOMINAL_MU", "NOMINAL_MASS_DELTA",
-    "validate_theta", "continuous_matrices", "discrete_matrices", "advance", "twin_polynomials",
+    "validate_theta", "continuous_matrices", "discrete_matrices", "TwinMatrices", "advance", "twin_polynomials",
     "frequency_response", "steady_state_gain", "Twin", "simulate_open_loop",
 ]
 
@@ -103,6 +103,31 @@ def discrete_matrices(mu, mass_delta, params: VehicleParams = NOMINAL, speed=Non
     return np.eye(2) + params.ts_s * ac, params.ts_s * bc
 
 
+class TwinMatrices:
+    """`discrete_matrices` at one speed, fast for a few Θ at a time (the tuner's per-window check).
+
+    Every entry of A and B is c0 + c1·μ + c2·μ/(m + ΔM) (the tyre forces scale with μ, the mass divides
+    the lateral ones); the coefficients are solved once from `discrete_matrices` itself at three plants,
+    so the model stays in one place. Equal to it to rounding (test_consistency).
+    """
+
+    def __init__(self, params: VehicleParams = NOMINAL) -> None:
+        self.params = params
+        mu, dm = np.array([1.0, 1.0, 0.5]), np.array([0.0, 1000.0, 0.0])
+        a, b = discrete_matrices(mu, dm, params)
+        basis = self._features(mu, dm)                                       # (3, 3)
+        flat = np.concatenate([a.reshape(3, 4), b], axis=1)                  # (3, 6)
+        self._coef = np.linalg.solve(basis, flat)                            # (3, 6)
+
+    def _features(self, mu: np.ndarray, mass_delta: np.ndarray) -> np.ndarray:
+        return np.stack([np.ones_like(mu), mu, mu / (self.params.mass_kg + mass_delta)], axis=-1)
+
+    def __call__(self, mu, mass_delta) -> tuple[np.ndarray, np.ndarray]:
+        mu, mass_delta = np.asarray(mu, float), np.asarray(mass_delta, float)
+        flat = self._features(mu, mass_delta) @ self._coef
+        return flat[..., :4].reshape(mu.shape + (2, 2)), flat[..., 4:]
+
+
 def advance(a: np.ndarray, b: np.ndarray, x: np.ndarray, u) -> np.ndarray:
     """x_{k+1} = A x_k + B u_k, element-wise over any leading batch shape (x: (..., 2), u: (...))."""
     x_next = np.empty(np.broadcast_shapes(x.shape, a.shape[:-1]))
@@ -121,8 +146,10 @@ def twin_polynomials(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarr
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     a11, a12, a21, a22 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 0], a[..., 1, 1]
     b1, b2 = b[..., 0], b[..., 1]
-    num = np.stack(np.broadcast_arrays(np.zeros_like(b2), b2, a21 * b1 - a11 * b2), axis=-1)
-    den = np.stack(np.broadcast_arrays(np.ones_like(a11), -(a11 + a22), a11 * a22 - a12 * a21), axis=-1)
+    shape = np.broadcast_shapes(a11.shape, b1.shape)
+    num, den = np.zeros(shape + (3,)), np.ones(shape + (3,))
+    num[..., 1], num[..., 2] = b2, a21 * b1 - a11 * b2
+    den[..., 1], den[..., 2] = -(a11 + a22), a11 * a22 - a12 * a21
     return num, den
 
 

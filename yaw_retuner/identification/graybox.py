@@ -14,8 +14,8 @@ from scipy.signal import lfilter
 
 from ..core.vehicle import NOMINAL, VehicleParams, discrete_matrices, twin_polynomials
 
-__all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "graybox_fit", "CarGrayBoxFit",
-           "CAR_THETA0", "car_graybox_fit"]
+__all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "output_errors", "graybox_fit",
+           "CarGrayBoxFit", "CAR_THETA0", "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
 _SCALE = np.array([0.1, 100.0])          # typical sizes of mu and mass_delta, for the optimiser
@@ -45,13 +45,40 @@ def output_error(u: np.ndarray, y: np.ndarray, mu: float, mass_delta: float, par
                  estimate_x0: bool = True, impulses: np.ndarray | None = None) -> np.ndarray:
     """y − ŷ(Θ): the twin's response to u, with the initial state fitted (variable projection: the free
     response, spanned by two solutions of the homogeneous difference equation, fitted linearly)."""
-    b, a = twin_transfer_function(mu, mass_delta, params)
-    r = y - lfilter(b, a, u)
-    if estimate_x0:
-        free = lfilter([1.0], a, unit_impulses(len(y)) if impulses is None else impulses, axis=1).T     # (N, 2)
-        coef, *_ = np.linalg.lstsq(free, r, rcond=None)
-        r = r - free @ coef
-    return r
+    return output_errors(u, y, np.array([mu], float), np.array([mass_delta], float), params, estimate_x0,
+                         impulses)[0]
+
+
+def output_errors(u: np.ndarray, y: np.ndarray, mu: np.ndarray, mass_delta: np.ndarray,
+                  params: VehicleParams = NOMINAL, estimate_x0: bool = True,
+                  impulses: np.ndarray | None = None, matrices=None) -> np.ndarray:
+    """`output_error` at K candidates Θ at once (K, N): the matrices of all in one call (`matrices`: a
+    `TwinMatrices` of `params`, faster), the free response fitted by its 2×2 normal equations (what makes
+    the tuner's check cheap enough to run on every window)."""
+    mu, mass_delta = np.asarray(mu, float), np.asarray(mass_delta, float)
+    num, den = twin_polynomials(*(matrices(mu, mass_delta) if matrices is not None
+                                  else discrete_matrices(mu, mass_delta, params)))
+    imp = unit_impulses(len(y)) if impulses is None and estimate_x0 else impulses
+    out = np.empty((len(num), len(y)))
+    for k in range(len(num)):
+        r = y - lfilter(num[k], den[k], u)
+        if estimate_x0:
+            f = np.empty((2, len(y)))                               # the free responses to imp's two impulses
+            f[0] = lfilter([1.0], den[k], imp[0])
+            if imp[1, 0] == 0 and imp[1, 1] == 1:                   # the second a shift of the first (LTI)
+                f[1, 0], f[1, 1:] = 0.0, f[0, :-1]
+            else:
+                f[1] = lfilter([1.0], den[k], imp[1])
+            g00, g01, g11 = f[0] @ f[0], f[0] @ f[1], f[1] @ f[1]
+            h0, h1 = f[0] @ r, f[1] @ r
+            det = g00 * g11 - g01 * g01
+            if det > 1e-12 * g00 * g11:
+                r = r - ((g11 * h0 - g01 * h1) / det) * f[0] - ((g00 * h1 - g01 * h0) / det) * f[1]
+            else:                                                    # degenerate basis: least squares
+                coef, *_ = np.linalg.lstsq(f.T, r, rcond=None)
+                r = r - f.T @ coef
+        out[k] = r
+    return out
 
 
 def graybox_fit(u: np.ndarray, y: np.ndarray, theta0: tuple[float, float] = THETA0,

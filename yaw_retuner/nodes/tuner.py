@@ -13,6 +13,7 @@ import os
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import TwistStamped
@@ -21,6 +22,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
 
 from ..core.plant_config import PlantConfig
+from ..identification.intervals import IntervalCalibration, IntervalError, sidecar_path
 from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
 from ..resources import shipped_model
@@ -30,7 +32,7 @@ from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_p
 from .fastcdr import imu_yaw_rate, named_vector_raw
 from .runner import StartupError, run_node
 
-GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")
+GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s", "reverted")
 _CHECK_PARAMS = ("min_steer_rms_deg", "min_steer_frequency_hz", "steer_limit_deg", "max_saturated_fraction",
                  "max_speed_change")
 
@@ -66,6 +68,23 @@ class Tuner(Node):
         refined_gains = bool_param(self, "refined_gains", d.refined_gains,
                                    "models of the twin: publish the rule's gains of the refined estimate, not the "
                                    "network's")
+        max_interval = float_param(self, "max_interval", d.max_interval, 0.0, 1.0,
+                                   "refuse a window whose 95 % interval on kp or Ti is wider than this (relative "
+                                   "half-width; 0: off)")
+        friction_limit = float_param(self, "friction_limit", d.friction_limit, 0.0, 10.0,
+                                     "refuse a window whose vx|r| exceeds this share of the estimated mu g (0: off)")
+        margin_tolerance_deg = float_param(self, "margin_tolerance_deg", d.margin_tolerance_deg, 0.0, 90.0,
+                                           "before apply: phase margin on the identified plant within the spec "
+                                           "+- this [deg] (0: no check)")
+        crossover_tolerance = float_param(self, "crossover_tolerance", d.crossover_tolerance, 0.0, 1.0,
+                                          "before apply: crossover within this relative tolerance of the rule's")
+        oscillation_limit = float_param(self, "oscillation_limit", d.oscillation_limit, 0.0, 1.0,
+                                        "refuse (on probation: revert) a window with more than this share of steer "
+                                        "power above half the crossover (0: off)")
+        probation = bool_param(self, "probation", d.probation,
+                               "the first window under new gains may revert them to the last good ones")
+        intervals = string_param(self, "intervals", "", "interval calibration file ('': the model's own "
+                                 "MODEL.intervals.json if it exists; 'none': no intervals)", read_only=True)
         float_param(self, "min_steer_rms_deg", math.degrees(c.min_steer_rms_rad), 0.0, 30.0,
                     "least steer rms of a window [deg]")
         float_param(self, "min_steer_frequency_hz", c.min_steer_frequency_hz, 0.0, 25.0,
@@ -82,9 +101,22 @@ class Tuner(Node):
                                        window=window, threads=min(threads, os.cpu_count() or 1))
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
+        self.intervals_path = ""
+        calibration = None
+        if intervals != "none":
+            cal_path = Path(intervals) if intervals else sidecar_path(self.predictor.path)
+            if intervals or cal_path.is_file():
+                try:
+                    calibration = IntervalCalibration.load(cal_path, self.predictor.path)
+                except IntervalError as e:
+                    raise StartupError(str(e)) from e
+                self.intervals_path = str(cal_path)
         checks = WindowChecks(window=window, ts_s=ts_s, **self._check_values({}))
         self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay,
-                                merge_tolerance, consistency_limit, refine_steps, noise_std, refined_gains)
+                                merge_tolerance, consistency_limit, refine_steps, noise_std, refined_gains,
+                                intervals=calibration, max_interval=max_interval, friction_limit=friction_limit,
+                                margin_tolerance_deg=margin_tolerance_deg, crossover_tolerance=crossover_tolerance,
+                                oscillation_limit=oscillation_limit, probation=probation)
         self.counts = self.core.counts
         self._settings_kv = self._settings()
         self.inference_s: list[float] = []      # network only, per window
@@ -162,11 +194,14 @@ class Tuner(Node):
             self._status(DiagnosticStatus.WARN, res.why, res.kp, res.ti)
         else:
             self.inference_s.append(res.network_s)
+            if res.reverted:
+                self.get_logger().warning(f"window ending {res.end_ns * 1e-9:.3f} s: {res.why}")
             self.pub_gains.publish(named_vector(res.end_ns, GAIN_NAMES, (
-                res.kp, res.ti, 1.0 if res.applied else 0.0, res.start_ns * 1e-9, res.apply_at_ns * 1e-9), "tuner"))
+                res.kp, res.ti, 1.0 if res.applied else 0.0, res.start_ns * 1e-9, res.apply_at_ns * 1e-9,
+                1.0 if res.reverted else 0.0), "tuner"))
             if res.plant:                    # μ̂ is the road-friction estimate
                 self.pub_plant.publish(named_vector(res.end_ns, tuple(res.plant), tuple(res.plant.values()), "tuner"))
-            self._status(DiagnosticStatus.OK, res.why, res.kp, res.ti)
+            self._status(DiagnosticStatus.WARN if res.reverted else DiagnosticStatus.OK, res.why, res.kp, res.ti)
         self.window_s.append(time.perf_counter() - t0)
 
     def _status(self, level: bytes, message: str, kp: float, ti: float) -> None:
@@ -175,7 +210,8 @@ class Tuner(Node):
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
         st.values += [KeyValue(key="kp", value=repr(kp)), KeyValue(key="ti", value=repr(ti)),
                       KeyValue(key="hop", value=str(self.core.hop)),
-                      KeyValue(key="apply_mode", value=self.core.apply_mode)]
+                      KeyValue(key="apply_mode", value=self.core.apply_mode),
+                      KeyValue(key="intervals", value=self.intervals_path)]
         st.values += self._settings_kv
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -1,0 +1,131 @@
+"""95 % intervals on a window's gains and plant estimate, calibrated by split conformal prediction.
+
+Each window gives a scale per quantity: for μ̂ and ΔM̂ the standard deviation that the consistency check's
+Gauss-Newton Jacobian implies (σ̂² (JᵀJ)⁻¹, σ̂ the residual's rms); for log kp and log Ti that deviation
+carried through the rule's gradient, floored by the network's own typical error c (the median |log error|
+on the calibration windows), s = sqrt(s_Θ² + c²). The network's error is mostly its own, not the noise's
+(0.6 % rms against a noise-limited 0.15 %), so the scale alone under-covers the well-excited windows and
+over-covers the others; the floor makes the coverage even across them (measured in docs/trust.md).
+
+The score of a calibration window is |error| / s; q is its ⌈(n + 1)·0.95⌉-th smallest value, and a fresh
+window's interval is estimate · exp(± q·s) for the gains (± q·s for μ and ΔM). On exchangeable windows
+(fresh windows of the same family) the coverage is then at least 95 % and at most 95 % + 1/(n + 1).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["IntervalCalibration", "IntervalError", "calibrate", "conformal_quantile", "sidecar_path",
+           "CALIBRATION_VERSION"]
+
+CALIBRATION_VERSION = 1
+GAINS = ("kp", "ti")
+PLANT = ("mu", "mass_delta")
+
+
+class IntervalError(ValueError):
+    """A calibration file that cannot be used (missing, malformed, of another model)."""
+
+
+def conformal_quantile(scores: np.ndarray, level: float) -> float:
+    """The ⌈(n + 1)·level⌉-th smallest score (split conformal); inf when n is too small for the level."""
+    s = np.sort(np.asarray(scores, float))
+    k = math.ceil((len(s) + 1) * level)
+    return float(s[k - 1]) if k <= len(s) else math.inf
+
+
+def sidecar_path(model: str | Path) -> Path:
+    """Where a model's calibration lives by default: models/e2_wavenet.pt → models/e2_wavenet.intervals.json."""
+    p = Path(model)
+    return p.with_name(p.stem + ".intervals.json")
+
+
+def _sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class IntervalCalibration:
+    level: float
+    q: dict            # quantity → conformal quantile of |error| / scale
+    floor: dict        # gain → c, the network's median |log error| (0 for μ, ΔM)
+    windows: int
+    model_sha256: str
+    source: str        # the calibration windows (file, or the dataset's spec)
+    version: int = CALIBRATION_VERSION
+
+    def gain_halfwidth(self, name: str, log_std: float) -> float:
+        """Half-width of the interval of log(gain): q·sqrt(s² + c²)."""
+        return self.q[name] * math.sqrt(log_std ** 2 + self.floor[name] ** 2)
+
+    def gain_interval(self, name: str, value: float, log_std: float) -> tuple[float, float, float]:
+        """(low, high, relative half-width) of a gain."""
+        w = self.gain_halfwidth(name, log_std)
+        return value * math.exp(-w), value * math.exp(w), w
+
+    def plant_interval(self, name: str, value: float, std: float) -> tuple[float, float]:
+        w = self.q[name] * std
+        return value - w, value + w
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        from ..files import atomic_write_text
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=1) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path, model: str | Path | None = None) -> "IntervalCalibration":
+        """Read a calibration; with `model`, refuse one made for another model file."""
+        try:
+            d = json.loads(Path(path).read_text())
+        except OSError as e:
+            raise IntervalError(f"cannot read the interval calibration {path}: {e.strerror or e}") from None
+        except json.JSONDecodeError as e:
+            raise IntervalError(f"{path} is not JSON: {e}") from None
+        try:
+            if d.get("version") != CALIBRATION_VERSION:
+                raise IntervalError(f"{path}: calibration version {d.get('version')!r}, this program reads "
+                                    f"{CALIBRATION_VERSION}")
+            cal = cls(level=float(d["level"]), q={k: float(d["q"][k]) for k in GAINS + PLANT},
+                      floor={k: float(d["floor"][k]) for k in GAINS}, windows=int(d["windows"]),
+                      model_sha256=str(d["model_sha256"]), source=str(d["source"]))
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            if isinstance(e, IntervalError):
+                raise
+            raise IntervalError(f"{path}: not an interval calibration ({type(e).__name__}: {e})") from None
+        if not all(math.isfinite(v) and v > 0 for v in cal.q.values()) or \
+                not all(math.isfinite(v) and v >= 0 for v in cal.floor.values()):
+            raise IntervalError(f"{path}: quantiles must be finite and > 0, floors finite and >= 0")
+        if model is not None and cal.model_sha256 != _sha256(model):
+            raise IntervalError(f"{path} was calibrated for another model than {model} (sha256 differs): "
+                                "run `yaw-retuner calibrate` for this one")
+        return cal
+
+
+def calibrate(estimates: dict, truth: dict, scales: dict, model: str | Path, source: str,
+              level: float = 0.95) -> IntervalCalibration:
+    """The calibration from windows' estimates, true values and scales (dicts of (M,) arrays keyed by
+    kp, ti, mu, mass_delta; the gains' scales are the log-gain deviations s_Θ)."""
+    if not 0.5 <= level < 1.0:
+        raise ValueError(f"level must lie in [0.5, 1), got {level!r}")
+    n = len(estimates["kp"])
+    if n < math.ceil(1 / (1 - level)):
+        raise ValueError(f"{n} windows are too few for a {level:.0%} interval (need at least "
+                         f"{math.ceil(1 / (1 - level))})")
+    q, floor = {}, {}
+    for g in GAINS:
+        err = np.abs(np.log(np.asarray(estimates[g], float) / np.asarray(truth[g], float)))
+        floor[g] = float(np.median(err))
+        q[g] = conformal_quantile(err / np.sqrt(np.asarray(scales[g], float) ** 2 + floor[g] ** 2), level)
+    for k in PLANT:
+        err = np.abs(np.asarray(estimates[k], float) - np.asarray(truth[k], float))
+        q[k] = conformal_quantile(err / np.asarray(scales[k], float), level)
+    return IntervalCalibration(level=float(level), q=q, floor=floor, windows=int(n), model_sha256=_sha256(model),
+                               source=source)
