@@ -372,9 +372,10 @@ class WindowTuner:
         apply_at = end + self.apply_delay * round(self.checks.ts_s * 1e9)
         if (self.probation and self.apply_mode == "live" and self.trial is not None and self.good is not None
                 and int(stamps[0]) >= self.trial["since"]):
+            bad = self.trial["gains"]
             cause = self._probation(v)
             if cause is not None:
-                bad, self.trial, self._last = self.trial["gains"], None, None
+                self.trial = self._last = None
                 self.counts["reverted"] += 1
                 self.counts["published"] += 1
                 self.counts["applied"] += 1

@@ -1,0 +1,158 @@
+"""Probation and revert: gains applied to the loop are tested by the first window under them, and the tuner
+publishes the last good gains again when that window contradicts them, is inconsistent, or oscillates.
+
+The node test injects, as a test hook, a gain set that is bad for the true plant (kp 0.75, Ti 0.06 s on μ 1,
+ΔM 0: 39° of phase margin where the spec is 80°; inside the controller's envelope, so it is applied) and
+checks that the very next window reverts it, that the revert is on /tuner/gains with its flag, and that the
+tracking recovers.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from yaw_retuner.core.analysis import twin_loop_margin
+from yaw_retuner.core.rule import tune
+from yaw_retuner.core.vehicle import discrete_matrices
+from yaw_retuner.core.window import WindowChecks
+from yaw_retuner.nodes.common import QOS_COMMAND, TOPICS, named_vector
+from yaw_retuner.nodes.graph import Graph, GraphConfig
+from yaw_retuner.nodes.tuner import GAIN_NAMES
+from yaw_retuner.tuning import Verdict, WindowTuner, oscillation_share
+
+from test_hardening_loop import _hostile
+
+BAD = (0.75, 0.06)
+INJECT_AT_S = 12.0
+
+
+class _Fixed:
+    """A stand-in model whose verdicts the test sets (the decision logic, not the network, is under test)."""
+
+    window, ts_s, experiment, takes_speed, trained_speed = 250, 0.02, "e1", False, None
+    label_bounds = {"kp": (0.01, 10.0), "ti": (0.001, 10.0)}
+    spec = {}
+    path = "fixed"
+
+    def __init__(self):
+        self.gains = (0.3, 0.1)
+
+    def predict(self, u, y):
+        return np.array([self.gains[0]]), np.array([self.gains[1]])
+
+
+def _window(tuner, t0_s, n=250):
+    rng = np.random.default_rng(int(t0_s * 10))
+    res = None
+    for k in range(n):
+        s = round((t0_s + k * 0.02) * 1e9)
+        tuner.add(s, "u", 0.03 * math.sin(0.2 * k) + 0.01 * rng.standard_normal())
+        res = tuner.add(s, "y", 0.01 * rng.standard_normal()) or res
+    return res
+
+
+def test_any_new_gain_set_is_on_probation_and_a_revert_publishes_the_last_good_one(monkeypatch):
+    model = _Fixed()
+    tuner = WindowTuner(model, WindowChecks(min_steer_frequency_hz=0.0), hysteresis=0.01)
+    tuner.controller_changed(0, (0.3, 0.1))                      # the loop's first gains: good
+    assert tuner.good == (0.3, 0.1) and tuner.trial is None
+    tuner.controller_changed(round(1e9), (0.6, 0.05))            # someone applied other gains
+    assert tuner.trial["gains"] == (0.6, 0.05)
+    verdicts = iter([Verdict(0.6, 0.05, "1 % of the steer's power ...", "oscillation", None, 0.0)])
+    monkeypatch.setattr(tuner, "judge", lambda *a, **k: next(verdicts))
+    res = _window(tuner, 1.0)
+    assert res.reverted and res.applied and (res.kp, res.ti) == (0.3, 0.1) and res.reason is None
+    assert res.why.startswith("reverted kp 0.6, Ti 0.05 to the last good gains") and tuner.counts["reverted"] == 1
+    tuner.controller_changed(round(7e9), (0.3, 0.1))             # the revert lands: nothing on probation
+    assert tuner.trial is None
+
+
+def test_a_window_that_says_nothing_keeps_the_probation_and_a_consistent_one_passes_it(monkeypatch):
+    tuner = WindowTuner(_Fixed(), WindowChecks(min_steer_frequency_hz=0.0))
+    tuner.controller_changed(0, (0.3, 0.1))
+    tuner.controller_changed(round(1e9), (0.33, 0.11))
+    plant = {"kp_halfwidth": 0.02, "ti_halfwidth": 0.02}
+    verdicts = iter([Verdict(math.nan, math.nan, "steer rms 0.1 deg below 0.5", "window", None, 0.0),
+                     Verdict(0.331, 0.1101, None, None, plant, 0.0)])
+    monkeypatch.setattr(tuner, "judge", lambda *a, **k: next(verdicts))
+    assert _window(tuner, 1.0).reason is not None and tuner.trial is not None     # low excitation: wait
+    res = _window(tuner, 6.0)
+    assert not res.reverted and tuner.trial is None and tuner.good == (0.33, 0.11)
+
+
+def test_an_estimate_outside_the_applied_gains_interval_reverts_them(monkeypatch):
+    tuner = WindowTuner(_Fixed(), WindowChecks(min_steer_frequency_hz=0.0))
+    tuner.controller_changed(0, (0.3, 0.1))
+    tuner.controller_changed(round(1e9), (0.6, 0.1))
+    plant = {"kp_halfwidth": 0.02, "ti_halfwidth": 0.02}
+    monkeypatch.setattr(tuner, "judge", lambda *a, **k: Verdict(0.31, 0.1, None, None, plant, 0.0))
+    res = _window(tuner, 1.0)
+    assert res.reverted and "estimates kp 0.31, outside the interval of the applied 0.6" in res.why
+    off = WindowTuner(_Fixed(), WindowChecks(min_steer_frequency_hz=0.0), probation=False)
+    off.controller_changed(0, (0.3, 0.1))
+    off.controller_changed(round(1e9), (0.6, 0.1))
+    monkeypatch.setattr(off, "judge", lambda *a, **k: Verdict(0.31, 0.1, None, None, plant, 0.0))
+    assert not _window(off, 1.0).reverted                          # probation off: no revert
+
+
+def test_the_oscillation_detector_fires_on_a_swinging_steer_and_not_on_driving():
+    k = np.arange(250)
+    assert oscillation_share(0.17 * (-1.0) ** k, 3.5, 0.02) > 0.99               # ±10° every sample
+    assert oscillation_share(0.03 * np.sin(2 * np.pi * 0.5 * k * 0.02), 3.5, 0.02) < 0.01
+    assert oscillation_share(np.zeros(250), 3.5, 0.02) == 0.0
+
+
+def test_the_injected_gains_are_bad_for_the_plant():
+    pm, _ = twin_loop_margin(*BAD, *discrete_matrices(1.0, 0.0), 0.02)
+    assert pm < 45.0                                                # the spec is 80°
+
+
+@pytest.fixture(scope="module")
+def injected():
+    cfg = GraphConfig(duration_s=30.0, reference={"profile": "random", "seed": 3, "amplitude_deg": 2.0,
+                                                  "frequency_hz": 1.0}, tuner={"apply_mode": "live"},
+                      log_level="warn")
+    with Graph(cfg) as g:
+        pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
+        # The test hook: a gain set as a tuner would publish it, applied at INJECT_AT_S.
+        pub.publish(named_vector(0, GAIN_NAMES, (*BAD, 1.0, 0.0, INJECT_AT_S, 0.0)))
+        g.run(wall_timeout_s=300)
+        out = {"arrays": g.nodes["monitor"].arrays(), "applied": list(g.nodes["controller"].applied),
+               "counts": dict(g.nodes["tuner"].counts)}
+    return out
+
+
+def test_the_bad_gains_are_reverted_within_one_window_and_the_revert_is_published(injected):
+    applied = [(t * 1e-9, kp, ti, src) for t, kp, ti, src in injected["applied"]]
+    at_bad = [t for t, kp, ti, _ in applied if (kp, ti) == BAD]
+    assert len(at_bad) == 1 and abs(at_bad[0] - INJECT_AT_S) < 0.05, applied
+    gains = injected["arrays"]["gains"]
+    flagged = np.flatnonzero(gains["reverted"] == 1.0)
+    assert injected["counts"]["reverted"] == 1 and len(flagged) == 1
+    i = flagged[0]
+    assert gains["window_start_s"][i] >= INJECT_AT_S                 # judged on a window under the bad gains
+    assert gains["stamp_ns"][i] * 1e-9 <= INJECT_AT_S + 250 * 0.02 + 0.1   # the first one: within one window
+    good = tune(1.0, 0.0)
+    assert gains["kp"][i] == pytest.approx(float(good.kp), rel=0.03)   # the last good gains (the tuner's own)
+    after = [(t, kp, ti) for t, kp, ti, _ in applied if t > INJECT_AT_S + 0.05]
+    assert after[-1][1:] == (gains["kp"][i], gains["ti"][i])         # and the controller runs them again
+
+
+def test_the_tracking_recovers_after_the_revert(injected):
+    a = injected["arrays"]
+    t = a["yaw_rate"]["stamp_ns"] * 1e-9
+    n = len(t)
+    e = a["reference"]["reference"][:n] - a["yaw_rate"]["yaw_rate"]
+    steer = a["steer"]["steer"][:n]
+    revert_s = a["gains"]["apply_at_s"][np.flatnonzero(a["gains"]["reverted"] == 1.0)[0]]
+
+    def rms(x, lo, hi):
+        sel = (t >= lo) & (t < hi)
+        return float(np.sqrt(np.mean(x[sel] ** 2)))
+
+    before, bad, after = rms(e, 6.0, INJECT_AT_S), rms(e, INJECT_AT_S + 0.5, revert_s), rms(e, revert_s + 1.0, 30.0)
+    assert after <= 1.3 * before, (before, bad, after)
+    # under the bad gains the steer works harder at high frequency; after the revert it calms down again
+    hf_bad = rms(np.diff(steer, prepend=steer[0]), INJECT_AT_S + 0.5, revert_s)
+    hf_after = rms(np.diff(steer, prepend=steer[0]), revert_s + 1.0, 30.0)
+    assert hf_after < hf_bad
