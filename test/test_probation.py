@@ -17,7 +17,7 @@ from yaw_retuner.core.vehicle import discrete_matrices
 from yaw_retuner.core.window import WindowChecks
 from yaw_retuner.nodes.common import QOS_COMMAND, TOPICS, named_vector
 from yaw_retuner.nodes.graph import Graph, GraphConfig
-from yaw_retuner.nodes.tuner import GAIN_NAMES
+from yaw_retuner.nodes.tuner import PUBLISHED_GAIN_NAMES
 from yaw_retuner.tuning import Verdict, WindowTuner, oscillation_share
 
 from test_hardening_loop import _hostile
@@ -115,7 +115,7 @@ def injected():
     with Graph(cfg) as g:
         pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         # The test hook: a gain set as a tuner would publish it, applied at INJECT_AT_S.
-        pub.publish(named_vector(0, GAIN_NAMES, (*BAD, 1.0, 0.0, INJECT_AT_S, 0.0)))
+        pub.publish(named_vector(0, PUBLISHED_GAIN_NAMES, (*BAD, 1.0, 0.0, INJECT_AT_S, 0.0)))
         g.run(wall_timeout_s=300)
         out = {"arrays": g.nodes["monitor"].arrays(), "applied": list(g.nodes["controller"].applied),
                "counts": dict(g.nodes["tuner"].counts)}

@@ -164,7 +164,7 @@ def cmd_demo(args) -> int:
     out = ensure_output_dir(args.out)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-    from .demo_report import human_summary, plot_run, summarise
+    from .demo_report import decision_row, human_summary, plot_run, summarise
     from .nodes.graph import Graph, GraphConfig
     from .nodes.runner import StartupError
 
@@ -194,6 +194,7 @@ def cmd_demo(args) -> int:
                                 "mode": args.mode, "executor": args.executor},
                      "wall_s": wall, "steps": steps, "steps_per_s": steps / wall if wall > 0 else None,
                      "controller_rejected_gains": g.nodes["controller"].rejected,
+                     "decisions": [decision_row(r) for r in tuner.decisions],
                      "bag": str(bag) if bag is not None else None}
             counts = dict(tuner.counts)
     except (StartupError, ValueError, TimeoutError) as e:

@@ -109,8 +109,41 @@ def summarise(arrays: dict, tuner_counts: dict | None = None, tolerance_pct: flo
     }
 
 
+def decision_row(res) -> dict:
+    """One tuner decision (a `tuning.WindowResult`) for summary.json: the window, what was decided and why,
+    the gains, and the plant estimate with its intervals where the model makes one."""
+    return {"stamp_s": res.end_ns * 1e-9, "window_start_s": res.start_ns * 1e-9, "decision": res.why,
+            "kind": res.kind, "kp": res.kp, "ti": res.ti, "applied": res.applied, "reverted": res.reverted,
+            "plant": res.plant}
+
+
+def _decision_line(d: dict) -> str:
+    p = d.get("plant") or {}
+    gains = "" if not math.isfinite(d["kp"]) else f"kp {d['kp']:.4f}"
+    if gains and "kp_low" in p:
+        gains += f" [{p['kp_low']:.4f}, {p['kp_high']:.4f}], Ti {d['ti']:.4f} [{p['ti_low']:.4f}, {p['ti_high']:.4f}] s"
+    elif gains:
+        gains += f", Ti {d['ti']:.4f} s"
+    est = ""
+    if "mu" in p:
+        est = f"mu {p['mu']:.3f}"
+        if "mu_low" in p:
+            est += f" [{p['mu_low']:.3f}, {p['mu_high']:.3f}]"
+        if "mass_delta" in p:
+            est += f", dM {p['mass_delta']:.0f}" + (f" [{p['mass_delta_low']:.0f}, {p['mass_delta_high']:.0f}]"
+                                                    if "mass_delta_low" in p else "") + " kg"
+        if "residual_ratio" in p:
+            est += f", residual {p['residual_ratio']:.2f} sigma"
+    parts = [x for x in (gains, est) if x]
+    return f"  {d['window_start_s']:6.2f}-{d['stamp_s']:6.2f} s  {d['decision']}" + (
+        f"\n                     {'; '.join(parts)}" if parts else "")
+
+
 def human_summary(summary: dict) -> str:
     lines = []
+    if summary.get("decisions"):
+        lines.append("every window the tuner judged (decision; gains with 95 % intervals; plant estimate):")
+        lines += [_decision_line(d) for d in summary["decisions"]]
     w = summary["windows"]
     lines.append(f"{len(w)} windows estimated, {sum(x['applied'] for x in w)} applied; tuner counts: "
                  + ", ".join(f"{k} {v}" for k, v in summary["tuner"].items()))

@@ -11,14 +11,14 @@ from sensor_msgs.msg import Imu, JointState
 
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, stamp_ns
 from .plant import THETA_NAMES
-from .tuner import GAIN_NAMES
+from .tuner import PUBLISHED_GAIN_NAMES
 
 COLUMNS = {
     "yaw_rate": ("stamp_ns", "yaw_rate"),
     "reference": ("stamp_ns", "reference"),
     "steer": ("stamp_ns", "steer"),
     "theta": ("stamp_ns",) + THETA_NAMES,
-    "gains": ("stamp_ns",) + GAIN_NAMES,
+    "gains": ("stamp_ns",) + PUBLISHED_GAIN_NAMES,
     "gains_applied": ("stamp_ns", "kp", "ti"),
 }
 _PER_SAMPLE = ("yaw_rate", "reference", "steer")     # topics a lock-step re-send can repeat

@@ -12,6 +12,7 @@ import math
 import os
 import sys
 import time
+from collections import deque
 from dataclasses import replace
 from pathlib import Path
 
@@ -32,7 +33,8 @@ from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_p
 from .fastcdr import imu_yaw_rate, named_vector_raw
 from .runner import StartupError, run_node
 
-GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s", "reverted")
+GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")     # what the controller reads
+PUBLISHED_GAIN_NAMES = GAIN_NAMES + ("reverted",)                        # 1: the last good gains again
 _CHECK_PARAMS = ("min_steer_rms_deg", "min_steer_frequency_hz", "steer_limit_deg", "max_saturated_fraction",
                  "max_speed_change")
 
@@ -119,6 +121,7 @@ class Tuner(Node):
                                 oscillation_limit=oscillation_limit, probation=probation)
         self.counts = self.core.counts
         self._settings_kv = self._settings()
+        self.decisions: deque = deque(maxlen=10_000)   # every window's WindowResult, newest last (demo summary)
         self.inference_s: list[float] = []      # network only, per window
         self.window_s: list[float] = []         # checks + network + publishing, per window
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains"], QOS_COMMAND)
@@ -189,6 +192,7 @@ class Tuner(Node):
         res = self.core.add(stamp, name, value)
         if res is None:
             return
+        self.decisions.append(res)
         if res.reason is not None:
             self.get_logger().warning(f"window ending {res.end_ns * 1e-9:.3f} s rejected: {res.reason}")
             self._status(DiagnosticStatus.WARN, res.why, res.kp, res.ti)
@@ -196,7 +200,7 @@ class Tuner(Node):
             self.inference_s.append(res.network_s)
             if res.reverted:
                 self.get_logger().warning(f"window ending {res.end_ns * 1e-9:.3f} s: {res.why}")
-            self.pub_gains.publish(named_vector(res.end_ns, GAIN_NAMES, (
+            self.pub_gains.publish(named_vector(res.end_ns, PUBLISHED_GAIN_NAMES, (
                 res.kp, res.ti, 1.0 if res.applied else 0.0, res.start_ns * 1e-9, res.apply_at_ns * 1e-9,
                 1.0 if res.reverted else 0.0), "tuner"))
             if res.plant:                    # μ̂ is the road-friction estimate

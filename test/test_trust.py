@@ -1,0 +1,127 @@
+"""The trust layer's parts: conformal intervals and their calibration file, the fast margin check against
+python-control, and `predict --checks` / `calibrate` deciding with the tuner's own code."""
+import json
+import math
+
+import control
+import numpy as np
+import pytest
+
+from yaw_retuner.cli import main as cli
+from yaw_retuner.core.analysis import twin_loop_margin
+from yaw_retuner.core.datasets import load_npz
+from yaw_retuner.core.rule import tune
+from yaw_retuner.core.vehicle import NOMINAL, discrete_matrices
+from yaw_retuner.core.window import WindowChecks
+from yaw_retuner.identification.intervals import (IntervalCalibration, IntervalError, calibrate,
+                                                  conformal_quantile, sidecar_path)
+from yaw_retuner.learning.predictor import Predictor
+from yaw_retuner.resources import shipped_model
+from yaw_retuner.tuning import WindowTuner
+
+MODEL = shipped_model()
+
+
+def test_the_conformal_quantile_is_the_ceil_n_plus_1_level_th_score():
+    assert conformal_quantile(np.arange(1.0, 20.0), 0.95) == 19.0          # ⌈20 · 0.95⌉ = 19th of 19
+    assert conformal_quantile(np.arange(1.0, 40.0), 0.95) == 38.0          # ⌈40 · 0.95⌉ = 38th of 39
+    assert conformal_quantile(np.arange(1.0, 10.0), 0.95) == math.inf      # too few for 95 %
+
+
+def test_a_calibration_covers_fresh_windows_of_the_same_kind(tmp_path):
+    rng = np.random.default_rng(4)
+
+    def draw(n):
+        s = rng.uniform(0.001, 0.02, n)                # per-window scale of log kp
+        truth = {"kp": np.full(n, 0.3), "ti": np.full(n, 0.1), "mu": np.full(n, 0.7), "mass_delta": np.full(n, 100.)}
+        est = {"kp": 0.3 * np.exp(rng.standard_normal(n) * np.sqrt(s ** 2 + 0.005 ** 2)),
+               "ti": 0.1 * np.exp(rng.standard_normal(n) * 0.01), "mu": 0.7 + s * rng.standard_normal(n),
+               "mass_delta": 100 + 5 * rng.standard_normal(n)}
+        return est, truth, {"kp": s, "ti": np.full(n, 0.001), "mu": s, "mass_delta": np.full(n, 5.0)}
+
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"weights")
+    cal = calibrate(*draw(4000), model, "synthetic")
+    est, truth, scales = draw(4000)
+    for name in ("kp", "ti"):
+        lo, hi, _ = np.vectorize(lambda v, s: cal.gain_interval(name, v, s))(est[name], scales[name])
+        assert 0.93 <= np.mean((truth[name] >= lo) & (truth[name] <= hi)) <= 0.97
+    lo, hi = cal.plant_interval("mu", est["mu"], scales["mu"])
+    assert 0.93 <= np.mean((truth["mu"] >= lo) & (truth["mu"] <= hi)) <= 0.97
+    cal.save(tmp_path / "c.json")
+    assert IntervalCalibration.load(tmp_path / "c.json", model) == cal
+    with pytest.raises(ValueError, match="too few"):
+        calibrate(*[{k: v[:10] for k, v in d.items()} for d in draw(10)], model, "x")
+
+
+def test_a_broken_or_foreign_calibration_is_refused_with_its_name(tmp_path):
+    with pytest.raises(IntervalError, match="cannot read the interval calibration .*nope.json"):
+        IntervalCalibration.load(tmp_path / "nope.json")
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(IntervalError, match="bad.json is not JSON"):
+        IntervalCalibration.load(tmp_path / "bad.json")
+    shipped = json.loads(sidecar_path(MODEL).read_text())
+    (tmp_path / "old.json").write_text(json.dumps({**shipped, "version": 0}))
+    with pytest.raises(IntervalError, match="calibration version 0"):
+        IntervalCalibration.load(tmp_path / "old.json")
+    (tmp_path / "neg.json").write_text(json.dumps({**shipped, "q": {**shipped["q"], "kp": -1}}))
+    with pytest.raises(IntervalError, match="finite and > 0"):
+        IntervalCalibration.load(tmp_path / "neg.json")
+    with pytest.raises(IntervalError, match="calibrated for another model"):
+        IntervalCalibration.load(sidecar_path(MODEL), shipped_model("e2_cnn.pt"))
+
+
+@pytest.mark.parametrize("mu, md, fk, ft", [(0.7, 150, 1, 1), (0.3, 0, 1.5, 0.7), (1.1, 300, 3, 0.5),
+                                            (0.5, 50, 0.5, 2)])
+def test_the_fast_margin_check_equals_python_control(mu, md, fk, ft):
+    a, b = discrete_matrices(mu, md)
+    g = tune(mu, md)
+    kp, ti = float(g.kp) * fk, float(g.ti) * ft
+    pm, fc = twin_loop_margin(kp, ti, a, b, NOMINAL.ts_s)
+    ts = NOMINAL.ts_s
+    plant = control.ss(a, b.reshape(2, 1), [[0.0, 1.0]], [[0.0]], ts)
+    pi = control.tf([kp * (1 + ts / (2 * ti)), kp * (ts / (2 * ti) - 1)], [1.0, -1.0], ts)
+    _, pm_c, _, wc = control.margin(control.series(pi, plant))
+    assert pm == pytest.approx(pm_c, abs=1e-3) and fc == pytest.approx(wc / (2 * math.pi), rel=1e-4)
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory):
+    path = tmp_path_factory.mktemp("trust") / "e2.npz"
+    assert cli(["dataset", "--experiment", "e2", "--scenarios", "120", "--seed", "31337", "--out", str(path)]) == 0
+    return path
+
+
+def test_predict_checks_decides_with_the_tuners_code(fresh, tmp_path, capsys):
+    out = tmp_path / "judged.npz"
+    assert cli(["predict", "--model", str(MODEL), "--windows", str(fresh), "--out", str(out), "--checks"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    res, _ = load_npz(out)
+    assert summary["accepted"] == int(res["accepted"].sum()) >= 100
+    d, _ = load_npz(fresh)
+    p = Predictor(MODEL, experiment="e2", threads=1)
+    from yaw_retuner.identification.intervals import IntervalCalibration as Cal
+    tuner = WindowTuner(p, WindowChecks(), apply_mode="log_only", intervals=Cal.load(sidecar_path(MODEL), MODEL))
+    stamps = np.arange(250, dtype=np.int64) * 20_000_000
+    for i in range(0, 120, 7):
+        v = tuner.judge(stamps, d["u"][i], d["y"][i])
+        assert bool(res["accepted"][i]) == (v.reason is None) and res["reason"][i] == (v.reason or "")
+        if v.reason is None:
+            assert res["kp_low"][i] == v.plant["kp_low"] and res["mu"][i] == v.plant["mu"]
+    ok = res["accepted"]
+    inside = (d["kp"][ok] >= res["kp_low"][ok]) & (d["kp"][ok] <= res["kp_high"][ok])
+    assert inside.mean() >= 0.88                         # 95 % nominal; ~110 windows
+    assert np.all(res["phase_margin_deg"][ok] > 77)
+
+
+def test_calibrate_writes_what_the_tuner_loads_and_refuses_an_open_loop_model(fresh, tmp_path, capsys):
+    out = tmp_path / "c.json"
+    assert cli(["calibrate", "--model", str(MODEL), "--windows", str(fresh), "--out", str(out)]) == 0
+    cal = IntervalCalibration.load(out, MODEL)
+    assert cal.windows >= 100 and "seed 31337" in cal.source
+    assert cli(["calibrate", "--model", str(MODEL), "--windows", str(fresh), "--out", str(out)]) == 2   # exists
+    assert cli(["calibrate", "--model", str(shipped_model("e1_wavenet.pt")), "--windows", str(fresh),
+                "--out", str(tmp_path / "d.json")]) == 2
+    assert cli(["calibrate", "--model", str(MODEL), "--windows", str(fresh), "--out", str(tmp_path / "e.json"),
+                "--level", "1.5"]) == 2
+    assert "expected e2" in capsys.readouterr().err
