@@ -125,3 +125,10 @@ def test_calibrate_writes_what_the_tuner_loads_and_refuses_an_open_loop_model(fr
     assert cli(["calibrate", "--model", str(MODEL), "--windows", str(fresh), "--out", str(tmp_path / "e.json"),
                 "--level", "1.5"]) == 2
     assert "expected e2" in capsys.readouterr().err
+
+
+def test_the_scalar_pi_response_equals_the_array_one():
+    from yaw_retuner.core.pi import pi_frequency_response, pi_frequency_response_scalar
+    w = np.geomspace(0.01, 150.0, 9)
+    np.testing.assert_allclose([pi_frequency_response_scalar(0.3, 0.11, v, 0.02) for v in w],
+                               pi_frequency_response(0.3, 0.11, w, 0.02), rtol=1e-14)

@@ -5,6 +5,7 @@ checked against python-control in the tests. Vectorised over a batch of plants a
 """
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -12,8 +13,8 @@ from functools import lru_cache
 import numpy as np
 
 from .car import TransferFunctions, twin_transfer_functions
-from .pi import pi_frequency_response
-from .vehicle import frequency_response, twin_polynomials
+from .pi import pi_frequency_response, pi_frequency_response_scalar
+from .vehicle import twin_polynomials
 
 __all__ = ["LoopMargins", "loop_margins", "loop_margins_tf", "closed_loop_poles", "closed_loop_poles_tf",
            "twin_transfer_functions", "twin_loop_margin"]
@@ -138,34 +139,45 @@ def _log_grid(ts_s: float, points: int) -> np.ndarray:
 
 
 def twin_loop_margin(kp: float, ti: float, a: np.ndarray, b: np.ndarray, ts_s: float, points: int = 128,
-                     iterations: int = 4) -> tuple[float, float]:
+                     iterations: int = 30) -> tuple[float, float]:
     """(phase margin [deg], crossover [Hz]) of the PI on one two-state twin, at the crossover with the smallest
     margin; (NaN, NaN) if |L| never crosses 1. The tuner's check before apply, so it is cheap: the loop of
-    `loop_margins` on a coarser grid, each crossing refined by regula falsi in log ω (Illinois), which on
-    these smooth curves meets `loop_margins` to ~1e-4 deg (test_analysis)."""
-
-    def log_mag(w):
-        return np.log(np.abs(pi_frequency_response(kp, ti, w, ts_s) * frequency_response(a, b, w, ts_s)))
-
+    `loop_margins` on a coarser grid (NumPy), each crossing refined by regula falsi (Illinois) in log ω in plain
+    floats; it meets python-control's margins to 1e-3 deg (test_trust)."""
+    (_, n1, n0), (_, d1, d0) = (tuple(float(v) for v in c) for c in twin_polynomials(a, b))
     x = _log_grid(float(ts_s), int(points))
-    f = log_mag(np.exp(x))
-    cross = np.flatnonzero(np.sign(f[:-1]) != np.sign(f[1:]))
-    if cross.size == 0:
-        return math.nan, math.nan
-    lo, hi, flo, fhi = x[cross], x[cross + 1], f[cross], f[cross + 1]
-    side = np.zeros(cross.size)
-    for _ in range(iterations):
-        mid = hi - fhi * (hi - lo) / (fhi - flo)
-        fm = log_mag(np.exp(mid))
-        left = np.sign(fm) == np.sign(flo)
-        # Illinois: halve the stale end's value when the same end stays twice
-        fhi = np.where(left & (side == 1), fhi / 2, fhi)
-        flo = np.where(~left & (side == -1), flo / 2, flo)
-        lo, flo = np.where(left, mid, lo), np.where(left, fm, flo)
-        hi, fhi = np.where(left, hi, mid), np.where(left, fhi, fm)
-        side = np.where(left, 1, -1)
-    w = np.exp(np.where(np.abs(flo) < np.abs(fhi), lo, hi))
-    pm = np.degrees(np.angle(pi_frequency_response(kp, ti, w, ts_s) * frequency_response(a, b, w, ts_s))) + 180.0
-    pm = np.where(pm > 180.0, pm - 360.0, pm)
-    k = int(np.argmin(np.abs(pm)))
-    return float(pm[k]), float(w[k] / (2 * math.pi))
+    w = np.exp(x)
+    z = np.exp(1j * w * ts_s)
+    f = np.log(np.abs(pi_frequency_response(kp, ti, w, ts_s) * (n1 * z + n0) / ((z + d1) * z + d0)))
+
+    def loop(omega: float) -> complex:       # the same C · N/D at one ω
+        zz = cmath.exp(1j * omega * ts_s)
+        return pi_frequency_response_scalar(kp, ti, omega, ts_s) * (n1 * zz + n0) / ((zz + d1) * zz + d0)
+
+    best = (math.nan, math.nan)
+    for c in np.flatnonzero(np.sign(f[:-1]) != np.sign(f[1:])):
+        lo, hi, flo, fhi = float(x[c]), float(x[c + 1]), float(f[c]), float(f[c + 1])
+        side = 0
+        for _ in range(iterations):
+            if hi - lo < 1e-12:
+                break
+            mid = hi - fhi * (hi - lo) / (fhi - flo)
+            fm = math.log(abs(loop(math.exp(mid))))
+            if (fm > 0) == (flo > 0):
+                lo, flo = mid, fm
+                if side == 1:
+                    fhi /= 2          # Illinois: the end that stays twice has its value halved
+                side = 1
+            else:
+                hi, fhi = mid, fm
+                if side == -1:
+                    flo /= 2
+                side = -1
+            if fm == 0.0:
+                break
+        omega = math.exp(lo if abs(flo) < abs(fhi) else hi)
+        pm = math.degrees(cmath.phase(loop(omega))) + 180.0
+        pm = pm - 360.0 if pm > 180.0 else pm
+        if math.isnan(best[0]) or abs(pm) < abs(best[0]):
+            best = (pm, omega / (2 * math.pi))
+    return best
