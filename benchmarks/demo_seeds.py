@@ -43,12 +43,26 @@ def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, late
     with Graph(cfg) as g:
         g.run(wall_timeout_s=300)
         s = summarise(g.nodes["monitor"].arrays(), dict(g.nodes["tuner"].counts))
+        decisions = {r.end_ns: r for r in g.nodes["tuner"].decisions}
+    covered = {"kp": 0, "ti": 0, "of": 0}          # R(Θ true) inside the published 95 % intervals, constant Θ
+    for w in s["windows"]:
+        r = decisions.get(round(w["stamp_s"] * 1e9))
+        if w["theta_constant"] and r is not None and r.plant and "kp_low" in r.plant:
+            covered["of"] += 1
+            for k in ("kp", "ti"):
+                covered[k] += int(r.plant[f"{k}_low"] <= w[f"{k}_rule"] <= r.plant[f"{k}_high"])
+    # (kp half-width, Ti half-width, |kp error|, |Ti error|) [%] of every estimate of constant Θ
+    widths = [(100 * r.plant["kp_halfwidth"], 100 * r.plant["ti_halfwidth"], abs(w["kp_error_pct"]),
+               abs(w["ti_error_pct"])) for w in s["windows"]
+              if w["theta_constant"] and (r := decisions.get(round(w["stamp_s"] * 1e9))) is not None
+              and r.plant and "kp_halfwidth" in r.plant]
     firsts = [max(abs(c["first_window"]["kp_error_pct"]), abs(c["first_window"]["ti_error_pct"]))
               if c["first_window"] else None for c in s["changes"]]
     margins = [c["first_window"]["phase_margin_deg"] if c["first_window"] else None for c in s["changes"]]
     return {"seed": seed, "first_window_max_error_pct": firsts, "first_window_phase_margin_deg": margins,
             "steady_within": s["windows_theta_constant_within_tolerance"], "steady": s["windows_theta_constant"],
             "rejected": s["tuner"].get("rejected", 0), "windows": s["tuner"].get("windows", 0),
+            "reverted": s["tuner"].get("reverted", 0), "covered": covered, "widths_and_errors_pct": widths,
             "peak_lateral_accel_mu_g": s["peak_lateral_accel_mu_g_max"]}
 
 
@@ -61,6 +75,8 @@ def main() -> None:
     ap.add_argument("--merge-tolerance", type=float, help="the tuner's merge_tolerance (default: the node's)")
     ap.add_argument("--max-lateral-accel", type=float, default=0.4,
                     help="the driver's share of μg, as the demo's flag (default 0.4; 0: the old unlimited driving)")
+    ap.add_argument("--tuner", nargs="*", default=[], metavar="NAME=VALUE",
+                    help="tuner parameters (floats), e.g. max_interval=0")
     ap.add_argument("--json", help="also write the result to this file")
     args = ap.parse_args()
     import torch
@@ -68,6 +84,7 @@ def main() -> None:
     out = {}
     for bw in args.bandwidths:
         tuner = {} if args.merge_tolerance is None else {"merge_tolerance": args.merge_tolerance}
+        tuner.update({k: float(v) for k, v in (a.split("=", 1) for a in args.tuner)})
         runs = [one(s, bw, args.model, tuner, args.max_lateral_accel, args.scenario) for s in range(args.seeds)]
         firsts = np.array([r["first_window_max_error_pct"] for r in runs], dtype=float)   # (seeds, changes)
         margins = np.array([r["first_window_phase_margin_deg"] for r in runs], dtype=float)
@@ -85,6 +102,10 @@ def main() -> None:
             "first_window_max_error_pct_median": np.median(firsts, axis=0).round(2).tolist(),
             "steady_windows_within_2pct": f"{sum(r['steady_within'] for r in runs)}/{sum(r['steady'] for r in runs)}",
             "windows_rejected_by_the_tuner": f"{sum(r['rejected'] for r in runs)}/{sum(r['windows'] for r in runs)}",
+            "reverts": sum(r["reverted"] for r in runs),
+            "steady_windows_rule_inside_interval": {
+                k: f"{sum(r['covered'][k] for r in runs)}/{sum(r['covered']['of'] for r in runs)}"
+                for k in ("kp", "ti")},
             "peak_lateral_accel_mu_g_max": max(r["peak_lateral_accel_mu_g"] for r in runs),
             "max_lateral_accel": args.max_lateral_accel, "runs": runs}
     print(json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "runs"} for k, v in out.items()}, indent=1))

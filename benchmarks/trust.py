@@ -91,6 +91,20 @@ def main() -> None:
     m = loop_margins(kp, ti, *discrete_matrices(d["mu"][acc], d["mass_delta"][acc]), 0.02)
     fam["accepted_worst_pm_deg"] = float(np.nanmin(m.phase_margin_deg))
     out["in_family"] = fam
+    # The excitation check's frequency floor switched off: do the intervals take its place?
+    from dataclasses import replace
+    loose = trust_tuner(p, model, "")
+    loose.checks = replace(loose.checks, min_steer_frequency_hz=0.0)
+    vl = _judge(loose, d["u"], d["y"])
+    okl = np.array([v.reason is None for v in vl])
+    accl = np.flatnonzero(okl)
+    kpl = np.array([vl[i].kp for i in accl])
+    inside = [(d["kp"][i] >= vl[i].plant["kp_low"]) & (d["kp"][i] <= vl[i].plant["kp_high"]) for i in accl] \
+        if tuner.intervals is not None else []
+    out["in_family_without_frequency_floor"] = {
+        "accepted_share": float(okl.mean()), "refused_by": _kinds(vl),
+        "kp_interval_coverage": float(np.mean(inside)) if len(inside) else None,
+        "kp_rms_pct": float(100 * np.sqrt(np.mean((kpl / d["kp"][accl] - 1) ** 2)))}
 
     cases = {"actuator lag 60 ms": E3Spec(speed_range=(20.0, 20.0), pacejka_fraction=0.0,
                                           actuator_lag_range=(0.06, 0.06), sensor_delays=(0,)),

@@ -98,3 +98,16 @@ def test_the_tuner_refuses_the_lagged_car_and_publishes_the_twins_estimate_other
     assert sum("not a plant of the model's family" in (r.reason or "") for r in bad) >= 4
     off = _feed(WindowTuner(p, checks, consistency_limit=0.0), lagged["u"][0], lagged["y"][0])
     assert "family" not in (off.reason or "")     # 0 switches the check off
+
+
+@pytest.mark.parametrize("mu, md", [(0.7, 150.0), (0.3, 300.0), (1.1, 0.0), (0.05, 2000.0), (3.0, 0.0)])
+def test_the_fast_twin_matrices_and_batched_residuals_equal_the_plain_ones(family, mu, md):
+    from yaw_retuner.core.vehicle import TwinMatrices, discrete_matrices
+    from yaw_retuner.identification.graybox import output_errors
+    a, b = discrete_matrices(np.array([mu]), np.array([md]))
+    a2, b2 = TwinMatrices()(np.array([mu]), np.array([md]))
+    np.testing.assert_allclose(a2, a, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(b2, b, rtol=1e-12, atol=1e-15)
+    u, y = family["u"][0], family["y"][0]
+    both = output_errors(u, y, np.array([mu, 0.7]), np.array([md, 150.0]), matrices=TwinMatrices())
+    np.testing.assert_allclose(both[0], output_error(u, y, mu, md), rtol=0, atol=1e-12)

@@ -108,17 +108,19 @@ def test_the_injected_gains_are_bad_for_the_plant():
 
 
 @pytest.fixture(scope="module")
-def injected():
+def injected(tmp_path_factory):
+    bag = tmp_path_factory.mktemp("probation") / "bag"
     cfg = GraphConfig(duration_s=30.0, reference={"profile": "random", "seed": 3, "amplitude_deg": 2.0,
                                                   "frequency_hz": 1.0}, tuner={"apply_mode": "live"},
-                      log_level="warn")
+                      log_level="warn", record=str(bag))
     with Graph(cfg) as g:
         pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         # The test hook: a gain set as a tuner would publish it, applied at INJECT_AT_S.
         pub.publish(named_vector(0, PUBLISHED_GAIN_NAMES, (*BAD, 1.0, 0.0, INJECT_AT_S, 0.0)))
         g.run(wall_timeout_s=300)
         out = {"arrays": g.nodes["monitor"].arrays(), "applied": list(g.nodes["controller"].applied),
-               "counts": dict(g.nodes["tuner"].counts)}
+               "counts": dict(g.nodes["tuner"].counts),
+               "decisions": [(r.end_ns, r.why) for r in g.nodes["tuner"].decisions], "bag": bag}
     return out
 
 
@@ -156,3 +158,16 @@ def test_the_tracking_recovers_after_the_revert(injected):
     hf_bad = rms(np.diff(steer, prepend=steer[0]), INJECT_AT_S + 0.5, revert_s)
     hf_after = rms(np.diff(steer, prepend=steer[0]), revert_s + 1.0, 30.0)
     assert hf_after < hf_bad
+
+
+def test_the_replay_of_the_bag_makes_the_same_decisions_and_the_same_revert(injected):
+    from yaw_retuner.bags import read_bag
+    from yaw_retuner.learning.predictor import Predictor
+    from yaw_retuner.replay import replay_bag
+    from yaw_retuner.resources import shipped_model
+    r = replay_bag(injected["bag"], lambda path: Predictor(path or shipped_model(), threads=1))
+    replayed = [(round(w["stamp_s"] * 1e9), w["decision"]) for w in r["windows"]]
+    assert replayed == injected["decisions"] and r["summary"]["reverted"] == 1
+    status = read_bag(injected["bag"]).topics["/tuner/status"].messages
+    assert [m.status[0].message for m in status] == [why[:200] for _, why in injected["decisions"]]
+    assert sum(m.status[0].message.startswith("reverted kp 0.75, Ti 0.06") for m in status) == 1

@@ -137,7 +137,9 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
     rows = []
     for _, stamp, name, value in _events(bag):
         if name == "gains":
-            tuner.controller_changed(stamp, value)
+            res = tuner.controller_changed(stamp, value)
+            if res is not None:
+                rows.append(_row(res, online.get(res.end_ns)))
             continue
         res = tuner.add(stamp, name, value)
         if res is not None:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,8 +193,12 @@ class WindowTuner:
         self.trained_speed = getattr(predictor, "trained_speed", None)
         self.current: tuple[float, float] | None = None       # gains in force in the controller
         self.good: tuple[float, float] | None = None          # the last gains that passed probation (or the first)
-        self.trial: dict | None = None                        # gains in force on probation: gains, widths, since
+        # Every change of the gains in force, by the stamp it took effect: since, gains, widths, open (on probation,
+        # undecided). A window is judged against the change in force at its start, whatever came since (the
+        # controller's answer to a revert may arrive before the samples of the window that caused it).
+        self._changes: list[dict] = []
         self._widths: dict[tuple[float, float], tuple[float, float]] = {}   # published gains → their intervals
+        self._recent: deque = deque(maxlen=4)                 # (start, end, Verdict) of the last windows judged
         self._swap_ns: int | None = None                      # stamp of the last swap: older samples are not used
         self._pending_swaps: list[int] = []                   # swaps announced, no sample under them yet
         self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0, "reverted": 0}
@@ -229,8 +234,10 @@ class WindowTuner:
             return None
         return self.evaluate(*self.buffer.take())
 
-    def controller_changed(self, stamp_ns: int, gains: tuple[float, float]) -> None:
-        """The gains in force changed from sample `stamp_ns` on (a /controller/gains message)."""
+    def controller_changed(self, stamp_ns: int, gains: tuple[float, float]) -> WindowResult | None:
+        """The gains in force changed from sample `stamp_ns` on (a /controller/gains message). Returns a revert
+        when a window under the new gains was judged before this message came (topics are not ordered among
+        each other) and fails their probation."""
         gains = (float(gains[0]), float(gains[1]))
         changed = self.current is not None and gains != self.current
         if self.good is None:
@@ -239,8 +246,9 @@ class WindowTuner:
         if changed:
             # Any new gain set is on probation (the tuner's, an operator's, anyone's), unless it is the last
             # good one coming back (a revert landing).
-            self.trial = None if gains == self.good else {
-                "gains": gains, "widths": self._widths.get(gains, (0.0, 0.0)), "since": int(stamp_ns)}
+            change = {"since": int(stamp_ns), "gains": gains, "widths": self._widths.get(gains, (0.0, 0.0)),
+                      "open": gains != self.good}
+            self._changes = sorted(self._changes + [change], key=lambda c: c["since"])[-8:]
             # Dropped when the first sample under the new gains comes: a swap's message may overtake the last
             # samples under the old gains (the topics are not ordered among each other), and those may still
             # complete a window that ends before the swap.
@@ -249,6 +257,42 @@ class WindowTuner:
             while self._pending_swaps and last is not None and last >= self._pending_swaps[0]:
                 self._swap_ns = self._pending_swaps.pop(0)
                 self.buffer.drop_before(self._swap_ns)
+            if change["open"]:
+                for start, end, v in self._recent:
+                    if self._change_at(start) is change:
+                        return self._on_probation(start, end, v)
+        return None
+
+    @property
+    def trial(self) -> dict | None:
+        """The latest change of the gains, if it is still on probation."""
+        return self._changes[-1] if self._changes and self._changes[-1]["open"] else None
+
+    def _change_at(self, stamp: int) -> dict | None:
+        at = None
+        for c in self._changes:
+            if c["since"] <= stamp:
+                at = c
+        return at
+
+    def _on_probation(self, start: int, end: int, v: Verdict) -> WindowResult | None:
+        """The revert, if the window [start, end] is under gains on probation and fails them."""
+        change = self._change_at(start)
+        if not (self.probation and self.apply_mode == "live" and change is not None and change["open"]
+                and self.good is not None):
+            return None
+        bad = change["gains"]
+        cause = self._probation(v, change)
+        if cause is None:
+            return None
+        self._last = None
+        self.counts["reverted"] += 1
+        self.counts["published"] += 1
+        self.counts["applied"] += 1
+        apply_at = end + self.apply_delay * round(self.checks.ts_s * 1e9)
+        return WindowResult(start, end, self.good[0], self.good[1], None, True, apply_at,
+                            f"reverted kp {bad[0]:.4g}, Ti {bad[1]:.4g} to the last good gains: {cause}",
+                            v.network_s, v.plant, v.kind, True)
 
     def _consistency(self, u: np.ndarray, y: np.ndarray, kp: float, ti: float) -> tuple[dict, str | None, str | None]:
         """The plant estimate (μ̂, ΔM̂, residual/σ, intervals, margins) and the kind and reason to refuse, if any."""
@@ -275,7 +319,8 @@ class WindowTuner:
             mu_lo, mu_hi = self.intervals.plant_interval("mu", c.mu, math.sqrt(max(c.cov[0, 0], 0.0)))
             dm_lo, dm_hi = self.intervals.plant_interval("mass_delta", c.mass_delta, math.sqrt(max(c.cov[1, 1], 0.0)))
             plant.update(kp_low=kp_lo, kp_high=kp_hi, ti_low=ti_lo, ti_high=ti_hi, kp_halfwidth=w_kp,
-                         ti_halfwidth=w_ti, mu_low=mu_lo, mu_high=mu_hi, mass_delta_low=dm_lo, mass_delta_high=dm_hi)
+                         ti_halfwidth=w_ti, mu_low=max(mu_lo, 0.0), mu_high=mu_hi,
+                         mass_delta_low=max(dm_lo, 0.0), mass_delta_high=dm_hi)     # neither is ever < 0
             if self.max_interval > 0 and max(w_kp, w_ti) > self.max_interval:
                 return plant, "interval", (f"the 95 % interval is +-{100 * w_kp:.1f} % on kp, +-{100 * w_ti:.1f} % "
                                            f"on Ti (limit {100 * self.max_interval:g} %): the window says too little")
@@ -345,15 +390,14 @@ class WindowTuner:
                                f"{self.friction_limit:g}): past the tyres' linear range", "friction", plant, network_s)
         return Verdict(kp, ti, None, None, plant, network_s)
 
-    def _probation(self, v: Verdict) -> str | None:
+    def _probation(self, v: Verdict, trial: dict) -> str | None:
         """For a window under gains on probation: why to revert them, or None (then they pass, or, where the
-        window said nothing about them, stay on probation)."""
-        trial = self.trial
+        window said nothing about them, stay on probation). Closes the probation unless the window said nothing."""
+        if v.reason is not None and v.kind not in REVERT_KINDS:
+            return None                                  # the window says nothing (excitation, gaps, …): wait
+        trial["open"] = False
         if v.kind in REVERT_KINDS:
             return v.reason
-        if v.reason is not None:
-            return None                                  # the window says nothing (excitation, gaps, …): wait
-        self.trial = None
         widths = (v.plant or {}).get("kp_halfwidth"), (v.plant or {}).get("ti_halfwidth")
         if widths[0] is not None:
             for name, new, old, w_new, w_old in (("kp", v.kp, trial["gains"][0], widths[0], trial["widths"][0]),
@@ -368,20 +412,12 @@ class WindowTuner:
         self.counts["windows"] += 1
         v = self.judge(stamps, u, y)
         kp, ti, reason, plant = v.kp, v.ti, v.reason, v.plant
-        end = int(stamps[-1])
+        start, end = int(stamps[0]), int(stamps[-1])
         apply_at = end + self.apply_delay * round(self.checks.ts_s * 1e9)
-        if (self.probation and self.apply_mode == "live" and self.trial is not None and self.good is not None
-                and int(stamps[0]) >= self.trial["since"]):
-            bad = self.trial["gains"]
-            cause = self._probation(v)
-            if cause is not None:
-                self.trial = self._last = None
-                self.counts["reverted"] += 1
-                self.counts["published"] += 1
-                self.counts["applied"] += 1
-                return WindowResult(int(stamps[0]), end, self.good[0], self.good[1], None, True, apply_at,
-                                    f"reverted kp {bad[0]:.4g}, Ti {bad[1]:.4g} to the last good gains: {cause}",
-                                    v.network_s, plant, v.kind, True)
+        self._recent.append((start, end, v))
+        revert = self._on_probation(start, end, v)
+        if revert is not None:
+            return revert
         if reason is not None:
             self._last = None
             self.counts["rejected"] += 1

@@ -174,7 +174,10 @@ class SpeedTrack:
 
     def at(self, stamps_ns: np.ndarray) -> np.ndarray:
         """Speed at each stamp, NaN where none was received."""
-        return np.array([self._v.get(int(s), math.nan) for s in stamps_ns])
+        if not self._v:
+            return np.full(len(stamps_ns), math.nan)
+        get = self._v.get
+        return np.array([get(s, math.nan) for s in np.asarray(stamps_ns, np.int64).tolist()], dtype=float)
 
 
 def check_speed(speed: np.ndarray, checks: WindowChecks, trained: tuple[float, float] | None,

@@ -173,8 +173,10 @@ class Tuner(Node):
             g = read_named(msg, ("kp", "ti"))
         except ValueError:
             return
-        self.core.controller_changed(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec,
-                                     (g["kp"], g["ti"]))
+        res = self.core.controller_changed(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec,
+                                           (g["kp"], g["ti"]))
+        if res is not None:                   # a window under these gains, judged before this message came
+            self._emit(res)
 
     def _on_speed(self, msg: TwistStamped) -> None:
         self.core.add(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, "v", msg.twist.linear.x)
@@ -192,6 +194,11 @@ class Tuner(Node):
         res = self.core.add(stamp, name, value)
         if res is None:
             return
+        self._emit(res)
+        self.window_s.append(time.perf_counter() - t0)
+
+    def _emit(self, res) -> None:
+        """Log, publish and keep one decision."""
         self.decisions.append(res)
         if res.reason is not None:
             self.get_logger().warning(f"window ending {res.end_ns * 1e-9:.3f} s rejected: {res.reason}")
@@ -206,7 +213,6 @@ class Tuner(Node):
             if res.plant:                    # μ̂ is the road-friction estimate
                 self.pub_plant.publish(named_vector(res.end_ns, tuple(res.plant), tuple(res.plant.values()), "tuner"))
             self._status(DiagnosticStatus.WARN if res.reverted else DiagnosticStatus.OK, res.why, res.kp, res.ti)
-        self.window_s.append(time.perf_counter() - t0)
 
     def _status(self, level: bytes, message: str, kp: float, ti: float) -> None:
         st = DiagnosticStatus(level=level, name="yaw_retuner/tuner", message=message[:200],
