@@ -171,3 +171,8 @@ def test_the_replay_of_the_bag_makes_the_same_decisions_and_the_same_revert(inje
     status = read_bag(injected["bag"]).topics["/tuner/status"].messages
     assert [m.status[0].message for m in status] == [why[:200] for _, why in injected["decisions"]]
     assert sum(m.status[0].message.startswith("reverted kp 0.75, Ti 0.06") for m in status) == 1
+    est = read_bag(injected["bag"]).topics["/tuner/plant"].arrays()          # with each accepted window
+    assert {"position.mu_low", "position.mu_high", "position.kp_low", "position.ti_high"} <= set(est)
+    accepted = [w["plant_estimate"] for w in r["windows"] if w["kind"] is None]
+    assert [p["kp_low"] for p in accepted] == est["position.kp_low"].tolist()
+    assert all(p["mu_low"] <= p["mu"] <= p["mu_high"] for p in accepted)

@@ -221,6 +221,7 @@ class WindowTuner:
             self.buffer.clear()
             self._last = self._swap_ns = None
             self._pending_swaps = []
+            self._changes, self._recent = [], deque(maxlen=4)   # stamps of the old time base: no probation
         if sample is None:
             return None
         t = sample[0]

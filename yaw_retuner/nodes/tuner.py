@@ -210,7 +210,7 @@ class Tuner(Node):
             self.pub_gains.publish(named_vector(res.end_ns, PUBLISHED_GAIN_NAMES, (
                 res.kp, res.ti, 1.0 if res.applied else 0.0, res.start_ns * 1e-9, res.apply_at_ns * 1e-9,
                 1.0 if res.reverted else 0.0), "tuner"))
-            if res.plant:                    # μ̂ is the road-friction estimate
+            if res.plant and res.kind is None:     # an accepted window's estimate; μ̂ is the road-friction estimate
                 self.pub_plant.publish(named_vector(res.end_ns, tuple(res.plant), tuple(res.plant.values()), "tuner"))
             self._status(DiagnosticStatus.WARN if res.reverted else DiagnosticStatus.OK, res.why, res.kp, res.ti)
 
