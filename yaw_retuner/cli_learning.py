@@ -138,16 +138,12 @@ def trust_tuner(predictor, model: str, intervals: str | None):
     """The tuner's decision code with its default settings, for commands that judge windows offline; the
     model's interval calibration (`intervals`: a file, '' for the model's own next to it, 'none' for none)."""
     from .core.window import WindowChecks
-    from .identification.intervals import IntervalError, IntervalCalibration, sidecar_path
+    from .identification.intervals import IntervalError, calibration_for
     from .tuning import WindowTuner
-    cal = None
-    if intervals != "none":
-        path = Path(intervals) if intervals else sidecar_path(model)
-        if intervals or path.is_file():
-            try:
-                cal = IntervalCalibration.load(path, model)
-            except IntervalError as e:
-                raise CliError(str(e)) from None
+    try:
+        cal, _ = calibration_for(model, intervals)
+    except IntervalError as e:
+        raise CliError(str(e)) from None
     checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s)
     return WindowTuner(predictor, checks, apply_mode="log_only", intervals=cal)
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["IntervalCalibration", "IntervalError", "calibrate", "conformal_quantile", "sidecar_path",
-           "CALIBRATION_VERSION"]
+           "calibration_for", "CALIBRATION_VERSION"]
 
 CALIBRATION_VERSION = 1
 GAINS = ("kp", "ti")
@@ -44,6 +44,17 @@ def sidecar_path(model: str | Path) -> Path:
     """Where a model's calibration lives by default: models/e2_wavenet.pt → models/e2_wavenet.intervals.json."""
     p = Path(model)
     return p.with_name(p.stem + ".intervals.json")
+
+
+def calibration_for(model: str | Path, choice: str | None) -> tuple["IntervalCalibration | None", str]:
+    """The calibration a tuner of `model` uses and its path: `choice` '' (or None) the model's own
+    MODEL.intervals.json if it exists, 'none' none, else that file (which must load: IntervalError)."""
+    if choice == "none":
+        return None, ""
+    path = Path(choice) if choice else sidecar_path(model)
+    if not choice and not path.is_file():
+        return None, ""
+    return IntervalCalibration.load(path, model), str(path)
 
 
 def _sha256(path: str | Path) -> str:

@@ -16,7 +16,6 @@ import sys
 import time
 from collections import deque
 from dataclasses import replace
-from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import TwistStamped
@@ -25,7 +24,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
 
 from ..core.plant_config import PlantConfig
-from ..identification.intervals import IntervalCalibration, IntervalError, sidecar_path
+from ..identification.intervals import IntervalError, calibration_for
 from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
 from ..resources import shipped_model
@@ -105,16 +104,10 @@ class Tuner(Node):
                                        window=window, threads=min(threads, os.cpu_count() or 1))
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
-        self.intervals_path = ""
-        calibration = None
-        if intervals != "none":
-            cal_path = Path(intervals) if intervals else sidecar_path(self.predictor.path)
-            if intervals or cal_path.is_file():
-                try:
-                    calibration = IntervalCalibration.load(cal_path, self.predictor.path)
-                except IntervalError as e:
-                    raise StartupError(str(e)) from e
-                self.intervals_path = str(cal_path)
+        try:
+            calibration, self.intervals_path = calibration_for(self.predictor.path, intervals)
+        except IntervalError as e:
+            raise StartupError(str(e)) from e
         checks = WindowChecks(window=window, ts_s=ts_s, **self._check_values({}))
         self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay,
                                 merge_tolerance, consistency_limit, refine_steps, noise_std, refined_gains,
