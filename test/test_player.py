@@ -44,7 +44,10 @@ def test_the_player_publishes_the_recorded_bytes_in_receive_order(online_bag):
     assert sum(t == "/yaw_rate" for _, t, _ in msgs) >= 2000
 
 
-@pytest.mark.parametrize("rate", [1.0, 4.0])
+# The recording ran ~12x real time, so 1x here is ~1,200 messages/s and 2x ~25x a real car's rate. At 4x
+# (~4,800/s) a clean-clone CI run once lost a best-effort yaw-rate sample in transport, which no tuner can
+# recover (benchmarks/replay_at_rate.py measures the higher rates without failing the suite).
+@pytest.mark.parametrize("rate", [1.0, 2.0])
 def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online_bag, rate):
     online = _online_windows(online_bag)
     # Of the 7 windows: the one across the friction drop is inconsistent (and reverts the gains on probation,

@@ -35,6 +35,20 @@ def test_pairer_drops_a_half_whose_partner_never_comes():
     assert p.dropped == 1
 
 
+def test_pairer_waits_for_a_stalled_topic_up_to_its_horizon():
+    # A reliable steer held back (a resend) while the yaw rate runs 1,000 samples ahead: nothing is lost.
+    p = SamplePairer()
+    for k in range(1000):
+        assert p.add(k * TS, "y", float(k)) is None
+    got = [p.add(k * TS, "u", -float(k)) for k in range(1000)]
+    assert got == [(k * TS, -float(k), float(k)) for k in range(1000)] and p.dropped == 0
+    # Past the horizon the oldest halves go, counted.
+    q = SamplePairer(horizon=10)
+    for k in range(15):
+        q.add(k * TS, "y", 0.0)
+    assert q.dropped == 5 and q.add(5 * TS, "u", 0.0) == (5 * TS, 0.0, 0.0)
+
+
 def test_buffer_windows_are_in_time_order_every_hop():
     b = SampleBuffer(5)
     got = []

@@ -67,11 +67,14 @@ class SamplePairer:
 
     The controller stamps its steer with the stamp of the yaw rate it answered, so both halves of a sample
     share one stamp. A half whose partner never comes (a dropped message) is discarded once a newer sample
-    completes, or `horizon` newer stamps are pending; the buffer then sees a stamp gap. The horizon is a
-    window's length: a bag played fast lets one topic run a few dozen samples ahead of the other.
+    completes, or `horizon` newer stamps are pending; the buffer then sees a stamp gap. The horizon is four
+    windows: the steer is reliable, so a steer message lost in transport holds back every later steer until
+    it is resent, while the best-effort yaw rate runs on. Played at 4x a recording that was itself 12x real
+    time, a pause of 0.1 s in the resend put the yaw rate 1,250 samples ahead (measured): a horizon of one
+    window dropped those halves; in real time the horizon is 4 s of a stalled topic.
     """
 
-    def __init__(self, horizon: int = 256, restart_ns: int = RESTART_NS) -> None:
+    def __init__(self, horizon: int = 1024, restart_ns: int = RESTART_NS) -> None:
         self.horizon = int(horizon)
         self.restart_ns = int(restart_ns)
         self._pending: OrderedDict[int, dict[str, float]] = OrderedDict()
