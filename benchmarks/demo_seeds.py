@@ -26,7 +26,7 @@ from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 
 
 def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, lateral: float = 0.4,
-        scenario: str = "paper") -> dict:
+        scenario: str = "paper", actuator: str = "known") -> dict:
     sc = SCENARIOS[scenario]
     plant = {"events": default_events(60.0, scenario), "seed": seed}
     controller = {}
@@ -34,6 +34,8 @@ def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, late
         plant.update(plant=sc["plant"], tyre=sc["tyre"], actuator_lag=sc["actuator_lag"],
                      sensor_delay=sc["sensor_delay"])
         controller = car_controller_start(20.0, sc["actuator_lag"], sc["sensor_delay"])
+        if actuator == "known":                 # as the demo's --actuator known: measured on the bench
+            tuner = {"actuator_lag": sc["actuator_lag"], "sensor_delay": sc["sensor_delay"], **(tuner or {})}
     model = model or ("" if scenario == "paper" else str(shipped_model(sc["model"])))
     experiment = "e2" if scenario == "paper" else "e3"
     cfg = GraphConfig(duration_s=60.0, log_level="error", plant=plant, controller=controller,
@@ -66,6 +68,15 @@ def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, late
             "peak_lateral_accel_mu_g": s["peak_lateral_accel_mu_g_max"]}
 
 
+def _setting(name: str, value: str):
+    """A tuner parameter's value in its type (rclpy refuses an int for a float parameter and the reverse)."""
+    from yaw_retuner.tuning import TunerSettings
+    default = getattr(TunerSettings(), name, 0.0)
+    if isinstance(default, bool):
+        return value.lower() in ("1", "true", "yes")
+    return int(value) if isinstance(default, int) else float(value)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", choices=tuple(SCENARIOS), default="paper")
@@ -76,7 +87,9 @@ def main() -> None:
     ap.add_argument("--max-lateral-accel", type=float, default=0.4,
                     help="the driver's share of μg, as the demo's flag (default 0.4; 0: the old unlimited driving)")
     ap.add_argument("--tuner", nargs="*", default=[], metavar="NAME=VALUE",
-                    help="tuner parameters (floats), e.g. max_interval=0")
+                    help="tuner parameters, e.g. max_interval=0 actuator_lag=0.02 sensor_delay=1")
+    ap.add_argument("--actuator", choices=("known", "estimated"), default="known",
+                    help="car: the tuner is told the car's actuator lag and latency (the demo's --actuator)")
     ap.add_argument("--json", help="also write the result to this file")
     args = ap.parse_args()
     import torch
@@ -84,8 +97,9 @@ def main() -> None:
     out = {}
     for bw in args.bandwidths:
         tuner = {} if args.merge_tolerance is None else {"merge_tolerance": args.merge_tolerance}
-        tuner.update({k: float(v) for k, v in (a.split("=", 1) for a in args.tuner)})
-        runs = [one(s, bw, args.model, tuner, args.max_lateral_accel, args.scenario) for s in range(args.seeds)]
+        tuner.update({k: _setting(k, v) for k, v in (a.split("=", 1) for a in args.tuner)})
+        runs = [one(s, bw, args.model, tuner, args.max_lateral_accel, args.scenario, args.actuator)
+                for s in range(args.seeds)]
         firsts = np.array([r["first_window_max_error_pct"] for r in runs], dtype=float)   # (seeds, changes)
         margins = np.array([r["first_window_phase_margin_deg"] for r in runs], dtype=float)
         names = ["friction drop", "load change", "speed change"][:firsts.shape[1]]
@@ -93,7 +107,7 @@ def main() -> None:
         if args.scenario != "paper":
             ok &= np.abs(margins - 80.0) <= 2.0
         out[f"{bw:g} Hz"] = {
-            "scenario": args.scenario,
+            "scenario": args.scenario, "actuator": args.actuator if args.scenario == "car" else None,
             "first_window_within_2pct": {**{n: int(np.sum(firsts[:, i] <= 2)) for i, n in enumerate(names)},
                                          "of": args.seeds},
             "first_window_meets_the_criterion": {**{n: int(np.sum(ok[:, i])) for i, n in enumerate(names)},

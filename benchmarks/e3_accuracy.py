@@ -2,14 +2,15 @@
 plant and against the extended gray-box on the same windows. Not a test: a measurement.
 
     .venv/bin/python benchmarks/e3_accuracy.py [--model models/e3_wavenet.pt] [--windows 1000] [--seed 31]
-                                               [--graybox-windows 1000] [--json FILE]
+                                               [--graybox-windows 1000] [--refine-steps 2] [--json FILE]
 
 Per tyre model: rms relative error of kp, ki = kp/Ti and Ti against R of docs/design.md §13; the share of
 windows whose gains have a gain crossover within 80 ± 3° and none below 70° (and a stable loop); the plant
 estimates' accuracy; the extended gray-box (μ, ΔM, τ, d at the known speed) on the first --graybox-windows
 of the same windows and the ratio of the errors; inference per window (p50, one thread, one window at a
-time) and batched. Targets (issue "Models for the real car"): kp and ki rms ≤ 1 % each, ≥ 99 % of windows
-within the spec, inference ≤ 0.5 ms p50.
+time) and batched; the tuner's estimate (the network refined on the window by the car's output error, gains
+of the refined car), with the car's actuator lag and latency estimated or known. Targets (issue "Models for
+the real car"): kp and ki rms ≤ 1 % each, ≥ 99 % of windows within the spec, inference ≤ 0.5 ms p50.
 """
 from __future__ import annotations
 
@@ -55,12 +56,40 @@ def _graybox(d: dict, n: int) -> tuple[np.ndarray, np.ndarray, float]:
     return kp, ti, float(np.median(secs))
 
 
+def _tuner(p: Predictor, d: dict, known: bool, steps: int) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """The tuner's own estimate of each window (`WindowTuner.judge`: the network, then `steps` refinement steps
+    of the car's output error, gains R of the refined car), with the signal checks off (every window counts);
+    `known`: the car's actuator lag and latency set as a user who measured them would. Also the median time
+    per window (network included) and the windows refused."""
+    from yaw_retuner.core.window import WindowChecks
+    from yaw_retuner.tuning import WindowTuner
+    ts = float(p.spec["vehicle"]["ts_s"])
+    checks = WindowChecks(window=p.window, ts_s=ts, min_steer_rms_rad=0.0, min_steer_frequency_hz=0.0,
+                          max_saturated_fraction=1.0)
+    tuner = WindowTuner(p, checks, oscillation_limit=0.0, car_refine_steps=steps)
+    stamps = np.arange(p.window, dtype=np.int64) * round(ts * 1e9)
+    m = len(d["u"])
+    kp, ti, secs, refused = np.full(m, np.nan), np.full(m, np.nan), [], 0
+    for i in range(m):
+        if known:
+            tuner.actuator_lag, tuner.sensor_delay = float(d["actuator_lag"][i]), int(d["sensor_delay"][i])
+        t0 = time.perf_counter()
+        v = tuner.judge(stamps, d["u"][i], d["y"][i], np.full(p.window, d["speed"][i]))
+        secs.append(time.perf_counter() - t0)
+        if v.reason is None:
+            kp[i], ti[i] = v.kp, v.ti
+        else:
+            refused += 1
+    return kp, ti, float(np.median(secs)), refused
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="models/e3_wavenet.pt")
     ap.add_argument("--windows", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=31, help="test windows' seed (training uses 21 and its fresh seeds)")
     ap.add_argument("--graybox-windows", type=int, default=1000)
+    ap.add_argument("--refine-steps", type=int, default=2, help="the tuner's car_refine_steps")
     ap.add_argument("--json")
     args = ap.parse_args()
     p = Predictor(args.model, experiment="e3", threads=1)
@@ -85,6 +114,15 @@ def main() -> None:
             net["plant"]["sensor_delay_correct_share"] = float(
                 np.mean(np.round(est["sensor_delay"]) == d["sensor_delay"]))
         row = {"network": net}
+        for key, known in (("tuner_refined", False), ("tuner_refined_known_actuator", True)):
+            kp, ti, sec, refused = _tuner(p, d, known, args.refine_steps)
+            row[key] = {**_figures(kp, ti, plants), "seconds_median": sec, "refused": refused,
+                        "refine_steps": args.refine_steps}
+            r = row[key]
+            print(f"{tyre}: tuner, {args.refine_steps} refinement steps, actuator lag and latency "
+                  f"{'known' if known else 'estimated'}: kp {r['kp_rms_pct']:.2f} %, ki {r['ki_rms_pct']:.2f} %, "
+                  f"within spec {100 * r['meets_spec_share']:.1f} %, worst PM {r['pm_worst_deg']:.1f}°, "
+                  f"{sec * 1e3:.1f} ms/window, {refused} refused", flush=True)
         n = min(args.graybox_windows, args.windows)
         if n:
             kp, ti, sec = _graybox(d, n)

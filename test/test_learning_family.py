@@ -104,3 +104,32 @@ def test_speed_models_need_speed_data_and_speed_free_models_refuse_a_speed(e3_da
     p = Predictor(tmp_path / "plain.pt")
     with pytest.raises(NormalisationError, match="no speed"):
         p.predict(d["u"][:2], d["y"][:2], speed=d["speed"][:2])
+
+
+def test_predict_checks_refines_an_e3_model_with_the_cars_actuator(tmp_path, capsys):
+    """`predict --checks` on windows of one car: the tuner's refinement, told the car's lag and latency, gives
+    gains nearer the rule than the network's; a lag outside the family's bounds is refused with exit 2."""
+    import dataclasses
+    import json
+
+    from yaw_retuner.cli import main as cli
+    from yaw_retuner.core.datasets import load_npz
+    from yaw_retuner.resources import shipped_model
+    spec = dataclasses.replace(E3Spec(), actuator_lag_range=(0.02, 0.02), sensor_delays=(1,))
+    d = generate_e3(12, 515, spec)
+    windows, out = tmp_path / "car.npz", tmp_path / "est.npz"
+    save_npz(windows, {k: d[k] for k in ("u", "y", "speed", "kp", "ti")}, {"spec": spec.to_dict()})
+    model = str(shipped_model("e3_wavenet.pt"))
+    assert cli(["predict", "--model", model, "--windows", str(windows), "--out", str(out), "--checks",
+                "--actuator-lag", "0.02", "--sensor-delay", "1"]) == 0
+    json.loads(capsys.readouterr().out)
+    res, _ = load_npz(out)
+    assert np.all(res["accepted"] == (res["reason"] == ""))
+    ok = res["accepted"]
+    assert ok.sum() >= 6 and np.all(res["actuator_lag"][ok] == 0.02) and np.all(res["sensor_delay"][ok] == 1)
+    err = np.abs(res["kp"][ok] / d["kp"][ok] - 1)
+    err_net = np.abs(res["kp_network"][ok] / d["kp"][ok] - 1)
+    assert np.sqrt(np.mean(err ** 2)) < 0.5 * np.sqrt(np.mean(err_net ** 2))
+    assert cli(["predict", "--model", model, "--windows", str(windows), "--out", str(tmp_path / "x.npz"), "--checks",
+                "--actuator-lag", "0.5"]) == 2
+    assert "actuator_lag" in capsys.readouterr().err

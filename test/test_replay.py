@@ -323,4 +323,6 @@ def test_a_speed_model_on_the_car_uses_the_measured_speed_and_is_replayed_exactl
     online = est.arrays()
     replayed = [w["plant_estimate"] for w in r["windows"] if w["rejected"] is None]
     assert [p["mu"] for p in replayed] == online["position.mu"].tolist()
-    assert set(replayed[0]) == {"mu", "mass_delta", "actuator_lag", "sensor_delay"}
+    # the network's estimate refined on the window (car_refine_steps): the car's residual and the network's gains
+    assert set(replayed[0]) == {"mu", "mass_delta", "actuator_lag", "sensor_delay", "residual_ratio", "kp_network",
+                                "ti_network"}

@@ -110,3 +110,35 @@ def test_the_specs_in_the_shipped_model_files_read_back_as_stored():
         stored = Predictor(f).spec
         spec = spec_from_dict(stored)
         assert spec.experiment == stored["experiment"] and spec.to_dict() == stored, f.name
+
+
+@pytest.mark.parametrize("known", [False, True])
+def test_the_tuner_refines_the_e3_wavenet_on_the_window(known):
+    """The tuner on a model of the family: the network's plant estimate refined on the window by the car's
+    output error, gains R of the refined car — better than the network's own, far better with the car's
+    actuator lag and latency set (benchmarks/e3_accuracy.py measures it on 1,000 windows per tyre)."""
+    from yaw_retuner.core.e3 import generate_e3
+    from yaw_retuner.core.window import WindowChecks
+    from yaw_retuner.tuning import WindowTuner
+    p = Predictor(MODELS / "e3_wavenet.pt", experiment="e3", ts_s=0.02, window=250, threads=1)
+    d = generate_e3(60, seed=424_245)
+    checks = WindowChecks(window=250, ts_s=0.02, min_steer_rms_rad=0.0, min_steer_frequency_hz=0.0,
+                          max_saturated_fraction=1.0)
+    tuner = WindowTuner(p, checks, oscillation_limit=0.0)
+    stamps = np.arange(250, dtype=np.int64) * 20_000_000
+    kp, ti, kp_net, ti_net = [], [], [], []
+    for i in range(60):
+        if known:
+            tuner.actuator_lag, tuner.sensor_delay = float(d["actuator_lag"][i]), int(d["sensor_delay"][i])
+        v = tuner.judge(stamps, d["u"][i], d["y"][i], np.full(250, d["speed"][i]))
+        assert v.reason is None, v.reason
+        kp.append(v.kp), ti.append(v.ti), kp_net.append(v.plant["kp_network"]), ti_net.append(v.plant["ti_network"])
+        if known:
+            assert v.plant["actuator_lag"] == d["actuator_lag"][i] and v.plant["sensor_delay"] == d["sensor_delay"][i]
+    kp, ti, kp_net, ti_net = map(np.array, (kp, ti, kp_net, ti_net))
+    ki_true = d["kp"] / d["ti"]
+    errs = [(relative_rms_pct(d["kp"], a), relative_rms_pct(ki_true, a / b)) for a, b in ((kp, ti), (kp_net, ti_net))]
+    (kp_ref, ki_ref), (kp_n, ki_n) = errs
+    assert kp_ref < 0.8 * kp_n and ki_ref < 0.8 * ki_n   # measured 0.54x and 0.48x with lag and latency estimated
+    if known:
+        assert kp_ref < 1.2 and ki_ref < 1.2            # measured 0.77 % and 0.71 % on these windows

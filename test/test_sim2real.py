@@ -6,7 +6,7 @@ import pytest
 
 from yaw_retuner.core.car import Cars, Plants
 from yaw_retuner.core.closed_loop import run_closed_loop
-from yaw_retuner.identification.graybox import car_graybox_fit
+from yaw_retuner.identification.graybox import car_graybox_fit, car_refine
 from yaw_retuner.sim2real import GROUPS, run_sim2real, write_sim2real
 
 
@@ -19,6 +19,28 @@ def test_extended_graybox_recovers_a_noise_free_car_from_a_running_loop(mu, dm, 
     f = car_graybox_fit(run.u[0, 250:], run.y[0, 250:], vx)              # the window starts mid-run
     assert f.sensor_delay == d
     assert [f.mu, f.mass_delta, f.actuator_lag] == pytest.approx([mu, dm, tau], rel=1e-4, abs=1e-6)
+
+
+@pytest.mark.parametrize("lag_known", [False, True])
+def test_refinement_from_a_rough_start_reaches_the_car(lag_known):
+    mu, dm, vx, tau, d = 0.55, 120.0, 25.0, 0.018, 1
+    rng = np.random.default_rng(2)
+    ref = 0.05 * np.convolve(rng.standard_normal(500), np.ones(15) / 15, mode="same")[None]
+    run = run_closed_loop(Cars(Plants.make(mu, dm, vx, tau, d)), ref, 0.3, 0.3, 0.02)
+    start = (0.6, 180.0, 0.012)                       # a network's estimate: 9 % on mu, 60 kg, 6 ms off
+    f = car_refine(run.u[0, 250:], run.y[0, 250:], vx, d, start, lag=tau if lag_known else None, iterations=6)
+    assert [f.mu, f.mass_delta, f.actuator_lag] == pytest.approx([mu, dm, tau], rel=1e-3, abs=1e-5)
+    assert f.converged and f.rms_residual < 1e-6 and f.sensor_delay == d
+    none = car_refine(run.u[0, 250:], run.y[0, 250:], vx, d, start, iterations=0)
+    assert (none.mu, none.mass_delta, none.actuator_lag) == start and none.rms_residual > 1e-4
+
+
+def test_refinement_refuses_nonsense():
+    u = np.zeros(250)
+    with pytest.raises(ValueError, match="iterations"):
+        car_refine(u, u, 20.0, 0, (0.7, 0.0, 0.01), iterations=-1)
+    with pytest.raises(ValueError, match="lag"):
+        car_refine(u, u, 20.0, 0, (0.7, 0.0, 0.01), lag=0.5)
 
 
 def test_table_on_a_few_windows(tmp_path):

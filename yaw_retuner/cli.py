@@ -309,6 +309,11 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--intervals", default="", metavar="FILE",
                     help="with --checks: the interval calibration (default: the model's own, MODEL.intervals.json, "
                          "if it exists; 'none': no intervals)")
+    pr.add_argument("--actuator-lag", type=float, default=-1.0, metavar="S",
+                    help="with --checks, a model of the real-car family: the car's actuator lag, measured on the "
+                         "bench [s] (default -1: estimated from each window)")
+    pr.add_argument("--sensor-delay", type=int, default=-1, metavar="SAMPLES",
+                    help="with --checks: the car's yaw-rate latency [samples] (default -1: estimated)")
     pr.set_defaults(func=cmd_predict)
 
     ca = sub.add_parser("calibrate", help="calibrate a twin model's 95 %% intervals on windows of known plants",

@@ -111,7 +111,8 @@ def cmd_predict(args) -> int:
     try:
         out = predictor.predict_plant(u, y, speed=speed if predictor.takes_speed else None)
         if args.checks:
-            out = _checked(predictor, args.model, args.intervals, u, y, speed, out)
+            out = _checked(predictor, args.model, args.intervals, u, y, speed, out,
+                           actuator=(args.actuator_lag, args.sensor_delay))
     except (NormalisationError, ValueError) as e:
         raise CliError(f"{args.windows}: {e}") from None
     dt = time.perf_counter() - t0
@@ -134,9 +135,10 @@ def cmd_predict(args) -> int:
     return 0
 
 
-def trust_tuner(predictor, model: str, intervals: str | None):
+def trust_tuner(predictor, model: str, intervals: str | None, actuator: tuple[float, int] = (-1.0, -1)):
     """The tuner's decision code with its default settings, for commands that judge windows offline; the
-    model's interval calibration (`intervals`: a file, '' for the model's own next to it, 'none' for none)."""
+    model's interval calibration (`intervals`: a file, '' for the model's own next to it, 'none' for none);
+    the car's actuator lag [s] and latency [samples] where known (-1: estimated)."""
     from .core.window import WindowChecks
     from .identification.intervals import IntervalError, calibration_for
     from .tuning import WindowTuner
@@ -145,18 +147,24 @@ def trust_tuner(predictor, model: str, intervals: str | None):
     except IntervalError as e:
         raise CliError(str(e)) from None
     checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s)
-    return WindowTuner(predictor, checks, apply_mode="log_only", intervals=cal)
+    try:
+        return WindowTuner(predictor, checks, apply_mode="log_only", intervals=cal, actuator_lag=float(actuator[0]),
+                           sensor_delay=int(actuator[1]))
+    except ValueError as e:
+        raise CliError(f"--actuator-lag / --sensor-delay: {e}") from None
 
 
 PLANT_OUT = ("mu", "mass_delta", "residual_ratio", "kp_low", "kp_high", "ti_low", "ti_high", "mu_low", "mu_high",
-             "mass_delta_low", "mass_delta_high", "lateral_fraction", "phase_margin_deg", "crossover_hz")
+             "mass_delta_low", "mass_delta_high", "lateral_fraction", "phase_margin_deg", "crossover_hz",
+             "actuator_lag", "sensor_delay", "kp_network", "ti_network")
 
 
-def _checked(predictor, model: str, intervals: str | None, u, y, speed, out: dict) -> dict:
+def _checked(predictor, model: str, intervals: str | None, u, y, speed, out: dict,
+             actuator: tuple[float, int] = (-1.0, -1)) -> dict:
     """`predict --checks`: each window through the tuner's `judge` (the same code as the node, every check
     that needs no history), its decision, reason and plant estimate with intervals."""
     import numpy as np
-    tuner = trust_tuner(predictor, model, intervals)
+    tuner = trust_tuner(predictor, model, intervals, actuator)
     m, n = u.shape
     stamps = np.arange(n, dtype=np.int64) * round(predictor.ts_s * 1e9)
     accepted = np.zeros(m, bool)

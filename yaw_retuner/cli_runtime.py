@@ -47,6 +47,9 @@ def add_parsers(sub) -> None:
     d.add_argument("--sensor-delay", type=_nonneg_int, default=None, metavar="SAMPLES",
                    help="car: yaw-rate latency [samples] (the scenario's)")
     d.add_argument("--tyre", choices=("linear", "pacejka"), default=None, help="car: tyre model (the scenario's)")
+    d.add_argument("--actuator", choices=("known", "estimated"), default="known",
+                   help="car: the tuner is told the car's actuator lag and latency, as measured once on the bench "
+                   "(known, default), or estimates them from each window (estimated)")
     d.add_argument("--max-lateral-accel", type=_finite, default=0.4, metavar="F",
                    help="plausible driving: the driver's request peaks near F·μg and never passes it (0: off; "
                    "default 0.4, so that windows stay within 0.5 μg)")
@@ -123,6 +126,13 @@ def car_controller_start(speed: float, actuator_lag: float, sensor_delay: int) -
     return {"kp": float(g.kp[0]), "ti": float(g.ti[0])}
 
 
+def tuner_actuator(plant, actuator: str) -> dict:
+    """The tuner's parameters for the car's actuator: its lag and latency where they count as known."""
+    if plant.model != "car" or actuator != "known":
+        return {}
+    return {"actuator_lag": float(plant.actuator_lag), "sensor_delay": int(plant.sensor_delay)}
+
+
 def _check_hop(hop: int | None) -> None:
     from .tuning import MIN_HOP
     if hop is not None and hop < MIN_HOP:
@@ -179,7 +189,7 @@ def cmd_demo(args) -> int:
                                  "frequency_hz": args.bandwidth_hz, "max_lateral_accel": args.max_lateral_accel},
                       controller=controller,
                       tuner={"model": args.model, "apply_mode": args.apply_mode, "hop": args.hop,
-                             "experiment": experiment})
+                             "experiment": experiment, **tuner_actuator(plant, args.actuator)})
     try:
         with Graph(cfg) as g:
             wall = g.run(wall_timeout_s=max(120.0, 10 * args.duration))
@@ -191,6 +201,7 @@ def cmd_demo(args) -> int:
                                 "max_lateral_accel": args.max_lateral_accel,
                                 "steer_deg": args.steer_deg, "bandwidth_hz": args.bandwidth_hz,
                                 "model": tuner.predictor.path, "apply_mode": args.apply_mode, "hop": args.hop,
+                                "actuator": args.actuator if plant.model == "car" else None,
                                 "mode": args.mode, "executor": args.executor},
                      "wall_s": wall, "steps": steps, "steps_per_s": steps / wall if wall > 0 else None,
                      "controller_rejected_gains": g.nodes["controller"].rejected,

@@ -41,7 +41,7 @@ def _tuner_config(bag) -> dict:
         if "apply_mode" in values:
             cfg["apply_mode"] = values["apply_mode"]
         cfg["tuner"] = {k: float(values[k]) for k in TUNER_SETTINGS if k in values}
-        for k in ("apply_delay", "refine_steps"):
+        for k in ("apply_delay", "refine_steps", "car_refine_steps", "sensor_delay"):
             if k in cfg["tuner"]:
                 cfg["tuner"][k] = int(cfg["tuner"][k])
         # A session recorded before a trust check existed ran without it: replay it so.

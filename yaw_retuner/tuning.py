@@ -42,10 +42,11 @@ MIN_HOP = 10          # samples between windows: below it the network runs nearl
 # Besides hop, apply mode and the checks:
 TUNER_SETTINGS = ("hysteresis", "bound_tolerance", "apply_delay", "merge_tolerance", "consistency_limit",
                   "refine_steps", "noise_std", "refined_gains", "max_interval", "friction_limit",
-                  "margin_tolerance_deg", "crossover_tolerance", "oscillation_limit", "probation")
+                  "margin_tolerance_deg", "crossover_tolerance", "oscillation_limit", "probation",
+                  "car_refine_steps", "actuator_lag", "sensor_delay")
 # The values that switch a trust check off: a session recorded before the check existed is replayed with them.
 OFF_SETTINGS = {"consistency_limit": 0.0, "refined_gains": False, "max_interval": 0.0, "friction_limit": 0.0,
-                "margin_tolerance_deg": 0.0, "oscillation_limit": 0.0, "probation": False}
+                "margin_tolerance_deg": 0.0, "oscillation_limit": 0.0, "probation": False, "car_refine_steps": 0}
 # Refusals of a window under gains on probation that revert them (besides a contradiction of their interval).
 REVERT_KINDS = ("consistency", "oscillation")
 GRAVITY = 9.81
@@ -87,6 +88,13 @@ class TunerSettings:
     # half the crossover (0: no check): an oscillating loop. Fresh E2 windows reach 0.67 at most.
     oscillation_limit: float = 0.8
     probation: bool = True          # the first window under applied gains may revert them
+    # Models of the real-car family (E3): Levenberg-Marquardt steps of the extended gray-box's output error
+    # from the network's plant estimate, and the gains R(Θ̃) of the refined estimate (0: the network's gains).
+    # benchmarks/e3_accuracy.py: kp 3.6 → 2.0 % rms, ki 9.9 → 4.6 %; with the car's actuator lag and latency
+    # known, kp 0.6 %, ki 0.8 % on linear tyres.
+    car_refine_steps: int = 2
+    actuator_lag: float = -1.0      # the car's actuator lag [s], measured on the bench (-1: unknown, estimated)
+    sensor_delay: int = -1          # its yaw-rate latency [samples] (-1: unknown, the network's estimate)
 
     def __post_init__(self) -> None:
         if self.apply_mode not in APPLY_MODES:
@@ -99,6 +107,12 @@ class TunerSettings:
             raise ValueError(f"refine_steps must lie in [0, 10], got {self.refine_steps!r}")
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
             raise ValueError(f"noise_std must be finite and >= 0, got {self.noise_std!r}")
+        if not 0 <= int(self.car_refine_steps) <= 10:
+            raise ValueError(f"car_refine_steps must lie in [0, 10], got {self.car_refine_steps!r}")
+        if not (math.isfinite(self.actuator_lag) and (self.actuator_lag == -1.0 or 0 <= self.actuator_lag <= 0.1)):
+            raise ValueError(f"actuator_lag must be -1 (unknown) or lie in [0, 0.1] s, got {self.actuator_lag!r}")
+        if int(self.sensor_delay) != self.sensor_delay or not -1 <= int(self.sensor_delay) <= 10:
+            raise ValueError(f"sensor_delay must be -1 (unknown) or an integer in [0, 10], got {self.sensor_delay!r}")
         for name, hi in (("max_interval", 1.0), ("friction_limit", 10.0), ("margin_tolerance_deg", 90.0),
                          ("crossover_tolerance", 1.0), ("oscillation_limit", 1.0)):
             v = getattr(self, name)
@@ -159,10 +173,13 @@ class WindowTuner:
                  margin_tolerance_deg: float = TunerSettings.margin_tolerance_deg,
                  crossover_tolerance: float = TunerSettings.crossover_tolerance,
                  oscillation_limit: float = TunerSettings.oscillation_limit,
-                 probation: bool = TunerSettings.probation) -> None:
+                 probation: bool = TunerSettings.probation, car_refine_steps: int = TunerSettings.car_refine_steps,
+                 actuator_lag: float = TunerSettings.actuator_lag,
+                 sensor_delay: int = TunerSettings.sensor_delay) -> None:
         TunerSettings(hop, apply_mode, hysteresis, bound_tolerance, apply_delay, merge_tolerance,   # checks them
                       consistency_limit, refine_steps, noise_std, bool(refined_gains), max_interval, friction_limit,
-                      margin_tolerance_deg, crossover_tolerance, oscillation_limit, bool(probation))
+                      margin_tolerance_deg, crossover_tolerance, oscillation_limit, bool(probation), car_refine_steps,
+                      actuator_lag, sensor_delay)
         if checks.window != predictor.window:
             raise ValueError(f"window {checks.window} differs from the model's {predictor.window}")
         self.predictor, self.checks = predictor, checks
@@ -174,6 +191,8 @@ class WindowTuner:
         self.max_interval, self.friction_limit = float(max_interval), float(friction_limit)
         self.margin_tolerance_deg, self.crossover_tolerance = float(margin_tolerance_deg), float(crossover_tolerance)
         self.oscillation_limit, self.probation = float(oscillation_limit), bool(probation)
+        self.car_refine_steps, self.actuator_lag = int(car_refine_steps), float(actuator_lag)
+        self.sensor_delay = int(sensor_delay)
         self.intervals = intervals                            # an IntervalCalibration of this model, or None
         rule = predictor.spec.get("rule") if isinstance(getattr(predictor, "spec", None), dict) else None
         self.rule_crossover_hz = float((rule or {}).get("crossover_hz", DEFAULT_SPEC.crossover_hz))
@@ -185,6 +204,11 @@ class WindowTuner:
             from .identification.consistency import twin_inverse
             vehicle = predictor.spec["vehicle"]
             self._inverse = twin_inverse(float(vehicle["speed_mps"]), float(vehicle["ts_s"]))
+        # Models of the real-car family estimate μ, ΔM, τ, d: the refinement fits the car from there.
+        self._car_spec = None
+        if getattr(predictor, "experiment", None) == "e3" and getattr(predictor, "takes_speed", False):
+            from .core.experiments import spec_from_dict
+            self._car_spec = spec_from_dict(predictor.spec)
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
         self.pairer, self.buffer = SamplePairer(), SampleBuffer(checks.window)
         self.speeds = SpeedTrack(keep=2 * checks.window)
@@ -341,6 +365,32 @@ class WindowTuner:
                     f"+- {100 * self.crossover_tolerance:g} %")
         return plant, None, None
 
+    def _refine_car(self, u, y, speed: float, kp: float, ti: float,
+                    plant: dict) -> tuple[float, float, dict, str | None]:
+        """The network's plant estimate refined on the window (the extended gray-box's output error, the car's
+        known actuator lag and latency where set), and R of the refined car: (kp, Ti, plant, reason to refuse)."""
+        from .core.car import SENSOR_DELAYS, Plants
+        from .core.rule import tune_plants
+        from .identification.graybox import car_refine
+        spec = self._car_spec
+        delay = self.sensor_delay
+        if delay < 0:
+            delay = int(np.clip(round(plant["sensor_delay"]), 0, max(SENSOR_DELAYS)))
+        lag = self.actuator_lag if self.actuator_lag >= 0 else None
+        f = car_refine(u, y, speed, delay, (plant["mu"], plant["mass_delta"], plant["actuator_lag"]), lag=lag,
+                       iterations=self.car_refine_steps, params=spec.vehicle)
+        g = tune_plants(Plants.make(f.mu, f.mass_delta, speed, f.actuator_lag, delay), spec.vehicle, spec.rule)
+        sigma = self.noise_std or float(spec.noise_std)
+        plant = {**plant, "mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
+                 "sensor_delay": float(delay), "residual_ratio": f.rms_residual / sigma, "kp_network": kp,
+                 "ti_network": ti}
+        if not g.feasible[0]:
+            return kp, ti, plant, (f"the rule has no gains for the refined car (mu {f.mu:.3g}, lag "
+                                   f"{f.actuator_lag:.3g} s)")
+        kp, ti = float(g.kp[0]), float(g.ti[0])
+        reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
+        return kp, ti, plant, reason
+
     def judge(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray, speeds: np.ndarray | None = None) -> Verdict:
         """Every check of one window that needs no history, in order; `speeds` per sample (NaN: not measured),
         else the speeds this tuner received."""
@@ -383,6 +433,10 @@ class WindowTuner:
             if reason is None and self.refined_gains:
                 kp, ti = plant["kp_refined"], plant["ti_refined"]
             return Verdict(kp, ti, reason, kind, plant, network_s)
+        if self._car_spec is not None and self.car_refine_steps > 0 and plant and "actuator_lag" in plant:
+            kp, ti, plant, reason = self._refine_car(u, y, speed, kp, ti, plant)
+            if reason is not None:
+                return Verdict(kp, ti, reason, "bounds", plant, network_s)
         if plant and "mu" in plant and self.friction_limit > 0 and speed is not None:
             lateral = float(np.max(np.abs(y))) * speed / (max(plant["mu"], 1e-6) * GRAVITY)
             plant["lateral_fraction"] = lateral

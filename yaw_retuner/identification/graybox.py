@@ -15,7 +15,8 @@ from scipy.signal import lfilter
 from ..core.vehicle import NOMINAL, VehicleParams, discrete_matrices, twin_polynomials
 
 __all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "output_errors", "graybox_fit",
-           "CarGrayBoxFit", "CAR_THETA0", "car_graybox_fit"]
+           "CarGrayBoxFit", "CAR_THETA0", "CAR_BOUNDS", "car_residuals", "car_residual", "car_refine",
+           "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
 _SCALE = np.array([0.1, 100.0])          # typical sizes of mu and mass_delta, for the optimiser
@@ -123,40 +124,108 @@ _CAR_SCALE = np.array([0.1, 100.0, 0.01])
 CAR_THETA0 = (0.7, 150.0, 0.015)
 
 
+CAR_BOUNDS = (np.array([0.02, 0.0, 0.0]), np.array([5.0, 5000.0, 0.1]))     # μ, ΔM [kg], τ [s]
+
+
+def car_residuals(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, thetas,
+                  params: VehicleParams = NOMINAL) -> np.ndarray:
+    """(K, N): y minus the sampled linear car's response to u at each Θ = (μ, ΔM, τ) of `thetas` (K, 3), at
+    the known speed and latency d, with the window's initial state projected out (variable projection: each
+    initial state of the filter z^−d N/D is a linear term, fitted by least squares). The K cars are sampled in
+    one call. Zero for the noise-free reading of a linear car in the family."""
+    from ..core.car import Plants, transfer_functions
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    th = np.atleast_2d(np.asarray(thetas, dtype=float))
+    d = int(sensor_delay)
+    n, order = len(y), 3 + d
+    tf = transfer_functions(Plants.make(th[:, 0], th[:, 1], speed, th[:, 2], d), params)
+    stacked = np.zeros((order + 1, n))
+    stacked[0] = u
+    zi = np.vstack([np.zeros(order), np.eye(order)])
+    out = np.empty((len(th), n))
+    for k in range(len(th)):
+        b = np.concatenate([np.zeros(d), tf.num[k]])
+        a = np.concatenate([tf.den[k], np.zeros(d)])
+        resp = lfilter(b, a, stacked, axis=1, zi=zi)[0]            # forced response, then the free ones
+        r = y - resp[0]
+        free = resp[1:].T
+        coef, *_ = np.linalg.lstsq(free, r, rcond=None)
+        out[k] = r - free @ coef
+    return out
+
+
+def car_residual(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta,
+                 params: VehicleParams = NOMINAL) -> np.ndarray:
+    """`car_residuals` at one Θ (N,)."""
+    return car_residuals(u, y, speed, sensor_delay, np.asarray(theta, float)[None], params)[0]
+
+
+_CAR_STEPS = np.array([1e-4, 0.05, 1e-6])     # forward-difference steps of μ, ΔM [kg], τ [s]
+
+
+def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0, lag: float | None = None,
+               iterations: int = 3, params: VehicleParams = NOMINAL) -> CarGrayBoxFit:
+    """A few Levenberg-Marquardt steps of the extended gray-box's output error from a warm start Θ0 = (μ, ΔM,
+    τ) (a network's plant estimate): what the tuner of the real-car family runs on each window. `lag` fixes τ
+    (the car's measured actuator lag) and leaves (μ, ΔM); the latency d is given. Each step samples the car
+    and its forward-difference neighbours in one call; a step that raises the residual is refused and the
+    damping raised. Bounds as `car_graybox_fit`'s."""
+    if not (isinstance(iterations, int) and iterations >= 0):
+        raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
+    lo, hi = CAR_BOUNDS
+    theta = np.clip(np.asarray(theta0, dtype=float), lo, hi)
+    if lag is not None:
+        if not (np.isfinite(lag) and lo[2] <= lag <= hi[2]):
+            raise ValueError(f"lag must be in [{lo[2]:g}, {hi[2]:g}] s, got {lag!r}")
+        theta[2] = lag
+    free = [0, 1] if lag is not None else [0, 1, 2]
+    scale = _CAR_SCALE[free]
+
+    def evaluate(th):
+        pts = np.repeat(th[None], len(free) + 1, axis=0)
+        for k, j in enumerate(free):
+            pts[k + 1, j] += _CAR_STEPS[j]
+        res = car_residuals(u, y, speed, sensor_delay, pts, params)
+        jac = (res[1:] - res[0]).T / _CAR_STEPS[free] * scale      # (N, free), scaled parameters
+        return res[0], jac
+
+    r, jac = evaluate(theta)
+    cost, lam, evaluations, moved = float(r @ r), 1e-3, len(free) + 1, np.inf
+    for _ in range(iterations):
+        h = jac.T @ jac
+        step = np.linalg.solve(h + lam * np.diag(np.diag(h)) + 1e-12 * np.eye(len(free)), -jac.T @ r) * scale
+        cand = theta.copy()
+        cand[free] = np.clip(theta[free] + step, lo[free], hi[free])
+        rc, jc = evaluate(cand)
+        evaluations += len(free) + 1
+        if float(rc @ rc) <= cost:
+            moved = float(np.max(np.abs(cand[free] - theta[free]) / scale))
+            theta, r, jac, cost, lam = cand, rc, jc, float(rc @ rc), lam * 0.1
+        else:
+            lam *= 10.0
+    # converged: the last accepted step moved no parameter by more than 1e-3 of its typical size
+    return CarGrayBoxFit(mu=float(theta[0]), mass_delta=float(theta[1]), actuator_lag=float(theta[2]),
+                         sensor_delay=int(sensor_delay), rms_residual=float(np.sqrt(cost / len(r))),
+                         evaluations=evaluations, converged=moved < 1e-3)
+
+
 def car_graybox_fit(u: np.ndarray, y: np.ndarray, speed: float, delays=(0, 1, 2), theta0=CAR_THETA0,
                     params: VehicleParams = NOMINAL) -> CarGrayBoxFit:
     """Output-error fit of (μ, ΔM, τ) of the sampled continuous car at the known speed, for each latency d in
     `delays` (d is discrete: each is fitted and the best kept), with the initial state of the window estimated
-    by variable projection (every initial state of the filter z^−d N/D is a linear term).
+    by variable projection (`car_residual`).
 
     Bounds: 0.02 ≤ μ ≤ 5, 0 ≤ ΔM ≤ 5000 kg, 0 ≤ τ ≤ 0.1 s. The model is the linear car (for Pacejka tyres,
     its zero-slip linearisation, which plausible driving keeps it near).
     """
-    from ..core.car import Plants, transfer_functions
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
-    n = len(y)
     best = None
     for d in delays:
-        order = 3 + d
-        basis = np.eye(order)
-
-        def model(th, d=d, order=order, basis=basis):
-            tf = transfer_functions(Plants.make(th[0], th[1], speed, th[2], d), params)
-            b = np.concatenate([np.zeros(d), tf.num[0]])
-            a = np.concatenate([tf.den[0], np.zeros(d)])
-            free = np.stack([lfilter(b, a, np.zeros(n), zi=basis[j])[0] for j in range(order)], axis=1)
-            return lfilter(b, a, u), free
-
-        def residual(th):
-            yhat, free = model(th)
-            r = y - yhat
-            coef, *_ = np.linalg.lstsq(free, r, rcond=None)
-            return r - free @ coef
-
-        sol = least_squares(residual, np.asarray(theta0, float), x_scale=_CAR_SCALE,
-                            bounds=([0.02, 0.0, 0.0], [5.0, 5000.0, 0.1]), method="trf", xtol=1e-10, ftol=1e-12,
-                            gtol=1e-12, max_nfev=200)
+        sol = least_squares(lambda th, d=d: car_residual(u, y, speed, d, th, params), np.asarray(theta0, float),
+                            x_scale=_CAR_SCALE, bounds=CAR_BOUNDS, method="trf",
+                            xtol=1e-10, ftol=1e-12, gtol=1e-12, max_nfev=200)
         fit = CarGrayBoxFit(mu=float(sol.x[0]), mass_delta=float(sol.x[1]), actuator_lag=float(sol.x[2]),
                             sensor_delay=int(d), rms_residual=float(np.sqrt(np.mean(sol.fun ** 2))),
                             evaluations=int(sol.nfev), converged=bool(sol.success))

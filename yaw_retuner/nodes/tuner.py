@@ -86,6 +86,15 @@ class Tuner(Node):
                                         "power above half the crossover (0: off)")
         probation = bool_param(self, "probation", d.probation,
                                "the first window under new gains may revert them to the last good ones")
+        car_refine_steps = int_param(self, "car_refine_steps", d.car_refine_steps, 0, 10,
+                                     "models of the real-car family: Levenberg-Marquardt steps of the car's output "
+                                     "error from the network's plant estimate, gains of the refined car (0: the "
+                                     "network's gains)")
+        actuator_lag = float_param(self, "actuator_lag", d.actuator_lag, -1.0, 0.1,
+                                   "the car's steering actuator lag, measured on the bench [s] (-1: unknown, "
+                                   "estimated)")
+        sensor_delay = int_param(self, "sensor_delay", d.sensor_delay, -1, 10,
+                                 "the car's yaw-rate latency [samples] (-1: unknown, the model's estimate)")
         intervals = string_param(self, "intervals", "", "interval calibration file ('': the model's own "
                                  "MODEL.intervals.json if it exists; 'none': no intervals)", read_only=True)
         float_param(self, "min_steer_rms_deg", math.degrees(c.min_steer_rms_rad), 0.0, 30.0,
@@ -113,7 +122,9 @@ class Tuner(Node):
                                 merge_tolerance, consistency_limit, refine_steps, noise_std, refined_gains,
                                 intervals=calibration, max_interval=max_interval, friction_limit=friction_limit,
                                 margin_tolerance_deg=margin_tolerance_deg, crossover_tolerance=crossover_tolerance,
-                                oscillation_limit=oscillation_limit, probation=probation)
+                                oscillation_limit=oscillation_limit, probation=probation,
+                                car_refine_steps=car_refine_steps, actuator_lag=actuator_lag,
+                                sensor_delay=sensor_delay)
         self.counts = self.core.counts
         self._settings_kv = self._settings()
         self.decisions: deque = deque(maxlen=10_000)   # every window's WindowResult, newest last (demo summary)
@@ -138,6 +149,8 @@ class Tuner(Node):
         for p in params:
             if p.name == "apply_mode" and p.value not in APPLY_MODES:
                 return reject(f"apply_mode must be one of {', '.join(APPLY_MODES)}")
+            if p.name == "actuator_lag" and not (p.value == -1.0 or p.value >= 0.0):
+                return reject("actuator_lag must be -1 (unknown) or >= 0 s")
         return accept()
 
     def _check_values(self, new: dict) -> dict:
