@@ -57,30 +57,42 @@ def _graybox(d: dict, n: int) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def _tuner(p: Predictor, d: dict, known: bool, steps: int) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """The tuner's own estimate of each window (`WindowTuner.judge`: the network, then `steps` refinement steps
-    of the car's output error, gains R of the refined car), with the signal checks off (every window counts);
-    `known`: the car's actuator lag and latency set as a user who measured them would. Also the median time
+    """The tuner's own estimate of each window (`tuning.judge_windows`: the network, then `steps` refinement
+    steps of the car's output error, gains R of the refined car; the signal checks off), with the car's
+    actuator lag and latency known (as a user who measured them sets them) or estimated. Also the median time
     per window (network included) and the windows refused."""
-    from yaw_retuner.core.window import WindowChecks
-    from yaw_retuner.tuning import WindowTuner
-    ts = float(p.spec["vehicle"]["ts_s"])
-    checks = WindowChecks(window=p.window, ts_s=ts, min_steer_rms_rad=0.0, min_steer_frequency_hz=0.0,
-                          max_saturated_fraction=1.0)
-    tuner = WindowTuner(p, checks, oscillation_limit=0.0, car_refine_steps=steps)
-    stamps = np.arange(p.window, dtype=np.int64) * round(ts * 1e9)
-    m = len(d["u"])
-    kp, ti, secs, refused = np.full(m, np.nan), np.full(m, np.nan), [], 0
-    for i in range(m):
-        if known:
-            tuner.actuator_lag, tuner.sensor_delay = float(d["actuator_lag"][i]), int(d["sensor_delay"][i])
-        t0 = time.perf_counter()
-        v = tuner.judge(stamps, d["u"][i], d["y"][i], np.full(p.window, d["speed"][i]))
-        secs.append(time.perf_counter() - t0)
-        if v.reason is None:
-            kp[i], ti[i] = v.kp, v.ti
-        else:
-            refused += 1
-    return kp, ti, float(np.median(secs)), refused
+    from yaw_retuner.tuning import judge_windows
+    r = judge_windows(p, d["u"], d["y"], d["speed"], d["actuator_lag"] if known else None,
+                      d["sensor_delay"] if known else None, steps)
+    return r["kp"], r["ti"], float(np.median(r["seconds"])), int(np.sum(r["kind"] != ""))
+
+
+OFF_FAMILY = {"actuator lag 60 ms": {"actuator_lag_range": (0.06, 0.06)},
+              "latency 4 samples": {"sensor_delays": (4,)},
+              "Pacejka at 1.3 μg": {"pacejka_fraction": 1.0, "max_lateral_fraction": 1.3,
+                                    "request_fraction_range": (1.1, 1.3)}}
+
+
+def _off_family(p: Predictor, n: int, seed: int, steps: int) -> dict:
+    """Cars outside the family: how many windows the tuner refuses (its consistency check), and how the gains
+    of those it accepts do on the true car, with the actuator estimated and known."""
+    out = {}
+    for name, change in OFF_FAMILY.items():
+        spec = dataclasses.replace(E3Spec(), **change)
+        d = generate_e3(n, seed + 7, spec)
+        plants = Plants.make(d["mu"], d["mass_delta"], d["speed"], d["actuator_lag"], d["sensor_delay"],
+                             d["pacejka"])
+        for known in (False, True):
+            kp, ti, _, refused = _tuner(p, d, known, steps)
+            ok = np.isfinite(kp)
+            fig = _figures(kp[ok], ti[ok], plants.subset(np.flatnonzero(ok))) if ok.any() else {}
+            out[f"{name}, actuator {'known' if known else 'estimated'}"] = {
+                "refused_share": refused / n, "accepted_meets_spec_share": fig.get("meets_spec_share"),
+                "accepted_pm_worst_deg": fig.get("pm_worst_deg")}
+            print(f"{name}, actuator {'known' if known else 'estimated'}: {100 * refused / n:.1f} % refused; "
+                  f"of the accepted {100 * fig.get('meets_spec_share', float('nan')):.1f} % within the spec, "
+                  f"worst PM {fig.get('pm_worst_deg', float('nan')):.1f}°", flush=True)
+    return out
 
 
 def main() -> None:
@@ -90,6 +102,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=31, help="test windows' seed (training uses 21 and its fresh seeds)")
     ap.add_argument("--graybox-windows", type=int, default=1000)
     ap.add_argument("--refine-steps", type=int, default=2, help="the tuner's car_refine_steps")
+    ap.add_argument("--off-family", type=int, default=300, metavar="N",
+                    help="windows per off-family case (60 ms lag, 4 samples latency, Pacejka at 1.3 μg; 0: none)")
     ap.add_argument("--json")
     args = ap.parse_args()
     p = Predictor(args.model, experiment="e3", threads=1)
@@ -116,13 +130,14 @@ def main() -> None:
         row = {"network": net}
         for key, known in (("tuner_refined", False), ("tuner_refined_known_actuator", True)):
             kp, ti, sec, refused = _tuner(p, d, known, args.refine_steps)
-            row[key] = {**_figures(kp, ti, plants), "seconds_median": sec, "refused": refused,
-                        "refine_steps": args.refine_steps}
+            ok = np.isfinite(kp)
+            row[key] = {**_figures(kp[ok], ti[ok], plants.subset(np.flatnonzero(ok))), "seconds_median": sec,
+                        "refused": refused, "refine_steps": args.refine_steps}
             r = row[key]
             print(f"{tyre}: tuner, {args.refine_steps} refinement steps, actuator lag and latency "
                   f"{'known' if known else 'estimated'}: kp {r['kp_rms_pct']:.2f} %, ki {r['ki_rms_pct']:.2f} %, "
-                  f"within spec {100 * r['meets_spec_share']:.1f} %, worst PM {r['pm_worst_deg']:.1f}°, "
-                  f"{sec * 1e3:.1f} ms/window, {refused} refused", flush=True)
+                  f"within spec {100 * r['meets_spec_share']:.1f} % (of the accepted), worst PM "
+                  f"{r['pm_worst_deg']:.1f}°, {sec * 1e3:.1f} ms/window, {refused} refused", flush=True)
         n = min(args.graybox_windows, args.windows)
         if n:
             kp, ti, sec = _graybox(d, n)
@@ -140,6 +155,8 @@ def main() -> None:
         if n:
             print(f"{tyre}: extended gray-box ({n} windows) kp {gb['kp_rms_pct']:.2f} %, ki {gb['ki_rms_pct']:.2f} %, "
                   f"within spec {100 * gb['meets_spec_share']:.1f} %, {gb['seconds_median'] * 1e3:.0f} ms/window")
+    if args.off_family:
+        out["off_family"] = _off_family(p, args.off_family, args.seed, args.refine_steps)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

@@ -133,7 +133,8 @@ def test_a_speed_change_is_scored_at_the_new_speed_and_a_one_speed_model_refuses
     from yaw_retuner.core.rule import tune_plants
     demo = [sys.executable, "-m", "yaw_retuner.cli", "demo", "--duration", "12", "--event", "0 speed 25", "--no-record"]
     # The paper's twin with the E2 model, trained at 20 m/s only: every window at 25 m/s is refused.
-    proc = subprocess.run(demo + ["--out", str(tmp_path / "e2")], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(demo + ["--scenario", "paper", "--out", str(tmp_path / "e2")], capture_output=True,
+                          text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     s = json.loads((tmp_path / "e2" / "summary.json").read_text())
     assert s["windows"] == [] and "the model knows the plant at 20 m/s only" in proc.stderr
@@ -151,19 +152,25 @@ def test_a_speed_change_is_scored_at_the_new_speed_and_a_one_speed_model_refuses
     assert w["kp_error_pct"] == pytest.approx((w["kp"] / w["kp_rule"] - 1) * 100, rel=1e-9)
 
 
-def test_the_real_car_scenario_runs_the_family_model_on_the_car(tmp_path):
-    """`demo --scenario car`: Pacejka tyres, 20 ms of actuator lag, one sample of latency, the E3 model, and a
-    friction drop, a load change and a speed change; the window across the speed change is refused."""
+def test_the_default_demo_is_the_real_cars_drive_and_meets_its_criterion(tmp_path):
+    """`demo` with no flags: the real car's drive — Pacejka tyres, 20 ms of actuator lag, one sample of latency,
+    the E3 model refined on each window and told the actuator — a friction drop, a load change and a speed
+    change; the window across the speed change is refused; the first window fully after each change is
+    within 2 % of R on the true car, at 80 ± 2° of phase margin there."""
     import json
     import subprocess
     import sys
-    proc = subprocess.run([sys.executable, "-m", "yaw_retuner.cli", "demo", "--scenario", "car", "--duration", "40",
-                           "--no-record", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run([sys.executable, "-m", "yaw_retuner.cli", "demo", "--no-record", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     s = json.loads((tmp_path / "summary.json").read_text())
     c = s["config"]
-    assert (c["scenario"], c["plant"], c["tyre"], c["actuator_lag"], c["sensor_delay"]) == ("car", "car", "pacejka",
-                                                                                            0.02, 1)
-    assert c["model"].endswith("e3_wavenet.pt") and c["events"] == ["10 mu 0.4", "20 mass_delta 200", "30 speed 28"]
+    assert (c["scenario"], c["plant"], c["tyre"], c["actuator_lag"], c["sensor_delay"], c["actuator"]) == (
+        "car", "car", "pacejka", 0.02, 1, "known")
+    assert c["model"].endswith("e3_wavenet.pt") and c["events"] == ["15 mu 0.4", "30 mass_delta 200", "45 speed 28"]
     assert [ch["speed"] for ch in s["changes"]][-1] == 28
     assert "speed changes by" in proc.stderr            # the window over the speed change is refused, and said so
+    for ch in s["changes"]:
+        f = ch["first_window"]
+        assert abs(f["kp_error_pct"]) <= 2 and abs(f["ti_error_pct"]) <= 2 and abs(f["phase_margin_deg"] - 80) <= 2, f
+    assert "phase margin" in proc.stdout

@@ -20,9 +20,9 @@ MODELS = Path(__file__).resolve().parents[1] / "models"
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    """The demo command's own bag (30 s, friction drop at 10 s, extra load at 20 s)."""
+    """The demo command's own bag, the paper's twin (30 s, friction drop at 10 s, extra load at 20 s)."""
     out = tmp_path_factory.mktemp("session")
-    assert cli(["demo", "--out", str(out), "--duration", "30", "--seed", "3"]) == 0
+    assert cli(["demo", "--scenario", "paper", "--out", str(out), "--duration", "30", "--seed", "3"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     bag = Path(summary["bag"])
     online = {"kp": np.array([w["kp"] for w in summary["windows"]]),

@@ -341,8 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--wavenet", help="WaveNet model file (row WN)")
     ev.add_argument("--wavenet-paper", help="paper-size WaveNet model file (row WN-paper)")
     ev.add_argument("--cnn", help="CNN model file (row CNN)")
-    ev.add_argument("--skip", nargs="*", default=[], choices=("gb", "gb-ext", "bb", "vrft"),
-                    help="baselines to leave out (gb-ext: e3 only)")
+    ev.add_argument("--skip", nargs="*", default=[], choices=("gb", "gb-ext", "bb", "vrft", "tuner"),
+                    help="baselines to leave out (gb-ext, and tuner, the E3 tuner's refined rows: e3 only)")
     ev.add_argument("--limit", type=_positive_int, help="e1: use only the first N test windows")
     ev.add_argument("--windows", type=_positive_int, default=240, help="e3: windows per plant group (default 240)")
     ev.add_argument("--bb-windows", type=_positive_int, default=60,

@@ -257,17 +257,22 @@ def cmd_evaluate_e3(args) -> int:
         raise CliError("--test, --wavenet-paper and --limit belong to --experiment e1")
     models = {}
     given = (("WN", args.wavenet), ("CNN", args.cnn))
+    tuners = {}
     if not any(p for _, p in given):                     # the shipped closed-loop models
         try:
-            given = (("WN-E2", str(shipped_model("e2_wavenet.pt"))), ("CNN-E2", str(shipped_model("e2_cnn.pt"))))
+            e3 = str(shipped_model("e3_wavenet.pt"))
+            given = (("WN-E2", str(shipped_model("e2_wavenet.pt"))), ("CNN-E2", str(shipped_model("e2_cnn.pt"))),
+                     ("WN-E3", e3))
         except FileNotFoundError as e:
             raise CliError(str(e)) from None
+        if "tuner" not in args.skip:       # the tuner of the family: WN-E3 refined on the window
+            tuners = {"tuner-E3": (e3, False), "tuner-E3, actuator known": (e3, True)}
     for name, path in given:
         if path:
             _check_model(path, ("e2", "e3"), "the sim-to-real table (closed-loop windows)")
             models[name] = path
     methods = tuple(m for m in METHODS if m.lower() not in args.skip)
-    if not models and not methods:
+    if not models and not methods and not tuners:
         raise CliError("nothing to evaluate: every method skipped and no model given")
     names = [g.name for g in GROUPS]
     groups = GROUPS
@@ -281,7 +286,7 @@ def cmd_evaluate_e3(args) -> int:
     try:
         res = run_sim2real(args.windows, args.seed, models, methods, args.bb_windows, groups,
                            progress=lambda name: print(f"  {name}: done ({time.perf_counter() - t0:.0f} s)",
-                                                       file=sys.stderr, flush=True))
+                                                       file=sys.stderr, flush=True), tuners=tuners)
     except CheckpointError as e:
         raise CliError(str(e)) from None
     files = write_sim2real(res, out)
@@ -297,8 +302,8 @@ def cmd_evaluate(args) -> int:
     from .core.experiments import spec_from_dict
     from .evaluation import evaluate, write_results
     from .learning.checkpoint import CheckpointError
-    if "gb-ext" in args.skip or args.groups is not None:
-        raise CliError("gb-ext and --groups belong to --experiment e3")
+    if "gb-ext" in args.skip or "tuner" in args.skip or args.groups is not None:
+        raise CliError("gb-ext, tuner and --groups belong to --experiment e3")
     models = {}
     for name, path in (("CNN", args.cnn), ("WN", args.wavenet), ("WN-paper", args.wavenet_paper)):
         if path:

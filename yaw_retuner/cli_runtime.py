@@ -13,12 +13,14 @@ from .files import atomic_write_text
 
 
 def add_parsers(sub) -> None:
-    d = sub.add_parser("demo", help="the closed loop with the learned re-tuner: friction drop, then extra load",
+    d = sub.add_parser("demo", help="the closed loop with the learned re-tuner on a real car's drive: friction "
+                       "drop, extra load, speed change",
                        description="Runs plant, reference, controller and tuner in one process and one executor "
                                    "(lock-step by default), with random steering. The changes, unless --event gives "
-                                   "others: --scenario paper, mu -> 0.4 at a third of the duration and mass_delta "
-                                   "-> 200 kg at two thirds; --scenario car, mu -> 0.4 at a quarter, mass_delta -> "
-                                   "200 kg at half and speed -> 28 m/s at three quarters. The plant starts from "
+                                   "others: --scenario car (default), mu -> 0.4 at a quarter of the duration, "
+                                   "mass_delta -> 200 kg at half and speed -> 28 m/s at three quarters; --scenario "
+                                   "paper, mu -> 0.4 at a third and mass_delta -> 200 kg at two thirds. The plant "
+                                   "starts from "
                                    "--mu, --mass-delta and --speed. Writes DIR/summary.json and DIR/demo.png and "
                                    "prints a short summary.")
     d.add_argument("--out", required=True, help="output directory (created if needed)")
@@ -33,10 +35,10 @@ def add_parsers(sub) -> None:
     d.add_argument("--event", action="append", metavar="'T NAME VALUE'",
                    help="a plant change instead of the scenario's (repeatable), e.g. --event '20 mu 0.4'; NAME is "
                    "mu, mass_delta, speed, actuator_lag, sensor_delay, tyre, noise_std or noise_snr_db")
-    d.add_argument("--scenario", choices=tuple(SCENARIOS), default="paper",
-                   help="paper (default): the paper's twin, a friction drop then a load change, the E2 model; car: a "
-                   "real car's drive — Pacejka tyres, 20 ms actuator lag, 1 sample of latency, a friction drop, a "
-                   "load change and 20 -> 28 m/s, the E3 model (flags below override a scenario's plant)")
+    d.add_argument("--scenario", choices=tuple(SCENARIOS), default="car",
+                   help="car (default): a real car's drive — Pacejka tyres, 20 ms actuator lag, 1 sample of latency, "
+                   "a friction drop, a load change and 20 -> 28 m/s, the E3 model; paper: the paper's twin, a "
+                   "friction drop then a load change, the E2 model (flags below override a scenario's plant)")
     d.add_argument("--plant", choices=("paper", "car"), default=None,
                    help="paper: the paper's Euler twin; car: the continuous car with actuator, latency, tyres")
     d.add_argument("--mu", type=_finite, default=1.0, help="road friction at the start (default 1.0, dry)")

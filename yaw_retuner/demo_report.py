@@ -157,7 +157,9 @@ def human_summary(summary: dict) -> str:
             lines.append(f"{head} first window {f['window_start_s']:.2f}-{f['stamp_s']:.2f} s gives kp {f['kp']:.4f} "
                          f"(rule {f['kp_rule']:.4f}, {f['kp_error_pct']:+.2f} %), Ti {f['ti']:.4f} s (rule "
                          f"{f['ti_rule']:.4f} s, {f['ti_error_pct']:+.2f} %) -> "
-                         f"{'within' if c['within_tolerance'] else 'OUTSIDE'} {summary['tolerance_pct']:g} %")
+                         f"{'within' if c['within_tolerance'] else 'OUTSIDE'} {summary['tolerance_pct']:g} %"
+                         + (f", phase margin {f['phase_margin_deg']:.1f} deg on the true plant"
+                            if f.get("phase_margin_deg") is not None else ""))
     lines.append(f"windows with constant Θ within {summary['tolerance_pct']:g} % of R(Θ true): "
                  f"{summary['windows_theta_constant_within_tolerance']}/{summary['windows_theta_constant']}")
     if summary.get("peak_lateral_accel_mu_g_max") is not None:

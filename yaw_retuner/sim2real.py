@@ -122,14 +122,26 @@ def _poly_as_tf(model, ts: float):
 def _network(path: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from .learning.predictor import Predictor
     p = Predictor(path, window=d["u"].shape[1], threads=1)
-    p.predict(d["u"][:1], d["y"][:1])
+    v = d["speed"] if p.takes_speed else None
+    p.predict(d["u"][:1], d["y"][:1], speed=None if v is None else v[:1])
     secs = np.empty(len(d["u"]))
     for i in range(len(d["u"])):
         t0 = time.perf_counter()
-        p.predict(d["u"][i:i + 1], d["y"][i:i + 1])
+        p.predict(d["u"][i:i + 1], d["y"][i:i + 1], speed=None if v is None else v[i:i + 1])
         secs[i] = time.perf_counter() - t0
-    kp, ti = p.predict(d["u"], d["y"])
+    kp, ti = p.predict(d["u"], d["y"], speed=v)
     return kp, ti, secs
+
+
+def _tuner(path: str, known: bool, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tuner of a model of the family on each window alone (`tuning.judge_windows`): the network refined
+    on the window, R of the refined car; `known`: told the car's actuator lag and latency. Refused: NaN."""
+    from .learning.predictor import Predictor
+    from .tuning import judge_windows
+    p = Predictor(path, window=d["u"].shape[1], threads=1)
+    r = judge_windows(p, d["u"], d["y"], d["speed"], d["actuator_lag"] if known else None,
+                      d["sensor_delay"] if known else None)
+    return r["kp"], r["ti"], r["seconds"]
 
 
 def _figures(kp, ti, secs, plants: Plants, spec: E3Spec) -> dict:
@@ -161,8 +173,9 @@ def _figures(kp, ti, secs, plants: Plants, spec: E3Spec) -> dict:
 
 
 def run_sim2real(windows: int, seed: int, models: dict[str, str], methods=METHODS, bb_windows: int = 60,
-                 groups=GROUPS, progress=None) -> dict:
-    """{group: {method: figures}} plus the run's settings."""
+                 groups=GROUPS, progress=None, tuners: dict[str, tuple[str, bool]] | None = None) -> dict:
+    """{group: {method: figures}} plus the run's settings; `tuners`: name → (model of the family, actuator
+    known) for the tuner's own refined estimate."""
     from threadpoolctl import threadpool_limits
     out = {"windows_per_group": windows, "bb_windows_per_group": bb_windows, "seed": seed, "groups": {}}
     with threadpool_limits(1):
@@ -176,6 +189,8 @@ def run_sim2real(windows: int, seed: int, models: dict[str, str], methods=METHOD
             res = {}
             for name, path in models.items():
                 res[name] = _figures(*_network(path, d), plants, group.spec)
+            for name, (path, known) in (tuners or {}).items():
+                res[name] = _figures(*_tuner(path, known, d), plants, group.spec)
             for name in methods:
                 limit = bb_windows if name == "BB" else windows
                 res[name] = _figures(*_baseline(name, d, group.spec, val, limit), plants, group.spec)

@@ -35,7 +35,7 @@ from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, SpeedTrack
                           check_speed, check_window, relative_change, should_apply)
 
 __all__ = ["WindowResult", "WindowTuner", "TunerSettings", "Verdict", "APPLY_MODES", "TUNER_SETTINGS", "MIN_HOP",
-           "OFF_SETTINGS", "oscillation_share", "REVERT_KINDS"]
+           "OFF_SETTINGS", "oscillation_share", "REVERT_KINDS", "judge_windows"]
 
 APPLY_MODES = ("live", "log_only")
 MIN_HOP = 10          # samples between windows: below it the network runs nearly every sample (0.2 s at 50 Hz)
@@ -63,8 +63,9 @@ class TunerSettings:
     bound_tolerance: float = 0.02   # relative margin around the training labels' (and speeds') range
     apply_delay: int = 5            # samples from a window's end to the swap
     merge_tolerance: float = 0.0    # > 0: agreeing consecutive estimates publish their geometric mean
-    # Models of the paper's twin (E2): the window is refused when the twin at the refined Θ̂ leaves more than
-    # this many σ of rms residual (0: no check). 1.25 from benchmarks/consistency.py: ≤ 2 % false refusals.
+    # The window is refused when the model's family at the refined Θ̂ (the twin for E2 models, the car for E3)
+    # leaves more than this many σ of rms residual (0: no check). 1.25 from benchmarks/consistency.py: ≤ 2 %
+    # false refusals (E2 windows; E3 windows 0.7-1.0 %, benchmarks/e3_accuracy.py).
     consistency_limit: float = 1.25
     refine_steps: int = 1           # Gauss-Newton steps of the output error from the Θ̂ of the gains
     noise_std: float = 0.0          # σ of the yaw-rate sensor [rad/s]; 0: the model's training σ
@@ -366,9 +367,12 @@ class WindowTuner:
         return plant, None, None
 
     def _refine_car(self, u, y, speed: float, kp: float, ti: float,
-                    plant: dict) -> tuple[float, float, dict, str | None]:
+                    plant: dict) -> tuple[float, float, dict, str | None, str | None]:
         """The network's plant estimate refined on the window (the extended gray-box's output error, the car's
-        known actuator lag and latency where set), and R of the refined car: (kp, Ti, plant, reason to refuse)."""
+        known actuator lag and latency where set), and R of the refined car: (kp, Ti, plant, kind and reason
+        to refuse). The refined car's residual is the family's consistency check: above `consistency_limit` σ
+        the window is refused (1.25: 0.7 % of in-family E3 windows with the actuator known, 1.0 % with it
+        estimated; docs/trust.md)."""
         from .core.car import SENSOR_DELAYS, Plants
         from .core.rule import tune_plants
         from .identification.graybox import car_refine
@@ -384,12 +388,18 @@ class WindowTuner:
         plant = {**plant, "mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
                  "sensor_delay": float(delay), "residual_ratio": f.rms_residual / sigma, "kp_network": kp,
                  "ti_network": ti}
+        ratio = plant["residual_ratio"]
+        if self.consistency_limit > 0 and ratio > self.consistency_limit:
+            return kp, ti, plant, "consistency", (
+                f"the car at mu {f.mu:.3g}, mass_delta {f.mass_delta:.0f} kg, lag {1e3 * f.actuator_lag:.1f} ms, "
+                f"latency {delay} leaves {ratio:.2f} sigma of residual (limit {self.consistency_limit:g}): not a "
+                "car of the model's family")
         if not g.feasible[0]:
-            return kp, ti, plant, (f"the rule has no gains for the refined car (mu {f.mu:.3g}, lag "
-                                   f"{f.actuator_lag:.3g} s)")
+            return kp, ti, plant, "bounds", (f"the rule has no gains for the refined car (mu {f.mu:.3g}, lag "
+                                             f"{f.actuator_lag:.3g} s)")
         kp, ti = float(g.kp[0]), float(g.ti[0])
         reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
-        return kp, ti, plant, reason
+        return kp, ti, plant, None if reason is None else "bounds", reason
 
     def judge(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray, speeds: np.ndarray | None = None) -> Verdict:
         """Every check of one window that needs no history, in order; `speeds` per sample (NaN: not measured),
@@ -434,9 +444,9 @@ class WindowTuner:
                 kp, ti = plant["kp_refined"], plant["ti_refined"]
             return Verdict(kp, ti, reason, kind, plant, network_s)
         if self._car_spec is not None and self.car_refine_steps > 0 and plant and "actuator_lag" in plant:
-            kp, ti, plant, reason = self._refine_car(u, y, speed, kp, ti, plant)
+            kp, ti, plant, kind, reason = self._refine_car(u, y, speed, kp, ti, plant)
             if reason is not None:
-                return Verdict(kp, ti, reason, "bounds", plant, network_s)
+                return Verdict(kp, ti, reason, kind, plant, network_s)
         if plant and "mu" in plant and self.friction_limit > 0 and speed is not None:
             lateral = float(np.max(np.abs(y))) * speed / (max(plant["mu"], 1e-6) * GRAVITY)
             plant["lateral_fraction"] = lateral
@@ -490,3 +500,32 @@ class WindowTuner:
         self.counts["applied"] += int(apply)
         why = "applied" if apply else ("log only" if self.apply_mode != "live" else "within hysteresis")
         return WindowResult(int(stamps[0]), end, kp, ti, None, apply, apply_at, why, v.network_s, plant)
+
+
+def judge_windows(predictor, u: np.ndarray, y: np.ndarray, speed: np.ndarray, actuator_lag=None, sensor_delay=None,
+                  car_refine_steps: int = TunerSettings.car_refine_steps) -> dict[str, np.ndarray]:
+    """The tuner's gains for windows (M, N) of a model of the real-car family, each judged alone by `judge`
+    with the signal checks off (every window is estimated; the trust checks stay on), at each window's speed
+    (M,); `actuator_lag`, `sensor_delay` (M,) tell it each car's actuator (None: estimated). Returns kp, ti
+    (NaN where refused), kind (str, '' where accepted) and the seconds per window, network included."""
+    m, n = np.shape(u)
+    ts = float(predictor.spec["vehicle"]["ts_s"])
+    checks = WindowChecks(window=n, ts_s=ts, min_steer_rms_rad=0.0, min_steer_frequency_hz=0.0,
+                          max_saturated_fraction=1.0)
+    tuner = WindowTuner(predictor, checks, oscillation_limit=0.0, car_refine_steps=car_refine_steps)
+    stamps = np.arange(n, dtype=np.int64) * round(ts * 1e9)
+    out = {"kp": np.full(m, np.nan), "ti": np.full(m, np.nan), "kind": np.full(m, "", dtype=object),
+           "seconds": np.zeros(m)}
+    for i in range(m):
+        if actuator_lag is not None:
+            tuner.actuator_lag = float(actuator_lag[i])
+        if sensor_delay is not None:
+            tuner.sensor_delay = int(sensor_delay[i])
+        t0 = time.perf_counter()
+        v = tuner.judge(stamps, u[i], y[i], np.full(n, float(speed[i])))
+        out["seconds"][i] = time.perf_counter() - t0
+        if v.reason is None:
+            out["kp"][i], out["ti"][i] = v.kp, v.ti
+        else:
+            out["kind"][i] = v.kind or "refused"
+    return out
