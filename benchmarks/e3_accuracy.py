@@ -56,15 +56,36 @@ def _graybox(d: dict, n: int) -> tuple[np.ndarray, np.ndarray, float]:
     return kp, ti, float(np.median(secs))
 
 
-def _tuner(p: Predictor, d: dict, known: bool, steps: int) -> tuple[np.ndarray, np.ndarray, float, int]:
+def _tuner(p: Predictor, d: dict, known: bool, steps: int, cal=None) -> tuple[np.ndarray, np.ndarray, float, int]:
     """The tuner's own estimate of each window (`tuning.judge_windows`: the network, then `steps` refinement
     steps of the car's output error, gains R of the refined car; the signal checks off), with the car's
     actuator lag and latency known (as a user who measured them sets them) or estimated. Also the median time
-    per window (network included) and the windows refused."""
+    per window (network included) and the windows refused; with `cal` (the model's interval calibration for
+    this setting) the judgement includes the intervals, and `_LAST` keeps the tuner's output."""
     from yaw_retuner.tuning import judge_windows
     r = judge_windows(p, d["u"], d["y"], d["speed"], d["actuator_lag"] if known else None,
-                      d["sensor_delay"] if known else None, steps)
+                      d["sensor_delay"] if known else None, steps, intervals=cal)
+    _LAST.clear()
+    _LAST.update(r)
     return r["kp"], r["ti"], float(np.median(r["seconds"])), int(np.sum(r["kind"] != ""))
+
+
+_LAST: dict = {}
+
+
+def _coverage(d: dict) -> dict:
+    """Of the windows the last `_tuner` call accepted: the share whose true value lies in the published 95 %
+    interval, per quantity, and the intervals' half-widths."""
+    r = _LAST
+    ok = (r["kind"] == "") & np.isfinite(r["kp_low"])
+    truth = {"kp": d["kp"], "ti": d["ti"], "mu": d["mu"], "mass_delta": d["mass_delta"]}
+    out = {f"{k}_covered_share": float(np.mean((r[f"{k}_low"][ok] <= truth[k][ok])
+                                               & (truth[k][ok] <= r[f"{k}_high"][ok]))) for k in truth}
+    out.update(intervals_of=int(ok.sum()), kp_halfwidth_median_pct=float(np.median(r["kp_halfwidth"][ok]) * 100),
+               ti_halfwidth_median_pct=float(np.median(r["ti_halfwidth"][ok]) * 100),
+               halfwidth_max_pct=float(np.max(np.maximum(r["kp_halfwidth"][ok], r["ti_halfwidth"][ok])) * 100),
+               refused_for_width=int(np.sum(r["kind"] == "interval")))
+    return out
 
 
 OFF_FAMILY = {"actuator lag 60 ms": {"actuator_lag_range": (0.06, 0.06)},
@@ -107,7 +128,10 @@ def main() -> None:
     ap.add_argument("--json")
     args = ap.parse_args()
     p = Predictor(args.model, experiment="e3", threads=1)
-    out = {"model": args.model, "windows": args.windows, "seed": args.seed, "targets": TARGETS, "tyres": {}}
+    from yaw_retuner.identification.intervals import calibration_for
+    cal, cal_path = calibration_for(args.model, "")          # the model's own MODEL.intervals.json, if any
+    out = {"model": args.model, "windows": args.windows, "seed": args.seed, "targets": TARGETS, "tyres": {},
+           "intervals": cal_path or None}
     for tyre, frac in (("linear", 0.0), ("pacejka", 1.0)):
         spec = dataclasses.replace(E3Spec(), pacejka_fraction=frac)
         d = generate_e3(args.windows, args.seed, spec)
@@ -129,11 +153,15 @@ def main() -> None:
                 np.mean(np.round(est["sensor_delay"]) == d["sensor_delay"]))
         row = {"network": net}
         for key, known in (("tuner_refined", False), ("tuner_refined_known_actuator", True)):
-            kp, ti, sec, refused = _tuner(p, d, known, args.refine_steps)
+            c = cal if cal is not None and cal.actuator == ("known" if known else "estimated") else None
+            kp, ti, sec, refused = _tuner(p, d, known, args.refine_steps, c)
             ok = np.isfinite(kp)
             row[key] = {**_figures(kp[ok], ti[ok], plants.subset(np.flatnonzero(ok))), "seconds_median": sec,
                         "refused": refused, "refine_steps": args.refine_steps}
             r = row[key]
+            if c is not None:
+                r["intervals"] = _coverage(d)
+                print(f"{tyre}: intervals ({c.source}): {r['intervals']}", flush=True)
             print(f"{tyre}: tuner, {args.refine_steps} refinement steps, actuator lag and latency "
                   f"{'known' if known else 'estimated'}: kp {r['kp_rms_pct']:.2f} %, ki {r['ki_rms_pct']:.2f} %, "
                   f"within spec {100 * r['meets_spec_share']:.1f} % (of the accepted), worst PM "

@@ -133,3 +133,41 @@ def test_predict_checks_refines_an_e3_model_with_the_cars_actuator(tmp_path, cap
     assert cli(["predict", "--model", model, "--windows", str(windows), "--out", str(tmp_path / "x.npz"), "--checks",
                 "--actuator-lag", "0.5"]) == 2
     assert "actuator_lag" in capsys.readouterr().err
+
+
+def test_calibrate_an_e3_model_for_its_actuator_setting(tmp_path, capsys):
+    """`calibrate` on E3 windows judges them with the tuner's code and records the actuator setting; the
+    tuner uses a calibration with its own setting only; windows without the actuator columns → exit 2."""
+    import json
+
+    from yaw_retuner.cli import main as cli
+    from yaw_retuner.core.window import WindowChecks
+    from yaw_retuner.identification.intervals import IntervalCalibration
+    from yaw_retuner.resources import shipped_model
+    from yaw_retuner.tuning import WindowTuner
+    d = generate_e3(40, 6161)
+    windows = tmp_path / "cal.npz"
+    keys = ("u", "y", "speed", "kp", "ti", "mu", "mass_delta", "actuator_lag", "sensor_delay")
+    save_npz(windows, {k: d[k] for k in keys}, {"spec": E3Spec().to_dict(), "seed": 6161})
+    model = str(shipped_model("e3_wavenet.pt"))
+    for setting in ("known", "estimated"):
+        out = tmp_path / f"{setting}.json"
+        assert cli(["calibrate", "--model", model, "--windows", str(windows), "--out", str(out),
+                    "--actuator", setting]) == 0
+        summary = json.loads(capsys.readouterr().out)
+        cal = IntervalCalibration.load(out, model)
+        assert cal.actuator == setting and summary["used"] >= 30 and f"actuator {setting}" in cal.source
+        assert all(v > 0 for v in cal.q.values())
+    p = Predictor(model, experiment="e3", threads=1)
+    tuner = WindowTuner(p, WindowChecks(min_steer_frequency_hz=0.0), intervals=IntervalCalibration.load(
+        tmp_path / "estimated.json", model))
+    stamps = np.arange(250, dtype=np.int64) * 20_000_000
+    v = tuner.judge(stamps, d["u"][0], d["y"][0], np.full(250, d["speed"][0]))
+    assert "kp_low" in v.plant                                    # estimated, as the tuner's default
+    tuner.actuator_lag, tuner.sensor_delay = float(d["actuator_lag"][0]), int(d["sensor_delay"][0])
+    v = tuner.judge(stamps, d["u"][0], d["y"][0], np.full(250, d["speed"][0]))
+    assert "kp_low" not in v.plant                                # told the actuator: not this calibration's
+    bare = tmp_path / "bare.npz"
+    save_npz(bare, {k: d[k] for k in ("u", "y", "speed", "kp", "ti", "mu", "mass_delta")}, {"spec": E3Spec().to_dict()})
+    assert cli(["calibrate", "--model", model, "--windows", str(bare), "--out", str(tmp_path / "x.json")]) == 2
+    assert "actuator_lag" in capsys.readouterr().err

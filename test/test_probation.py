@@ -95,6 +95,26 @@ def test_an_estimate_outside_the_applied_gains_interval_reverts_them(monkeypatch
     assert not _window(off, 1.0).reverted                          # probation off: no revert
 
 
+@pytest.mark.parametrize("speed, reverted", [(28.0, False), (20.3, True)])
+def test_gains_estimated_at_another_speed_are_not_judged_by_their_interval(monkeypatch, speed, reverted):
+    # The tuner's own gains, estimated at 20 m/s and applied; the first window under them runs at `speed`.
+    # At 28 m/s the car is another plant: its estimate cannot contradict the gains of 20 m/s (the demo's speed
+    # change reverted them before), so the probation closes without a revert; at 20.3 m/s it still reverts.
+    tuner = WindowTuner(_Fixed(), WindowChecks(min_steer_frequency_hz=0.0))
+    tuner.controller_changed(0, (0.3, 0.1))
+    plant = {"kp_halfwidth": 0.02, "ti_halfwidth": 0.02}
+    verdicts = iter([Verdict(0.6, 0.1, None, None, plant, 0.0, speed=20.0),
+                     Verdict(0.31, 0.1, None, None, plant, 0.0, speed=speed)])
+    monkeypatch.setattr(tuner, "judge", lambda *a, **k: next(verdicts))
+    first = _window(tuner, 0.0)
+    assert first.applied and (first.kp, first.ti) == (0.6, 0.1)
+    tuner.controller_changed(first.apply_at_ns, (0.6, 0.1))
+    assert tuner.trial["speed"] == 20.0
+    res = _window(tuner, 6.0)
+    assert res.reverted == reverted and tuner.trial is None
+    assert tuner.good == (0.3, 0.1)                                  # passed nothing: the last good stay
+
+
 def test_the_oscillation_detector_fires_on_a_swinging_steer_and_not_on_driving():
     k = np.arange(250)
     assert oscillation_share(0.17 * (-1.0) ** k, 3.5, 0.02) > 0.99               # ±10° every sample

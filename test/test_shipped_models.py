@@ -124,20 +124,30 @@ def test_the_tuner_refines_the_e3_wavenet_on_the_window(known):
     d = generate_e3(60, seed=424_245)
     checks = WindowChecks(window=250, ts_s=0.02, min_steer_rms_rad=0.0, min_steer_frequency_hz=0.0,
                           max_saturated_fraction=1.0)
-    tuner = WindowTuner(p, checks, oscillation_limit=0.0)
+    from yaw_retuner.identification.intervals import calibration_for
+    cal, _ = calibration_for(MODELS / "e3_wavenet.pt", "")           # the shipped one: for the actuator known
+    assert cal is not None and cal.actuator == "known"
+    tuner = WindowTuner(p, checks, oscillation_limit=0.0, intervals=cal)
     stamps = np.arange(250, dtype=np.int64) * 20_000_000
-    kp, ti, kp_net, ti_net = [], [], [], []
+    kp, ti, kp_net, ti_net, took = [], [], [], [], []
     for i in range(60):
         if known:
             tuner.actuator_lag, tuner.sensor_delay = float(d["actuator_lag"][i]), int(d["sensor_delay"][i])
         v = tuner.judge(stamps, d["u"][i], d["y"][i], np.full(250, d["speed"][i]))
+        if v.kind == "interval":                                       # too wide: a refusal, not an estimate
+            continue
         assert v.reason is None, v.reason
         kp.append(v.kp), ti.append(v.ti), kp_net.append(v.plant["kp_network"]), ti_net.append(v.plant["ti_network"])
+        took.append(i)
+        assert ("kp_low" in v.plant) == known                          # the calibration's setting only
         if known:
             assert v.plant["actuator_lag"] == d["actuator_lag"][i] and v.plant["sensor_delay"] == d["sensor_delay"][i]
+            assert v.plant["kp_low"] < v.kp < v.plant["kp_high"] and v.plant["kp_halfwidth"] <= tuner.max_interval
+    took = np.array(took)
+    assert len(took) >= 55
     kp, ti, kp_net, ti_net = map(np.array, (kp, ti, kp_net, ti_net))
-    ki_true = d["kp"] / d["ti"]
-    errs = [(relative_rms_pct(d["kp"], a), relative_rms_pct(ki_true, a / b)) for a, b in ((kp, ti), (kp_net, ti_net))]
+    kp_true, ki_true = d["kp"][took], (d["kp"] / d["ti"])[took]
+    errs = [(relative_rms_pct(kp_true, a), relative_rms_pct(ki_true, a / b)) for a, b in ((kp, ti), (kp_net, ti_net))]
     (kp_ref, ki_ref), (kp_n, ki_n) = errs
     assert kp_ref < 0.8 * kp_n and ki_ref < 0.8 * ki_n   # measured 0.54x and 0.48x with lag and latency estimated
     if known:

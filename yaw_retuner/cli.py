@@ -316,15 +316,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --checks: the car's yaw-rate latency [samples] (default -1: estimated)")
     pr.set_defaults(func=cmd_predict)
 
-    ca = sub.add_parser("calibrate", help="calibrate a twin model's 95 %% intervals on windows of known plants",
+    ca = sub.add_parser("calibrate", help="calibrate a model's 95 %% intervals on windows of known plants",
                         description="Split conformal calibration of the intervals the tuner gives kp, Ti, mu and "
-                                    "mass_delta (docs/trust.md). WINDOWS: fresh `yaw-retuner dataset --experiment e2` "
-                                    "windows, never trained on.")
+                                    "mass_delta (docs/trust.md). WINDOWS: fresh `yaw-retuner dataset --experiment "
+                                    "e2|e3` windows, never trained on.")
     ca.add_argument("--model", required=True)
     ca.add_argument("--windows", required=True)
     ca.add_argument("--out", required=True, help="calibration JSON (the tuner's default: MODEL.intervals.json)")
     ca.add_argument("--level", type=_finite, default=0.95, help="coverage level (default 0.95)")
     ca.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    ca.add_argument("--actuator", choices=("known", "estimated"), default="known",
+                    help="an E3 model: calibrate the tuner told each car's actuator lag and latency (known, "
+                         "default) or estimating them; the tuner uses the calibration with that setting only")
     ca.set_defaults(func=cmd_calibrate)
 
     ev = sub.add_parser("evaluate",

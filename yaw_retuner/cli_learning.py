@@ -202,10 +202,12 @@ def cmd_calibrate(args) -> int:
         predictor = Predictor(args.model, experiment=spec.get("experiment"), threads=1)
     except (CheckpointError, ValueError) as e:
         raise CliError(str(e)) from None
+    if predictor.experiment == "e3":
+        return _calibrate_e3(args, predictor, arrays, meta, spec, out_path)
     tuner = trust_tuner(predictor, args.model, "none")
     if not tuner.checks_consistency:
         raise CliError(f"{args.model} is a model of {predictor.experiment}: intervals are calibrated for models of "
-                       "the paper's twin (e2), whose consistency check gives each window its scale")
+                       "closed-loop windows (e2, e3), whose consistency check gives each window its scale")
     u = _real_array(arrays, "u", args.windows, ndim=2)
     y = _real_array(arrays, "y", args.windows, shape=u.shape)
     m = u.shape[0]
@@ -226,6 +228,40 @@ def cmd_calibrate(args) -> int:
                         {k: v[keep] for k, v in scales.items()}, args.model,
                         f"{Path(args.windows).name}: {spec.get('experiment')} windows, seed {meta.get('seed')}",
                         args.level)
+        cal.save(out_path)
+    except ValueError as e:
+        raise CliError(f"{args.windows}: {e}") from None
+    except OSError as e:
+        raise CliError(f"--out: cannot write {out_path}: {e}") from None
+    print(json.dumps({"out": str(out_path), "windows": m, "used": int(keep.sum()), **cal.to_dict()}, indent=1))
+    return 0
+
+
+def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_path) -> int:
+    """`calibrate` for a model of the real-car family: each window judged by the tuner's own code
+    (`tuning.judge_windows`: the network refined on the window, its scales from the refinement's covariance),
+    told each car's actuator lag and latency or not (`--actuator`)."""
+    from .identification.intervals import calibrate
+    from .tuning import judge_windows
+    need = ("speed", "actuator_lag", "sensor_delay") if args.actuator == "known" else ("speed",)
+    missing = [k for k in need if k not in arrays]
+    if missing:
+        raise CliError(f"{args.windows}: an E3 calibration needs {', '.join(missing)} (M,) besides u, y and the labels")
+    u = _real_array(arrays, "u", args.windows, ndim=2)
+    y = _real_array(arrays, "y", args.windows, shape=u.shape)
+    m = u.shape[0]
+    col = {k: _real_array(arrays, k, args.windows, shape=(m,)) for k in ("kp", "ti", "mu", "mass_delta", *need)}
+    known = args.actuator == "known"
+    r = judge_windows(predictor, u, y, col["speed"], col["actuator_lag"] if known else None,
+                      col["sensor_delay"].astype(int) if known else None)
+    keep = r["kind"] == ""                                     # the windows the tuner would accept
+    est = {"kp": r["kp"], "ti": r["ti"], "mu": r["mu"], "mass_delta": r["mass_delta"]}
+    scales = {"kp": r["log_kp_std"], "ti": r["log_ti_std"], "mu": r["mu_std"], "mass_delta": r["mass_delta_std"]}
+    try:
+        cal = calibrate({k: v[keep] for k, v in est.items()}, {k: col[k][keep] for k in est},
+                        {k: v[keep] for k, v in scales.items()}, args.model,
+                        f"{Path(args.windows).name}: e3 windows, seed {meta.get('seed')}, actuator {args.actuator}",
+                        args.level, actuator=args.actuator)
         cal.save(out_path)
     except ValueError as e:
         raise CliError(f"{args.windows}: {e}") from None

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -65,7 +65,7 @@ class TunerSettings:
     merge_tolerance: float = 0.0    # > 0: agreeing consecutive estimates publish their geometric mean
     # The window is refused when the model's family at the refined Θ̂ (the twin for E2 models, the car for E3)
     # leaves more than this many σ of rms residual (0: no check). 1.25 from benchmarks/consistency.py: ≤ 2 %
-    # false refusals (E2 windows; E3 windows 0.7-1.0 %, benchmarks/e3_accuracy.py).
+    # false refusals (E2 windows; E3 windows 0.0-1.4 %, benchmarks/e3_accuracy.py).
     consistency_limit: float = 1.25
     refine_steps: int = 1           # Gauss-Newton steps of the output error from the Θ̂ of the gains
     noise_std: float = 0.0          # σ of the yaw-rate sensor [rad/s]; 0: the model's training σ
@@ -148,6 +148,7 @@ class Verdict:
     kind: str | None
     plant: dict | None
     network_s: float
+    speed: float | None = None   # the window's mean measured speed (models over speeds, once checked)
 
 
 def oscillation_share(u: np.ndarray, crossover_hz: float, ts_s: float) -> float:
@@ -223,6 +224,8 @@ class WindowTuner:
         # controller's answer to a revert may arrive before the samples of the window that caused it).
         self._changes: list[dict] = []
         self._widths: dict[tuple[float, float], tuple[float, float]] = {}   # published gains → their intervals
+        self._speeds: dict[tuple[float, float], float | None] = {}         # published gains → their window's speed
+        self._judged_speed: float | None = None
         self._recent: deque = deque(maxlen=4)                 # (start, end, Verdict) of the last windows judged
         self._swap_ns: int | None = None                      # stamp of the last swap: older samples are not used
         self._pending_swaps: list[int] = []                   # swaps announced, no sample under them yet
@@ -273,7 +276,7 @@ class WindowTuner:
             # Any new gain set is on probation (the tuner's, an operator's, anyone's), unless it is the last
             # good one coming back (a revert landing).
             change = {"since": int(stamp_ns), "gains": gains, "widths": self._widths.get(gains, (0.0, 0.0)),
-                      "open": gains != self.good}
+                      "speed": self._speeds.get(gains), "open": gains != self.good}
             self._changes = sorted(self._changes + [change], key=lambda c: c["since"])[-8:]
             # Dropped when the first sample under the new gains comes: a swap's message may overtake the last
             # samples under the old gains (the topics are not ordered among each other), and those may still
@@ -340,16 +343,10 @@ class WindowTuner:
             plant.update(kp_refined=kp, ti_refined=ti)
         if self.intervals is not None:
             s_kp, s_ti = c.log_gain_std(inv)
-            kp_lo, kp_hi, w_kp = self.intervals.gain_interval("kp", kp, s_kp)
-            ti_lo, ti_hi, w_ti = self.intervals.gain_interval("ti", ti, s_ti)
-            mu_lo, mu_hi = self.intervals.plant_interval("mu", c.mu, math.sqrt(max(c.cov[0, 0], 0.0)))
-            dm_lo, dm_hi = self.intervals.plant_interval("mass_delta", c.mass_delta, math.sqrt(max(c.cov[1, 1], 0.0)))
-            plant.update(kp_low=kp_lo, kp_high=kp_hi, ti_low=ti_lo, ti_high=ti_hi, kp_halfwidth=w_kp,
-                         ti_halfwidth=w_ti, mu_low=max(mu_lo, 0.0), mu_high=mu_hi,
-                         mass_delta_low=max(dm_lo, 0.0), mass_delta_high=dm_hi)     # neither is ever < 0
-            if self.max_interval > 0 and max(w_kp, w_ti) > self.max_interval:
-                return plant, "interval", (f"the 95 % interval is +-{100 * w_kp:.1f} % on kp, +-{100 * w_ti:.1f} % "
-                                           f"on Ti (limit {100 * self.max_interval:g} %): the window says too little")
+            reason = self._intervals(plant, kp, ti, s_kp, s_ti, math.sqrt(max(c.cov[0, 0], 0.0)),
+                                     math.sqrt(max(c.cov[1, 1], 0.0)))
+            if reason is not None:
+                return plant, "interval", reason
         lateral = float(np.max(np.abs(c.fitted))) * inv.params.speed_mps / (max(c.mu, 1e-6) * GRAVITY)
         plant["lateral_fraction"] = lateral
         if self.friction_limit > 0 and lateral > self.friction_limit:
@@ -371,11 +368,12 @@ class WindowTuner:
         """The network's plant estimate refined on the window (the extended gray-box's output error, the car's
         known actuator lag and latency where set), and R of the refined car: (kp, Ti, plant, kind and reason
         to refuse). The refined car's residual is the family's consistency check: above `consistency_limit` σ
-        the window is refused (1.25: 0.7 % of in-family E3 windows with the actuator known, 1.0 % with it
-        estimated; docs/trust.md)."""
-        from .core.car import SENSOR_DELAYS, Plants
-        from .core.rule import tune_plants
+        the window is refused (1.25: 0.0-1.4 % of in-family E3 windows, docs/trust.md). The gains' and the
+        plant's intervals come from the refinement's covariance and a calibration made for the same actuator
+        setting (`actuator_mode`)."""
+        from .core.car import SENSOR_DELAYS
         from .identification.graybox import car_refine
+        from .identification.information import rule_with_gradient
         spec = self._car_spec
         delay = self.sensor_delay
         if delay < 0:
@@ -383,27 +381,63 @@ class WindowTuner:
         lag = self.actuator_lag if self.actuator_lag >= 0 else None
         f = car_refine(u, y, speed, delay, (plant["mu"], plant["mass_delta"], plant["actuator_lag"]), lag=lag,
                        iterations=self.car_refine_steps, params=spec.vehicle)
-        g = tune_plants(Plants.make(f.mu, f.mass_delta, speed, f.actuator_lag, delay), spec.vehicle, spec.rule)
+        g_kp, g_ti, feasible, grad = rule_with_gradient(f.mu, f.mass_delta, speed, f.actuator_lag, delay,
+                                                        spec.vehicle, spec.rule)
         sigma = self.noise_std or float(spec.noise_std)
+        # the refined estimate's deviations: Θ's covariance through the rule's gradient (log Ti = log kp − log ki)
+        g = np.vstack([grad[0, 0], grad[0, 0] - grad[0, 1]])
+        s_kp, s_ti = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, f.cov, g), 0.0))
         plant = {**plant, "mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
                  "sensor_delay": float(delay), "residual_ratio": f.rms_residual / sigma, "kp_network": kp,
-                 "ti_network": ti}
+                 "ti_network": ti, "log_kp_std": float(s_kp), "log_ti_std": float(s_ti),
+                 "mu_std": math.sqrt(max(f.cov[0, 0], 0.0)), "mass_delta_std": math.sqrt(max(f.cov[1, 1], 0.0))}
         ratio = plant["residual_ratio"]
         if self.consistency_limit > 0 and ratio > self.consistency_limit:
             return kp, ti, plant, "consistency", (
                 f"the car at mu {f.mu:.3g}, mass_delta {f.mass_delta:.0f} kg, lag {1e3 * f.actuator_lag:.1f} ms, "
                 f"latency {delay} leaves {ratio:.2f} sigma of residual (limit {self.consistency_limit:g}): not a "
                 "car of the model's family")
-        if not g.feasible[0]:
+        if not feasible[0]:
             return kp, ti, plant, "bounds", (f"the rule has no gains for the refined car (mu {f.mu:.3g}, lag "
                                              f"{f.actuator_lag:.3g} s)")
-        kp, ti = float(g.kp[0]), float(g.ti[0])
+        kp, ti = float(g_kp[0]), float(g_ti[0])
         reason = check_estimate(kp, ti, self.predictor.label_bounds, self.bound_tolerance)
-        return kp, ti, plant, None if reason is None else "bounds", reason
+        if reason is not None:
+            return kp, ti, plant, "bounds", reason
+        if self.intervals is not None and self.intervals.actuator == self.actuator_mode:
+            reason = self._intervals(plant, kp, ti, s_kp, s_ti, plant["mu_std"], plant["mass_delta_std"])
+            if reason is not None:
+                return kp, ti, plant, "interval", reason
+        return kp, ti, plant, None, None
+
+    @property
+    def actuator_mode(self) -> str:
+        """'known' when the car's actuator lag and latency are both set, else 'estimated'."""
+        return "known" if self.actuator_lag >= 0 and self.sensor_delay >= 0 else "estimated"
+
+    def _intervals(self, plant: dict, kp: float, ti: float, s_kp: float, s_ti: float, s_mu: float,
+                   s_dm: float) -> str | None:
+        """The calibrated 95 % intervals of the gains and the plant, into `plant`; why to refuse, if too wide."""
+        kp_lo, kp_hi, w_kp = self.intervals.gain_interval("kp", kp, s_kp)
+        ti_lo, ti_hi, w_ti = self.intervals.gain_interval("ti", ti, s_ti)
+        mu_lo, mu_hi = self.intervals.plant_interval("mu", plant["mu"], s_mu)
+        dm_lo, dm_hi = self.intervals.plant_interval("mass_delta", plant["mass_delta"], s_dm)
+        plant.update(kp_low=kp_lo, kp_high=kp_hi, ti_low=ti_lo, ti_high=ti_hi, kp_halfwidth=w_kp,
+                     ti_halfwidth=w_ti, mu_low=max(mu_lo, 0.0), mu_high=mu_hi,
+                     mass_delta_low=max(dm_lo, 0.0), mass_delta_high=dm_hi)     # neither is ever < 0
+        if self.max_interval > 0 and max(w_kp, w_ti) > self.max_interval:
+            return (f"the 95 % interval is +-{100 * w_kp:.1f} % on kp, +-{100 * w_ti:.1f} % on Ti (limit "
+                    f"{100 * self.max_interval:g} %): the window says too little")
+        return None
 
     def judge(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray, speeds: np.ndarray | None = None) -> Verdict:
         """Every check of one window that needs no history, in order; `speeds` per sample (NaN: not measured),
         else the speeds this tuner received."""
+        self._judged_speed = None
+        v = self._judge(stamps, u, y, speeds)
+        return v if self._judged_speed is None else replace(v, speed=self._judged_speed)
+
+    def _judge(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray, speeds: np.ndarray | None) -> Verdict:
         network_s = 0.0
         if self.oscillation_limit > 0 and np.all(np.isfinite(u)) and len(u) == self.checks.window:
             share = oscillation_share(u, self.rule_crossover_hz, self.checks.ts_s)
@@ -425,6 +459,7 @@ class WindowTuner:
                                     self.bound_tolerance)       # a speed is measured: it must be the model's
         if reason is not None:
             return Verdict(math.nan, math.nan, reason, "speed", None, network_s)
+        self._judged_speed = speed
         plant = None
         t0 = time.perf_counter()
         if self.takes_speed:
@@ -464,6 +499,9 @@ class WindowTuner:
         if v.kind in REVERT_KINDS:
             return v.reason
         widths = (v.plant or {}).get("kp_halfwidth"), (v.plant or {}).get("ti_halfwidth")
+        at = trial.get("speed")
+        if at and v.speed and abs(v.speed / at - 1.0) > self.checks.max_speed_change:
+            return None          # estimated at another speed: the window cannot contradict them (nor confirm)
         if widths[0] is not None:
             for name, new, old, w_new, w_old in (("kp", v.kp, trial["gains"][0], widths[0], trial["widths"][0]),
                                                  ("Ti", v.ti, trial["gains"][1], widths[1], trial["widths"][1])):
@@ -496,26 +534,35 @@ class WindowTuner:
                                                should_apply(self.current, (kp, ti), self.hysteresis))
         if apply and plant and "kp_halfwidth" in plant:
             self._widths = {(kp, ti): (plant["kp_halfwidth"], plant["ti_halfwidth"])}
+        if apply:
+            self._speeds = {(kp, ti): v.speed}
         self.counts["published"] += 1
         self.counts["applied"] += int(apply)
         why = "applied" if apply else ("log only" if self.apply_mode != "live" else "within hysteresis")
         return WindowResult(int(stamps[0]), end, kp, ti, None, apply, apply_at, why, v.network_s, plant)
 
 
+PLANT_KEYS = ("mu", "mass_delta", "log_kp_std", "log_ti_std", "mu_std", "mass_delta_std", "residual_ratio",
+              "kp_low", "kp_high", "ti_low", "ti_high", "mu_low", "mu_high", "mass_delta_low", "mass_delta_high",
+              "kp_halfwidth", "ti_halfwidth")
+
+
 def judge_windows(predictor, u: np.ndarray, y: np.ndarray, speed: np.ndarray, actuator_lag=None, sensor_delay=None,
-                  car_refine_steps: int = TunerSettings.car_refine_steps) -> dict[str, np.ndarray]:
+                  car_refine_steps: int = TunerSettings.car_refine_steps, intervals=None) -> dict[str, np.ndarray]:
     """The tuner's gains for windows (M, N) of a model of the real-car family, each judged alone by `judge`
     with the signal checks off (every window is estimated; the trust checks stay on), at each window's speed
-    (M,); `actuator_lag`, `sensor_delay` (M,) tell it each car's actuator (None: estimated). Returns kp, ti
-    (NaN where refused), kind (str, '' where accepted) and the seconds per window, network included."""
+    (M,); `actuator_lag`, `sensor_delay` (M,) tell it each car's actuator (None: estimated); `intervals` an
+    IntervalCalibration. Returns kp, ti (NaN where refused), kind (str, '' where accepted), the seconds per
+    window (network included) and the plant estimate's PLANT_KEYS (NaN where not computed)."""
     m, n = np.shape(u)
     ts = float(predictor.spec["vehicle"]["ts_s"])
     checks = WindowChecks(window=n, ts_s=ts, min_steer_rms_rad=0.0, min_steer_frequency_hz=0.0,
                           max_saturated_fraction=1.0)
-    tuner = WindowTuner(predictor, checks, oscillation_limit=0.0, car_refine_steps=car_refine_steps)
+    tuner = WindowTuner(predictor, checks, oscillation_limit=0.0, car_refine_steps=car_refine_steps,
+                        intervals=intervals)
     stamps = np.arange(n, dtype=np.int64) * round(ts * 1e9)
     out = {"kp": np.full(m, np.nan), "ti": np.full(m, np.nan), "kind": np.full(m, "", dtype=object),
-           "seconds": np.zeros(m)}
+           "seconds": np.zeros(m), **{k: np.full(m, np.nan) for k in PLANT_KEYS}}
     for i in range(m):
         if actuator_lag is not None:
             tuner.actuator_lag = float(actuator_lag[i])
@@ -528,4 +575,7 @@ def judge_windows(predictor, u: np.ndarray, y: np.ndarray, speed: np.ndarray, ac
             out["kp"][i], out["ti"][i] = v.kp, v.ti
         else:
             out["kind"][i] = v.kind or "refused"
+        for k in PLANT_KEYS:
+            if v.plant and k in v.plant:
+                out[k][i] = v.plant[k]
     return out

@@ -118,6 +118,9 @@ class CarGrayBoxFit:
     rms_residual: float
     evaluations: int
     converged: bool
+    # car_refine: (3, 3) covariance of (μ, ΔM, τ), σ̂² (JᵀJ)⁻¹ with σ̂ the residual's rms (zero rows and
+    # columns for a parameter held fixed)
+    cov: np.ndarray | None = None
 
 
 _CAR_SCALE = np.array([0.1, 100.0, 0.01])
@@ -204,10 +207,14 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
             theta, r, jac, cost, lam = cand, rc, jc, float(rc @ rc), lam * 0.1
         else:
             lam *= 10.0
+    sigma2 = cost / len(r)
+    cov = np.zeros((3, 3))
+    h = jac.T @ jac
+    cov[np.ix_(free, free)] = sigma2 * np.linalg.pinv(h) * np.outer(scale, scale)
     # converged: the last accepted step moved no parameter by more than 1e-3 of its typical size
     return CarGrayBoxFit(mu=float(theta[0]), mass_delta=float(theta[1]), actuator_lag=float(theta[2]),
-                         sensor_delay=int(sensor_delay), rms_residual=float(np.sqrt(cost / len(r))),
-                         evaluations=evaluations, converged=moved < 1e-3)
+                         sensor_delay=int(sensor_delay), rms_residual=float(np.sqrt(sigma2)),
+                         evaluations=evaluations, converged=moved < 1e-3, cov=cov)
 
 
 def car_graybox_fit(u: np.ndarray, y: np.ndarray, speed: float, delays=(0, 1, 2), theta0=CAR_THETA0,

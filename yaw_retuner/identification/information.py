@@ -16,7 +16,8 @@ import numpy as np
 from ..core.vehicle import NOMINAL, VehicleParams
 from .graybox import car_residual
 
-__all__ = ["PARAMS", "STEPS", "car_information", "log_gain_gradient", "GainBound", "gain_bound"]
+__all__ = ["PARAMS", "STEPS", "car_information", "rule_with_gradient", "log_gain_gradient", "GainBound",
+           "gain_bound"]
 
 PARAMS = ("mu", "mass_delta", "actuator_lag")
 STEPS = np.array([1e-4, 0.05, 1e-6])                 # central-difference steps of μ, ΔM [kg], τ [s]
@@ -41,25 +42,38 @@ def car_information(u, y_clean, speed: float, sensor_delay: int, theta, noise_st
     return jac.T @ jac / noise_std ** 2
 
 
-def log_gain_gradient(mu, mass_delta, speed, actuator_lag, sensor_delay, params: VehicleParams = NOMINAL) -> np.ndarray:
-    """(M, 2, 3): ∂(log kp, log ki)/∂(μ, ΔM, τ) of the rule on linear cars of the family (arrays (M,))."""
+def rule_with_gradient(mu, mass_delta, speed, actuator_lag, sensor_delay, params: VehicleParams = NOMINAL,
+                       spec=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """R on linear cars of the family (arrays (M,)) and its gradient: kp, Ti, feasible (M,) and
+    ∂(log kp, log ki)/∂(μ, ΔM, τ) (M, 2, 3) by central differences (one-sided at ΔM, τ = 0); the 7 M cars
+    in one call of the rule."""
     from ..core.car import Plants
-    from ..core.rule import tune_plants
+    from ..core.rule import DEFAULT_SPEC, tune_plants
     theta = np.stack(np.broadcast_arrays(np.atleast_1d(np.asarray(mu, float)), np.asarray(mass_delta, float),
                                          np.asarray(actuator_lag, float)), axis=1)
-    out = np.empty((len(theta), 2, 3))
+    m = len(theta)
+    pts = np.repeat(theta[None], 7, axis=0)                           # centre, then +, − of each parameter
     for j in range(3):
-        sides = []
-        for sign in (1.0, -1.0):
-            th = theta.copy()
-            th[:, j] += sign * STEPS[j]
-            th[:, 1:] = np.maximum(th[:, 1:], 0.0)
-            r = tune_plants(Plants.make(th[:, 0], th[:, 1], speed, th[:, 2], sensor_delay), params)
-            sides.append((np.log(r.kp), np.log(r.kp / r.ti), th[:, j]))
-        (kp1, ki1, x1), (kp0, ki0, x0) = sides
-        out[:, 0, j] = (kp1 - kp0) / (x1 - x0)
-        out[:, 1, j] = (ki1 - ki0) / (x1 - x0)
-    return out
+        pts[1 + 2 * j, :, j] += STEPS[j]
+        pts[2 + 2 * j, :, j] -= STEPS[j]
+    pts[:, :, 1:] = np.maximum(pts[:, :, 1:], 0.0)
+    flat = pts.reshape(-1, 3)
+    v = np.broadcast_to(np.asarray(speed, float), (m,))
+    d = np.broadcast_to(np.asarray(sensor_delay), (m,))
+    r = tune_plants(Plants.make(flat[:, 0], flat[:, 1], np.tile(v, 7), flat[:, 2], np.tile(d, 7)), params,
+                    spec or DEFAULT_SPEC)
+    kp, ti = r.kp.reshape(7, m), r.ti.reshape(7, m)
+    logs = np.stack([np.log(kp), np.log(kp / ti)], axis=-1)           # (7, M, 2)
+    grad = np.empty((m, 2, 3))
+    for j in range(3):
+        dx = pts[1 + 2 * j, :, j] - pts[2 + 2 * j, :, j]
+        grad[:, :, j] = (logs[1 + 2 * j] - logs[2 + 2 * j]) / dx[:, None]
+    return kp[0], ti[0], r.feasible.reshape(7, m)[0], grad
+
+
+def log_gain_gradient(mu, mass_delta, speed, actuator_lag, sensor_delay, params: VehicleParams = NOMINAL) -> np.ndarray:
+    """(M, 2, 3): ∂(log kp, log ki)/∂(μ, ΔM, τ) of the rule on linear cars of the family (arrays (M,))."""
+    return rule_with_gradient(mu, mass_delta, speed, actuator_lag, sensor_delay, params)[3]
 
 
 @dataclass(frozen=True)

@@ -70,6 +70,10 @@ class IntervalCalibration:
     model_sha256: str
     source: str        # the calibration windows (file, or the dataset's spec)
     version: int = CALIBRATION_VERSION
+    # models of the real-car family: the tuner's actuator setting the windows were judged with ("known":
+    # each car's lag and latency told, "estimated"); the tuner uses the calibration only with the same. None:
+    # a twin model's.
+    actuator: str | None = None
 
     def gain_halfwidth(self, name: str, log_std: float) -> float:
         """Half-width of the interval of log(gain): q·sqrt(s² + c²)."""
@@ -106,7 +110,8 @@ class IntervalCalibration:
                                     f"{CALIBRATION_VERSION}")
             cal = cls(level=float(d["level"]), q={k: float(d["q"][k]) for k in GAINS + PLANT},
                       floor={k: float(d["floor"][k]) for k in GAINS}, windows=int(d["windows"]),
-                      model_sha256=str(d["model_sha256"]), source=str(d["source"]))
+                      model_sha256=str(d["model_sha256"]), source=str(d["source"]),
+                      actuator=None if d.get("actuator") is None else str(d["actuator"]))
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             if isinstance(e, IntervalError):
                 raise
@@ -121,7 +126,7 @@ class IntervalCalibration:
 
 
 def calibrate(estimates: dict, truth: dict, scales: dict, model: str | Path, source: str,
-              level: float = 0.95) -> IntervalCalibration:
+              level: float = 0.95, actuator: str | None = None) -> IntervalCalibration:
     """The calibration from windows' estimates, true values and scales (dicts of (M,) arrays keyed by
     kp, ti, mu, mass_delta; the gains' scales are the log-gain deviations s_Θ)."""
     if not 0.5 <= level < 1.0:
@@ -139,4 +144,4 @@ def calibrate(estimates: dict, truth: dict, scales: dict, model: str | Path, sou
         err = np.abs(np.asarray(estimates[k], float) - np.asarray(truth[k], float))
         q[k] = conformal_quantile(err / np.asarray(scales[k], float), level)
     return IntervalCalibration(level=float(level), q=q, floor=floor, windows=int(n), model_sha256=_sha256(model),
-                               source=source)
+                               source=source, actuator=actuator)
