@@ -325,4 +325,4 @@ def test_a_speed_model_on_the_car_uses_the_measured_speed_and_is_replayed_exactl
     assert [p["mu"] for p in replayed] == online["position.mu"].tolist()
     # the network's estimate refined on the window (car_refine_steps): the car's residual and the network's gains
     assert set(replayed[0]) == {"mu", "mass_delta", "actuator_lag", "sensor_delay", "residual_ratio", "kp_network",
-                                "ti_network"}
+                                "ti_network", "log_kp_std", "log_ti_std", "mu_std", "mass_delta_std"}
