@@ -91,8 +91,8 @@ class TunerSettings:
     probation: bool = True          # the first window under applied gains may revert them
     # Models of the real-car family (E3): Levenberg-Marquardt steps of the extended gray-box's output error
     # from the network's plant estimate, and the gains R(Θ̃) of the refined estimate (0: the network's gains).
-    # benchmarks/e3_accuracy.py: kp 3.6 → 2.0 % rms, ki 9.9 → 4.6 %; with the car's actuator lag and latency
-    # known, kp 0.6 %, ki 0.8 % on linear tyres.
+    # benchmarks/e3_accuracy.py (linear / Pacejka tyres): the network kp 3.6 / 3.7 %, ki 9.9 / 9.7 % rms;
+    # refined 2.4 / 2.6 %, 6.0 / 6.0 %; with the car's actuator lag and latency known 0.52 / 0.91 %, 0.50 / 1.07 %.
     car_refine_steps: int = 2
     actuator_lag: float = -1.0      # the car's actuator lag [s], measured on the bench (-1: unknown, estimated)
     sensor_delay: int = -1          # its yaw-rate latency [samples] (-1: unknown, the network's estimate)
