@@ -56,27 +56,19 @@ def _graybox(d: dict, n: int) -> tuple[np.ndarray, np.ndarray, float]:
     return kp, ti, float(np.median(secs))
 
 
-def _tuner(p: Predictor, d: dict, known: bool, steps: int, cal=None) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """The tuner's own estimate of each window (`tuning.judge_windows`: the network, then `steps` refinement
+def _tuner(p: Predictor, d: dict, known: bool, steps: int, cal=None) -> dict:
+    """The tuner's own judgement of each window (`tuning.judge_windows`: the network, then `steps` refinement
     steps of the car's output error, gains R of the refined car; the signal checks off), with the car's
-    actuator lag and latency known (as a user who measured them sets them) or estimated. Also the median time
-    per window (network included) and the windows refused; with `cal` (the model's interval calibration for
-    this setting) the judgement includes the intervals, and `_LAST` keeps the tuner's output."""
+    actuator lag and latency known (as a user who measured them sets them) or estimated; with `cal` (the
+    model's interval calibration for this setting) the judgement includes the intervals."""
     from yaw_retuner.tuning import judge_windows
-    r = judge_windows(p, d["u"], d["y"], d["speed"], d["actuator_lag"] if known else None,
-                      d["sensor_delay"] if known else None, steps, intervals=cal)
-    _LAST.clear()
-    _LAST.update(r)
-    return r["kp"], r["ti"], float(np.median(r["seconds"])), int(np.sum(r["kind"] != ""))
+    return judge_windows(p, d["u"], d["y"], d["speed"], d["actuator_lag"] if known else None,
+                         d["sensor_delay"] if known else None, steps, intervals=cal)
 
 
-_LAST: dict = {}
-
-
-def _coverage(d: dict) -> dict:
-    """Of the windows the last `_tuner` call accepted: the share whose true value lies in the published 95 %
-    interval, per quantity, and the intervals' half-widths."""
-    r = _LAST
+def _coverage(r: dict, d: dict) -> dict:
+    """Of the windows the tuner accepted (`r`: `_tuner`'s output): the share whose true value lies in the
+    published 95 % interval, per quantity, and the intervals' half-widths."""
     ok = (r["kind"] == "") & np.isfinite(r["kp_low"])
     truth = {"kp": d["kp"], "ti": d["ti"], "mu": d["mu"], "mass_delta": d["mass_delta"]}
     out = {f"{k}_covered_share": float(np.mean((r[f"{k}_low"][ok] <= truth[k][ok])
@@ -104,7 +96,8 @@ def _off_family(p: Predictor, n: int, seed: int, steps: int) -> dict:
         plants = Plants.make(d["mu"], d["mass_delta"], d["speed"], d["actuator_lag"], d["sensor_delay"],
                              d["pacejka"])
         for known in (False, True):
-            kp, ti, _, refused = _tuner(p, d, known, steps)
+            r = _tuner(p, d, known, steps)
+            kp, ti, refused = r["kp"], r["ti"], int(np.sum(r["kind"] != ""))
             ok = np.isfinite(kp)
             fig = _figures(kp[ok], ti[ok], plants.subset(np.flatnonzero(ok))) if ok.any() else {}
             out[f"{name}, actuator {'known' if known else 'estimated'}"] = {
@@ -154,13 +147,14 @@ def main() -> None:
         row = {"network": net}
         for key, known in (("tuner_refined", False), ("tuner_refined_known_actuator", True)):
             c = cal if cal is not None and cal.actuator == ("known" if known else "estimated") else None
-            kp, ti, sec, refused = _tuner(p, d, known, args.refine_steps, c)
+            t = _tuner(p, d, known, args.refine_steps, c)
+            kp, ti, sec, refused = t["kp"], t["ti"], float(np.median(t["seconds"])), int(np.sum(t["kind"] != ""))
             ok = np.isfinite(kp)
             row[key] = {**_figures(kp[ok], ti[ok], plants.subset(np.flatnonzero(ok))), "seconds_median": sec,
                         "refused": refused, "refine_steps": args.refine_steps}
             r = row[key]
             if c is not None:
-                r["intervals"] = _coverage(d)
+                r["intervals"] = _coverage(t, d)
                 print(f"{tyre}: intervals ({c.source}): {r['intervals']}", flush=True)
             print(f"{tyre}: tuner, {args.refine_steps} refinement steps, actuator lag and latency "
                   f"{'known' if known else 'estimated'}: kp {r['kp_rms_pct']:.2f} %, ki {r['ki_rms_pct']:.2f} %, "

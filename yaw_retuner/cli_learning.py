@@ -188,7 +188,6 @@ def cmd_calibrate(args) -> int:
     """Calibrate a twin model's 95 % intervals on windows with known plants (identification/intervals.py)."""
     import numpy as np
     from .identification.consistency import check_consistency
-    from .identification.intervals import calibrate
     from .learning.predictor import CheckpointError, Predictor
     out_path = check_output_file(args.out, {"--windows": args.windows, "--model": args.model}, force=args.force)
     if not 0.5 <= args.level < 1:
@@ -223,17 +222,24 @@ def cmd_calibrate(args) -> int:
         est["kp"][i], est["ti"][i], est["mu"][i], est["mass_delta"][i] = kp[i], ti[i], c.mu, c.mass_delta
         scales["kp"][i], scales["ti"][i] = c.log_gain_std(tuner._inverse)
         scales["mu"][i], scales["mass_delta"][i] = np.sqrt(np.maximum(np.diag(c.cov), 0.0))
+    return _write_calibration(args, out_path, est, truth, scales, keep,
+                              f"{Path(args.windows).name}: {spec.get('experiment')} windows, seed {meta.get('seed')}")
+
+
+def _write_calibration(args, out_path, est: dict, truth: dict, scales: dict, keep, source: str,
+                       actuator: str | None = None) -> int:
+    """`calibrate`'s end: the calibration of the kept windows, written to OUT, and its summary printed."""
+    from .identification.intervals import calibrate
     try:
-        cal = calibrate({k: v[keep] for k, v in est.items()}, {k: v[keep] for k, v in truth.items()},
-                        {k: v[keep] for k, v in scales.items()}, args.model,
-                        f"{Path(args.windows).name}: {spec.get('experiment')} windows, seed {meta.get('seed')}",
-                        args.level)
+        cal = calibrate({k: v[keep] for k, v in est.items()}, {k: truth[k][keep] for k in est},
+                        {k: v[keep] for k, v in scales.items()}, args.model, source, args.level, actuator=actuator)
         cal.save(out_path)
     except ValueError as e:
         raise CliError(f"{args.windows}: {e}") from None
     except OSError as e:
         raise CliError(f"--out: cannot write {out_path}: {e}") from None
-    print(json.dumps({"out": str(out_path), "windows": m, "used": int(keep.sum()), **cal.to_dict()}, indent=1))
+    print(json.dumps({"out": str(out_path), "windows": len(keep), "used": int(keep.sum()), **cal.to_dict()},
+                     indent=1))
     return 0
 
 
@@ -241,7 +247,6 @@ def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_pat
     """`calibrate` for a model of the real-car family: each window judged by the tuner's own code
     (`tuning.judge_windows`: the network refined on the window, its scales from the refinement's covariance),
     told each car's actuator lag and latency or not (`--actuator`)."""
-    from .identification.intervals import calibrate
     from .tuning import judge_windows
     need = ("speed", "actuator_lag", "sensor_delay") if args.actuator == "known" else ("speed",)
     missing = [k for k in need if k not in arrays]
@@ -257,18 +262,8 @@ def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_pat
     keep = r["kind"] == ""                                     # the windows the tuner would accept
     est = {"kp": r["kp"], "ti": r["ti"], "mu": r["mu"], "mass_delta": r["mass_delta"]}
     scales = {"kp": r["log_kp_std"], "ti": r["log_ti_std"], "mu": r["mu_std"], "mass_delta": r["mass_delta_std"]}
-    try:
-        cal = calibrate({k: v[keep] for k, v in est.items()}, {k: col[k][keep] for k in est},
-                        {k: v[keep] for k, v in scales.items()}, args.model,
-                        f"{Path(args.windows).name}: e3 windows, seed {meta.get('seed')}, actuator {args.actuator}",
-                        args.level, actuator=args.actuator)
-        cal.save(out_path)
-    except ValueError as e:
-        raise CliError(f"{args.windows}: {e}") from None
-    except OSError as e:
-        raise CliError(f"--out: cannot write {out_path}: {e}") from None
-    print(json.dumps({"out": str(out_path), "windows": m, "used": int(keep.sum()), **cal.to_dict()}, indent=1))
-    return 0
+    source = f"{Path(args.windows).name}: e3 windows, seed {meta.get('seed')}, actuator {args.actuator}"
+    return _write_calibration(args, out_path, est, col, scales, keep, source, actuator=args.actuator)
 
 
 def _check_model(path: str, experiments: tuple[str, ...], use: str) -> None:

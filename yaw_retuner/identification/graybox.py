@@ -15,7 +15,7 @@ from scipy.signal import lfilter
 from ..core.vehicle import NOMINAL, VehicleParams, discrete_matrices, twin_polynomials
 
 __all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "output_errors", "graybox_fit",
-           "CarGrayBoxFit", "CAR_THETA0", "CAR_BOUNDS", "car_residuals", "car_residual", "car_refine",
+           "CarGrayBoxFit", "CAR_THETA0", "CAR_BOUNDS", "CAR_STEPS", "car_residuals", "car_residual", "car_refine",
            "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
@@ -164,7 +164,7 @@ def car_residual(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, 
     return car_residuals(u, y, speed, sensor_delay, np.asarray(theta, float)[None], params)[0]
 
 
-_CAR_STEPS = np.array([1e-4, 0.05, 1e-6])     # forward-difference steps of μ, ΔM [kg], τ [s]
+CAR_STEPS = np.array([1e-4, 0.05, 1e-6])     # forward-difference steps of μ, ΔM [kg], τ [s]
 
 
 def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0, lag: float | None = None,
@@ -188,9 +188,9 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
     def evaluate(th):
         pts = np.repeat(th[None], len(free) + 1, axis=0)
         for k, j in enumerate(free):
-            pts[k + 1, j] += _CAR_STEPS[j]
+            pts[k + 1, j] += CAR_STEPS[j]
         res = car_residuals(u, y, speed, sensor_delay, pts, params)
-        jac = (res[1:] - res[0]).T / _CAR_STEPS[free] * scale      # (N, free), scaled parameters
+        jac = (res[1:] - res[0]).T / CAR_STEPS[free] * scale      # (N, free), scaled parameters
         return res[0], jac
 
     r, jac = evaluate(theta)

@@ -14,13 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.vehicle import NOMINAL, VehicleParams
-from .graybox import car_residual
+from .graybox import CAR_STEPS, car_residual
 
 __all__ = ["PARAMS", "STEPS", "car_information", "rule_with_gradient", "log_gain_gradient", "GainBound",
            "gain_bound"]
 
 PARAMS = ("mu", "mass_delta", "actuator_lag")
-STEPS = np.array([1e-4, 0.05, 1e-6])                 # central-difference steps of μ, ΔM [kg], τ [s]
+STEPS = CAR_STEPS                                    # difference steps of μ, ΔM [kg], τ [s], the gray-box's
 _SCALE = np.array([0.1, 100.0, 0.01])                # typical sizes, for a well-conditioned inverse
 
 
