@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/bench_runtime.py [--duration 60] [--repeats 3] [--realtime-s 20]
 
-Lock-step: the demo graph (plant, reference, controller, tuner on sim time; no monitor), one process, one
+Lock-step: the graph of the paper's twin (plant, reference, controller, E2 tuner on sim time; no
+monitor), one process, one
 executor; steps/s = samples / wall time of `Graph.run` (target >= 5,000, i.e. 100 x real time).
 Tuner: a long lock-step run with hop 25 in log-only mode gives many windows; p50/p99 of the network call and of the
 whole window (checks + network + publish), single torch thread. Real time: the same graph at 50 Hz; CPU = process
@@ -21,22 +22,22 @@ import numpy as np
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
+from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin  # noqa: E402
 
 EVENTS = ["20 mu 0.4", "40 mass_delta 200"]
 
 
 def lockstep(duration: float, executor: str, tuner: dict | None) -> float:
     cfg = GraphConfig(duration_s=duration, executor=executor, monitor=False, log_level="warn",
-                      plant={"events": EVENTS}, tuner=tuner)
+                      **paper_twin(plant={"events": EVENTS}, tuner=tuner))
     with Graph(cfg) as g:
         wall = g.run(wall_timeout_s=600)
         return g.nodes["plant"].k / wall
 
 
 def tuner_times(duration: float) -> dict:
-    cfg = GraphConfig(duration_s=duration, monitor=False, log_level="warn", plant={"events": EVENTS},
-                      tuner={"hop": 25, "apply_mode": "log_only"})   # log only: no swaps, so no restarts
+    cfg = GraphConfig(duration_s=duration, monitor=False, log_level="warn",   # log only: no swaps, no restarts
+                      **paper_twin(plant={"events": EVENTS}, tuner={"hop": 25, "apply_mode": "log_only"}))
     with Graph(cfg) as g:
         g.run(wall_timeout_s=600)
         t = g.nodes["tuner"]
@@ -47,7 +48,7 @@ def tuner_times(duration: float) -> dict:
 
 
 def realtime(seconds: float) -> dict:
-    cfg = GraphConfig(duration_s=seconds, mode="realtime", monitor=False, log_level="warn", tuner={})
+    cfg = GraphConfig(duration_s=seconds, mode="realtime", monitor=False, log_level="warn", **paper_twin())
     with Graph(cfg) as g:
         c0, t0 = time.process_time(), time.perf_counter()
         g.run(wall_timeout_s=seconds * 3 + 30)

@@ -19,7 +19,8 @@ import numpy as np
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from yaw_retuner.cli_runtime import SCENARIOS, car_controller_start, default_events  # noqa: E402
+from yaw_retuner.cli_runtime import SCENARIOS, controller_start, default_events  # noqa: E402
+from yaw_retuner.core.plant_config import PlantConfig  # noqa: E402
 from yaw_retuner.resources import shipped_model  # noqa: E402
 from yaw_retuner.demo_report import summarise  # noqa: E402
 from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
@@ -28,15 +29,14 @@ from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, lateral: float = 0.4,
         scenario: str = "paper", actuator: str = "known") -> dict:
     sc = SCENARIOS[scenario]
-    plant = {"events": default_events(60.0, scenario), "seed": seed}
-    controller = {}
-    if scenario != "paper":
-        plant.update(plant=sc["plant"], tyre=sc["tyre"], actuator_lag=sc["actuator_lag"],
-                     sensor_delay=sc["sensor_delay"])
-        controller = car_controller_start(20.0, sc["actuator_lag"], sc["sensor_delay"])
-        if actuator == "known":                 # as the demo's --actuator known: measured on the bench
-            tuner = {"actuator_lag": sc["actuator_lag"], "sensor_delay": sc["sensor_delay"], **(tuner or {})}
-    model = model or ("" if scenario == "paper" else str(shipped_model(sc["model"])))
+    start = PlantConfig(model=sc["plant"], tyre=sc["tyre"], actuator_lag=sc["actuator_lag"],
+                        sensor_delay=sc["sensor_delay"])
+    plant = {"events": default_events(60.0, scenario), "seed": seed, "plant": sc["plant"], "tyre": sc["tyre"],
+             "actuator_lag": sc["actuator_lag"], "sensor_delay": sc["sensor_delay"]}
+    controller = controller_start(start)
+    if scenario != "paper" and actuator == "known":     # as the demo's --actuator known: measured on the bench
+        tuner = {"actuator_lag": sc["actuator_lag"], "sensor_delay": sc["sensor_delay"], **(tuner or {})}
+    model = model or str(shipped_model(sc["model"]))
     experiment = "e2" if scenario == "paper" else "e3"
     cfg = GraphConfig(duration_s=60.0, log_level="error", plant=plant, controller=controller,
                       reference={"profile": "random", "seed": seed, "amplitude_deg": 2.0, "frequency_hz": bandwidth,

@@ -122,9 +122,11 @@ def main() -> None:
     args = ap.parse_args()
     p = Predictor(args.model, experiment="e3", threads=1)
     from yaw_retuner.identification.intervals import calibration_for
-    cal, cal_path = calibration_for(args.model, "")          # the model's own MODEL.intervals.json, if any
+    cals, paths = {}, {}                    # the model's own calibration per actuator setting, if any
+    for setting in ("known", "estimated"):
+        cals[setting], paths[setting] = calibration_for(args.model, "", setting)
     out = {"model": args.model, "windows": args.windows, "seed": args.seed, "targets": TARGETS, "tyres": {},
-           "intervals": cal_path or None}
+           "intervals": {k: v or None for k, v in paths.items()}}
     for tyre, frac in (("linear", 0.0), ("pacejka", 1.0)):
         spec = dataclasses.replace(E3Spec(), pacejka_fraction=frac)
         d = generate_e3(args.windows, args.seed, spec)
@@ -146,7 +148,8 @@ def main() -> None:
                 np.mean(np.round(est["sensor_delay"]) == d["sensor_delay"]))
         row = {"network": net}
         for key, known in (("tuner_refined", False), ("tuner_refined_known_actuator", True)):
-            c = cal if cal is not None and cal.actuator == ("known" if known else "estimated") else None
+            c = cals["known" if known else "estimated"]
+            c = c if c is not None and c.actuator == ("known" if known else "estimated") else None
             t = _tuner(p, d, known, args.refine_steps, c)
             kp, ti, sec, refused = t["kp"], t["ti"], float(np.median(t["seconds"])), int(np.sum(t["kind"] != ""))
             ok = np.isfinite(kp)

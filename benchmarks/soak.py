@@ -1,4 +1,5 @@
-"""Soak (issue 5): the lock-step loop for 1 hour of sim time with random μ and ΔM changes, recording a bag.
+"""Soak (issue 5): the lock-step loop of the paper's twin for 1 hour of sim time with random μ and ΔM changes,
+recording a bag.
 
     .venv/bin/python benchmarks/soak.py [--hours 1] [--change-every 60] [--seed 7] [--out /tmp/soak]
 
@@ -19,7 +20,7 @@ import numpy as np
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
+from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin  # noqa: E402
 
 
 def rss_mb() -> float:
@@ -52,8 +53,9 @@ def main() -> None:
     bag = out / "bag"
     duration = args.hours * 3600
     cfg = GraphConfig(duration_s=duration, monitor=False, log_level="error", record=str(bag),
-                      plant={"events": events(args.hours, args.change_every, args.seed), "seed": args.seed},
-                      reference={"seed": args.seed})
+                      reference={"seed": args.seed},
+                      **paper_twin(plant={"events": events(args.hours, args.change_every, args.seed),
+                                          "seed": args.seed}))
     with Graph(cfg) as g:
         plant = g.nodes["plant"]
         t0 = time.perf_counter()

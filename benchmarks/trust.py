@@ -52,12 +52,12 @@ def main() -> None:
     from yaw_retuner.core.e3 import E3Spec, generate_e3
     from yaw_retuner.core.vehicle import discrete_matrices
     from yaw_retuner.learning.predictor import Predictor
-    from yaw_retuner.resources import shipped_model
+    from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
 
-    model = str(shipped_model())
+    model = str(shipped_model(TWIN_TUNER_MODEL))
     p = Predictor(model, experiment="e2", threads=1)
     tuner = trust_tuner(p, model, "")
-    out: dict = {"model": "models/" + shipped_model().name, "settings": tuner.settings(),
+    out: dict = {"model": "models/" + shipped_model(TWIN_TUNER_MODEL).name, "settings": tuner.settings(),
                  "intervals": tuner.intervals.to_dict() if tuner.intervals else None}
 
     d = generate_e2(a.windows, 424242)

@@ -1,7 +1,7 @@
 """Closed loop, all nodes in one executor, lock-step: the demo scenario re-tunes to the rule's gains.
 
-The demo's defaults: μ 1.0 → 0.4 at 20 s, ΔM 0 → 200 kg at 40 s, random steering (2° rms, 1 Hz), seed 0,
-the shipped closed-loop WaveNet, live.
+First the paper's twin (`paper_twin`): μ 1.0 → 0.4 at 20 s, ΔM 0 → 200 kg at 40 s, random steering (2° rms,
+1 Hz), seed 0, the E2 WaveNet, live; then the default demo (the real car's drive) and the nodes' own defaults.
 """
 import math
 
@@ -14,16 +14,16 @@ from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
 from yaw_retuner.demo_report import summarise
 from yaw_retuner.nodes.controller import gains_problem
 from yaw_retuner.cli_runtime import BANDWIDTH_HZ
-from yaw_retuner.nodes.graph import Graph, GraphConfig
+from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
 
 EVENTS = ["20 mu 0.4", "40 mass_delta 200"]
 SEED = 0
 
 
 def _config(duration=60.0):
-    return GraphConfig(duration_s=duration, plant={"events": EVENTS, "seed": SEED},
-                       reference={"profile": "random", "seed": SEED, "amplitude_deg": 2.0,
-                                  "frequency_hz": BANDWIDTH_HZ}, tuner={"apply_mode": "live"})
+    return GraphConfig(duration_s=duration, reference={"profile": "random", "seed": SEED, "amplitude_deg": 2.0,
+                                                       "frequency_hz": BANDWIDTH_HZ},
+                       **paper_twin(plant={"events": EVENTS, "seed": SEED}, tuner={"apply_mode": "live"}))
 
 
 @pytest.fixture(scope="module")
@@ -174,3 +174,26 @@ def test_the_default_demo_is_the_real_cars_drive_and_meets_its_criterion(tmp_pat
         f = ch["first_window"]
         assert abs(f["kp_error_pct"]) <= 2 and abs(f["ti_error_pct"]) <= 2 and abs(f["phase_margin_deg"] - 80) <= 2, f
     assert "phase margin" in proc.stdout
+
+
+def test_the_nodes_defaults_are_the_real_cars_loop_with_the_family_model():
+    """The nodes with their own defaults, as the README's `ros2 run` lines start them: the plant is the car of
+    the real-car family, the controller starts at R of that car, the tuner runs the E3 WaveNet and estimates
+    the actuator itself; every window is accepted and within 2 % of R on the true car."""
+    from yaw_retuner.core.plant_config import PlantConfig
+    from yaw_retuner.core.rule import tune_plants
+    cfg = GraphConfig(duration_s=20.0, reference={"frequency_hz": BANDWIDTH_HZ}, tuner={"apply_mode": "live"},
+                      log_level="warn")
+    with Graph(cfg) as g:
+        g.run(wall_timeout_s=300)
+        plant, tuner, controller = g.nodes["plant"], g.nodes["tuner"], g.nodes["controller"]
+        s = summarise(g.nodes["monitor"].arrays(), dict(tuner.counts))
+        assert plant.config.model == "car" and (plant.config.actuator_lag, plant.config.sensor_delay) == (0.0, 0)
+        assert tuner.predictor.experiment == "e3" and tuner.predictor.path.endswith("e3_wavenet.pt")
+        car = PlantConfig(model="car")
+        r = tune_plants(car.plants(), car.params())
+        assert controller.applied[0][1:] == (float(r.kp[0]), float(r.ti[0]), "initial")
+        assert (tuner.core.actuator_lag, tuner.core.sensor_delay) == (-1.0, -1)       # estimated
+    assert len(s["windows"]) >= 3 and tuner.counts["rejected"] == 0
+    for w in s["windows"]:
+        assert abs(w["kp_error_pct"]) <= 2 and abs(w["ti_error_pct"]) <= 2, w

@@ -171,3 +171,44 @@ def test_calibrate_an_e3_model_for_its_actuator_setting(tmp_path, capsys):
     save_npz(bare, {k: d[k] for k in ("u", "y", "speed", "kp", "ti", "mu", "mass_delta")}, {"spec": E3Spec().to_dict()})
     assert cli(["calibrate", "--model", model, "--windows", str(bare), "--out", str(tmp_path / "x.json")]) == 2
     assert "actuator_lag" in capsys.readouterr().err
+
+
+def test_a_family_models_tuner_takes_the_calibration_of_its_own_actuator_setting(tmp_path):
+    """One calibration per actuator setting next to the model: MODEL.intervals.json (known) and
+    MODEL.estimated.intervals.json; the tuner node finds the one of its `actuator_lag` / `sensor_delay`."""
+    import shutil
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from yaw_retuner.identification.intervals import calibration_for, sidecar_path
+    from yaw_retuner.nodes.tuner import Tuner
+    from yaw_retuner.resources import shipped_model
+    from yaw_retuner.tuning import actuator_setting
+    m = tmp_path / "e3.pt"
+    assert sidecar_path(m).name == "e3.intervals.json" == sidecar_path(m, "known").name
+    assert sidecar_path(m, "estimated").name == "e3.estimated.intervals.json"
+    with pytest.raises(ValueError, match="actuator"):
+        sidecar_path(m, "guessed")
+    assert (actuator_setting("e3", -1.0, -1), actuator_setting("e3", 0.02, -1), actuator_setting("e3", 0.02, 1),
+            actuator_setting("e2", -1.0, -1)) == ("estimated", "estimated", "known", None)
+    shipped = shipped_model("e3_wavenet.pt")
+    shutil.copy(shipped, m)
+    assert calibration_for(m, "", "estimated") == (None, "")                  # none next to this copy
+    for setting in ("known", "estimated"):
+        shutil.copy(sidecar_path(shipped, setting), sidecar_path(m, setting))
+        cal, path = calibration_for(m, "", setting)
+        assert cal.actuator == setting and path == str(sidecar_path(m, setting))
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        for extra, setting in (({}, "estimated"), ({"actuator_lag": 0.02, "sensor_delay": 1}, "known")):
+            params = [Parameter("model", value=str(m))] + [Parameter(k, value=v) for k, v in extra.items()]
+            t = Tuner(parameter_overrides=params, context=ctx)
+            try:
+                assert t.intervals_path == str(sidecar_path(m, setting)) and t.core.intervals.actuator == setting
+            finally:
+                t.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)

@@ -17,12 +17,13 @@ from yaw_retuner.core.driver import Driver, DriverProfile, nominal_yaw_gain
 from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
 from yaw_retuner.core.signals import prbs_windows
 from yaw_retuner.nodes.common import QOS_COMMAND, QOS_SENSOR, TOPICS, named_vector, ns_to_time
-from yaw_retuner.nodes.graph import Graph, GraphConfig
+from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
 from yaw_retuner.nodes.runner import StartupError
 from yaw_retuner.nodes.tuner import Tuner
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 E2_MODEL = str(MODELS / "e2_wavenet.pt")
+E2 = Parameter("experiment", value="e2")
 TS_NS = 20_000_000
 
 
@@ -36,9 +37,9 @@ def _spin_until(graph, cond, wall_s=10.0):
 @pytest.mark.parametrize("dither_deg, offset", [(0.0, 0), (0.5, 123)])
 def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample(dither_deg, offset):
     n, plant_seed, ref_seed = 500, 3, 5
-    cfg = GraphConfig(duration_s=n * 0.02, tuner=None, plant={"seed": plant_seed},
-                      reference={"seed": ref_seed, "max_lateral_accel": 0.0},
-                      controller={"dither_deg": dither_deg, "dither_offset": offset})
+    cfg = GraphConfig(duration_s=n * 0.02, reference={"seed": ref_seed, "max_lateral_accel": 0.0},
+                      **paper_twin(plant={"seed": plant_seed}, tuner=None,
+                                   controller={"dither_deg": dither_deg, "dither_offset": offset}))
     with Graph(cfg) as g:
         g.run(wall_timeout_s=60)
         a = g.nodes["monitor"].arrays()
@@ -140,7 +141,7 @@ def test_a_steer_before_the_first_sample_is_ignored():
 
 
 def test_parameters_are_validated_through_the_parameter_service():
-    with Graph(GraphConfig(duration_s=1e6, tuner=None, monitor=False)) as g:
+    with Graph(GraphConfig(duration_s=1e6, monitor=False, **paper_twin(tuner=None))) as g:
         helper = rclpy.create_node("param_helper", context=g.context)
         g.executor.add_node(helper)
         try:
@@ -230,8 +231,9 @@ def context():
 @pytest.mark.parametrize("model, extra, message", [
     ("/nonexistent/model.pt", {}, "not"),
     ("CORRUPT", {}, "model"),
-    (str(MODELS / "e1_wavenet.pt"), {}, "experiment e1, expected e2"),
-    (E2_MODEL, {"window": 200}, "windows of 250 samples, expected 200"),
+    (str(MODELS / "e1_wavenet.pt"), {}, "experiment e1, expected e3"),
+    (E2_MODEL, {}, "experiment e2, expected e3"),              # the default experiment is the real car's
+    (E2_MODEL, {"experiment": "e2", "window": 200}, "windows of 250 samples, expected 200"),
 ])
 def test_tuner_refuses_a_bad_model_before_spinning(context, tmp_path, model, extra, message):
     if model == "CORRUPT":
@@ -281,7 +283,7 @@ def _closed_loop_window(n=250, seed=1):
 
 def test_tuner_estimates_a_clean_window_and_rejects_nan_and_gaps(context):
     u, y, data = _closed_loop_window()
-    tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL), Parameter("hop", value=250),
+    tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL), E2, Parameter("hop", value=250),
                                        Parameter("refined_gains", value=False)], context=context)
     y_nan = y.copy()
     y_nan[100] = np.nan
@@ -306,7 +308,7 @@ def test_tuner_estimates_a_clean_window_and_rejects_nan_and_gaps(context):
 
 def test_tuner_window_checks_change_at_run_time(context):
     u, y, _ = _closed_loop_window(seed=2)                    # steer rms frequency 1.27 Hz
-    tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL)], context=context)
+    tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL), E2], context=context)
     try:
         assert tuner.core.checks.min_steer_frequency_hz == 0.5
         res = tuner.set_parameters([Parameter("min_steer_frequency_hz", value=2.0)])
@@ -323,8 +325,8 @@ def test_tuner_window_checks_change_at_run_time(context):
 
 def test_tuner_log_only_publishes_without_applying(context):
     u, y, _ = _closed_loop_window(seed=2)
-    tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL), Parameter("apply_mode", value="log_only")],
-                  context=context)
+    tuner = Tuner(parameter_overrides=[Parameter("model", value=E2_MODEL), E2,
+                                       Parameter("apply_mode", value="log_only")], context=context)
     got = _feed(tuner, context, list(zip(np.arange(250) * TS_NS, u, y)))
     try:
         assert len(got) == 1 and dict(zip(got[0].name, got[0].position))["applied"] == 0.0
@@ -334,7 +336,7 @@ def test_tuner_log_only_publishes_without_applying(context):
 
 
 def test_a_noise_free_plant_starts_and_measures_the_clean_yaw_rate():
-    with Graph(GraphConfig(duration_s=1.0, tuner=None, plant={"noise_std": 0.0})) as g:
+    with Graph(GraphConfig(duration_s=1.0, **paper_twin(plant={"noise_std": 0.0}, tuner=None))) as g:
         g.run(wall_timeout_s=60)
         assert g.nodes["plant"].noise_std == 0.0 and not g.nodes["plant"].has_parameter("noise_snr_db")
         a = g.nodes["monitor"].arrays()

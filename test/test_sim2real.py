@@ -60,3 +60,20 @@ def test_table_on_a_few_windows(tmp_path):
     assert "Pacejka 1.3 μg (outside the family)" in text and "| latency 2 | GB-ext |" in text
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["groups"]["latency 2"]["methods"]["GB-ext"]["windows"] == 4
+
+
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_refinement_reaches_a_car_at_the_corner_of_the_family(seed):
+    """No actuator lag and no load, both at their bounds (the plant node's default car), and sensor noise that
+    puts the unbounded optimum past them: the step must hold the parameters the bounds stop and move the
+    others by their own step, not by a clipped joint one (which left 1.3-1.5 sigma of residual in the graph)."""
+    rng = np.random.default_rng(seed)
+    sigma = 0.0011
+    ref = 0.05 * np.convolve(rng.standard_normal(500), np.ones(15) / 15, mode="same")[None]
+    run = run_closed_loop(Cars(Plants.make(1.0, 0.0, 20.0, 0.0, 0)), ref, 0.25, 0.08, 0.02,
+                          noise=sigma * rng.standard_normal((1, 500)))
+    u, y = run.u[0, 250:], run.y[0, 250:]
+    f = car_refine(u, y, 20.0, 0, (0.96, 0.0, 0.0), iterations=2)          # the tuner's steps
+    best = car_graybox_fit(u, y, 20.0, delays=(0,))                        # the bounded optimum (scipy's trf)
+    assert f.rms_residual <= 1.001 * best.rms_residual
+    assert f.mu == pytest.approx(best.mu, abs=2e-3)

@@ -16,10 +16,10 @@ from yaw_retuner.core.window import WindowChecks
 from yaw_retuner.identification.intervals import (IntervalCalibration, IntervalError, calibrate,
                                                   conformal_quantile, sidecar_path)
 from yaw_retuner.learning.predictor import Predictor
-from yaw_retuner.resources import shipped_model
+from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
 from yaw_retuner.tuning import WindowTuner
 
-MODEL = shipped_model()
+MODEL = shipped_model(TWIN_TUNER_MODEL)
 
 
 def test_the_conformal_quantile_is_the_ceil_n_plus_1_level_th_score():

@@ -322,7 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
                                     "e2|e3` windows, never trained on.")
     ca.add_argument("--model", required=True)
     ca.add_argument("--windows", required=True)
-    ca.add_argument("--out", required=True, help="calibration JSON (the tuner's default: MODEL.intervals.json)")
+    ca.add_argument("--out", required=True, help="calibration JSON (the tuner's default: MODEL.intervals.json; for "
+                    "an E3 model's tuner estimating the actuator: MODEL.estimated.intervals.json)")
     ca.add_argument("--level", type=_finite, default=0.95, help="coverage level (default 0.95)")
     ca.add_argument("--force", action="store_true", help="replace OUT if it exists")
     ca.add_argument("--actuator", choices=("known", "estimated"), default="known",

@@ -141,9 +141,9 @@ def trust_tuner(predictor, model: str, intervals: str | None, actuator: tuple[fl
     the car's actuator lag [s] and latency [samples] where known (-1: estimated)."""
     from .core.window import WindowChecks
     from .identification.intervals import IntervalError, calibration_for
-    from .tuning import WindowTuner
+    from .tuning import WindowTuner, actuator_setting
     try:
-        cal, _ = calibration_for(model, intervals)
+        cal, _ = calibration_for(model, intervals, actuator_setting(predictor.experiment, *actuator))
     except IntervalError as e:
         raise CliError(str(e)) from None
     checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s)

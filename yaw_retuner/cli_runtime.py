@@ -10,6 +10,7 @@ import os
 
 from .cli_common import CliError, _finite, _nonneg_int, _positive_int, ensure_output_dir, plant_config
 from .files import atomic_write_text
+from .resources import DEFAULT_TUNER_MODEL, TWIN_TUNER_MODEL, shipped_model
 
 
 def add_parsers(sub) -> None:
@@ -29,7 +30,8 @@ def add_parsers(sub) -> None:
     d.add_argument("--steer-deg", type=_finite, default=2.0, help="rms of the random steering [deg] (default 2)")
     d.add_argument("--bandwidth-hz", type=_finite, default=BANDWIDTH_HZ,
                    help=f"bandwidth of the random steering [Hz] (default {BANDWIDTH_HZ:g})")
-    d.add_argument("--model", default="", help="tuner model file (default: the shipped closed-loop WaveNet)")
+    d.add_argument("--model", default="", help="tuner model file (default: the scenario's shipped WaveNet, E3 for "
+                   "the car, E2 for the paper's twin)")
     d.add_argument("--apply-mode", choices=("live", "log_only"), default="live")
     d.add_argument("--hop", type=_positive_int, default=250, help="samples between tuner windows (default 250)")
     d.add_argument("--event", action="append", metavar="'T NAME VALUE'",
@@ -101,8 +103,8 @@ def default_events(duration_s: float, scenario: str = "paper") -> list[str]:
 
 # The demo's scenarios: the plant, its start and the tuner model (the events: default_events).
 SCENARIOS = {
-    "paper": {"plant": "paper", "tyre": "linear", "actuator_lag": 0.0, "sensor_delay": 0, "model": "e2_wavenet.pt"},
-    "car": {"plant": "car", "tyre": "pacejka", "actuator_lag": 0.02, "sensor_delay": 1, "model": "e3_wavenet.pt"},
+    "paper": {"plant": "paper", "tyre": "linear", "actuator_lag": 0.0, "sensor_delay": 0, "model": TWIN_TUNER_MODEL},
+    "car": {"plant": "car", "tyre": "pacejka", "actuator_lag": 0.02, "sensor_delay": 1, "model": DEFAULT_TUNER_MODEL},
 }
 
 
@@ -112,19 +114,19 @@ def resolve_scenario(args) -> None:
     for key in ("plant", "tyre", "actuator_lag", "sensor_delay"):
         if getattr(args, key) is None:
             setattr(args, key, sc[key])
-    if not args.model and args.scenario != "paper":
-        from .resources import shipped_model
+    if not args.model:
         try:
             args.model = str(shipped_model(sc["model"]))
         except FileNotFoundError as e:
             raise CliError(str(e)) from None
 
 
-def car_controller_start(speed: float, actuator_lag: float, sensor_delay: int) -> dict:
-    """The car demo's controller starts from R of the same car on a dry, unloaded road."""
-    from .core.car import Plants
+def controller_start(plant) -> dict:
+    """The demo's controller starts from R of the same plant (a PlantConfig) on a dry, unloaded road."""
+    import dataclasses
     from .core.rule import tune_plants
-    g = tune_plants(Plants.make(1.0, 0.0, speed, actuator_lag, sensor_delay))
+    start = dataclasses.replace(plant, mu=1.0, mass_delta=0.0)
+    g = tune_plants(start.plants(), start.params())
     return {"kp": float(g.kp[0]), "ti": float(g.ti[0])}
 
 
@@ -159,20 +161,18 @@ def cmd_demo(args) -> int:
         parse_events(events)
     except ValueError as e:
         raise CliError(f"--event: {e}") from None
-    controller = (car_controller_start(plant.speed, plant.actuator_lag, plant.sensor_delay) if plant.model == "car"
-                  else {})
+    controller = controller_start(plant)
     if args.model and not os.path.isfile(args.model):
         raise CliError(f"model file {args.model} does not exist")
-    experiment = "e2"                        # the shipped tuner model's; a given model says its own
-    if args.model:
-        from .learning.checkpoint import CheckpointError, load_checkpoint
-        try:
-            experiment = str(load_checkpoint(args.model)["experiment"]["experiment"])
-        except (CheckpointError, KeyError, TypeError) as e:
-            raise CliError(f"--model: {e}") from None
-        if experiment not in ("e2", "e3"):
-            raise CliError(f"--model: {args.model} was trained on {experiment}, open-loop windows; the tuner in the "
-                           "loop needs a model of closed-loop windows (e2 or e3)")
+    # The scenario's shipped model or the one given: it says its experiment.
+    from .learning.checkpoint import CheckpointError, load_checkpoint
+    try:
+        experiment = str(load_checkpoint(args.model)["experiment"]["experiment"])
+    except (CheckpointError, KeyError, TypeError) as e:
+        raise CliError(f"--model: {e}") from None
+    if experiment not in ("e2", "e3"):
+        raise CliError(f"--model: {args.model} was trained on {experiment}, open-loop windows; the tuner in the "
+                       "loop needs a model of closed-loop windows (e2 or e3)")
     out = ensure_output_dir(args.out)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
@@ -246,7 +246,6 @@ def cmd_replay(args) -> int:
     def predictor(path):
         from .core.vehicle import NOMINAL
         from .learning.predictor import Predictor
-        from .resources import shipped_model
         # One thread, as the tuner node: identical arithmetic, identical gains.
         return Predictor(path or shipped_model(), ts_s=NOMINAL.ts_s, threads=1)
 

@@ -4,9 +4,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-__all__ = ["DEFAULT_TUNER_MODEL", "shipped_model"]
+__all__ = ["DEFAULT_TUNER_MODEL", "DEFAULT_TUNER_EXPERIMENT", "TWIN_TUNER_MODEL", "shipped_model"]
 
-DEFAULT_TUNER_MODEL = "e2_wavenet.pt"      # the closed-loop WaveNet (docs/design.md §6)
+# The tuner node's default: the speed-aware WaveNet of the real-car family (docs/learning.md, "The real car").
+DEFAULT_TUNER_MODEL = "e3_wavenet.pt"
+DEFAULT_TUNER_EXPERIMENT = "e3"
+# The closed-loop WaveNet of the paper's twin (docs/design.md §6): the demo's `--scenario paper`.
+TWIN_TUNER_MODEL = "e2_wavenet.pt"
 
 
 def shipped_model(name: str = DEFAULT_TUNER_MODEL) -> Path:

@@ -35,7 +35,7 @@ from .core.window import (CHECK_SETTINGS, SampleBuffer, SamplePairer, SpeedTrack
                           check_speed, check_window, relative_change, should_apply)
 
 __all__ = ["WindowResult", "WindowTuner", "TunerSettings", "Verdict", "APPLY_MODES", "TUNER_SETTINGS", "MIN_HOP",
-           "OFF_SETTINGS", "oscillation_share", "REVERT_KINDS", "judge_windows"]
+           "actuator_setting", "OFF_SETTINGS", "oscillation_share", "REVERT_KINDS", "judge_windows"]
 
 APPLY_MODES = ("live", "log_only")
 MIN_HOP = 10          # samples between windows: below it the network runs nearly every sample (0.2 s at 50 Hz)
@@ -50,6 +50,15 @@ OFF_SETTINGS = {"consistency_limit": 0.0, "refined_gains": False, "max_interval"
 # Refusals of a window under gains on probation that revert them (besides a contradiction of their interval).
 REVERT_KINDS = ("consistency", "oscillation")
 GRAVITY = 9.81
+
+
+def actuator_setting(experiment: str | None, actuator_lag: float, sensor_delay: int) -> str | None:
+    """A tuner's actuator setting, which names the interval calibration it uses: for a model of the real-car
+    family "known" when the car's actuator lag and latency are both told (>= 0), else "estimated"; None for a
+    model of the twin, which has no actuator."""
+    if experiment != "e3":
+        return None
+    return "known" if actuator_lag >= 0 and sensor_delay >= 0 else "estimated"
 
 
 @dataclass(frozen=True)
@@ -413,7 +422,7 @@ class WindowTuner:
     @property
     def actuator_mode(self) -> str:
         """'known' when the car's actuator lag and latency are both set, else 'estimated'."""
-        return "known" if self.actuator_lag >= 0 and self.sensor_delay >= 0 else "estimated"
+        return actuator_setting("e3", self.actuator_lag, self.sensor_delay)
 
     def _intervals(self, plant: dict, kp: float, ti: float, s_kp: float, s_ti: float, s_mu: float,
                    s_dm: float) -> str | None:

@@ -167,6 +167,28 @@ def car_residual(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, 
 CAR_STEPS = np.array([1e-4, 0.05, 1e-6])     # forward-difference steps of μ, ΔM [kg], τ [s]
 
 
+def _bounded_step(h: np.ndarray, g: np.ndarray, lam: float, x: np.ndarray, lo: np.ndarray,
+                  hi: np.ndarray) -> np.ndarray:
+    """The damped Gauss-Newton step (scaled parameters) of gradient g and Gauss-Newton matrix h on the box
+    [lo, hi]: a parameter at a bound is held there when the gradient, or the step solved without it held,
+    points out of the box, and the step is solved again on the others (projected Newton with an active set).
+    Clipping the joint step instead moves the free ones by what was computed for a move of the held ones too:
+    at a corner of the family (no actuator lag, no load) that stopped μ 4 % short of the fit."""
+    n = len(g)
+    held = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
+    step = np.zeros(n)
+    while not held.all():
+        f = ~held
+        hf = h[np.ix_(f, f)]
+        step[:] = 0.0
+        step[f] = np.linalg.solve(hf + lam * np.diag(np.diag(hf)) + 1e-12 * np.eye(int(f.sum())), -g[f])
+        out = f & (((x <= lo) & (step < 0)) | ((x >= hi) & (step > 0)))
+        if not out.any():
+            return step
+        held |= out
+    return np.zeros(n)
+
+
 def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0, lag: float | None = None,
                iterations: int = 3, params: VehicleParams = NOMINAL) -> CarGrayBoxFit:
     """A few Levenberg-Marquardt steps of the extended gray-box's output error from a warm start Θ0 = (μ, ΔM,
@@ -196,8 +218,7 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
     r, jac = evaluate(theta)
     cost, lam, evaluations, moved = float(r @ r), 1e-3, len(free) + 1, np.inf
     for _ in range(iterations):
-        h = jac.T @ jac
-        step = np.linalg.solve(h + lam * np.diag(np.diag(h)) + 1e-12 * np.eye(len(free)), -jac.T @ r) * scale
+        step = _bounded_step(jac.T @ jac, jac.T @ r, lam, theta[free], lo[free], hi[free]) * scale
         cand = theta.copy()
         cand[free] = np.clip(theta[free] + step, lo[free], hi[free])
         rc, jc = evaluate(cand)

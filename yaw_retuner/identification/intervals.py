@@ -40,18 +40,24 @@ def conformal_quantile(scores: np.ndarray, level: float) -> float:
     return float(s[k - 1]) if k <= len(s) else math.inf
 
 
-def sidecar_path(model: str | Path) -> Path:
-    """Where a model's calibration lives by default: models/e2_wavenet.pt → models/e2_wavenet.intervals.json."""
+def sidecar_path(model: str | Path, actuator: str | None = None) -> Path:
+    """Where a model's calibration lives by default: models/e2_wavenet.pt → models/e2_wavenet.intervals.json.
+    A model of the real-car family has one per actuator setting of the tuner: `actuator` "known" (or None)
+    MODEL.intervals.json, "estimated" MODEL.estimated.intervals.json."""
+    if actuator not in (None, "known", "estimated"):
+        raise ValueError(f"actuator must be None, 'known' or 'estimated', got {actuator!r}")
     p = Path(model)
-    return p.with_name(p.stem + ".intervals.json")
+    return p.with_name(p.stem + (".estimated" if actuator == "estimated" else "") + ".intervals.json")
 
 
-def calibration_for(model: str | Path, choice: str | None) -> tuple["IntervalCalibration | None", str]:
+def calibration_for(model: str | Path, choice: str | None,
+                    actuator: str | None = None) -> tuple["IntervalCalibration | None", str]:
     """The calibration a tuner of `model` uses and its path: `choice` '' (or None) the model's own
-    MODEL.intervals.json if it exists, 'none' none, else that file (which must load: IntervalError)."""
+    (`sidecar_path(model, actuator)`, `actuator` the tuner's setting for a model of the real-car family) if it
+    exists, 'none' none, else that file (which must load: IntervalError)."""
     if choice == "none":
         return None, ""
-    path = Path(choice) if choice else sidecar_path(model)
+    path = Path(choice) if choice else sidecar_path(model, actuator)
     if not choice and not path.is_file():
         return None, ""
     return IntervalCalibration.load(path, model), str(path)

@@ -27,8 +27,8 @@ from ..core.plant_config import PlantConfig
 from ..identification.intervals import IntervalError, calibration_for
 from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
-from ..resources import shipped_model
-from ..tuning import APPLY_MODES, MIN_HOP, TUNER_SETTINGS, TunerSettings, WindowTuner
+from ..resources import DEFAULT_TUNER_EXPERIMENT, DEFAULT_TUNER_MODEL, shipped_model
+from ..tuning import APPLY_MODES, MIN_HOP, TUNER_SETTINGS, TunerSettings, WindowTuner, actuator_setting
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, int_param, \
     named_vector, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, named_vector_raw
@@ -43,9 +43,10 @@ _CHECK_PARAMS = ("min_steer_rms_deg", "min_steer_frequency_hz", "steer_limit_deg
 class Tuner(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("tuner", **kwargs)
-        path = string_param(self, "model", "", "model file (empty: the shipped closed-loop WaveNet)", read_only=True)
-        experiment = string_param(self, "experiment", "e2", "experiment the model must have been trained on",
-                                  read_only=True)
+        path = string_param(self, "model", "", f"model file (empty: the shipped {DEFAULT_TUNER_MODEL}, the "
+                            "WaveNet of the real-car family)", read_only=True)
+        experiment = string_param(self, "experiment", DEFAULT_TUNER_EXPERIMENT, "experiment the model must have "
+                                  "been trained on (e3: the real-car family; e2: the paper's twin)", read_only=True)
         window = int_param(self, "window", WindowChecks.window, 2, 100_000, "samples per window", read_only=True)
         ts_s = float_param(self, "ts_s", PlantConfig.ts_s, 1e-4, 0.1, "sample time [s]; the model's must match",
                            read_only=True)
@@ -114,7 +115,9 @@ class Tuner(Node):
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
         try:
-            calibration, self.intervals_path = calibration_for(self.predictor.path, intervals)
+            calibration, self.intervals_path = calibration_for(self.predictor.path, intervals,
+                                                               actuator_setting(self.predictor.experiment,
+                                                                                actuator_lag, sensor_delay))
         except IntervalError as e:
             raise StartupError(str(e)) from e
         checks = WindowChecks(window=window, ts_s=ts_s, **self._check_values({}))
