@@ -51,7 +51,7 @@ def main() -> None:
     bag = work / "bag"
     lines = {  # the README's lines, and a recorder
         "recorder": ["-p", f"path:={bag}"],
-        "tuner": ["-p", "apply_mode:=live"],
+        "tuner": ["-p", "apply_mode:=live", "-p", "actuator_lag:=0.0", "-p", "sensor_delay:=0"],
         "controller": ["-p", "mode:=realtime"],
         "reference": ["-p", "mode:=realtime", "-p", "profile:=random", "-p", "frequency_hz:=1.0"],
         "plant": ["-p", "mode:=realtime", "-p", f"mu:={a.mu}"],

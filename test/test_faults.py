@@ -12,8 +12,8 @@ from yaw_retuner.nodes.graph import Graph, GraphConfig
 def test_the_loop_goes_on_with_the_last_applied_gains_when_the_tuner_process_is_killed():
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     tuner = subprocess.Popen([sys.executable, "-m", "yaw_retuner.nodes.tuner", "--ros-args", "-p", "hop:=250",
-                              "-p", "use_sim_time:=true"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                             text=True, env=env)
+                              "-p", "use_sim_time:=true", "-p", "actuator_lag:=0.0", "-p", "sensor_delay:=0"],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     # Graph listeners: controller + monitor + the external tuner, so that the first window is whole.
     cfg = GraphConfig(duration_s=200.0, tuner=None, plant={"events": ["10 mu 0.4"], "wait_subscribers": 3,
                                                            "wait_steer_subscribers": 3}, log_level="warn")

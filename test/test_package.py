@@ -142,16 +142,24 @@ class _Listener:
 
 
 def _feed_tuner(listener):
-    """250 closed-loop samples (steer and yaw rate, stamped) as the controller and plant would send them."""
+    """250 closed-loop samples of a car of the family (steer, yaw rate and the measured speed, stamped) as the
+    controller and plant would send them: the tuner's default model is the real-car family's."""
+    import dataclasses
     import time
+    from geometry_msgs.msg import TwistStamped
     from sensor_msgs.msg import Imu, JointState
-    from yaw_retuner.core.e2 import generate_e2
+    from yaw_retuner.core.e3 import E3Spec, generate_e3
     from yaw_retuner.nodes.common import QOS_COMMAND, QOS_SENSOR, named_vector, ns_to_time
-    data = generate_e2(1, seed=4)
+    data = generate_e3(1, seed=4, spec=dataclasses.replace(E3Spec(), pacejka_fraction=0.0))
     pu = listener.node.create_publisher(JointState, "/steer", QOS_COMMAND)
     py = listener.node.create_publisher(Imu, "/yaw_rate", QOS_SENSOR)
+    pv = listener.node.create_publisher(TwistStamped, "/speed", QOS_SENSOR)
     time.sleep(0.5)
     for k in range(250):
+        v = TwistStamped()
+        ns_to_time(k * 20_000_000, v.header.stamp)
+        v.twist.linear.x = float(data["speed"][0])
+        pv.publish(v)
         m = Imu()
         ns_to_time(k * 20_000_000, m.header.stamp)
         m.angular_velocity.z = float(data["y"][0, k])
@@ -195,14 +203,18 @@ def test_every_node_starts_through_ros2_run_resolution_publishes_and_stops_on_si
 
 @pytest.mark.parametrize("name, ros_args, message", [
     ("tuner", "-p model:=/nonexistent.pt", "cannot use the model"),
-    ("plant", "-p sensor_delay:=1", "plant:=car"),
+    ("plant", "-p plant:=paper -p sensor_delay:=1", "plant:=car"),
     ("reference", "-p profile:=zigzag", "profile must be one of"),
     ("controller", "-p kp:=-1.0", "kp"),
 ])
 def test_a_node_with_bad_parameters_exits_2_before_spinning(colcon_install, name, ros_args, message):
     exe = _prefix(colcon_install) / "lib" / "yaw_retuner" / name
     proc = _start(colcon_install, exe, ros_args)
-    out, _ = proc.communicate(timeout=60)
+    try:
+        out, _ = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()                    # it started instead: left running, it would feed every later graph
+        out, _ = proc.communicate()
     assert proc.returncode == 2, out
     assert message in out and "Traceback" not in out, out
 

@@ -23,7 +23,8 @@ NODE_ARGS = {
     "plant": ["-p", "mu:=0.4", "-p", "wait_subscribers:=2", "-p", "wait_steer_subscribers:=2"],
     "reference": ["-p", "use_sim_time:=true"],
     "controller": ["-p", "use_sim_time:=true"],
-    "tuner": ["-p", "use_sim_time:=true", "-p", "hop:=250"],
+    # the README's tuner: told the (default) car's actuator, as measured on the bench
+    "tuner": ["-p", "use_sim_time:=true", "-p", "hop:=250", "-p", "actuator_lag:=0.0", "-p", "sensor_delay:=0"],
 }
 RESUME_S = 20.0          # from the restart command to the loop running again (includes the start-up, ~3-8 s here)
 

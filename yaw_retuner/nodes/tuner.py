@@ -2,11 +2,12 @@
 
 Steer and yaw rate are paired by stamp into a ring buffer; every `hop` samples the window is checked
 (core.window: finite, no stamp gaps, excitation, saturation), the network estimates (kp, Ti), the estimate
-is checked against the training labels' bounds and, for models of the twin, by the trust checks
-(tuning.WindowTuner.judge: consistency, intervals, margins), and the gains are published on /tuner/gains
-with the window's stamps; gains newly in force are on probation and may be reverted (docs/trust.md). In
-`live` mode, gains that differ from those in force by more than the hysteresis are marked applied, for the
-sample `apply_delay` steps after the window; in `log_only` nothing is applied.
+is checked against the training labels' bounds and by the trust checks (tuning.WindowTuner.judge: for the
+default model of the real-car family the network's plant estimate refined on the window, the refined car's
+consistency and intervals; for models of the twin consistency, intervals, margins), and the gains are
+published on /tuner/gains with the window's stamps; gains newly in force are on probation and may be
+reverted (docs/trust.md). In `live` mode, gains that differ from those in force by more than the hysteresis
+are marked applied, for the sample `apply_delay` steps after the window; in `log_only` nothing is applied.
 """
 from __future__ import annotations
 
