@@ -74,7 +74,7 @@ def main() -> None:
     reasons = collections.Counter()
     accepted = 0
     for m in status:
-        msg = m["status"][0]["message"]
+        msg = m.status[0].message
         if msg.startswith("rejected: "):
             reasons[msg.removeprefix("rejected: ").split(":")[0]] += 1
         else:
@@ -102,7 +102,8 @@ def main() -> None:
     # The same drive in lock-step in one process (the reference of accuracy): same plant, driver, model, seed.
     from yaw_retuner.demo_report import window_table
     from yaw_retuner.nodes.graph import Graph, GraphConfig
-    cfg = GraphConfig(duration_s=round(y.size * 0.02, 2), tuner={"apply_mode": "live"}, log_level="error",
+    cfg = GraphConfig(duration_s=round(y.size * 0.02, 2), log_level="error",
+                      tuner={"apply_mode": "live", "actuator_lag": 0.0, "sensor_delay": 0},   # as the tuner's line
                       plant={"mu": a.mu}, reference={"profile": "random", "frequency_hz": 1.0})
     with Graph(cfg) as gr:
         gr.run(wall_timeout_s=600)
