@@ -123,11 +123,8 @@ def resolve_scenario(args) -> None:
 
 def controller_start(plant) -> dict:
     """The demo's controller starts from R of the same plant (a PlantConfig) on a dry, unloaded road."""
-    import dataclasses
-    from .core.rule import tune_plants
-    start = dataclasses.replace(plant, mu=1.0, mass_delta=0.0)
-    g = tune_plants(start.plants(), start.params())
-    return {"kp": float(g.kp[0]), "ti": float(g.ti[0])}
+    kp, ti = plant.dry_road_gains()
+    return {"kp": kp, "ti": ti}
 
 
 def tuner_actuator(plant, actuator: str) -> dict:

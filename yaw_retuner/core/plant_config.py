@@ -160,6 +160,14 @@ class PlantConfig:
         return Plants.make(self.mu, self.mass_delta, self.speed, self.actuator_lag, self.sensor_delay, self.tyre,
                            model=self.model)
 
+    def dry_road_gains(self) -> tuple[float, float]:
+        """(kp, Ti): R of this plant on a dry, unloaded road (μ 1, no extra mass) — where a controller starts.
+        On the paper's twin the rule's closed form (`rule.tune`), on the car with its reduced crossover."""
+        from .rule import tune_plants
+        start = dataclasses.replace(self, mu=1.0, mass_delta=0.0)
+        g = tune_plants(start.plants(), start.params())
+        return float(g.kp[0]), float(g.ti[0])
+
     def node_parameters(self) -> dict:
         """The plant node's parameters for this plant (`plant` is the model's name there)."""
         return {"plant": self.model, "ts_s": float(self.ts_s), **{k: getattr(self, k) for k in self.CHANGEABLE}}

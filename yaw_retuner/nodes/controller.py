@@ -31,7 +31,6 @@ from ..core.envelope import ENVELOPE_FILE, GainEnvelope, limit_step
 from ..core.loop_state import GainStore, Timeline, default_state_dir, stamp_problem
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
 from ..core.plant_config import NODE_PLANT_MODEL, PlantConfig
-from ..core.rule import tune_plants
 from ..core.signals import PRBS_PERIOD
 from ..resources import shipped_model
 from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, \
@@ -47,11 +46,10 @@ class Controller(Node):
         super().__init__("controller", **kwargs)
         self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES, read_only=True)
         ts_s = float_param(self, "ts_s", PlantConfig.ts_s, 1e-4, 0.1, "sample time [s]", read_only=True)
-        start = PlantConfig(model=NODE_PLANT_MODEL, ts_s=ts_s)   # default gains: R of the plant node's default
-        nominal = tune_plants(start.plants(), start.params())
-        kp = float_param(self, "kp", float(nominal.kp[0]), *KP_RANGE, "proportional gain [rad/(rad/s)] (default: "
-                         "the rule's on the plant node's default car)")
-        ti = float_param(self, "ti", float(nominal.ti[0]), *TI_RANGE, "integral time [s]")
+        kp0, ti0 = PlantConfig(model=NODE_PLANT_MODEL, ts_s=ts_s).dry_road_gains()   # the plant node's default
+        kp = float_param(self, "kp", kp0, *KP_RANGE, "proportional gain [rad/(rad/s)] (default: the rule's on the "
+                         "plant node's default car)")
+        ti = float_param(self, "ti", ti0, *TI_RANGE, "integral time [s]")
         limit = float_param(self, "steer_limit_deg", math.degrees(DEFAULT_STEER_LIMIT_RAD), 0.1, 45.0,
                             "steer saturation [deg]", read_only=True)
         dither_rad = math.radians(float_param(self, "dither_deg", 0.0, 0.0, 5.0,

@@ -31,11 +31,11 @@ def paper_twin(plant: dict | None = None, controller: dict | None = None, tuner=
     The nodes' defaults are the real car and the E3 WaveNet; this is the twin, the controller at R of the
     twin on a dry road, and the E2 WaveNet (`tuner` None: no tuner). `GraphConfig(**paper_twin(...))`.
     """
-    from ..core.rule import tune
+    from ..core.plant_config import PlantConfig
     from ..resources import TWIN_TUNER_MODEL, shipped_model
-    nominal = tune(1.0, 0.0)
+    kp, ti = PlantConfig(model="paper").dry_road_gains()
     out = {"plant": {"plant": "paper", **(plant or {})},
-           "controller": {"kp": float(nominal.kp), "ti": float(nominal.ti), **(controller or {})}}
+           "controller": {"kp": kp, "ti": ti, **(controller or {})}}
     if tuner is None:
         out["tuner"] = None
     else:
