@@ -43,7 +43,7 @@ def main() -> None:
     from yaw_retuner.identification.graybox import graybox_fit
     from yaw_retuner.learning.predictor import Predictor
     from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
-    from yaw_retuner.tuning import TunerSettings
+    from yaw_retuner.retuner import TunerSettings
 
     limit = TunerSettings.consistency_limit
     p = Predictor(shipped_model(TWIN_TUNER_MODEL), experiment="e2", threads=1)

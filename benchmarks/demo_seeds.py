@@ -70,7 +70,7 @@ def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, late
 
 def _setting(name: str, value: str):
     """A tuner parameter's value in its type (rclpy refuses an int for a float parameter and the reverse)."""
-    from yaw_retuner.tuning import TunerSettings
+    from yaw_retuner.retuner import TunerSettings
     default = getattr(TunerSettings(), name, 0.0)
     if isinstance(default, bool):
         return value.lower() in ("1", "true", "yes")

@@ -57,11 +57,11 @@ def _graybox(d: dict, n: int) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def _tuner(p: Predictor, d: dict, known: bool, steps: int, cal=None) -> dict:
-    """The tuner's own judgement of each window (`tuning.judge_windows`: the network, then `steps` refinement
+    """The tuner's own judgement of each window (`retuner.judge_windows`: the network, then `steps` refinement
     steps of the car's output error, gains R of the refined car; the signal checks off), with the car's
     actuator lag and latency known (as a user who measured them sets them) or estimated; with `cal` (the
     model's interval calibration for this setting) the judgement includes the intervals."""
-    from yaw_retuner.tuning import judge_windows
+    from yaw_retuner.retuner import judge_windows
     return judge_windows(p, d["u"], d["y"], d["speed"], d["actuator_lag"] if known else None,
                          d["sensor_delay"] if known else None, steps, intervals=cal)
 

@@ -23,10 +23,9 @@ import numpy as np
 import torch
 
 from yaw_retuner.core.e3 import generate_e3
-from yaw_retuner.core.window import WindowChecks
 from yaw_retuner.identification.intervals import calibration_for
 from yaw_retuner.learning.predictor import Predictor
-from yaw_retuner.tuning import WindowTuner
+from yaw_retuner.retuner import Actuator, TunerSettings, WindowTuner
 
 TARGET_P50_MS = 0.5
 
@@ -64,13 +63,12 @@ def main() -> None:
     stamps = np.arange(u.shape[1], dtype=np.int64) * 20_000_000
     for setting in ("estimated", "known"):
         cal, _ = calibration_for(args.model, "", setting)
-        tuner = WindowTuner(p, WindowChecks(min_steer_frequency_hz=0.0), apply_mode="log_only", intervals=cal)
+        tuner = WindowTuner(p, TunerSettings(min_steer_frequency_hz=0.0, apply_mode="log_only"), intervals=cal)
         secs, refused = [], 0
         for i in range(args.windows):
-            if setting == "known":
-                tuner.actuator_lag, tuner.sensor_delay = float(d["actuator_lag"][i]), int(d["sensor_delay"][i])
+            actuator = Actuator(float(d["actuator_lag"][i]), int(d["sensor_delay"][i])) if setting == "known" else None
             t0 = time.perf_counter()
-            verdict = tuner.judge(stamps, u[i], y[i], np.full(u.shape[1], v[i]))
+            verdict = tuner.judge(stamps, u[i], y[i], np.full(u.shape[1], v[i]), actuator)
             secs.append(time.perf_counter() - t0)
             refused += verdict.reason is not None
         out["tuner"][setting] = {**_pct(secs), "refused": refused}

@@ -57,11 +57,12 @@ def play_once(bag: Path, rate: float, domain: int) -> dict:
         seen, quiet = -1, time.monotonic()
         while time.monotonic() - quiet < 1.0:
             ex.spin_once(timeout_sec=0.01)
-            taken = tuner.core.buffer.count + tuner.core.pairer.dropped + len(tuner.core.pairer._pending)
+            stream = tuner.core.stream
+            taken = stream.buffer.count + stream.pairer.dropped + len(stream.pairer._pending)
             if taken != seen:
                 seen, quiet = taken, time.monotonic()
         out = player.communicate()[0].strip()
-        return {"got": got, "dropped": tuner.core.pairer.dropped, "player": out}
+        return {"got": got, "dropped": tuner.core.stream.pairer.dropped, "player": out}
     finally:
         ex.shutdown()
         tuner.destroy_node()

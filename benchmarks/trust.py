@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import asdict
 
 import numpy as np
 
@@ -57,8 +58,9 @@ def main() -> None:
     model = str(shipped_model(TWIN_TUNER_MODEL))
     p = Predictor(model, experiment="e2", threads=1)
     tuner = trust_tuner(p, model, "")
-    out: dict = {"model": "models/" + shipped_model(TWIN_TUNER_MODEL).name, "settings": tuner.settings(),
-                 "intervals": tuner.intervals.to_dict() if tuner.intervals else None}
+    calibration = next(iter(tuner.family.calibrations.values()), None)
+    out: dict = {"model": "models/" + shipped_model(TWIN_TUNER_MODEL).name, "settings": asdict(tuner.settings),
+                 "intervals": calibration.to_dict() if calibration else None}
 
     d = generate_e2(a.windows, 424242)
     vs = _judge(tuner, d["u"], d["y"])
@@ -70,7 +72,7 @@ def main() -> None:
            "passed_signal_checks": int(signal_ok.sum()),
            "trust_accepted_share_of_those": float(ok[signal_ok].mean()) if signal_ok.any() else None}
     acc = [i for i in range(a.windows) if ok[i]]
-    if tuner.intervals is not None and acc:
+    if calibration is not None and acc:
         cover = {}
         for name, truth in (("kp", d["kp"]), ("ti", d["ti"]), ("mu", d["mu"]), ("mass_delta", d["mass_delta"])):
             lo = np.array([vs[i].plant[f"{name}_low"] for i in acc])
@@ -92,15 +94,14 @@ def main() -> None:
     fam["accepted_worst_pm_deg"] = float(np.nanmin(m.phase_margin_deg))
     out["in_family"] = fam
     # The excitation check's frequency floor switched off: do the intervals take its place?
-    from dataclasses import replace
     loose = trust_tuner(p, model, "")
-    loose.checks = replace(loose.checks, min_steer_frequency_hz=0.0)
+    loose.update(min_steer_frequency_hz=0.0)
     vl = _judge(loose, d["u"], d["y"])
     okl = np.array([v.reason is None for v in vl])
     accl = np.flatnonzero(okl)
     kpl = np.array([vl[i].kp for i in accl])
     inside = [(d["kp"][i] >= vl[i].plant["kp_low"]) & (d["kp"][i] <= vl[i].plant["kp_high"]) for i in accl] \
-        if tuner.intervals is not None else []
+        if calibration is not None else []
     out["in_family_without_frequency_floor"] = {
         "accepted_share": float(okl.mean()), "refused_by": _kinds(vl),
         "kp_interval_coverage": float(np.mean(inside)) if len(inside) else None,

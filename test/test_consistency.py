@@ -1,18 +1,19 @@
 """The consistency check: Θ̂ from the gains (R⁻¹ on the twin), Gauss-Newton refinement of the output error with
 the initial state fitted as the gray-box does, and the residual in units of σ; the tuner refuses what the twin
 cannot explain."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from yaw_retuner.core.e2 import E2Spec, generate_e2
 from yaw_retuner.core.e3 import E3Spec, generate_e3
 from yaw_retuner.core.rule import tune
-from yaw_retuner.core.window import WindowChecks
 from yaw_retuner.identification.consistency import TwinInverse, check_consistency, twin_inverse
 from yaw_retuner.identification.graybox import output_error
 from yaw_retuner.learning.predictor import Predictor
 from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
-from yaw_retuner.tuning import TunerSettings, WindowTuner
+from yaw_retuner.retuner import TunerSettings, WindowTuner
 
 SIGMA = E2Spec().noise_std
 
@@ -82,7 +83,7 @@ def _feed(tuner, u, y, t0=0):
 
 def test_the_tuner_refuses_the_lagged_car_and_publishes_the_twins_estimate_otherwise(family, lagged):
     p = Predictor(shipped_model(TWIN_TUNER_MODEL), experiment="e2", threads=1)
-    checks = WindowChecks(min_steer_frequency_hz=0.0)
+    checks = TunerSettings(min_steer_frequency_hz=0.0)
     ok = _feed(WindowTuner(p, checks), family["u"][0], family["y"][0])
     assert ok.reason is None and set(ok.plant) == {"mu", "mass_delta", "residual_ratio", "kp_network",
                                                    "ti_network", "lateral_fraction", "phase_margin_deg",
@@ -90,13 +91,13 @@ def test_the_tuner_refuses_the_lagged_car_and_publishes_the_twins_estimate_other
     assert abs(ok.plant["mu"] - family["mu"][0]) < 0.05
     assert abs(ok.plant["phase_margin_deg"] - 80) < 3 and abs(ok.plant["crossover_hz"] / 3.5 - 1) < 0.1
     assert (ok.kp, ok.ti) == (ok.plant["kp_network"], ok.plant["ti_network"])        # the default: the network's
-    refined = _feed(WindowTuner(p, checks, refined_gains=True), family["u"][0], family["y"][0])
+    refined = _feed(WindowTuner(p, replace(checks, refined_gains=True)), family["u"][0], family["y"][0])
     g = tune(refined.plant["mu"], refined.plant["mass_delta"])
     assert (refined.kp, refined.ti) == (refined.plant["kp_refined"], refined.plant["ti_refined"]) \
         == (float(g.kp), float(g.ti))
     bad = [_feed(WindowTuner(p, checks), lagged["u"][i], lagged["y"][i]) for i in range(5)]
     assert sum("not a plant of the model's family" in (r.reason or "") for r in bad) >= 4
-    off = _feed(WindowTuner(p, checks, consistency_limit=0.0), lagged["u"][0], lagged["y"][0])
+    off = _feed(WindowTuner(p, replace(checks, consistency_limit=0.0)), lagged["u"][0], lagged["y"][0])
     assert "family" not in (off.reason or "")     # 0 switches the check off
 
 

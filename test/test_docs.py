@@ -179,3 +179,11 @@ def test_the_outside_check_catches_paths_out_of_the_repository(tmp_path):
                     encoding="utf-8")
     found = outside_references(page, root=tmp_path)
     assert len(found) == 4, found          # the absolute path, two other spellings, the ../ path
+
+
+def test_every_tuner_setting_has_its_row_in_the_tuner_table():
+    """The settings table (retuner/settings.py) and runtime.md's tuner parameters list the same names."""
+    from yaw_retuner.retuner import SETTINGS_TABLE
+    runtime = (ROOT / "docs" / "runtime.md").read_text()
+    missing = [name for name in SETTINGS_TABLE if f"| `{name}` |" not in runtime]
+    assert missing == []

@@ -151,7 +151,7 @@ def test_a_restarted_plant_is_followed_by_the_controller_the_reference_and_the_t
         assert new.finished and new.k == 300
         c, tuner = g.nodes["controller"], g.nodes["tuner"]
         assert c.timeline.restarts == 1
-        assert tuner.core.pairer.restarts == 1
+        assert tuner.core.stream.pairer.restarts == 1
         assert tuner.counts["windows"] >= 1                           # windows of the new drive came out
         assert g.nodes["reference"].next_k >= 300
 

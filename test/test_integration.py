@@ -33,7 +33,7 @@ def run():
         arrays = g.nodes["monitor"].arrays()
         out = {"arrays": arrays, "summary": summarise(arrays, dict(g.nodes["tuner"].counts)),
                "applied": list(g.nodes["controller"].applied), "rejected": g.nodes["controller"].rejected,
-               "bounds": g.nodes["tuner"].predictor.label_bounds, "tol": g.nodes["tuner"].core.bound_tolerance}
+               "bounds": g.nodes["tuner"].predictor.label_bounds, "tol": g.nodes["tuner"].core.settings.bound_tolerance}
     return out
 
 
@@ -193,7 +193,7 @@ def test_the_nodes_defaults_are_the_real_cars_loop_with_the_family_model():
         car = PlantConfig(model="car")
         r = tune_plants(car.plants(), car.params())
         assert controller.applied[0][1:] == (float(r.kp[0]), float(r.ti[0]), "initial")
-        assert (tuner.core.actuator_lag, tuner.core.sensor_delay) == (-1.0, -1)       # estimated
+        assert (tuner.core.settings.actuator_lag, tuner.core.settings.sensor_delay) == (-1.0, -1)       # estimated
     assert len(s["windows"]) >= 3 and tuner.counts["rejected"] == 0
     for w in s["windows"]:
         assert abs(w["kp_error_pct"]) <= 2 and abs(w["ti_error_pct"]) <= 2, w

@@ -141,10 +141,9 @@ def test_calibrate_an_e3_model_for_its_actuator_setting(tmp_path, capsys):
     import json
 
     from yaw_retuner.cli import main as cli
-    from yaw_retuner.core.window import WindowChecks
     from yaw_retuner.identification.intervals import IntervalCalibration
     from yaw_retuner.resources import shipped_model
-    from yaw_retuner.tuning import WindowTuner
+    from yaw_retuner.retuner import Actuator, TunerSettings, WindowTuner
     d = generate_e3(40, 6161)
     windows = tmp_path / "cal.npz"
     keys = ("u", "y", "speed", "kp", "ti", "mu", "mass_delta", "actuator_lag", "sensor_delay")
@@ -159,13 +158,13 @@ def test_calibrate_an_e3_model_for_its_actuator_setting(tmp_path, capsys):
         assert cal.actuator == setting and summary["used"] >= 30 and f"actuator {setting}" in cal.source
         assert all(v > 0 for v in cal.q.values())
     p = Predictor(model, experiment="e3", threads=1)
-    tuner = WindowTuner(p, WindowChecks(min_steer_frequency_hz=0.0), intervals=IntervalCalibration.load(
+    tuner = WindowTuner(p, TunerSettings(min_steer_frequency_hz=0.0), intervals=IntervalCalibration.load(
         tmp_path / "estimated.json", model))
     stamps = np.arange(250, dtype=np.int64) * 20_000_000
     v = tuner.judge(stamps, d["u"][0], d["y"][0], np.full(250, d["speed"][0]))
     assert "kp_low" in v.plant                                    # estimated, as the tuner's default
-    tuner.actuator_lag, tuner.sensor_delay = float(d["actuator_lag"][0]), int(d["sensor_delay"][0])
-    v = tuner.judge(stamps, d["u"][0], d["y"][0], np.full(250, d["speed"][0]))
+    v = tuner.judge(stamps, d["u"][0], d["y"][0], np.full(250, d["speed"][0]),
+                    Actuator(float(d["actuator_lag"][0]), int(d["sensor_delay"][0])))
     assert "kp_low" not in v.plant                                # told the actuator: not this calibration's
     bare = tmp_path / "bare.npz"
     save_npz(bare, {k: d[k] for k in ("u", "y", "speed", "kp", "ti", "mu", "mass_delta")}, {"spec": E3Spec().to_dict()})
@@ -175,7 +174,9 @@ def test_calibrate_an_e3_model_for_its_actuator_setting(tmp_path, capsys):
 
 def test_a_family_models_tuner_takes_the_calibration_of_its_own_actuator_setting(tmp_path):
     """One calibration per actuator setting next to the model: MODEL.intervals.json (known) and
-    MODEL.estimated.intervals.json; the tuner node finds the one of its `actuator_lag` / `sensor_delay`."""
+    MODEL.estimated.intervals.json; the tuner node loads both (it moves from one to the other as it learns its
+    car) and uses the one of the actuator in force: estimated while learning, known once told or learned."""
+    import os
     import shutil
 
     import rclpy
@@ -185,7 +186,7 @@ def test_a_family_models_tuner_takes_the_calibration_of_its_own_actuator_setting
     from yaw_retuner.identification.intervals import calibration_for, sidecar_path
     from yaw_retuner.nodes.tuner import Tuner
     from yaw_retuner.resources import shipped_model
-    from yaw_retuner.tuning import actuator_setting
+    from yaw_retuner.retuner import actuator_setting
     m = tmp_path / "e3.pt"
     assert sidecar_path(m).name == "e3.intervals.json" == sidecar_path(m, "known").name
     assert sidecar_path(m, "estimated").name == "e3.estimated.intervals.json"
@@ -207,8 +208,17 @@ def test_a_family_models_tuner_takes_the_calibration_of_its_own_actuator_setting
             params = [Parameter("model", value=str(m))] + [Parameter(k, value=v) for k, v in extra.items()]
             t = Tuner(parameter_overrides=params, context=ctx)
             try:
-                assert t.intervals_path == str(sidecar_path(m, setting)) and t.core.intervals.actuator == setting
+                assert t.intervals_path.split(os.pathsep) == [str(sidecar_path(m, s)) for s in ("known", "estimated")]
+                cals = t.core.family.calibrations
+                assert {k: c.actuator for k, c in cals.items()} == {"known": "known", "estimated": "estimated"}
+                assert t.core.actuator.mode == setting
             finally:
                 t.destroy_node()
+        sidecar_path(m, "estimated").unlink()
+        t = Tuner(parameter_overrides=[Parameter("model", value=str(m))], context=ctx)
+        try:
+            assert set(t.core.family.calibrations) == {"known"} and t.intervals_path == str(sidecar_path(m))
+        finally:
+            t.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)

@@ -11,7 +11,7 @@ from yaw_retuner.core.control_loop import (MAX_SCHEDULED, Dither, GainSchedule, 
 from yaw_retuner.core.plant_config import PlantChanges, PlantConfig, PlantEvent, parse_events, snr_to_std
 from yaw_retuner.core.signals import prbs_sequence
 from yaw_retuner.core.vehicle import NOMINAL
-from yaw_retuner.tuning import TunerSettings
+from yaw_retuner.retuner import TunerSettings
 
 TS = 20_000_000
 

@@ -78,12 +78,13 @@ def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online
         seen, quiet = -1, time.monotonic()
         while time.monotonic() - quiet < 1.0:
             ex.spin_once(timeout_sec=0.01)
-            taken = tuner.core.buffer.count + tuner.core.pairer.dropped + len(tuner.core.pairer._pending)
+            stream = tuner.core.stream
+            taken = stream.buffer.count + stream.pairer.dropped + len(stream.pairer._pending)
             if taken != seen:
                 seen, quiet = taken, time.monotonic()
         out = player.communicate(timeout=10)[0]
         assert player.returncode == 0, out
-        assert tuner.core.pairer.dropped == 0, f"the tuner lost samples: {out}"
+        assert tuner.core.stream.pairer.dropped == 0, f"the tuner lost samples: {out}"
         assert got == online, (f"{len(got)} windows against {len(online)} online ({out.strip()}); missing "
                                f"{sorted(set(online) - set(got))}, extra {sorted(set(got) - set(online))}, counts "
                                f"{tuner.counts}")

@@ -14,11 +14,10 @@ import pytest
 from yaw_retuner.core.analysis import twin_loop_margin
 from yaw_retuner.core.rule import tune
 from yaw_retuner.core.vehicle import discrete_matrices
-from yaw_retuner.core.window import WindowChecks
 from yaw_retuner.nodes.common import QOS_COMMAND, TOPICS, named_vector
 from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
 from yaw_retuner.nodes.tuner import PUBLISHED_GAIN_NAMES
-from yaw_retuner.tuning import Verdict, WindowTuner, oscillation_share
+from yaw_retuner.retuner import TunerSettings, Verdict, WindowTuner, oscillation_share
 
 from test_hardening_loop import _hostile
 
@@ -53,11 +52,11 @@ def _window(tuner, t0_s, n=250):
 
 def test_any_new_gain_set_is_on_probation_and_a_revert_publishes_the_last_good_one(monkeypatch):
     model = _Fixed()
-    tuner = WindowTuner(model, WindowChecks(min_steer_frequency_hz=0.0), hysteresis=0.01)
+    tuner = WindowTuner(model, TunerSettings(min_steer_frequency_hz=0.0, hysteresis=0.01))
     tuner.controller_changed(0, (0.3, 0.1))                      # the loop's first gains: good
     assert tuner.good == (0.3, 0.1) and tuner.trial is None
     tuner.controller_changed(round(1e9), (0.6, 0.05))            # someone applied other gains
-    assert tuner.trial["gains"] == (0.6, 0.05)
+    assert tuner.trial.gains == (0.6, 0.05)
     verdicts = iter([Verdict(0.6, 0.05, "1 % of the steer's power ...", "oscillation", None, 0.0)])
     monkeypatch.setattr(tuner, "judge", lambda *a, **k: next(verdicts))
     res = _window(tuner, 1.0)
@@ -68,7 +67,7 @@ def test_any_new_gain_set_is_on_probation_and_a_revert_publishes_the_last_good_o
 
 
 def test_a_window_that_says_nothing_keeps_the_probation_and_a_consistent_one_passes_it(monkeypatch):
-    tuner = WindowTuner(_Fixed(), WindowChecks(min_steer_frequency_hz=0.0))
+    tuner = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0))
     tuner.controller_changed(0, (0.3, 0.1))
     tuner.controller_changed(round(1e9), (0.33, 0.11))
     plant = {"kp_halfwidth": 0.02, "ti_halfwidth": 0.02}
@@ -81,14 +80,14 @@ def test_a_window_that_says_nothing_keeps_the_probation_and_a_consistent_one_pas
 
 
 def test_an_estimate_outside_the_applied_gains_interval_reverts_them(monkeypatch):
-    tuner = WindowTuner(_Fixed(), WindowChecks(min_steer_frequency_hz=0.0))
+    tuner = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0))
     tuner.controller_changed(0, (0.3, 0.1))
     tuner.controller_changed(round(1e9), (0.6, 0.1))
     plant = {"kp_halfwidth": 0.02, "ti_halfwidth": 0.02}
     monkeypatch.setattr(tuner, "judge", lambda *a, **k: Verdict(0.31, 0.1, None, None, plant, 0.0))
     res = _window(tuner, 1.0)
     assert res.reverted and "estimates kp 0.31, outside the interval of the applied 0.6" in res.why
-    off = WindowTuner(_Fixed(), WindowChecks(min_steer_frequency_hz=0.0), probation=False)
+    off = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0, probation=False))
     off.controller_changed(0, (0.3, 0.1))
     off.controller_changed(round(1e9), (0.6, 0.1))
     monkeypatch.setattr(off, "judge", lambda *a, **k: Verdict(0.31, 0.1, None, None, plant, 0.0))
@@ -100,7 +99,7 @@ def test_gains_estimated_at_another_speed_are_not_judged_by_their_interval(monke
     # The tuner's own gains, estimated at 20 m/s and applied; the first window under them runs at `speed`.
     # At 28 m/s the car is another plant: its estimate cannot contradict the gains of 20 m/s (the demo's speed
     # change reverted them before), so the probation closes without a revert; at 20.3 m/s it still reverts.
-    tuner = WindowTuner(_Fixed(), WindowChecks(min_steer_frequency_hz=0.0))
+    tuner = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0))
     tuner.controller_changed(0, (0.3, 0.1))
     plant = {"kp_halfwidth": 0.02, "ti_halfwidth": 0.02}
     verdicts = iter([Verdict(0.6, 0.1, None, None, plant, 0.0, speed=20.0),
@@ -109,7 +108,7 @@ def test_gains_estimated_at_another_speed_are_not_judged_by_their_interval(monke
     first = _window(tuner, 0.0)
     assert first.applied and (first.kp, first.ti) == (0.6, 0.1)
     tuner.controller_changed(first.apply_at_ns, (0.6, 0.1))
-    assert tuner.trial["speed"] == 20.0
+    assert tuner.trial.speed == 20.0
     res = _window(tuner, 6.0)
     assert res.reverted == reverted and tuner.trial is None
     assert tuner.good == (0.3, 0.1)                                  # passed nothing: the last good stay

@@ -95,9 +95,8 @@ def test_replay_makes_the_online_decisions_under_non_default_tuner_settings(tmp_
 
 def test_merging_publishes_the_geometric_mean_of_consecutive_agreeing_estimates():
     from yaw_retuner.core.e2 import E2Spec, generate_e2
-    from yaw_retuner.core.window import WindowChecks
     from yaw_retuner.learning.predictor import Predictor
-    from yaw_retuner.tuning import WindowTuner
+    from yaw_retuner.retuner import TunerSettings, WindowTuner
     p = Predictor(MODELS / "e2_wavenet.pt")
     d = generate_e2(5, seed=31, spec=E2Spec(bandwidth_hz_range=(1.0, 1.5)))
     stamps = np.arange(250, dtype=np.int64) * 20_000_000
@@ -105,9 +104,9 @@ def test_merging_publishes_the_geometric_mean_of_consecutive_agreeing_estimates(
     windows[2] = (windows[2][0], np.full(250, np.nan), windows[2][2])            # rejected: not finite
 
     def run(tol):
-        t = WindowTuner(p, WindowChecks(), merge_tolerance=tol)
+        t = WindowTuner(p, TunerSettings(merge_tolerance=tol))
         return [t.evaluate(*w) for w in windows]
-    alone, always, never = run(0.0), run(100.0), run(1e-9)
+    alone, always, never = run(0.0), run(10.0), run(1e-9)
     assert alone[2].reason and always[2].reason                                  # the NaN window
     own = [(r.kp, r.ti) for r in alone]
     assert [(r.kp, r.ti) for r in never] == own                                  # no pair agrees that closely
@@ -325,4 +324,7 @@ def test_a_speed_model_on_the_car_uses_the_measured_speed_and_is_replayed_exactl
     assert [p["mu"] for p in replayed] == online["position.mu"].tolist()
     # the network's estimate refined on the window (car_refine_steps): the car's residual and the network's gains
     assert set(replayed[0]) == {"mu", "mass_delta", "actuator_lag", "sensor_delay", "residual_ratio", "kp_network",
-                                "ti_network", "log_kp_std", "log_ti_std", "mu_std", "mass_delta_std"}
+                                "ti_network", "log_kp_std", "log_ti_std", "mu_std", "mass_delta_std", "mu_network",
+                                "mass_delta_network", "actuator_lag_network", "sensor_delay_network",
+                                "actuator_state", "actuator_windows", "actuator_lag_pooled", "actuator_lag_halfwidth",
+                                "sensor_delay_pooled", "sensor_delay_probability"}

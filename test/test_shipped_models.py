@@ -118,22 +118,20 @@ def test_the_tuner_refines_the_e3_wavenet_on_the_window(known):
     output error, gains R of the refined car — better than the network's own, far better with the car's
     actuator lag and latency set (benchmarks/e3_accuracy.py measures it on 1,000 windows per tyre)."""
     from yaw_retuner.core.e3 import generate_e3
-    from yaw_retuner.core.window import WindowChecks
-    from yaw_retuner.tuning import WindowTuner
+    from yaw_retuner.retuner import Actuator, TunerSettings, WindowTuner
     p = Predictor(MODELS / "e3_wavenet.pt", experiment="e3", ts_s=0.02, window=250, threads=1)
     d = generate_e3(60, seed=424_245)
-    checks = WindowChecks(window=250, ts_s=0.02, min_steer_rms_rad=0.0, min_steer_frequency_hz=0.0,
-                          max_saturated_fraction=1.0)
+    checks = TunerSettings(min_steer_rms_deg=0.0, min_steer_frequency_hz=0.0, max_saturated_fraction=1.0,
+                           oscillation_limit=0.0)
     from yaw_retuner.identification.intervals import calibration_for
     cal, _ = calibration_for(MODELS / "e3_wavenet.pt", "")           # the shipped one: for the actuator known
     assert cal is not None and cal.actuator == "known"
-    tuner = WindowTuner(p, checks, oscillation_limit=0.0, intervals=cal)
+    tuner = WindowTuner(p, checks, intervals=cal)
     stamps = np.arange(250, dtype=np.int64) * 20_000_000
     kp, ti, kp_net, ti_net, took = [], [], [], [], []
     for i in range(60):
-        if known:
-            tuner.actuator_lag, tuner.sensor_delay = float(d["actuator_lag"][i]), int(d["sensor_delay"][i])
-        v = tuner.judge(stamps, d["u"][i], d["y"][i], np.full(250, d["speed"][i]))
+        actuator = Actuator(float(d["actuator_lag"][i]), int(d["sensor_delay"][i])) if known else None
+        v = tuner.judge(stamps, d["u"][i], d["y"][i], np.full(250, d["speed"][i]), actuator)
         if v.kind == "interval":                                       # too wide: a refusal, not an estimate
             continue
         assert v.reason is None, v.reason
@@ -142,7 +140,8 @@ def test_the_tuner_refines_the_e3_wavenet_on_the_window(known):
         assert ("kp_low" in v.plant) == known                          # the calibration's setting only
         if known:
             assert v.plant["actuator_lag"] == d["actuator_lag"][i] and v.plant["sensor_delay"] == d["sensor_delay"][i]
-            assert v.plant["kp_low"] < v.kp < v.plant["kp_high"] and v.plant["kp_halfwidth"] <= tuner.max_interval
+            assert v.plant["kp_low"] < v.kp < v.plant["kp_high"]
+            assert v.plant["kp_halfwidth"] <= tuner.settings.max_interval
     took = np.array(took)
     assert len(took) >= 55
     kp, ti, kp_net, ti_net = map(np.array, (kp, ti, kp_net, ti_net))

@@ -12,12 +12,11 @@ from yaw_retuner.core.analysis import twin_loop_margin
 from yaw_retuner.core.datasets import load_npz
 from yaw_retuner.core.rule import tune
 from yaw_retuner.core.vehicle import NOMINAL, discrete_matrices
-from yaw_retuner.core.window import WindowChecks
 from yaw_retuner.identification.intervals import (IntervalCalibration, IntervalError, calibrate,
                                                   conformal_quantile, sidecar_path)
 from yaw_retuner.learning.predictor import Predictor
 from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
-from yaw_retuner.tuning import WindowTuner
+from yaw_retuner.retuner import TunerSettings, WindowTuner
 
 MODEL = shipped_model(TWIN_TUNER_MODEL)
 
@@ -101,7 +100,7 @@ def test_predict_checks_decides_with_the_tuners_code(fresh, tmp_path, capsys):
     d, _ = load_npz(fresh)
     p = Predictor(MODEL, experiment="e2", threads=1)
     from yaw_retuner.identification.intervals import IntervalCalibration as Cal
-    tuner = WindowTuner(p, WindowChecks(), apply_mode="log_only", intervals=Cal.load(sidecar_path(MODEL), MODEL))
+    tuner = WindowTuner(p, TunerSettings(apply_mode="log_only"), intervals=Cal.load(sidecar_path(MODEL), MODEL))
     stamps = np.arange(250, dtype=np.int64) * 20_000_000
     for i in range(0, 120, 7):
         v = tuner.judge(stamps, d["u"][i], d["y"][i])

@@ -185,7 +185,7 @@ def test_buffer_drop_before_keeps_the_newer_samples_and_waits_for_a_full_window(
 class _SpeedModel:
     """A stand-in predictor of the real-car family: records the speed it was given."""
 
-    window, takes_speed = 250, True
+    window, ts_s, takes_speed = 250, 0.02, True
     label_bounds = {"kp": [0.1, 1.0], "ti": [0.01, 2.0], "speed": [10.0, 35.0]}
 
     def __init__(self):
@@ -216,15 +216,15 @@ def _feed(tuner, speeds, start=0):
     ([40.0] * 250, "outside the model's trained range"),
 ])
 def test_tuner_takes_the_windows_mean_speed_and_refuses_a_varying_or_unknown_one(speeds, reason):
-    from yaw_retuner.tuning import WindowTuner
+    from yaw_retuner.retuner import TunerSettings, WindowTuner
     model = _SpeedModel()
-    tuner = WindowTuner(model, WindowChecks(min_steer_frequency_hz=0.0))
+    tuner = WindowTuner(model, TunerSettings(min_steer_frequency_hz=0.0))
     res = _feed(tuner, speeds)
     assert res is not None
     if reason is None:
         assert res.reason is None and model.speeds == [pytest.approx(20.0)] and res.plant == {"mu": 0.5}
     else:
         assert res.reason is not None and reason in res.reason and model.speeds == []
-    tuner.checks = WindowChecks(min_steer_frequency_hz=0.0, max_speed_change=0.1)
+    tuner.update(max_speed_change=0.1)
     if reason and reason.startswith("speed changes"):
         assert _feed(tuner, list(np.linspace(20.0, 21.5, 250)), start=250).reason is None

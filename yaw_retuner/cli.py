@@ -23,6 +23,9 @@ from .cli_common import CliError, _finite, _nonneg_int, _positive_int, check_mem
 from .cli_learning import _inspect_model, cmd_calibrate, cmd_evaluate, cmd_predict, cmd_train
 from .cli_runtime import add_parsers as add_runtime_parsers
 from .core.datasets import DatasetError, load_npz, save_npz
+from .commands import identify
+
+COMMANDS = (identify,)      # one module per command (commands/): NAME, HELP, DESCRIPTION, add_arguments, run
 
 PROG = "yaw-retuner"
 # Arrays of 8-byte samples per window sample while a data set is generated (u, y, the clean y, the reference,
@@ -355,6 +358,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.set_defaults(func=cmd_evaluate)
 
     add_runtime_parsers(sub)
+
+    for command in COMMANDS:
+        c = sub.add_parser(command.NAME, help=command.HELP, description=command.DESCRIPTION)
+        command.add_arguments(c)
+        c.set_defaults(func=command.run)
 
     i = sub.add_parser("inspect", help="summarise a dataset or prediction .npz file, or a model .pt file")
     i.add_argument("file")

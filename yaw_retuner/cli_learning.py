@@ -139,17 +139,15 @@ def trust_tuner(predictor, model: str, intervals: str | None, actuator: tuple[fl
     """The tuner's decision code with its default settings, for commands that judge windows offline; the
     model's interval calibration (`intervals`: a file, '' for the model's own next to it, 'none' for none);
     the car's actuator lag [s] and latency [samples] where known (-1: estimated)."""
-    from .core.window import WindowChecks
     from .identification.intervals import IntervalError, calibration_for
-    from .tuning import WindowTuner, actuator_setting
+    from .retuner import TunerSettings, WindowTuner, actuator_setting
     try:
         cal, _ = calibration_for(model, intervals, actuator_setting(predictor.experiment, *actuator))
     except IntervalError as e:
         raise CliError(str(e)) from None
-    checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s)
     try:
-        return WindowTuner(predictor, checks, apply_mode="log_only", intervals=cal, actuator_lag=float(actuator[0]),
-                           sensor_delay=int(actuator[1]))
+        settings = TunerSettings(apply_mode="log_only", actuator_lag=float(actuator[0]), sensor_delay=int(actuator[1]))
+        return WindowTuner(predictor, settings, intervals=cal)
     except ValueError as e:
         raise CliError(f"--actuator-lag / --sensor-delay: {e}") from None
 
@@ -203,8 +201,9 @@ def cmd_calibrate(args) -> int:
         raise CliError(str(e)) from None
     if predictor.experiment == "e3":
         return _calibrate_e3(args, predictor, arrays, meta, spec, out_path)
+    from .retuner.families import TwinFamily
     tuner = trust_tuner(predictor, args.model, "none")
-    if not tuner.checks_consistency:
+    if not isinstance(tuner.family, TwinFamily):
         raise CliError(f"{args.model} is a model of {predictor.experiment}: intervals are calibrated for models of "
                        "closed-loop windows (e2, e3), whose consistency check gives each window its scale")
     u = _real_array(arrays, "u", args.windows, ndim=2)
@@ -217,10 +216,10 @@ def cmd_calibrate(args) -> int:
     scales = {k: np.empty(m) for k in truth}
     keep = np.zeros(m, bool)
     for i in range(m):
-        c = check_consistency(u[i], y[i], kp[i], ti[i], sigma, tuner._inverse, tuner.refine_steps)
-        keep[i] = c.ratio <= tuner.consistency_limit          # the windows the tuner would accept
+        c = check_consistency(u[i], y[i], kp[i], ti[i], sigma, tuner.family.inverse, tuner.settings.refine_steps)
+        keep[i] = c.ratio <= tuner.settings.consistency_limit          # the windows the tuner would accept
         est["kp"][i], est["ti"][i], est["mu"][i], est["mass_delta"][i] = kp[i], ti[i], c.mu, c.mass_delta
-        scales["kp"][i], scales["ti"][i] = c.log_gain_std(tuner._inverse)
+        scales["kp"][i], scales["ti"][i] = c.log_gain_std(tuner.family.inverse)
         scales["mu"][i], scales["mass_delta"][i] = np.sqrt(np.maximum(np.diag(c.cov), 0.0))
     return _write_calibration(args, out_path, est, truth, scales, keep,
                               f"{Path(args.windows).name}: {spec.get('experiment')} windows, seed {meta.get('seed')}")
@@ -245,9 +244,9 @@ def _write_calibration(args, out_path, est: dict, truth: dict, scales: dict, kee
 
 def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_path) -> int:
     """`calibrate` for a model of the real-car family: each window judged by the tuner's own code
-    (`tuning.judge_windows`: the network refined on the window, its scales from the refinement's covariance),
+    (`retuner.judge_windows`: the network refined on the window, its scales from the refinement's covariance),
     told each car's actuator lag and latency or not (`--actuator`)."""
-    from .tuning import judge_windows
+    from .retuner import judge_windows
     need = ("speed", "actuator_lag", "sensor_delay") if args.actuator == "known" else ("speed",)
     missing = [k for k in need if k not in arrays]
     if missing:

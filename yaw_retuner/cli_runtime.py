@@ -135,7 +135,7 @@ def tuner_actuator(plant, actuator: str) -> dict:
 
 
 def _check_hop(hop: int | None) -> None:
-    from .tuning import MIN_HOP
+    from .retuner import MIN_HOP
     if hop is not None and hop < MIN_HOP:
         raise CliError(f"--hop must be at least {MIN_HOP} samples, got {hop}")
 

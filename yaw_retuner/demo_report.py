@@ -110,7 +110,7 @@ def summarise(arrays: dict, tuner_counts: dict | None = None, tolerance_pct: flo
 
 
 def decision_row(res) -> dict:
-    """One tuner decision (a `tuning.WindowResult`) for summary.json: the window, what was decided and why,
+    """One tuner decision (a `retuner.WindowResult`) for summary.json: the window, what was decided and why,
     the gains, and the plant estimate with its intervals where the model makes one."""
     return {"stamp_s": res.end_ns * 1e-9, "window_start_s": res.start_ns * 1e-9, "decision": res.why,
             "kind": res.kind, "kp": res.kp, "ti": res.ti, "applied": res.applied, "reverted": res.reverted,

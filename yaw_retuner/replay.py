@@ -1,23 +1,25 @@
 """Replay evaluation: re-run the tuner offline over a recorded drive and score it against R(Θ true).
 
 The recorded halves (steer on /steer, yaw rate on /yaw_rate) and the controller's gain changes
-(/controller/gains) are fed in the order the recorder received them into the same `tuning.WindowTuner`
+(/controller/gains) are fed in the order the recorder received them into the same `retuner.WindowTuner`
 the tuner node runs, so with the online model the replayed gains equal the online ones bit for bit. With
 another model it scores that model on the recorded drive.
 """
 from __future__ import annotations
 
+import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from .bags import BagError, read_bag, require_topics
 from .core.plant_config import PlantHistory
-from .core.window import CHECK_SETTINGS, WindowChecks
+from .identification.intervals import IntervalError, calibrations_for
 from .demo_report import score_windows
-from .tuning import OFF_SETTINGS, TUNER_SETTINGS, TunerSettings, WindowTuner
+from .retuner import TunerSettings, WindowTuner
 
-__all__ = ["replay_bag", "ReplayError"]
+__all__ = ["replay_bag", "ReplayError", "bag_events", "bag_windows", "NEEDED"]
 
 NEEDED = ("/yaw_rate", "/steer")
 
@@ -27,36 +29,24 @@ class ReplayError(ValueError):
 
 
 def _tuner_config(bag) -> dict:
-    """The online tuner's model, hop, apply mode, hysteresis, … and window checks, from its last
-    /tuner/status message (a bag without some of them gets the defaults for those)."""
+    """The online tuner's model, its settings (retuner.TunerSettings: hop, apply mode, hysteresis, the checks, …)
+    and its interval calibration, from its last /tuner/status message (a bag without some settings gets the
+    defaults for those, or for a trust check it lacks that check switched off)."""
     t = bag.topics.get("/tuner/status")
     if t is None or not t.messages:
         return {}
     status = t.messages[-1].status[0]
     values = {kv.key: kv.value for kv in status.values}
-    cfg = {"model": status.hardware_id}
+    cfg = {"model": status.hardware_id, "intervals": values.get("intervals", ""),
+           "actuator_start": values.get("actuator_start", "")}
     try:
-        if "hop" in values:
-            cfg["hop"] = int(values["hop"])
-        if "apply_mode" in values:
-            cfg["apply_mode"] = values["apply_mode"]
-        cfg["tuner"] = {k: float(values[k]) for k in TUNER_SETTINGS if k in values}
-        for k in ("apply_delay", "refine_steps", "car_refine_steps", "sensor_delay"):
-            if k in cfg["tuner"]:
-                cfg["tuner"][k] = int(cfg["tuner"][k])
-        # A session recorded before a trust check existed ran without it: replay it so.
-        for k, off in OFF_SETTINGS.items():
-            cfg["tuner"].setdefault(k, off)
-        for k in ("refined_gains", "probation"):
-            cfg["tuner"][k] = bool(cfg["tuner"][k])
-        cfg["intervals"] = values.get("intervals", "")
-        cfg["checks"] = {k: float(values[k]) for k in CHECK_SETTINGS if k in values}
+        cfg["settings"] = TunerSettings.from_status(values)
     except ValueError as e:
         raise ReplayError(f"/tuner/status carries a malformed setting: {e}") from e
     return cfg
 
 
-def _events(bag) -> list[tuple]:
+def bag_events(bag) -> list[tuple]:
     """(log_time, stamp, "u"|"y", value) and (log_time, stamp, "gains", (kp, ti)) in the recorder's order."""
     y, u = bag.topics["/yaw_rate"], bag.topics["/steer"]
     ya, ua = y.arrays(), u.arrays()
@@ -78,6 +68,26 @@ def _events(bag) -> list[tuple]:
     return rows
 
 
+def bag_windows(path, window: int) -> list[tuple]:
+    """The recorded drive cut into consecutive windows of `window` paired samples, as the tuner's sample stream
+    pairs them (gains changes do not cut them: the actuator's evidence does not depend on the controller):
+    (stamps, u, y, speeds) each."""
+    from .retuner.stream import SampleStream
+    try:
+        bag = read_bag(path)
+        require_topics(bag, NEEDED)
+    except BagError as e:
+        raise ReplayError(str(e)) from e
+    stream, out = SampleStream(window), []
+    for _, stamp, name, value in bag_events(bag):
+        if name == "gains":
+            continue
+        _, w = stream.add(stamp, name, value, window)
+        if w is not None:
+            out.append((*w, stream.speeds_at(w[0])))
+    return out
+
+
 def replay_bag(path, predictor_factory, model: str | None = None, hop: int | None = None) -> dict:
     """Replay one bag; `predictor_factory(path_or_None)` builds the Predictor (None: the online model)."""
     try:
@@ -96,25 +106,24 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
             raise ReplayError(f"--model {model} was trained on {predictor.experiment}; the session ran a model of "
                               f"{online_exp} ({online_model}): their windows are not comparable")
     problems = list(bag.problems)
-    from .identification.intervals import IntervalCalibration, IntervalError, sidecar_path
     calibration = None
     if model and Path(model).resolve() != Path(online_model or "").resolve():
-        if sidecar_path(model).is_file():      # another model: its own calibration, if it has one
-            try:
-                calibration = IntervalCalibration.load(sidecar_path(model), model)
-            except IntervalError as e:
-                problems.append(f"replayed without intervals: {e}")
-    elif cfg.get("intervals"):                 # the online model: the calibration it ran with
+        try:                                   # another model: its own calibrations, if it has them
+            calibration, _ = calibrations_for(model, "", ("known", "estimated") if predictor.experiment == "e3"
+                                              else (None,))
+        except IntervalError as e:
+            problems.append(f"replayed without intervals: {e}")
+    elif cfg.get("intervals"):                 # the online model: the calibrations it ran with
         try:
-            calibration = IntervalCalibration.load(cfg["intervals"], predictor.path)
+            calibration, _ = calibrations_for(predictor.path, cfg["intervals"])
         except IntervalError as e:
             problems.append(f"replayed without intervals, the online tuner had them: {e}")
     try:
-        checks = WindowChecks(window=predictor.window, ts_s=predictor.ts_s, **cfg.get("checks", {}))
-        tuner = WindowTuner(predictor, checks, hop=hop or cfg.get("hop", TunerSettings.hop),
-                            apply_mode=cfg.get("apply_mode", TunerSettings.apply_mode), intervals=calibration,
-                            **cfg.get("tuner", {}))
-    except ValueError as e:
+        settings = cfg.get("settings") or TunerSettings()
+        tuner = WindowTuner(predictor, replace(settings, hop=hop) if hop else settings, intervals=calibration)
+        if cfg.get("actuator_start") and tuner.learner is not None:    # what the online tuner had learned before
+            tuner.learner.restore(json.loads(cfg["actuator_start"]), tuner.settings)
+    except ValueError as e:                    # json.JSONDecodeError included
         raise ReplayError(f"the recorded tuner settings are not usable: {e}") from e
     gains = bag.topics.get("/tuner/gains")
     online = {}
@@ -135,7 +144,7 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
         problems.append("no /plant/theta: errors against R(true plant) cannot be computed")
 
     rows = []
-    for _, stamp, name, value in _events(bag):
+    for _, stamp, name, value in bag_events(bag):
         if name == "gains":
             res = tuner.controller_changed(stamp, value)
             if res is not None:
@@ -150,7 +159,7 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
         raise ReplayError(f"{path}: no complete window of {predictor.window} samples in the bag")
     for r in rows:
         del r["_span"]
-    return {"bag": str(path), "model": predictor.path, "online_model": online_model, "hop": tuner.hop,
+    return {"bag": str(path), "model": predictor.path, "online_model": online_model, "hop": tuner.settings.hop,
             "problems": problems, "windows": rows, "summary": _summary(rows, tuner.counts, len(online))}
 
 

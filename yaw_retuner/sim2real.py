@@ -134,10 +134,10 @@ def _network(path: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _tuner(path: str, known: bool, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The tuner of a model of the family on each window alone (`tuning.judge_windows`): the network refined
+    """The tuner of a model of the family on each window alone (`retuner.judge_windows`): the network refined
     on the window, R of the refined car; `known`: told the car's actuator lag and latency. Refused: NaN."""
     from .learning.predictor import Predictor
-    from .tuning import judge_windows
+    from .retuner import judge_windows
     p = Predictor(path, window=d["u"].shape[1], threads=1)
     r = judge_windows(p, d["u"], d["y"], d["speed"], d["actuator_lag"] if known else None,
                       d["sensor_delay"] if known else None)

@@ -189,13 +189,11 @@ def _bounded_step(h: np.ndarray, g: np.ndarray, lam: float, x: np.ndarray, lo: n
     return np.zeros(n)
 
 
-def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0, lag: float | None = None,
-               iterations: int = 3, params: VehicleParams = NOMINAL) -> CarGrayBoxFit:
-    """A few Levenberg-Marquardt steps of the extended gray-box's output error from a warm start Θ0 = (μ, ΔM,
-    τ) (a network's plant estimate): what the tuner of the real-car family runs on each window. `lag` fixes τ
-    (the car's measured actuator lag) and leaves (μ, ΔM); the latency d is given. Each step samples the car
-    and its forward-difference neighbours in one call; a step that raises the residual is refused and the
-    damping raised. Bounds as `car_graybox_fit`'s."""
+def car_lm(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0, lag: float | None = None,
+           iterations: int = 3, params: VehicleParams = NOMINAL):
+    """`car_refine`'s Levenberg-Marquardt iterations: (Θ, residual r, Jacobian of r in the scaled free
+    parameters, cost rᵀr, evaluations, the last accepted step's largest scaled move, the free indices, their
+    scales)."""
     if not (isinstance(iterations, int) and iterations >= 0):
         raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
     lo, hi = CAR_BOUNDS
@@ -228,6 +226,18 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
             theta, r, jac, cost, lam = cand, rc, jc, float(rc @ rc), lam * 0.1
         else:
             lam *= 10.0
+    return theta, r, jac, cost, evaluations, moved, free, scale
+
+
+def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0, lag: float | None = None,
+               iterations: int = 3, params: VehicleParams = NOMINAL) -> CarGrayBoxFit:
+    """A few Levenberg-Marquardt steps of the extended gray-box's output error from a warm start Θ0 = (μ, ΔM,
+    τ) (a network's plant estimate): what the tuner of the real-car family runs on each window. `lag` fixes τ
+    (the car's measured actuator lag) and leaves (μ, ΔM); the latency d is given. Each step samples the car
+    and its forward-difference neighbours in one call; a step that raises the residual is refused and the
+    damping raised. Bounds as `car_graybox_fit`'s."""
+    theta, r, jac, cost, evaluations, moved, free, scale = car_lm(u, y, speed, sensor_delay, theta0, lag,
+                                                                  iterations, params)
     sigma2 = cost / len(r)
     cov = np.zeros((3, 3))
     h = jac.T @ jac

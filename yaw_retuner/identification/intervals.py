@@ -16,13 +16,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 __all__ = ["IntervalCalibration", "IntervalError", "calibrate", "conformal_quantile", "sidecar_path",
-           "calibration_for", "CALIBRATION_VERSION"]
+           "calibration_for", "calibrations_for", "CALIBRATION_VERSION"]
 
 CALIBRATION_VERSION = 1
 GAINS = ("kp", "ti")
@@ -61,6 +62,24 @@ def calibration_for(model: str | Path, choice: str | None,
     if not choice and not path.is_file():
         return None, ""
     return IntervalCalibration.load(path, model), str(path)
+
+
+def calibrations_for(model: str | Path, choice: str | None, settings=(None,)) -> tuple[dict, list[str]]:
+    """The calibrations a tuner of `model` may use, by actuator setting, and their paths: `choice` '' (or None)
+    the model's own for each of `settings` that exists (("known", "estimated") for a model of the real-car
+    family, whose tuner moves from one to the other as it learns its car), 'none' none, a file that one, or
+    several files joined by os.pathsep (as /tuner/status records them)."""
+    if choice == "none":
+        return {}, []
+    if choice:
+        cals = [(IntervalCalibration.load(p, model), p) for p in str(choice).split(os.pathsep) if p]
+        return {c.actuator: c for c, _ in cals}, [p for _, p in cals]
+    out, paths = {}, []
+    for setting in settings:
+        cal, path = calibration_for(model, "", setting)
+        if cal is not None:
+            out[cal.actuator], paths = cal, paths + [path]
+    return out, paths
 
 
 def _sha256(path: str | Path) -> str:

@@ -90,7 +90,8 @@ class Graph:
             self.nodes["controller"] = Controller(parameter_overrides=_overrides(
                 {"mode": cfg.mode, "state_dir": "", **cfg.controller}, sim), **kw)   # keeps no gains unless asked
             if cfg.tuner is not None:
-                self.nodes["tuner"] = Tuner(parameter_overrides=_overrides(dict(cfg.tuner), sim), **kw)
+                self.nodes["tuner"] = Tuner(parameter_overrides=_overrides({"state_dir": "", **cfg.tuner}, sim),
+                                            **kw)   # keeps nothing it learns unless asked
             if cfg.record is not None:
                 from .recorder import Recorder
                 self.nodes["recorder"] = Recorder(parameter_overrides=_overrides({"path": str(cfg.record)}, sim), **kw)

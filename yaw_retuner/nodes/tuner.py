@@ -2,7 +2,7 @@
 
 Steer and yaw rate are paired by stamp into a ring buffer; every `hop` samples the window is checked
 (core.window: finite, no stamp gaps, excitation, saturation), the network estimates (kp, Ti), the estimate
-is checked against the training labels' bounds and by the trust checks (tuning.WindowTuner.judge: for the
+is checked against the training labels' bounds and by the trust checks (retuner.WindowTuner.judge: for the
 default model of the real-car family the network's plant estimate refined on the window, the refined car's
 consistency and intervals; for models of the twin consistency, intervals, margins), and the gains are
 published on /tuner/gains with the window's stamps; gains newly in force are on probation and may be
@@ -11,7 +11,7 @@ are marked applied, for the sample `apply_delay` steps after the window; in `log
 """
 from __future__ import annotations
 
-import math
+import json
 import os
 import sys
 import time
@@ -24,12 +24,14 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
 
+from ..core.loop_state import default_state_dir
 from ..core.plant_config import PlantConfig
-from ..identification.intervals import IntervalError, calibration_for
+from ..identification.intervals import IntervalError, calibrations_for
 from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
 from ..resources import DEFAULT_TUNER_EXPERIMENT, DEFAULT_TUNER_MODEL, shipped_model
-from ..tuning import APPLY_MODES, MIN_HOP, TUNER_SETTINGS, TunerSettings, WindowTuner, actuator_setting
+from ..retuner import SETTINGS_TABLE, TunerSettings, WindowTuner
+from ..retuner.actuator import ActuatorStore
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, int_param, \
     named_vector, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, named_vector_raw
@@ -37,8 +39,25 @@ from .runner import StartupError, run_node
 
 GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")     # what the controller reads
 PUBLISHED_GAIN_NAMES = GAIN_NAMES + ("reverted",)                        # 1: the last good gains again
-_CHECK_PARAMS = ("min_steer_rms_deg", "min_steer_frequency_hz", "steer_limit_deg", "max_saturated_fraction",
-                 "max_speed_change")
+
+
+def declare_settings(node: Node) -> TunerSettings:
+    """Every tuner setting as a parameter, from the table (retuner.settings): its type, range, unit and text."""
+    values = {}
+    for name, (typ, default, s) in SETTINGS_TABLE.items():
+        text = s.text + (f" [{s.unit}]" if s.unit else "")
+        if typ is bool:
+            values[name] = bool_param(node, name, default, text, read_only=s.read_only)
+        elif typ is str:
+            values[name] = string_param(node, name, default, text, s.choices, read_only=s.read_only)
+        else:
+            lo = s.lo if s.unknown is None else min(s.lo, s.unknown)
+            declare = int_param if typ is int else float_param
+            values[name] = declare(node, name, default, lo, s.hi, text, read_only=s.read_only)
+    try:
+        return TunerSettings(**values)
+    except ValueError as e:
+        raise StartupError(str(e)) from e
 
 
 class Tuner(Node):
@@ -51,85 +70,30 @@ class Tuner(Node):
         window = int_param(self, "window", WindowChecks.window, 2, 100_000, "samples per window", read_only=True)
         ts_s = float_param(self, "ts_s", PlantConfig.ts_s, 1e-4, 0.1, "sample time [s]; the model's must match",
                            read_only=True)
-        d, c = TunerSettings(), WindowChecks()                # the defaults, in one place
-        hop = int_param(self, "hop", d.hop, MIN_HOP, 100_000, "samples between two windows")
-        apply_mode = string_param(self, "apply_mode", d.apply_mode, "apply the gains or only publish them",
-                                  APPLY_MODES)
-        hysteresis = float_param(self, "hysteresis", d.hysteresis, 0.0, 1.0, "relative change needed to apply")
-        bound_tolerance = float_param(self, "bound_tolerance", d.bound_tolerance, 0.0, 1.0,
-                                      "relative margin around the training labels' range (and a one-speed "
-                                      "model's speed)")
-        apply_delay = int_param(self, "apply_delay", d.apply_delay, 1, 10_000, "samples from window end to swap")
-        merge_tolerance = float_param(self, "merge_tolerance", d.merge_tolerance, 0.0, 1.0,
-                                      "publish the geometric mean with the previous window's estimate when both "
-                                      "gains agree within this (relative); 0: each window alone")
-        consistency_limit = float_param(self, "consistency_limit", d.consistency_limit, 0.0, 100.0,
-                                        "models of the paper's twin: refuse a window the twin at the refined "
-                                        "estimate leaves more than this many sigma of rms residual (0: off)")
-        refine_steps = int_param(self, "refine_steps", d.refine_steps, 0, 10,
-                                 "Gauss-Newton steps of the output error from the estimate's plant")
-        noise_std = float_param(self, "noise_std", d.noise_std, 0.0, 1.0,
-                                "yaw-rate sensor noise sigma for the consistency check [rad/s] (0: the model's)")
-        refined_gains = bool_param(self, "refined_gains", d.refined_gains,
-                                   "models of the twin: publish the rule's gains of the refined estimate, not the "
-                                   "network's")
-        max_interval = float_param(self, "max_interval", d.max_interval, 0.0, 1.0,
-                                   "refuse a window whose 95 % interval on kp or Ti is wider than this (relative "
-                                   "half-width; 0: off)")
-        friction_limit = float_param(self, "friction_limit", d.friction_limit, 0.0, 10.0,
-                                     "refuse a window whose vx|r| exceeds this share of the estimated mu g (0: off)")
-        margin_tolerance_deg = float_param(self, "margin_tolerance_deg", d.margin_tolerance_deg, 0.0, 90.0,
-                                           "before apply: phase margin on the identified plant within the spec "
-                                           "+- this [deg] (0: no check)")
-        crossover_tolerance = float_param(self, "crossover_tolerance", d.crossover_tolerance, 0.0, 1.0,
-                                          "before apply: crossover within this relative tolerance of the rule's")
-        oscillation_limit = float_param(self, "oscillation_limit", d.oscillation_limit, 0.0, 1.0,
-                                        "refuse (on probation: revert) a window with more than this share of steer "
-                                        "power above half the crossover (0: off)")
-        probation = bool_param(self, "probation", d.probation,
-                               "the first window under new gains may revert them to the last good ones")
-        car_refine_steps = int_param(self, "car_refine_steps", d.car_refine_steps, 0, 10,
-                                     "models of the real-car family: Levenberg-Marquardt steps of the car's output "
-                                     "error from the network's plant estimate, gains of the refined car (0: the "
-                                     "network's gains)")
-        actuator_lag = float_param(self, "actuator_lag", d.actuator_lag, -1.0, 0.1,
-                                   "the car's steering actuator lag, measured on the bench [s] (-1: unknown, "
-                                   "estimated)")
-        sensor_delay = int_param(self, "sensor_delay", d.sensor_delay, -1, 10,
-                                 "the car's yaw-rate latency [samples] (-1: unknown, the model's estimate)")
+        settings = declare_settings(self)
         intervals = string_param(self, "intervals", "", "interval calibration file ('': the model's own "
                                  "MODEL.intervals.json if it exists; 'none': no intervals)", read_only=True)
-        float_param(self, "min_steer_rms_deg", math.degrees(c.min_steer_rms_rad), 0.0, 30.0,
-                    "least steer rms of a window [deg]")
-        float_param(self, "min_steer_frequency_hz", c.min_steer_frequency_hz, 0.0, 25.0,
-                    "least rms frequency of a window's steer, rms(du)/(2 pi Ts rms(u)) [Hz]")
-        float_param(self, "steer_limit_deg", math.degrees(c.steer_limit_rad), 0.1, 45.0,
-                    "the controller's steer limit [deg]")
-        float_param(self, "max_saturated_fraction", c.max_saturated_fraction, 0.0, 1.0,
-                    "share of samples at the limit")
-        float_param(self, "max_speed_change", c.max_speed_change, 0.0, 1.0,
-                    "models over speeds: most the measured speed may change within a window, relative to its mean")
         threads = int_param(self, "threads", 1, 1, 64, "threads of the network's arithmetic", read_only=True)
+        state_dir = string_param(self, "state_dir", default_state_dir(), "directory of tuner_actuator.json, what the "
+                                 "tuner learned of the car's actuator, kept across restarts (empty: none)",
+                                 read_only=True)
         try:
             self.predictor = Predictor(path or shipped_model(), experiment=experiment, ts_s=ts_s,
                                        window=window, threads=min(threads, os.cpu_count() or 1))
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
+        self._intervals_choice = intervals
         try:
-            calibration, self.intervals_path = calibration_for(self.predictor.path, intervals,
-                                                               actuator_setting(self.predictor.experiment,
-                                                                                actuator_lag, sensor_delay))
-        except IntervalError as e:
+            self.core = WindowTuner(self.predictor, settings, intervals=self._calibrations())
+        except ValueError as e:
             raise StartupError(str(e)) from e
-        checks = WindowChecks(window=window, ts_s=ts_s, **self._check_values({}))
-        self.core = WindowTuner(self.predictor, checks, hop, apply_mode, hysteresis, bound_tolerance, apply_delay,
-                                merge_tolerance, consistency_limit, refine_steps, noise_std, refined_gains,
-                                intervals=calibration, max_interval=max_interval, friction_limit=friction_limit,
-                                margin_tolerance_deg=margin_tolerance_deg, crossover_tolerance=crossover_tolerance,
-                                oscillation_limit=oscillation_limit, probation=probation,
-                                car_refine_steps=car_refine_steps, actuator_lag=actuator_lag,
-                                sensor_delay=sensor_delay)
         self.counts = self.core.counts
+        self.actuator_start = ""                # the learned state restored at start (the replay starts from it)
+        self.store = ActuatorStore(state_dir) if state_dir and self.core.learner is not None else None
+        if self.core.learner is not None:
+            self.core.learner.warn = self.get_logger().warning
+            self._restore_actuator()
+        self._kept = self.core.learner.changes if self.core.learner is not None else 0
         self._settings_kv = self._settings()
         self.decisions: deque = deque(maxlen=10_000)   # every window's WindowResult, newest last (demo summary)
         self.inference_s: list[float] = []      # network only, per window
@@ -147,38 +111,71 @@ class Tuner(Node):
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
         self.get_logger().info(f"model {self.predictor.path} ({self.predictor.experiment}, "
-                               f"{self.predictor.config.__class__.__name__}), {apply_mode}, hop {hop}")
+                               f"{self.predictor.config.__class__.__name__}), {settings.apply_mode}, "
+                               f"hop {settings.hop}")
+
+    def _calibrations(self) -> dict:
+        """The interval calibrations the tuner may use (for a model of the family, one per actuator setting: it
+        moves from 'estimated' to 'known' as it learns its car), by the `intervals` parameter's choice."""
+        settings = ("known", "estimated") if self.predictor.experiment == "e3" else (None,)
+        try:
+            cals, paths = calibrations_for(self.predictor.path, self._intervals_choice, settings)
+        except IntervalError as e:
+            raise StartupError(str(e)) from e
+        self.intervals_path = os.pathsep.join(paths)
+        return cals
+
+    def _restore_actuator(self) -> None:
+        if self.store is None:
+            return
+        try:
+            kept = self.store.load()
+            if kept is not None:
+                self.core.learner.restore(kept, self.core.settings)
+        except ValueError as e:
+            aside = self.store.set_aside()
+            self.get_logger().warning(f"cannot restore the learned actuator: {e}; learning again"
+                                      + (f" (the file is kept as {aside})" if aside else ""))
+            return
+        if kept is not None:
+            self.actuator_start = json.dumps(kept, separators=(",", ":"))
+            st = self.core.learner.status(self.core.settings)
+            self.get_logger().info(
+                f"actuator restored from {self.store.path}: {self.core.learner.state(self.core.settings)}, "
+                f"{int(st['actuator_windows'])} windows, lag {1e3 * st['actuator_lag_pooled']:.1f} +- "
+                f"{1e3 * st['actuator_lag_halfwidth']:.1f} ms, latency {int(st['sensor_delay_pooled'])}")
+
+    def _keep_actuator(self) -> None:
+        learner = self.core.learner
+        if self.store is None or learner.changes == self._kept:
+            return
+        self._kept = learner.changes
+        try:
+            self.store.save(learner.to_dict())
+        except OSError as e:
+            self.get_logger().error(f"cannot keep the learned actuator in {self.store.path}: {e}",
+                                    throttle_duration_sec=10.0)
+
+    def _changed(self, params: list[Parameter]) -> dict:
+        return {p.name: p.value for p in params if p.name in SETTINGS_TABLE}
 
     def _validate(self, params: list[Parameter]):
-        for p in params:
-            if p.name == "apply_mode" and p.value not in APPLY_MODES:
-                return reject(f"apply_mode must be one of {', '.join(APPLY_MODES)}")
-            if p.name == "actuator_lag" and not (p.value == -1.0 or p.value >= 0.0):
-                return reject("actuator_lag must be -1 (unknown) or >= 0 s")
+        try:
+            replace(self.core.settings, **self._changed(params))
+        except ValueError as e:
+            return reject(str(e))
         return accept()
 
-    def _check_values(self, new: dict) -> dict:
-        """WindowChecks fields from the parameters (`new` overrides the current values)."""
-        v = {n: new.get(n, self.get_parameter(n).value) for n in _CHECK_PARAMS}
-        return {"min_steer_rms_rad": math.radians(v["min_steer_rms_deg"]),
-                "min_steer_frequency_hz": v["min_steer_frequency_hz"],
-                "steer_limit_rad": math.radians(v["steer_limit_deg"]),
-                "max_saturated_fraction": v["max_saturated_fraction"], "max_speed_change": v["max_speed_change"]}
-
     def _param_set(self, params: list[Parameter]) -> None:
-        checks = {}
-        for p in params:
-            if p.name in ("hop", "apply_mode") + TUNER_SETTINGS:
-                setattr(self.core, p.name, p.value)
-            elif p.name in _CHECK_PARAMS:
-                checks[p.name] = p.value
-        if checks:
-            self.core.checks = replace(self.core.checks, **self._check_values(checks))
+        changed = self._changed(params)
+        if not changed:
+            return
+        self.core.update(**changed)
         self._settings_kv = self._settings()
 
     def _settings(self) -> list[KeyValue]:
         # The settings a replay needs to make the same decisions (replay.py reads them back).
-        return [KeyValue(key=k, value=repr(v)) for k, v in self.core.settings().items()]
+        return [KeyValue(key=k, value=v) for k, v in self.core.settings.status_values().items()]
 
     def _on_applied(self, msg: JointState) -> None:
         try:
@@ -212,6 +209,8 @@ class Tuner(Node):
     def _emit(self, res) -> None:
         """Log, publish and keep one decision."""
         self.decisions.append(res)
+        if self.core.learner is not None:
+            self._keep_actuator()
         if res.reason is not None:
             self.get_logger().warning(f"window ending {res.end_ns * 1e-9:.3f} s rejected: {res.reason}")
             self._status(DiagnosticStatus.WARN, res.why, res.kp, res.ti)
@@ -231,9 +230,12 @@ class Tuner(Node):
                               hardware_id=self.predictor.path)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
         st.values += [KeyValue(key="kp", value=repr(kp)), KeyValue(key="ti", value=repr(ti)),
-                      KeyValue(key="hop", value=str(self.core.hop)),
-                      KeyValue(key="apply_mode", value=self.core.apply_mode),
-                      KeyValue(key="intervals", value=self.intervals_path)]
+                      KeyValue(key="intervals", value=self.intervals_path),
+                      KeyValue(key="actuator_start", value=self.actuator_start)]
+        if self.core.learner is not None:
+            learned = {**self.core.learner.status(self.core.settings),
+                       "actuator_state": self.core.learner.state(self.core.settings)}
+            st.values += [KeyValue(key=k, value=str(v)) for k, v in learned.items()]
         st.values += self._settings_kv
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -1,0 +1,184 @@
+"""The tuner learns its car's actuator: the lag τ and latency d pooled over its windows
+(identification.actuator), used as if told once they are known well enough, checked against told values,
+kept across restarts, and learned again when the hardware changes.
+
+States: `learning` (the windows are judged with τ fitted per window and the network's d, the estimated path),
+`learned` (τ̂, d̂ used as if told), `told` (the told values, confirmed by the windows or not yet contradicted).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+from ..core.datasets import atomic_write_text
+from ..identification.actuator import PooledActuator, PooledEstimate, lag_profiles
+from .families import Actuator
+from .settings import TunerSettings
+
+__all__ = ["ActuatorLearner", "ActuatorStore", "STATES", "STATE_VERSION", "RELEARN_AFTER"]
+
+STATES = ("learning", "learned", "told")
+STATE_VERSION = 1
+RELEARN_AFTER = 3      # consecutive windows the learned actuator cannot explain but a free one can
+
+
+class ActuatorLearner:
+    def __init__(self, vehicle, noise_std: float, warn=None) -> None:
+        self.vehicle, self.noise_std = vehicle, float(noise_std)
+        self.pool = PooledActuator(noise_std=self.noise_std)
+        self.learned: PooledEstimate | None = None        # the estimate in use once learned
+        self.verdict: str | None = None                   # on told values: "agrees" or "disagrees"
+        self.misfits = 0                                  # consecutive windows the learned actuator misfits
+        self.warn = warn or (lambda text: None)           # one line, at WARN, for what the user must know
+        self.events: list[str] = []
+        self.changes = 0                                  # counts changes of the pool (the node keeps it then)
+
+    def _say(self, text: str) -> None:
+        self.events.append(text)
+        self.warn(text)
+
+    def state(self, settings: TunerSettings) -> str:
+        told = settings.actuator_lag >= 0 and settings.sensor_delay >= 0
+        if told and (settings.trust_told or self.verdict != "disagrees"):
+            return "told"
+        return "learned" if self.learned is not None else "learning"
+
+    def actuator(self, settings: TunerSettings) -> Actuator:
+        """The lag and latency the refinement uses now."""
+        if self.state(settings) == "learned":
+            return Actuator(self.learned.lag, self.learned.delay)
+        return Actuator.told(settings)          # told, or while learning the told part only (if any)
+
+    def wants(self, settings: TunerSettings) -> bool:
+        """Whether the next window's evidence is worth its cost: while learning, and while told values are not
+        yet confirmed."""
+        if not settings.learn_actuator:
+            return False
+        state = self.state(settings)
+        return state == "learning" or (state == "told" and self.verdict is None)
+
+    def observe(self, u, y, speed: float, plant: dict, settings: TunerSettings) -> None:
+        """One window the network estimated, at its speed: its profile joins the pool if some car of the family
+        explains it (the best latency's fit within the consistency limit)."""
+        profiles = self._profiles(u, y, speed, plant)
+        best = min(p.cost for p in profiles)
+        ratio = math.sqrt(best / profiles[0].samples) / self.noise_std
+        if settings.consistency_limit > 0 and ratio > settings.consistency_limit:
+            return
+        self.pool.add(profiles)
+        self.changes += 1
+        est = self.pool.estimate()
+        if not self.known(est, settings):
+            return
+        if settings.actuator_lag >= 0 and settings.sensor_delay >= 0 and self.verdict is None:
+            self._check_told(est, settings)
+        if self.state(settings) == "learning" or (self.verdict == "disagrees" and not settings.trust_told):
+            if self.learned is None:
+                self._say(f"learned the car's actuator from {est.windows} windows: lag {_ms(est.lag)} +- "
+                          f"{_ms(est.lag_halfwidth)} ms, latency {est.delay} samples "
+                          f"(p {est.delay_probability[est.delay]:.2f})")
+            self.learned = est
+
+    def _profiles(self, u, y, speed: float, plant: dict) -> list:
+        """The window's profiles in τ per latency, started at the network's own estimate (which does not depend on
+        the actuator the tuner judged the window with)."""
+        start = {k: plant.get(f"{k}_network", plant[k]) for k in ("mu", "mass_delta", "actuator_lag", "sensor_delay")}
+        return lag_profiles(u, y, speed, (start["mu"], start["mass_delta"], start["actuator_lag"]),
+                            float(start["sensor_delay"]), params=self.vehicle)
+
+    @staticmethod
+    def known(est: PooledEstimate, settings: TunerSettings) -> bool:
+        return (est.windows >= settings.learn_min_windows and est.lag_halfwidth <= settings.learned_lag_halfwidth
+                and est.delay_probability[est.delay] >= settings.learned_delay_probability)
+
+    def _check_told(self, est: PooledEstimate, settings: TunerSettings) -> None:
+        lag_off = abs(settings.actuator_lag - est.lag) > max(est.lag_halfwidth, settings.learned_lag_halfwidth)
+        if lag_off or settings.sensor_delay != est.delay:
+            self.verdict = "disagrees"
+            use = "keeps the told values (trust_told)" if settings.trust_told else "uses what it learned"
+            self._say(f"the told actuator (actuator_lag {settings.actuator_lag:g} s, sensor_delay "
+                      f"{settings.sensor_delay}) disagrees with {est.windows} windows (lag {_ms(est.lag)} +- "
+                      f"{_ms(est.lag_halfwidth)} ms, latency {est.delay} samples, p "
+                      f"{est.delay_probability[est.delay]:.2f}): the tuner {use}")
+        else:
+            self.verdict = "agrees"
+
+    def check(self, u, y, speed: float, plant: dict, settings: TunerSettings, refused: bool) -> None:
+        """Once learned, a window judged with the learned actuator: one refused as inconsistent that a car with
+        another lag or latency explains is a misfit; RELEARN_AFTER in a row mean the hardware changed."""
+        if not refused:
+            self.misfits = 0
+            return
+        best = min(self._profiles(u, y, speed, plant), key=lambda p: p.cost)
+        ratio = math.sqrt(best.cost / best.samples) / self.noise_std
+        explained = settings.consistency_limit <= 0 or ratio <= settings.consistency_limit
+        self.misfits = self.misfits + 1 if explained else 0
+        if self.misfits >= RELEARN_AFTER:
+            old = self.learned
+            self._say(f"{self.misfits} windows in a row fit no car with the learned actuator (lag {_ms(old.lag)} "
+                      f"ms, latency {old.delay}) but fit one with another: the hardware changed, learning again")
+            self.reset()
+
+    def reset(self) -> None:
+        self.pool, self.learned, self.verdict, self.misfits = PooledActuator(noise_std=self.noise_std), None, None, 0
+        self.changes += 1
+
+    def status(self, settings: TunerSettings) -> dict[str, float]:
+        """What /tuner/plant and /tuner/status carry: the state (0 learning, 1 learned, 2 told) and the pool."""
+        est = self.learned if self.learned is not None else self.pool.estimate()
+        return {"actuator_state": float(STATES.index(self.state(settings))), "actuator_windows": float(est.windows),
+                "actuator_lag_pooled": est.lag, "actuator_lag_halfwidth": est.lag_halfwidth,
+                "sensor_delay_pooled": float(est.delay),
+                "sensor_delay_probability": float(est.delay_probability[est.delay])}
+
+    def to_dict(self) -> dict:
+        return {"version": STATE_VERSION, "pool": self.pool.to_dict(), "learned": self.learned is not None}
+
+    def restore(self, d: dict, settings: TunerSettings) -> None:
+        """A state from `to_dict` (ValueError if it is not one)."""
+        if not isinstance(d, dict) or d.get("version") != STATE_VERSION:
+            raise ValueError(f"not an actuator state of version {STATE_VERSION}")
+        self.pool = PooledActuator.from_dict(d["pool"])
+        self.pool.noise_std = self.noise_std
+        est = self.pool.estimate()
+        self.learned = est if d.get("learned") and self.known(est, settings) else None
+
+
+def _ms(seconds: float) -> str:
+    return f"{1e3 * seconds:.1f}"
+
+
+class ActuatorStore:
+    """What the tuner learned of its car, kept in `<directory>/tuner_actuator.json` (written atomically)."""
+
+    def __init__(self, directory: str | os.PathLike) -> None:
+        self.path = Path(directory) / "tuner_actuator.json"
+
+    def load(self) -> dict | None:
+        """The kept state; None if there is none; ValueError if the file is unusable."""
+        if not self.path.exists() and not self.path.is_symlink():
+            return None
+        if self.path.is_symlink() or not self.path.is_file():
+            raise ValueError(f"{self.path} is not a regular file")
+        try:
+            d = json.loads(self.path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"{self.path}: not an actuator state ({type(e).__name__}: {str(e)[:120]})") from e
+        if not isinstance(d, dict):
+            raise ValueError(f"{self.path}: not an actuator state")
+        return d
+
+    def save(self, state: dict) -> Path:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        return atomic_write_text(self.path, json.dumps(state, indent=1) + "\n")
+
+    def set_aside(self) -> Path | None:
+        """Move an unusable file out of the way (kept as .unreadable), so nothing recorded is lost."""
+        aside = self.path.with_name(self.path.name + ".unreadable")
+        try:
+            os.replace(self.path, aside)
+        except OSError:
+            return None
+        return aside

@@ -1,0 +1,233 @@
+"""The plant family a model knows, behind one interface: `judge(u, y, speed, kp, ti, plant, settings, actuator)`
+takes the network's gains and plant estimate and returns a `Judged` (the gains to publish, the plant estimate
+with its intervals, and the kind and reason to refuse, if any). Chosen once from the model (`family_for`):
+
+- `TwinFamily` (models of the paper's twin, E2): the twin at the plant the gains imply, refined on the window,
+  must explain it (consistency); intervals, tyre range and the gains' margins on the identified plant.
+- `CarFamily` (models of the real-car family, E3): the network's (μ, ΔM, τ, d) refined on the window by the
+  extended gray-box's output error, the gains R of the refined car, the refined car's consistency, the rule's
+  bounds and the intervals from the refinement's covariance.
+- `BareFamily` (models of one plant, E1): the network's gains as they are.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core.analysis import twin_loop_margin
+from ..core.car import SENSOR_DELAYS
+from ..core.experiments import spec_from_dict
+from ..core.rule import DEFAULT_SPEC, tune
+from ..core.window import check_estimate
+from ..identification.consistency import check_consistency, twin_inverse
+from ..identification.graybox import car_refine
+from ..identification.information import rule_with_gradient
+from .settings import TunerSettings
+
+__all__ = ["Judged", "Actuator", "family_for", "BareFamily", "TwinFamily", "CarFamily", "GRAVITY", "rule_targets",
+           "family_calibrations", "interval_reason"]
+
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """The actuator lag [s] and latency [samples] a car family's refinement uses: None where estimated on the
+    window (lag fitted with μ and ΔM, latency the network's). `mode` names the interval calibration."""
+
+    lag: float | None = None
+    delay: int | None = None
+
+    @property
+    def mode(self) -> str:
+        return "known" if self.lag is not None and self.delay is not None else "estimated"
+
+    @classmethod
+    def of(cls, lag: float, delay: int) -> "Actuator":
+        """From told values, a negative one unknown."""
+        return cls(None if lag < 0 else float(lag), None if delay < 0 else int(delay))
+
+    @classmethod
+    def told(cls, settings: TunerSettings) -> "Actuator":
+        return cls.of(settings.actuator_lag, settings.sensor_delay)
+
+
+@dataclass(frozen=True)
+class Judged:
+    kp: float
+    ti: float
+    plant: dict | None
+    kind: str | None = None
+    reason: str | None = None
+
+
+def family_calibrations(intervals) -> dict:
+    """{actuator setting: IntervalCalibration} from one calibration, several, or None."""
+    if intervals is None:
+        return {}
+    if isinstance(intervals, dict):
+        return dict(intervals)
+    if hasattr(intervals, "gain_interval"):
+        return {intervals.actuator: intervals}
+    return {c.actuator: c for c in intervals}
+
+
+def rule_targets(predictor) -> tuple[float, float]:
+    """The phase margin [deg] and crossover [Hz] of the rule the model was trained on (the paper's by default)."""
+    rule = predictor.spec.get("rule") if isinstance(getattr(predictor, "spec", None), dict) else None
+    return (float((rule or {}).get("phase_margin_deg", DEFAULT_SPEC.phase_margin_deg)),
+            float((rule or {}).get("crossover_hz", DEFAULT_SPEC.crossover_hz)))
+
+
+def family_for(predictor, intervals=None):
+    """The family of a model (its experiment), with the interval calibrations it may use."""
+    experiment = getattr(predictor, "experiment", None)
+    cals = family_calibrations(intervals)
+    if experiment == "e2":
+        return TwinFamily(predictor, cals)
+    if experiment == "e3" and getattr(predictor, "takes_speed", False):
+        return CarFamily(predictor, cals)
+    return BareFamily(predictor, cals)
+
+
+def interval_reason(cal, settings: TunerSettings, plant: dict, kp: float, ti: float, s_kp: float, s_ti: float,
+                    s_mu: float, s_dm: float) -> str | None:
+    """The calibrated 95 % intervals of the gains and the plant, into `plant`; why to refuse, if too wide."""
+    kp_lo, kp_hi, w_kp = cal.gain_interval("kp", kp, s_kp)
+    ti_lo, ti_hi, w_ti = cal.gain_interval("ti", ti, s_ti)
+    mu_lo, mu_hi = cal.plant_interval("mu", plant["mu"], s_mu)
+    dm_lo, dm_hi = cal.plant_interval("mass_delta", plant["mass_delta"], s_dm)
+    plant.update(kp_low=kp_lo, kp_high=kp_hi, ti_low=ti_lo, ti_high=ti_hi, kp_halfwidth=w_kp,
+                 ti_halfwidth=w_ti, mu_low=max(mu_lo, 0.0), mu_high=mu_hi,
+                 mass_delta_low=max(dm_lo, 0.0), mass_delta_high=dm_hi)     # neither is ever < 0
+    if settings.max_interval > 0 and max(w_kp, w_ti) > settings.max_interval:
+        return (f"the 95 % interval is +-{100 * w_kp:.1f} % on kp, +-{100 * w_ti:.1f} % on Ti (limit "
+                f"{100 * settings.max_interval:g} %): the window says too little")
+    return None
+
+
+def friction(y: np.ndarray, speed: float | None, kp: float, ti: float, plant: dict | None,
+             settings: TunerSettings) -> Judged:
+    """The tyre-range check on the measured yaw rate: vx·|r| against μ̂ g."""
+    if plant and "mu" in plant and settings.friction_limit > 0 and speed is not None:
+        lateral = float(np.max(np.abs(y))) * speed / (max(plant["mu"], 1e-6) * GRAVITY)
+        plant["lateral_fraction"] = lateral
+        if lateral > settings.friction_limit:
+            return Judged(kp, ti, plant, "friction", f"vx|r| reaches {lateral:.2f} of the estimated mu g (limit "
+                          f"{settings.friction_limit:g}): past the tyres' linear range")
+    return Judged(kp, ti, plant)
+
+
+class BareFamily:
+    """A model of one plant: no refinement, no consistency check."""
+
+    def __init__(self, predictor, calibrations: dict) -> None:
+        self.predictor, self.calibrations = predictor, calibrations
+
+    def judge(self, u, y, speed, kp, ti, plant, settings: TunerSettings, actuator: Actuator) -> Judged:
+        return friction(y, speed, kp, ti, plant, settings)
+
+
+class TwinFamily(BareFamily):
+    def __init__(self, predictor, calibrations: dict) -> None:
+        super().__init__(predictor, calibrations)
+        vehicle = predictor.spec["vehicle"]
+        self.inverse = twin_inverse(float(vehicle["speed_mps"]), float(vehicle["ts_s"]))
+        self.margin_deg, self.crossover_hz = rule_targets(predictor)
+
+    def judge(self, u, y, speed, kp, ti, plant, settings: TunerSettings, actuator: Actuator) -> Judged:
+        if settings.consistency_limit <= 0:
+            return Judged(kp, ti, plant)
+        sigma = settings.noise_std or float(self.predictor.spec["noise_std"])
+        inv = self.inverse
+        c = check_consistency(u, y, kp, ti, sigma, inv, settings.refine_steps)
+        plant = {"mu": c.mu, "mass_delta": c.mass_delta, "residual_ratio": c.ratio, "kp_network": kp,
+                 "ti_network": ti}
+        if c.ratio > settings.consistency_limit:
+            return Judged(kp, ti, plant, "consistency", (
+                f"the twin at mu {c.mu:.3g}, mass_delta {c.mass_delta:.0f} kg leaves {c.ratio:.2f} sigma "
+                f"of residual (limit {settings.consistency_limit:g}): not a plant of the model's family"))
+        if settings.refined_gains:
+            g = tune(c.mu, c.mass_delta, inv.params)
+            kp, ti = float(g.kp), float(g.ti)
+            plant.update(kp_refined=kp, ti_refined=ti)
+        if self.calibrations:
+            s_kp, s_ti = c.log_gain_std(inv)
+            reason = interval_reason(next(iter(self.calibrations.values())), settings, plant, kp, ti, s_kp, s_ti,
+                                     math.sqrt(max(c.cov[0, 0], 0.0)), math.sqrt(max(c.cov[1, 1], 0.0)))
+            if reason is not None:
+                return Judged(kp, ti, plant, "interval", reason)
+        lateral = float(np.max(np.abs(c.fitted))) * inv.params.speed_mps / (max(c.mu, 1e-6) * GRAVITY)
+        plant["lateral_fraction"] = lateral
+        if settings.friction_limit > 0 and lateral > settings.friction_limit:
+            return Judged(kp, ti, plant, "friction", f"vx|r| reaches {lateral:.2f} of mu g (limit "
+                          f"{settings.friction_limit:g}): past the tyres' linear range")
+        if settings.margin_tolerance_deg > 0:
+            pm, fc = twin_loop_margin(kp, ti, *inv.matrices(c.mu, c.mass_delta), inv.params.ts_s)
+            plant.update(phase_margin_deg=pm, crossover_hz=fc)
+            if not (abs(pm - self.margin_deg) <= settings.margin_tolerance_deg
+                    and abs(fc / self.crossover_hz - 1) <= settings.crossover_tolerance):
+                return Judged(kp, ti, plant, "margin", (
+                    f"on the identified plant the gains give {pm:.1f} deg at {fc:.2f} Hz, the spec "
+                    f"{self.margin_deg:g} +- {settings.margin_tolerance_deg:g} deg at {self.crossover_hz:g} Hz "
+                    f"+- {100 * settings.crossover_tolerance:g} %"))
+        return Judged(kp, ti, plant)
+
+
+class CarFamily(BareFamily):
+    def __init__(self, predictor, calibrations: dict) -> None:
+        super().__init__(predictor, calibrations)
+        self.spec = spec_from_dict(predictor.spec)
+
+    def judge(self, u, y, speed, kp, ti, plant, settings: TunerSettings, actuator: Actuator) -> Judged:
+        if settings.car_refine_steps > 0 and plant and "actuator_lag" in plant:
+            j = self.refine(u, y, speed, kp, ti, plant, settings, actuator)
+            if j.reason is not None:
+                return j
+            kp, ti, plant = j.kp, j.ti, j.plant
+        return friction(y, speed, kp, ti, plant, settings)
+
+    def refine(self, u, y, speed, kp, ti, plant, settings: TunerSettings, actuator: Actuator) -> Judged:
+        """The network's plant estimate refined on the window (the extended gray-box's output error, the car's
+        actuator lag and latency where `actuator` gives them), and R of the refined car. The refined car's
+        residual is the family's consistency check. The gains' and the plant's intervals come from the
+        refinement's covariance and a calibration made for the same actuator setting."""
+        spec = self.spec
+        delay = actuator.delay
+        if delay is None:
+            delay = int(np.clip(round(plant["sensor_delay"]), 0, max(SENSOR_DELAYS)))
+        f = car_refine(u, y, speed, delay, (plant["mu"], plant["mass_delta"], plant["actuator_lag"]),
+                       lag=actuator.lag, iterations=settings.car_refine_steps, params=spec.vehicle)
+        g_kp, g_ti, feasible, grad = rule_with_gradient(f.mu, f.mass_delta, speed, f.actuator_lag, delay,
+                                                        spec.vehicle, spec.rule)
+        sigma = settings.noise_std or float(spec.noise_std)
+        # the refined estimate's deviations: Θ's covariance through the rule's gradient (log Ti = log kp − log ki)
+        g = np.vstack([grad[0, 0], grad[0, 0] - grad[0, 1]])
+        s_kp, s_ti = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, f.cov, g), 0.0))
+        network = {f"{k}_network": plant[k] for k in ("mu", "mass_delta", "actuator_lag", "sensor_delay")}
+        plant = {**plant, **network, "mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
+                 "sensor_delay": float(delay), "residual_ratio": f.rms_residual / sigma, "kp_network": kp,
+                 "ti_network": ti, "log_kp_std": float(s_kp), "log_ti_std": float(s_ti),
+                 "mu_std": math.sqrt(max(f.cov[0, 0], 0.0)), "mass_delta_std": math.sqrt(max(f.cov[1, 1], 0.0))}
+        ratio = plant["residual_ratio"]
+        if settings.consistency_limit > 0 and ratio > settings.consistency_limit:
+            return Judged(kp, ti, plant, "consistency", (
+                f"the car at mu {f.mu:.3g}, mass_delta {f.mass_delta:.0f} kg, lag {1e3 * f.actuator_lag:.1f} ms, "
+                f"latency {delay} leaves {ratio:.2f} sigma of residual (limit {settings.consistency_limit:g}): not "
+                "a car of the model's family"))
+        if not feasible[0]:
+            return Judged(kp, ti, plant, "bounds", f"the rule has no gains for the refined car (mu {f.mu:.3g}, lag "
+                          f"{f.actuator_lag:.3g} s)")
+        kp, ti = float(g_kp[0]), float(g_ti[0])
+        reason = check_estimate(kp, ti, self.predictor.label_bounds, settings.bound_tolerance)
+        if reason is not None:
+            return Judged(kp, ti, plant, "bounds", reason)
+        cal = self.calibrations.get(actuator.mode)
+        if cal is not None:
+            reason = interval_reason(cal, settings, plant, kp, ti, s_kp, s_ti, plant["mu_std"],
+                                     plant["mass_delta_std"])
+            if reason is not None:
+                return Judged(kp, ti, plant, "interval", reason)
+        return Judged(kp, ti, plant)

@@ -1,0 +1,273 @@
+"""The run-time tuner without ROS: samples in, checked windows through the network, decisions out.
+
+One window's way (`WindowTuner`): the `SampleStream` pairs the halves and cuts a window every `hop` samples;
+`judge` runs every check that needs no history, in one line: the steer's oscillation, the window's signals,
+its measured speed, the network, the labels' bounds, then the model's plant family (`families`: refinement,
+consistency, intervals, margins, tyre range); `evaluate` adds the history: `Probation` of gains newly in force,
+merging and hysteresis. `yaw-retuner predict --checks` calls `judge`; the tuner node and the bag replay call
+`add` and `controller_changed` with the same halves in the same order, so a replay with the online model
+reproduces the online gains exactly.
+
+With `merge_tolerance` > 0, an accepted window whose kp and Ti both agree with the previous accepted window's
+own estimate within that relative tolerance publishes the geometric mean of the two (off by default).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..core.window import check_estimate, check_speed, check_window, relative_change, should_apply
+from .actuator import ActuatorLearner
+from .families import Actuator, CarFamily, family_for, rule_targets
+from .probation import Probation
+from .settings import TunerSettings
+from .stream import SampleStream
+
+__all__ = ["WindowResult", "WindowTuner", "Verdict", "oscillation_share", "judge_windows", "PLANT_KEYS"]
+
+
+@dataclass(frozen=True)
+class WindowResult:
+    start_ns: int
+    end_ns: int
+    kp: float                 # NaN when the window was rejected before the network ran
+    ti: float
+    reason: str | None        # None: accepted; else why the window or its estimate was rejected
+    applied: bool
+    apply_at_ns: int
+    why: str                  # "applied", "within hysteresis", "log only" or "rejected: …"
+    network_s: float
+    plant: dict | None = None  # the model's estimate of the plant (mu, mass_delta, …, intervals) where it makes one
+    kind: str | None = None    # which check refused it: window, speed, bounds, consistency, interval, friction,
+    #                            margin, oscillation
+    reverted: bool = False     # kp, Ti are the last good gains, published again: the gains on probation failed
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What `judge` says of one window, without history."""
+
+    kp: float                  # the network's gains (NaN if it did not run), or those of the refined plant
+    ti: float
+    reason: str | None
+    kind: str | None
+    plant: dict | None
+    network_s: float
+    speed: float | None = None   # the window's mean measured speed (models over speeds, once checked)
+
+
+def oscillation_share(u: np.ndarray, crossover_hz: float, ts_s: float) -> float:
+    """Share of the steer's power (mean removed) at or above half the crossover frequency."""
+    u = np.asarray(u, float)
+    power = np.abs(np.fft.rfft(u - u.mean())) ** 2
+    total = power.sum()
+    if not total > 0:
+        return 0.0
+    f = np.fft.rfftfreq(len(u), ts_s)
+    return float(power[f >= 0.5 * crossover_hz].sum() / total)
+
+
+def _refused(reason: str, kind: str, kp: float = math.nan, ti: float = math.nan, plant=None, network_s=0.0,
+             speed=None) -> Verdict:
+    return Verdict(kp, ti, reason, kind, plant, network_s, speed)
+
+
+class WindowTuner:
+    def __init__(self, predictor, settings: TunerSettings | None = None, intervals=None) -> None:
+        self.predictor = predictor
+        self.settings = settings or TunerSettings()
+        self.checks = self.settings.checks(predictor.window, predictor.ts_s)
+        self.family = family_for(predictor, intervals)        # intervals: a calibration, several, or None
+        self.rule_margin_deg, self.rule_crossover_hz = rule_targets(predictor)
+        self.takes_speed = bool(getattr(predictor, "takes_speed", False))
+        self.speed_range = predictor.label_bounds.get("speed") if self.takes_speed else None
+        self.trained_speed = getattr(predictor, "trained_speed", None)
+        self.stream, self.probation = SampleStream(predictor.window), Probation()
+        self._last: tuple[float, float] | None = None         # the previous window's own estimate
+        f = self.family                                       # the car's actuator, learned over windows
+        self.learner = ActuatorLearner(f.spec.vehicle, self.settings.noise_std or f.spec.noise_std) \
+            if isinstance(f, CarFamily) else None
+        self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0, "reverted": 0}
+
+    def update(self, **changed) -> None:
+        """New values of some settings (validated as a whole: ValueError leaves the old ones)."""
+        settings = replace(self.settings, **changed)
+        self.settings, self.checks = settings, settings.checks(self.predictor.window, self.predictor.ts_s)
+
+    @property
+    def actuator(self) -> Actuator:
+        """The actuator lag and latency the refinement uses: told, learned, or (None) estimated per window."""
+        return self.learner.actuator(self.settings) if self.learner else Actuator.told(self.settings)
+
+    @property
+    def good(self):
+        return self.probation.good
+
+    @property
+    def trial(self):
+        return self.probation.trial
+
+    def add(self, stamp_ns: int, name: str, value: float) -> WindowResult | None:
+        """Half a sample ("u" steer or "y" yaw rate), or the measured speed ("v"); a WindowResult when it
+        completes a due window."""
+        restarted, window = self.stream.add(stamp_ns, name, value, self.settings.hop)
+        if restarted:                                    # a new drive: stamps of the old time base, no probation
+            self._last = None
+            self.probation.restart()
+        return None if window is None else self.evaluate(*window)
+
+    def controller_changed(self, stamp_ns: int, gains: tuple[float, float]) -> WindowResult | None:
+        """The gains in force changed from sample `stamp_ns` on (a /controller/gains message). Returns a revert
+        when a window under the new gains was judged before this message came (topics are not ordered among
+        each other) and fails their probation."""
+        change = self.probation.changed(stamp_ns, (float(gains[0]), float(gains[1])))
+        if change is None:
+            return None
+        self.stream.swap(stamp_ns)
+        for start, end, v in (self.probation.recent if change.open else ()):
+            if self.probation.change_at(start) is change:
+                return self._on_probation(start, end, v)
+        return None
+
+    def _on_probation(self, start: int, end: int, v: Verdict) -> WindowResult | None:
+        """The revert, if the window [start, end] is under gains on probation and fails them."""
+        p, change = self.probation, self.probation.change_at(start)
+        if not (self.settings.probation and self.settings.apply_mode == "live" and change is not None
+                and change.open and p.good is not None):
+            return None
+        cause = p.cause(v, change, self.checks.max_speed_change)
+        if cause is None:
+            return None
+        self._last = None
+        for k in ("reverted", "published", "applied"):
+            self.counts[k] += 1
+        bad = change.gains
+        return WindowResult(start, end, p.good[0], p.good[1], None, True, self._apply_at(end),
+                            f"reverted kp {bad[0]:.4g}, Ti {bad[1]:.4g} to the last good gains: {cause}",
+                            v.network_s, v.plant, v.kind, True)
+
+    def _apply_at(self, end: int) -> int:
+        return end + self.settings.apply_delay * round(self.checks.ts_s * 1e9)
+
+    def judge(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray, speeds: np.ndarray | None = None,
+              actuator: Actuator | None = None) -> Verdict:
+        """Every check of one window that needs no history, in order; `speeds` per sample (NaN: not measured),
+        else the speeds this tuner received; `actuator` the car's (default: this tuner's)."""
+        s, checks = self.settings, self.checks
+        if s.oscillation_limit > 0 and np.all(np.isfinite(u)) and len(u) == checks.window:
+            share = oscillation_share(u, self.rule_crossover_hz, checks.ts_s)
+            if share > s.oscillation_limit:
+                return _refused(f"{100 * share:.0f} % of the steer's power lies above {0.5 * self.rule_crossover_hz:g}"
+                                f" Hz (limit {100 * s.oscillation_limit:g} %): the loop oscillates", "oscillation")
+        reason = check_window(stamps, u, y, checks)
+        if reason is not None:
+            return _refused(reason, "window")
+        speed, reason = self._speed(stamps, speeds)
+        if reason is not None:
+            return _refused(reason, "speed")
+        t0 = time.perf_counter()
+        plant = None
+        if self.takes_speed:
+            est = self.predictor.predict_plant(u, y, speed=speed)
+            kp_a, ti_a = est.pop("kp"), est.pop("ti")
+            plant = {k: float(v[0]) for k, v in est.items()} or None
+        else:
+            kp_a, ti_a = self.predictor.predict(u, y)
+        network_s = time.perf_counter() - t0
+        kp, ti = float(kp_a[0]), float(ti_a[0])
+        reason = check_estimate(kp, ti, self.predictor.label_bounds, s.bound_tolerance)
+        if reason is not None:
+            return _refused(reason, "bounds", kp, ti, plant, network_s, speed)
+        j = self.family.judge(u, y, speed, kp, ti, plant, s, actuator or self.actuator)
+        return Verdict(j.kp, j.ti, j.reason, j.kind, j.plant, network_s, speed)
+
+    def _learn(self, u: np.ndarray, y: np.ndarray, v: Verdict) -> None:
+        """The window's evidence on the car's actuator (after its own decision: it counts from the next one)."""
+        learner, s = self.learner, self.settings
+        if learner is None or not s.learn_actuator or not v.plant or "actuator_lag" not in v.plant or v.speed is None:
+            return
+        if learner.wants(s):
+            learner.observe(u, y, v.speed, v.plant, s)
+        elif learner.state(s) == "learned":
+            learner.check(u, y, v.speed, v.plant, s, refused=v.kind == "consistency")
+        v.plant.update(learner.status(s))
+
+    def _speed(self, stamps: np.ndarray, speeds: np.ndarray | None) -> tuple[float | None, str | None]:
+        """The window's speed for a model over speeds; for a model of one speed, a refusal if it was driven at
+        another."""
+        measured = self.stream.speeds_at(stamps) if speeds is None else np.asarray(speeds, float)
+        if self.takes_speed:
+            return check_speed(measured, self.checks, None if self.speed_range is None else tuple(self.speed_range),
+                               self.settings.bound_tolerance)
+        if self.trained_speed is not None and not np.all(np.isnan(measured)):
+            return None, check_speed(measured, self.checks, (self.trained_speed, self.trained_speed),
+                                     self.settings.bound_tolerance)[1]
+        return None, None
+
+    def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
+        self.counts["windows"] += 1
+        v = self.judge(stamps, u, y)
+        self._learn(u, y, v)
+        start, end, s = int(stamps[0]), int(stamps[-1]), self.settings
+        self.probation.recent.append((start, end, v))
+        revert = self._on_probation(start, end, v)
+        if revert is not None:
+            return revert
+        if v.reason is not None:
+            self._last = None
+            self.counts["rejected"] += 1
+            return WindowResult(start, end, v.kp, v.ti, v.reason, False, self._apply_at(end), f"rejected: {v.reason}",
+                                v.network_s, v.plant, v.kind)
+        kp, ti = own = (v.kp, v.ti)
+        last, self._last = self._last, own
+        if s.merge_tolerance > 0 and last is not None and relative_change(last, own) <= s.merge_tolerance:
+            kp, ti = math.sqrt(kp * last[0]), math.sqrt(ti * last[1])
+        current = self.probation.current
+        apply = s.apply_mode == "live" and (current is None or should_apply(current, (kp, ti), s.hysteresis))
+        if apply:
+            widths = (v.plant["kp_halfwidth"], v.plant["ti_halfwidth"]) if v.plant and "kp_halfwidth" in v.plant \
+                else None
+            self.probation.published((kp, ti), widths, v.speed)
+        self.counts["published"] += 1
+        self.counts["applied"] += int(apply)
+        why = "applied" if apply else ("log only" if s.apply_mode != "live" else "within hysteresis")
+        return WindowResult(start, end, kp, ti, None, apply, self._apply_at(end), why, v.network_s, v.plant)
+
+
+PLANT_KEYS = ("mu", "mass_delta", "log_kp_std", "log_ti_std", "mu_std", "mass_delta_std", "residual_ratio",
+              "kp_low", "kp_high", "ti_low", "ti_high", "mu_low", "mu_high", "mass_delta_low", "mass_delta_high",
+              "kp_halfwidth", "ti_halfwidth")
+
+
+def judge_windows(predictor, u: np.ndarray, y: np.ndarray, speed: np.ndarray, actuator_lag=None, sensor_delay=None,
+                  car_refine_steps: int = TunerSettings.car_refine_steps, intervals=None) -> dict[str, np.ndarray]:
+    """The tuner's gains for windows (M, N) of a model of the real-car family, each judged alone by `judge`
+    with the signal checks off (every window is estimated; the trust checks stay on), at each window's speed
+    (M,); `actuator_lag`, `sensor_delay` (M,) tell it each car's actuator (None: estimated); `intervals` an
+    IntervalCalibration. Returns kp, ti (NaN where refused), kind (str, '' where accepted), the seconds per
+    window (network included) and the plant estimate's PLANT_KEYS (NaN where not computed)."""
+    m, n = np.shape(u)
+    ts = float(predictor.spec["vehicle"]["ts_s"])
+    settings = TunerSettings(min_steer_rms_deg=0.0, min_steer_frequency_hz=0.0, max_saturated_fraction=1.0,
+                             oscillation_limit=0.0, car_refine_steps=car_refine_steps)
+    tuner = WindowTuner(predictor, settings, intervals)
+    stamps = np.arange(n, dtype=np.int64) * round(ts * 1e9)
+    out = {"kp": np.full(m, np.nan), "ti": np.full(m, np.nan), "kind": np.full(m, "", dtype=object),
+           "seconds": np.zeros(m), **{k: np.full(m, np.nan) for k in PLANT_KEYS}}
+    for i in range(m):
+        actuator = Actuator.of(-1.0 if actuator_lag is None else actuator_lag[i],
+                               -1 if sensor_delay is None else sensor_delay[i])
+        t0 = time.perf_counter()
+        v = tuner.judge(stamps, u[i], y[i], np.full(n, float(speed[i])), actuator)
+        out["seconds"][i] = time.perf_counter() - t0
+        if v.reason is None:
+            out["kp"][i], out["ti"][i] = v.kp, v.ti
+        else:
+            out["kind"][i] = v.kind or "refused"
+        for k in PLANT_KEYS:
+            if v.plant and k in v.plant:
+                out[k][i] = v.plant[k]
+    return out
