@@ -19,7 +19,8 @@ import numpy as np
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from yaw_retuner.cli_runtime import SCENARIOS, controller_start, default_events  # noqa: E402
+from yaw_retuner.cli_runtime import (ACTUATOR_SETTINGS, SCENARIOS, controller_start, default_events,  # noqa: E402
+                                     tuner_actuator)
 from yaw_retuner.core.plant_config import PlantConfig  # noqa: E402
 from yaw_retuner.resources import shipped_model  # noqa: E402
 from yaw_retuner.demo_report import summarise  # noqa: E402
@@ -27,15 +28,14 @@ from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 
 
 def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, lateral: float = 0.4,
-        scenario: str = "paper", actuator: str = "known") -> dict:
+        scenario: str = "paper", actuator: str = "learned") -> dict:
     sc = SCENARIOS[scenario]
     start = PlantConfig(model=sc["plant"], tyre=sc["tyre"], actuator_lag=sc["actuator_lag"],
                         sensor_delay=sc["sensor_delay"])
     plant = {"events": default_events(60.0, scenario), "seed": seed, "plant": sc["plant"], "tyre": sc["tyre"],
              "actuator_lag": sc["actuator_lag"], "sensor_delay": sc["sensor_delay"]}
     controller = controller_start(start)
-    if scenario != "paper" and actuator == "known":     # as the demo's --actuator known: measured on the bench
-        tuner = {"actuator_lag": sc["actuator_lag"], "sensor_delay": sc["sensor_delay"], **(tuner or {})}
+    tuner = {**tuner_actuator(start, actuator), **(tuner or {})}         # as the demo's --actuator
     model = model or str(shipped_model(sc["model"]))
     experiment = "e2" if scenario == "paper" else "e3"
     cfg = GraphConfig(duration_s=60.0, log_level="error", plant=plant, controller=controller,
@@ -88,8 +88,9 @@ def main() -> None:
                     help="the driver's share of μg, as the demo's flag (default 0.4; 0: the old unlimited driving)")
     ap.add_argument("--tuner", nargs="*", default=[], metavar="NAME=VALUE",
                     help="tuner parameters, e.g. max_interval=0 actuator_lag=0.02 sensor_delay=1")
-    ap.add_argument("--actuator", choices=("known", "estimated"), default="known",
-                    help="car: the tuner is told the car's actuator lag and latency (the demo's --actuator)")
+    ap.add_argument("--actuator", choices=ACTUATOR_SETTINGS, default="learned",
+                    help="car: the tuner learns the car's actuator, is told it, or estimates it per window (the "
+                    "demo's --actuator)")
     ap.add_argument("--json", help="also write the result to this file")
     args = ap.parse_args()
     import torch

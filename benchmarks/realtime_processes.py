@@ -1,13 +1,18 @@
-"""The README's four `ros2 run` lines in real time, four processes (issue 14, point 5), recorded by a fifth.
+"""The README's four `ros2 run` lines in real time, four processes, recorded by a fifth.
 
-    .venv/bin/python benchmarks/realtime_processes.py [--duration 120] [--mu 0.7] [--json FILE]
+    .venv/bin/python benchmarks/realtime_processes.py [--duration 120] [--mu 0.7] [--car demo]
+                                                      [--drop-at 40 --drop-mu 0.45] [--json FILE]
 
 Starts plant, reference, controller and tuner as separate processes in real-time mode (50 Hz on the wall
 clock, the plant stamping sample k at t0 + k·Ts), a recorder beside them, lets them run `--duration` seconds
 of wall time, stops them with SIGINT, and reports from the bag: the tuner's windows, how many it accepted and
 why it rejected the others, the plant's stamp grid (steps off Ts), and the rms error of the accepted windows'
 gains against R on the true plant, beside the same drive in lock-step in one process (the accuracy the
-timing must not cost). Target: ≥ 95 % of the windows accepted.
+timing must not cost). Every node at its defaults (the tuner told nothing of the car's actuator: it learns it).
+`--car demo`: the demo's car (20 ms lag, one sample of latency, Pacejka tyres); `--drop-at T --drop-mu M`: a
+friction drop at T s of plant time (the plant's `events`), and the first window wholly after it scored against
+R of the true car. Targets: ≥ 95 % of the windows accepted; the first window after the drop within 2 % of R,
+none reverted; kp rms within 1.5× of lock-step on the same drive.
 """
 from __future__ import annotations
 
@@ -42,6 +47,10 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=120.0, help="wall time of the run [s] (default 120)")
     ap.add_argument("--mu", type=float, default=0.7, help="road friction of the plant (default 0.7)")
     ap.add_argument("--domain", type=int, default=91, help="ROS_DOMAIN_ID of the run (default 91)")
+    ap.add_argument("--car", choices=("default", "demo"), default="default",
+                    help="default: the plant node's car (no lag, no latency, linear tyres); demo: the demo's car")
+    ap.add_argument("--drop-at", type=float, default=0.0, help="a friction drop at this plant time [s] (0: none)")
+    ap.add_argument("--drop-mu", type=float, default=0.45, help="the road friction after the drop (default 0.45)")
     ap.add_argument("--json", help="write the figures here")
     ap.add_argument("--keep", help="keep the bag and the logs in this directory")
     a = ap.parse_args()
@@ -49,12 +58,17 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(a.domain), ROS_HOME=str(work / "ros_home"))
     bag = work / "bag"
+    car = {"actuator_lag": 0.02, "sensor_delay": 1, "tyre": "pacejka"} if a.car == "demo" else {}
+    events = [f"{a.drop_at:g} mu {a.drop_mu:g}"] if a.drop_at > 0 else []
+    plant_args = [x for k, v in car.items() for x in ("-p", f"{k}:={v}")]
+    if events:
+        plant_args += ["-p", "events:=[" + ", ".join(f"'{e}'" for e in events) + "]"]
     lines = {  # the README's lines, and a recorder
         "recorder": ["-p", f"path:={bag}"],
-        "tuner": ["-p", "apply_mode:=live", "-p", "actuator_lag:=0.0", "-p", "sensor_delay:=0"],
+        "tuner": [],
         "controller": ["-p", "mode:=realtime"],
         "reference": ["-p", "mode:=realtime", "-p", "profile:=random", "-p", "frequency_hz:=1.0"],
-        "plant": ["-p", "mode:=realtime", "-p", f"mu:={a.mu}"],
+        "plant": ["-p", "mode:=realtime", "-p", f"mu:={a.mu}", *plant_args],
     }
     procs = {}
     for name, args in lines.items():
@@ -98,13 +112,19 @@ def main() -> None:
         "rms_kp_error_pct": float(np.sqrt(np.mean(kp_err ** 2))) if rows else None,
         "rms_ti_error_pct": float(np.sqrt(np.mean(ti_err ** 2))) if rows else None,
         "plant_resyncs_logged": sum("re-anchored" in line for line in open(work / "plant.log")),
+        "car": a.car, "reverted": int(np.sum(g["position.reverted"] == 1.0)) if "position.reverted" in g else 0,
+        "learned": [line.strip() for line in open(work / "tuner.log") if "actuator" in line and "learn" in line],
     }
+    if a.drop_at > 0:
+        after = [i for i, s0 in enumerate(start_ns) if s0 >= round(a.drop_at * 1e9)]
+        out["first_window_after_drop"] = rows[after[0]] if after else None
+        out["windows_after_drop"] = [{k: r[k] for k in ("kp_error_pct", "ti_error_pct")} for r in
+                                     (rows[i] for i in after[:4])]
     # The same drive in lock-step in one process (the reference of accuracy): same plant, driver, model, seed.
     from yaw_retuner.demo_report import window_table
     from yaw_retuner.nodes.graph import Graph, GraphConfig
     cfg = GraphConfig(duration_s=round(y.size * 0.02, 2), log_level="error",
-                      tuner={"apply_mode": "live", "actuator_lag": 0.0, "sensor_delay": 0},   # as the tuner's line
-                      plant={"mu": a.mu}, reference={"profile": "random", "frequency_hz": 1.0})
+                      plant={"mu": a.mu, **car, "events": events}, reference={"profile": "random", "frequency_hz": 1.0})
     with Graph(cfg) as gr:
         gr.run(wall_timeout_s=600)
         table = window_table(gr.nodes["monitor"].arrays())

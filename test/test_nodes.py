@@ -15,6 +15,7 @@ from sensor_msgs.msg import Imu, JointState
 from yaw_retuner.core import discrete_matrices, simulate_closed_loop, tune
 from yaw_retuner.core.driver import Driver, DriverProfile, nominal_yaw_gain
 from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
+from yaw_retuner.core.plant_config import sensor_noise_rng
 from yaw_retuner.core.signals import prbs_windows
 from yaw_retuner.nodes.common import QOS_COMMAND, QOS_SENSOR, TOPICS, named_vector, ns_to_time
 from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
@@ -52,7 +53,7 @@ def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample(dithe
     np.testing.assert_allclose(a["reference"]["reference"][:n], ref, rtol=0, atol=1e-15)
     nominal = tune(1.0, 0.0)
     am, bm = discrete_matrices(np.array([1.0]), np.array([0.0]))
-    noise = DEFAULT_NOISE_STD * np.random.default_rng(plant_seed).standard_normal(n)
+    noise = DEFAULT_NOISE_STD * sensor_noise_rng(plant_seed).standard_normal(n)
     dither = prbs_windows([offset], n, math.radians(dither_deg)) if dither_deg else None
     run = simulate_closed_loop(am, bm, ref[None], nominal.kp, nominal.ti, 0.02, noise=noise[None], dither=dither)
     np.testing.assert_allclose(a["yaw_rate"]["yaw_rate"], run.y[0], rtol=0, atol=1e-14)
@@ -89,7 +90,7 @@ def test_lockstep_graph_on_the_car_reproduces_the_batch_closed_loop_and_drives_p
     ref = plausible_request(nominal_yaw_gain(speed=np.array([vx]))[0] * steer * scale, mu, vx, 0.4)
     np.testing.assert_allclose(a["reference"]["reference"][:n], ref, rtol=0, atol=1e-15)
     plants = Plants.make(mu, 0.0, vx, 0.02, 1, "pacejka")
-    noise = DEFAULT_NOISE_STD * np.random.default_rng(plant_seed).standard_normal(n)
+    noise = DEFAULT_NOISE_STD * sensor_noise_rng(plant_seed).standard_normal(n)
     c = g.nodes["controller"]
     kp0, ti0 = c.applied[0][1:3]                                     # the controller's initial gains
     run = run_closed_loop(Cars(plants), ref[None], kp0, ti0, 0.02, noise=noise[None])

@@ -50,9 +50,9 @@ def test_the_player_publishes_the_recorded_bytes_in_receive_order(online_bag):
 @pytest.mark.parametrize("rate", [1.0, 2.0])
 def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online_bag, rate):
     online = _online_windows(online_bag)
-    # Of the 7 windows: the one across the friction drop is inconsistent (and reverts the gains on probation,
-    # a published message), one steers too slowly, two after the load are refused as too uncertain.
-    assert len(online) >= 4
+    # Of the 7 windows: the one across the friction drop is inconsistent (once: probation waits), one steers
+    # too slowly, two after the load are refused as too uncertain; three publish gains.
+    assert len(online) >= 3
     domain = 30 + (os.getpid() + int(rate)) % 60
     context = Context()
     rclpy.init(context=context, domain_id=domain, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)

@@ -1,10 +1,11 @@
-"""Probation and revert: gains applied to the loop are tested by the first window under them, and the tuner
-publishes the last good gains again when that window contradicts them, is inconsistent, or oscillates.
+"""Probation: gains applied to the loop are judged by the windows under them. A window that agrees passes
+them; one that contradicts them supersedes them with its own gains (never the older ones: a new road is not
+a revert); the last good gains come back only when the loop oscillates, or when two windows in a row under
+them are inconsistent on a steady plant; gains the controller limited are a step on the way.
 
 The node test injects, as a test hook, a gain set that is bad for the true plant (kp 0.75, Ti 0.06 s on μ 1,
 ΔM 0: 39° of phase margin where the spec is 80°; inside the controller's envelope, so it is applied) and
-checks that the very next window reverts it, that the revert is on /tuner/gains with its flag, and that the
-tracking recovers.
+checks that the very next window replaces it with R of the true plant, and that the tracking recovers.
 """
 import math
 
@@ -79,26 +80,76 @@ def test_a_window_that_says_nothing_keeps_the_probation_and_a_consistent_one_pas
     assert not res.reverted and tuner.trial is None and tuner.good == (0.33, 0.11)
 
 
-def test_an_estimate_outside_the_applied_gains_interval_reverts_them(monkeypatch):
+def test_an_estimate_outside_the_applied_gains_interval_supersedes_them_and_never_goes_back(monkeypatch):
+    """A consistent, accepted window is the tuner's best knowledge: its own gains are applied (on probation in
+    their turn), not the older good ones: a road that changed is not a revert."""
     tuner = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0))
     tuner.controller_changed(0, (0.3, 0.1))
     tuner.controller_changed(round(1e9), (0.6, 0.1))
     plant = {"kp_halfwidth": 0.02, "ti_halfwidth": 0.02}
-    monkeypatch.setattr(tuner, "judge", lambda *a, **k: Verdict(0.31, 0.1, None, None, plant, 0.0))
+    monkeypatch.setattr(tuner, "judge", lambda *a, **k: Verdict(0.45, 0.1, None, None, plant, 0.0))
     res = _window(tuner, 1.0)
-    assert res.reverted and "estimates kp 0.31, outside the interval of the applied 0.6" in res.why
+    assert not res.reverted and res.applied and (res.kp, res.ti) == (0.45, 0.1) and tuner.counts["reverted"] == 0
+    assert res.why.startswith("applied in place of kp 0.6, Ti 0.1 on probation: the window under them estimates kp "
+                              "0.45, outside the interval of the applied 0.6")
+    assert tuner.good == (0.3, 0.1)                                # contradicted: not good, but not reverted
+    tuner.controller_changed(res.apply_at_ns, (0.45, 0.1))
+    assert tuner.trial.gains == (0.45, 0.1)                        # the window's own gains, on probation
     off = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0, probation=False))
     off.controller_changed(0, (0.3, 0.1))
     off.controller_changed(round(1e9), (0.6, 0.1))
-    monkeypatch.setattr(off, "judge", lambda *a, **k: Verdict(0.31, 0.1, None, None, plant, 0.0))
-    assert not _window(off, 1.0).reverted                          # probation off: no revert
+    monkeypatch.setattr(off, "judge", lambda *a, **k: Verdict(0.45, 0.1, None, None, plant, 0.0))
+    assert _window(off, 1.0).why == "applied"                      # probation off: no judgement at all
 
 
-@pytest.mark.parametrize("speed, reverted", [(28.0, False), (20.3, True)])
-def test_gains_estimated_at_another_speed_are_not_judged_by_their_interval(monkeypatch, speed, reverted):
+@pytest.mark.parametrize("mu_second, reverted", [(0.52, True), (0.9, False)])
+def test_inconsistency_reverts_only_twice_in_a_row_on_a_steady_plant(monkeypatch, mu_second, reverted):
+    """One inconsistent window is what a change of the plant within it looks like: wait. Two in a row under the
+    same gains, while the plant estimate stays (μ̂ within 10 %): the loop under them is worse, revert."""
+    tuner = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0))
+    tuner.controller_changed(0, (0.3, 0.1))
+    tuner.controller_changed(round(1e9), (0.6, 0.05))
+    why = "the car at mu 0.5 leaves 2.10 sigma of residual (limit 1.25): not a car of the model's family"
+    verdicts = iter([Verdict(0.6, 0.05, why, "consistency", {"mu": 0.5}, 0.0),
+                     Verdict(0.6, 0.05, why, "consistency", {"mu": mu_second}, 0.0)])
+    monkeypatch.setattr(tuner, "judge", lambda *a, **k: next(verdicts))
+    first = _window(tuner, 1.0)
+    assert not first.reverted and first.kind == "consistency" and tuner.trial is not None
+    second = _window(tuner, 6.0)
+    assert second.reverted == reverted
+    if reverted:
+        assert (second.kp, second.ti) == (0.3, 0.1) and "twice in a row under them, on a steady plant (mu 0.5, " \
+            "then 0.52)" in second.why
+    else:
+        assert tuner.trial is not None                             # a moving plant: still undecided
+
+
+def test_gains_the_controller_limited_are_a_step_on_the_way_not_bad_gains(monkeypatch):
+    """The tuner asked for Ti 0.4 from 0.1; the controller's step limit applied 0.3. The windows under 0.3
+    estimate about 0.4 (the request): no revert, even when two are inconsistent; the next swap continues."""
+    tuner = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0))
+    tuner.controller_changed(0, (0.3, 0.1))
+    plant = {"kp_halfwidth": 0.01, "ti_halfwidth": 0.01, "mu": 0.5}
+    verdicts = iter([Verdict(0.3, 0.4, None, None, plant, 0.0),
+                     Verdict(0.3, 0.4, "2 sigma", "consistency", plant, 0.0),
+                     Verdict(0.3, 0.4, "2 sigma", "consistency", plant, 0.0),
+                     Verdict(0.3, 0.401, None, None, plant, 0.0)])
+    monkeypatch.setattr(tuner, "judge", lambda *a, **k: next(verdicts))
+    asked = _window(tuner, 0.0)
+    assert asked.applied and (asked.kp, asked.ti) == (0.3, 0.4)
+    tuner.controller_changed(asked.apply_at_ns, (0.3, 0.3))         # limited by the controller
+    assert tuner.trial.limited and tuner.trial.widths == (0.01, 0.01)
+    assert not _window(tuner, 6.0).reverted and not _window(tuner, 11.0).reverted
+    last = _window(tuner, 16.0)
+    assert not last.reverted and last.applied and last.ti == 0.401  # the step continues
+    assert tuner.counts["reverted"] == 0 and tuner.good == (0.3, 0.1)
+
+
+@pytest.mark.parametrize("speed", [28.0, 20.3])
+def test_gains_estimated_at_another_speed_are_not_judged_by_their_interval(monkeypatch, speed):
     # The tuner's own gains, estimated at 20 m/s and applied; the first window under them runs at `speed`.
-    # At 28 m/s the car is another plant: its estimate cannot contradict the gains of 20 m/s (the demo's speed
-    # change reverted them before), so the probation closes without a revert; at 20.3 m/s it still reverts.
+    # At 28 m/s the car is another plant: its estimate can neither contradict nor confirm the gains of 20 m/s,
+    # so the probation closes without a judgement; at 20.3 m/s it contradicts them, and supersedes them.
     tuner = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0))
     tuner.controller_changed(0, (0.3, 0.1))
     plant = {"kp_halfwidth": 0.02, "ti_halfwidth": 0.02}
@@ -110,7 +161,8 @@ def test_gains_estimated_at_another_speed_are_not_judged_by_their_interval(monke
     tuner.controller_changed(first.apply_at_ns, (0.6, 0.1))
     assert tuner.trial.speed == 20.0
     res = _window(tuner, 6.0)
-    assert res.reverted == reverted and tuner.trial is None
+    assert not res.reverted and tuner.trial is None and (res.kp, res.ti) == (0.31, 0.1)
+    assert res.why.startswith("applied in place of") == (speed == 20.3)
     assert tuner.good == (0.3, 0.1)                                  # passed nothing: the last good stay
 
 
@@ -143,29 +195,38 @@ def injected(tmp_path_factory):
     return out
 
 
-def test_the_bad_gains_are_reverted_within_one_window_and_the_revert_is_published(injected):
+def _replacement(injected) -> int:
+    """Index on /tuner/gains of the first gains applied from a window under the bad gains."""
+    gains = injected["arrays"]["gains"]
+    under = np.flatnonzero((gains["window_start_s"] >= INJECT_AT_S) & (gains["applied"] == 1.0))
+    return int(under[0])
+
+
+def test_the_bad_gains_are_replaced_within_one_window_by_the_windows_own_estimate(injected):
+    """The window under the hostile gains is consistent (the plant did not change) and contradicts them: its
+    own gains, R of the true plant, replace them (not a revert: the tuner's estimate wins)."""
     applied = [(t * 1e-9, kp, ti, src) for t, kp, ti, src in injected["applied"]]
     at_bad = [t for t, kp, ti, _ in applied if (kp, ti) == BAD]
     assert len(at_bad) == 1 and abs(at_bad[0] - INJECT_AT_S) < 0.05, applied
     gains = injected["arrays"]["gains"]
-    flagged = np.flatnonzero(gains["reverted"] == 1.0)
-    assert injected["counts"]["reverted"] == 1 and len(flagged) == 1
-    i = flagged[0]
-    assert gains["window_start_s"][i] >= INJECT_AT_S                 # judged on a window under the bad gains
+    i = _replacement(injected)
     assert gains["stamp_ns"][i] * 1e-9 <= INJECT_AT_S + 250 * 0.02 + 0.1   # the first one: within one window
     good = tune(1.0, 0.0)
-    assert gains["kp"][i] == pytest.approx(float(good.kp), rel=0.03)   # the last good gains (the tuner's own)
+    assert gains["kp"][i] == pytest.approx(float(good.kp), rel=0.03)
+    assert gains["ti"][i] == pytest.approx(float(good.ti), rel=0.03)
+    assert injected["counts"]["reverted"] == 0 and gains["reverted"][i] == 0.0
+    assert any(why.startswith("applied in place of kp 0.75, Ti 0.06 on probation") for _, why in injected["decisions"])
     after = [(t, kp, ti) for t, kp, ti, _ in applied if t > INJECT_AT_S + 0.05]
-    assert after[-1][1:] == (gains["kp"][i], gains["ti"][i])         # and the controller runs them again
+    assert after[0][1:] == (gains["kp"][i], gains["ti"][i])          # and the controller runs them
 
 
-def test_the_tracking_recovers_after_the_revert(injected):
+def test_the_tracking_recovers_after_the_replacement(injected):
     a = injected["arrays"]
     t = a["yaw_rate"]["stamp_ns"] * 1e-9
     n = len(t)
     e = a["reference"]["reference"][:n] - a["yaw_rate"]["yaw_rate"]
     steer = a["steer"]["steer"][:n]
-    revert_s = a["gains"]["apply_at_s"][np.flatnonzero(a["gains"]["reverted"] == 1.0)[0]]
+    revert_s = a["gains"]["apply_at_s"][_replacement(injected)]
 
     def rms(x, lo, hi):
         sel = (t >= lo) & (t < hi)
@@ -173,23 +234,23 @@ def test_the_tracking_recovers_after_the_revert(injected):
 
     before, bad, after = rms(e, 6.0, INJECT_AT_S), rms(e, INJECT_AT_S + 0.5, revert_s), rms(e, revert_s + 1.0, 30.0)
     assert after <= 1.3 * before, (before, bad, after)
-    # under the bad gains the steer works harder at high frequency; after the revert it calms down again
+    # under the bad gains the steer works harder at high frequency; after the replacement it calms down again
     hf_bad = rms(np.diff(steer, prepend=steer[0]), INJECT_AT_S + 0.5, revert_s)
     hf_after = rms(np.diff(steer, prepend=steer[0]), revert_s + 1.0, 30.0)
     assert hf_after < hf_bad
 
 
-def test_the_replay_of_the_bag_makes_the_same_decisions_and_the_same_revert(injected):
+def test_the_replay_of_the_bag_makes_the_same_decisions_and_the_same_replacement(injected):
     from yaw_retuner.bags import read_bag
     from yaw_retuner.learning.predictor import Predictor
     from yaw_retuner.replay import replay_bag
     from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
     r = replay_bag(injected["bag"], lambda path: Predictor(path or shipped_model(TWIN_TUNER_MODEL), threads=1))
     replayed = [(round(w["stamp_s"] * 1e9), w["decision"]) for w in r["windows"]]
-    assert replayed == injected["decisions"] and r["summary"]["reverted"] == 1
+    assert replayed == injected["decisions"] and r["summary"]["reverted"] == 0
     status = read_bag(injected["bag"]).topics["/tuner/status"].messages
     assert [m.status[0].message for m in status] == [why[:200] for _, why in injected["decisions"]]
-    assert sum(m.status[0].message.startswith("reverted kp 0.75, Ti 0.06") for m in status) == 1
+    assert sum(m.status[0].message.startswith("applied in place of kp 0.75, Ti 0.06") for m in status) == 1
     est = read_bag(injected["bag"]).topics["/tuner/plant"].arrays()          # with each accepted window
     assert {"position.mu_low", "position.mu_high", "position.kp_low", "position.ti_high"} <= set(est)
     accepted = [w["plant_estimate"] for w in r["windows"] if w["kind"] is None]

@@ -51,9 +51,10 @@ def add_parsers(sub) -> None:
     d.add_argument("--sensor-delay", type=_nonneg_int, default=None, metavar="SAMPLES",
                    help="car: yaw-rate latency [samples] (the scenario's)")
     d.add_argument("--tyre", choices=("linear", "pacejka"), default=None, help="car: tyre model (the scenario's)")
-    d.add_argument("--actuator", choices=("known", "estimated"), default="known",
-                   help="car: the tuner is told the car's actuator lag and latency, as measured once on the bench "
-                   "(known, default), or estimates them from each window (estimated)")
+    d.add_argument("--actuator", choices=ACTUATOR_SETTINGS, default="learned",
+                   help="car: the tuner starts knowing nothing of the car's actuator lag and latency and learns them "
+                   "over its windows (learned, default), is told them as measured on the bench (known), or "
+                   "estimates them on each window and never pools (estimated)")
     d.add_argument("--max-lateral-accel", type=_finite, default=0.4, metavar="F",
                    help="plausible driving: the driver's request peaks near F·μg and never passes it (0: off; "
                    "default 0.4, so that windows stay within 0.5 μg)")
@@ -127,10 +128,18 @@ def controller_start(plant) -> dict:
     return {"kp": kp, "ti": ti}
 
 
+ACTUATOR_SETTINGS = ("learned", "known", "estimated")
+
+
 def tuner_actuator(plant, actuator: str) -> dict:
-    """The tuner's parameters for the car's actuator: its lag and latency where they count as known."""
-    if plant.model != "car" or actuator != "known":
+    """The tuner's parameters for the car's actuator: learned (the tuner's defaults), told its lag and latency
+    (known), or estimated on each window without learning."""
+    if actuator not in ACTUATOR_SETTINGS:
+        raise ValueError(f"actuator must be one of {', '.join(ACTUATOR_SETTINGS)}, got {actuator!r}")
+    if plant.model != "car" or actuator == "learned":
         return {}
+    if actuator == "estimated":
+        return {"learn_actuator": False}
     return {"actuator_lag": float(plant.actuator_lag), "sensor_delay": int(plant.sensor_delay)}
 
 

@@ -18,7 +18,8 @@ import numpy as np
 from .car import MAX_SENSOR_DELAY, MODELS, SPEED_RANGE, TYRES, Plants
 from .vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU, VehicleParams, discrete_matrices
 
-__all__ = ["NOISE_RMS_REF", "NODE_PLANT_MODEL", "DEFAULT_NOISE_STD", "PLANT_RANGES", "range_problem", "EVENT_NAMES",
+__all__ = ["SENSOR_NOISE_STREAM", "sensor_noise_rng",
+           "NOISE_RMS_REF", "NODE_PLANT_MODEL", "DEFAULT_NOISE_STD", "PLANT_RANGES", "range_problem", "EVENT_NAMES",
            "TRUTH_NAMES", "PlantConfig", "PlantEvent", "PlantChanges", "parse_events", "snr_to_std", "std_to_snr",
            "theta_problem", "truth_vector", "PlantHistory"]
 
@@ -42,6 +43,17 @@ def range_problem(name: str, value) -> str | None:
     if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
         return f"{name} must lie in [{lo:g}, {hi:g}]{UNITS.get(name, '')}, got {value!r}"
     return None
+
+
+SENSOR_NOISE_STREAM = 0x5E750      # the sensor noise's own stream of a seed (see sensor_noise_rng)
+
+
+def sensor_noise_rng(seed: int) -> np.random.Generator:
+    """The plant's sensor-noise generator of `seed`: a stream of its own. The driver's random profile draws
+    from `default_rng(seed)`; with the same seed on both nodes (their defaults, the demo's one --seed) the
+    noise was the driver's own sequence, so the steer correlated with the noise of later samples, which no
+    causal loop does, and biased every fit of the windows (the lag 18.8 ms for 20, d = 1 taken for a lag)."""
+    return np.random.default_rng([int(seed), SENSOR_NOISE_STREAM])
 
 
 def snr_to_std(snr_db: float) -> float:

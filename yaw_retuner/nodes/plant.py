@@ -21,7 +21,6 @@ from __future__ import annotations
 import math
 import sys
 
-import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -32,7 +31,8 @@ from sensor_msgs.msg import Imu, JointState
 
 from ..core.car import ACTUATOR_LAG_RANGE, MODELS, TYRES, Cars, Plants
 from ..core.plant_config import (EVENT_NAMES, NODE_PLANT_MODEL, NOISE_RMS_REF, PLANT_RANGES, TRUTH_NAMES,
-                                 PlantChanges, PlantConfig, PlantEvent, parse_events)
+                                 PlantChanges, PlantConfig, PlantEvent, parse_events,
+                                 sensor_noise_rng)
 from .common import (MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param,
                      int_param, named_vector, ns_to_time, param_or, reject, string_param)
 from .fastcdr import named_vector_raw
@@ -84,7 +84,7 @@ class Plant(Node):
             raise StartupError(str(e)) from e
         self.ts_ns = round(ts_s * 1e9)
         self.cars = Cars(self.config.plants(), self.config.params())
-        self.rng = np.random.default_rng(seed)
+        self.rng = sensor_noise_rng(seed)            # not the driver's stream of the same seed
         self.k, self.finished, self.resends, self.resyncs = 0, False, 0, 0
         self._t0: int | None = None                         # real time: wall-clock stamp of sample 0
         self._events_given: list[PlantEvent] | None = None  # parsed by _validate, scheduled by _applied

@@ -1,7 +1,19 @@
-"""Probation: every change of the gains in force is recorded with the stamp it took effect, and the first
-window judged under it may close it (the gains become the last good ones) or fail it (the tuner reverts to
-the last good gains). A window is judged against the change in force at its start, whatever came since: the
+"""Probation: every change of the gains in force is recorded with the stamp it took effect, and the windows
+judged under it decide it. A window is judged against the change in force at its start, whatever came since: the
 controller's answer to a revert may arrive before the samples of the window that caused it.
+
+A consistent, accepted window is the tuner's best knowledge of the plant. So probation tells a new road from
+bad gains this way (docs/trust.md, "Probation and revert"):
+- a window that agrees with the gains on probation (within both intervals) passes them: they become the last
+  good gains;
+- a window that contradicts them supersedes them: the tuner applies the window's own gains (on probation in
+  their turn), and never goes back to older ones for it (a road that changed is not a revert);
+- a revert to the last good gains needs evidence that the loop is worse under the gains on probation: an
+  oscillating steer, or a window refused as inconsistent twice in a row under them while the plant estimate
+  stays steady (one inconsistent window is what a change of the plant within it looks like);
+- gains the controller limited (its step limit or envelope: gains between those before and the ones the tuner
+  asked for) are a step on the way to the request, which the next swap continues: never reverted for
+  inconsistency.
 """
 from __future__ import annotations
 
@@ -9,10 +21,9 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-__all__ = ["Change", "Probation", "REVERT_KINDS"]
+__all__ = ["Change", "Probation", "STEADY_MU"]
 
-# Refusals of a window under gains on probation that revert them (besides a contradiction of their interval).
-REVERT_KINDS = ("consistency", "oscillation")
+STEADY_MU = 0.1      # two windows' μ̂ within this relative change: the plant under them is the same
 
 
 @dataclass
@@ -24,6 +35,15 @@ class Change:
     widths: tuple[float, float]        # relative half-widths of their 95 % intervals where the tuner gave them
     speed: float | None                # the speed of the window that estimated them
     open: bool                         # on probation, undecided
+    limited: bool = False              # a step the controller limited on the way to the tuner's request
+    inconsistent_mu: float | None = None   # μ̂ of the last window under them refused as inconsistent
+    superseded: str | None = None      # how the window that closed the probation contradicted them
+
+
+def _between(before: float, now: float, asked: float) -> bool:
+    """`now` lies on the way from `before` to `asked` (a step toward it, not past it)."""
+    lo, hi = min(before, asked), max(before, asked)
+    return lo - 1e-12 * abs(lo) <= now <= hi + 1e-12 * abs(hi)
 
 
 class Probation:
@@ -33,6 +53,7 @@ class Probation:
         self.changes: list[Change] = []
         self._widths: dict[tuple[float, float], tuple[float, float]] = {}   # published gains → their intervals
         self._speeds: dict[tuple[float, float], float | None] = {}         # published gains → their window's speed
+        self.requested: tuple[float, float] | None = None  # the gains the tuner last asked for
         self.recent: deque = deque(maxlen=4)               # (start, end, Verdict) of the last windows judged
 
     def restart(self) -> None:
@@ -41,16 +62,20 @@ class Probation:
 
     def changed(self, stamp_ns: int, gains: tuple[float, float]) -> Change | None:
         """The gains in force are `gains` from `stamp_ns` on; the new Change if they differ from the last."""
-        changed = self.current is not None and gains != self.current
+        before = self.current
+        changed = before is not None and gains != before
         if self.good is None:
             self.good = gains                            # the gains the loop started with: the first good ones
         self.current = gains
         if not changed:
             return None
+        asked = self.requested
+        limited = asked is not None and gains != asked and \
+            all(_between(b, g, a) for b, g, a in zip(before, gains, asked))
         # Any new gain set is on probation (the tuner's, an operator's, anyone's), unless it is the last good one
         # coming back (a revert landing).
-        change = Change(int(stamp_ns), gains, self._widths.get(gains, (0.0, 0.0)), self._speeds.get(gains),
-                        gains != self.good)
+        change = Change(int(stamp_ns), gains, self._widths.get(asked if limited else gains, (0.0, 0.0)),
+                        self._speeds.get(asked if limited else gains), gains != self.good, limited)
         self.changes = sorted(self.changes + [change], key=lambda c: c.since)[-8:]
         return change
 
@@ -71,24 +96,41 @@ class Probation:
         if widths is not None:
             self._widths = {gains: widths}
         self._speeds = {gains: speed}
+        self.requested = gains
 
     def cause(self, v, change: Change, max_speed_change: float) -> str | None:
-        """For a window under gains on probation: why to revert them, or None (then they pass, or, where the
-        window said nothing about them, stay on probation). Closes the probation unless the window said nothing."""
-        if v.reason is not None and v.kind not in REVERT_KINDS:
+        """For a window under gains on probation: why to revert them, or None (they pass, are superseded by the
+        window's own gains, or, where the window said nothing about them, stay on probation)."""
+        if v.kind == "oscillation":
+            change.open = False
+            return v.reason
+        if v.kind == "consistency":
+            mu = (v.plant or {}).get("mu")
+            last, change.inconsistent_mu = change.inconsistent_mu, mu
+            if change.limited or last is None or not mu or abs(mu / last - 1.0) > STEADY_MU:
+                return None                              # once, or on a plant that moves: wait
+            change.open = False
+            return f"{v.reason}; twice in a row under them, on a steady plant (mu {last:.3g}, then {mu:.3g})"
+        if v.reason is not None:
             return None                                  # the window says nothing (excitation, gaps, …): wait
         change.open = False
-        if v.kind in REVERT_KINDS:
-            return v.reason
-        widths = (v.plant or {}).get("kp_halfwidth"), (v.plant or {}).get("ti_halfwidth")
         at = change.speed
         if at and v.speed and abs(v.speed / at - 1.0) > max_speed_change:
             return None          # estimated at another speed: the window cannot contradict them (nor confirm)
-        if widths[0] is not None:
-            for name, new, old, w_new, w_old in (("kp", v.kp, change.gains[0], widths[0], change.widths[0]),
-                                                 ("Ti", v.ti, change.gains[1], widths[1], change.widths[1])):
-                if abs(math.log(new / old)) > w_new + w_old:
-                    return (f"the window under them estimates {name} {new:.4g}, outside the interval of the "
-                            f"applied {old:.4g} (+-{100 * (w_new + w_old):.1f} % together)")
-        self.good = change.gains
+        change.superseded = self.contradicts(v, change)
+        if change.superseded is None and not change.limited:
+            self.good = change.gains
+        return None
+
+    @staticmethod
+    def contradicts(v, change: Change) -> str | None:
+        """How an accepted window's own gains contradict the gains of `change` beyond both intervals, or None."""
+        widths = (v.plant or {}).get("kp_halfwidth"), (v.plant or {}).get("ti_halfwidth")
+        if widths[0] is None:
+            return None
+        for name, new, old, w_new, w_old in (("kp", v.kp, change.gains[0], widths[0], change.widths[0]),
+                                             ("Ti", v.ti, change.gains[1], widths[1], change.widths[1])):
+            if abs(math.log(new / old)) > w_new + w_old:
+                return (f"the window under them estimates {name} {new:.4g}, outside the interval of the applied "
+                        f"{old:.4g} (+-{100 * (w_new + w_old):.1f} % together)")
         return None

@@ -213,9 +213,12 @@ class WindowTuner:
         self._learn(u, y, v)
         start, end, s = int(stamps[0]), int(stamps[-1]), self.settings
         self.probation.recent.append((start, end, v))
+        trial = self.probation.change_at(start)
+        trial = trial if trial is not None and trial.open else None
         revert = self._on_probation(start, end, v)
         if revert is not None:
             return revert
+        superseded = trial is not None and not trial.open and trial.superseded
         if v.reason is not None:
             self._last = None
             self.counts["rejected"] += 1
@@ -234,6 +237,8 @@ class WindowTuner:
         self.counts["published"] += 1
         self.counts["applied"] += int(apply)
         why = "applied" if apply else ("log only" if s.apply_mode != "live" else "within hysteresis")
+        if superseded and apply:
+            why = f"applied in place of kp {trial.gains[0]:.4g}, Ti {trial.gains[1]:.4g} on probation: {superseded}"
         return WindowResult(start, end, kp, ti, None, apply, self._apply_at(end), why, v.network_s, v.plant)
 
 
