@@ -13,7 +13,7 @@ for a car of 0 / 0 and the reverse, the two extreme cars). Reported per tyre mod
   the coverage of the 95 % intervals of kp, Ti and μ;
 - told: the same figures with the truth told from the first window;
 - mistold: the window of the WARN line, and the accepted share and the share within spec after it.
-Targets (issue "The tuner learns its own car"): d exact and τ ± 2 ms from ≤ 8 windows in ≥ 95 % of cars;
+Targets: d exact and τ ± 2 ms from ≤ 8 windows in ≥ 95 % of cars;
 then ≥ 95 % accepted, kp and ki ≤ 1 % rms, 100 % within spec; coverage 93-97 %; mistold: WARN within 8
 windows, then ≥ 90 % accepted in spec.
 """
@@ -63,7 +63,9 @@ def _score(results: list, w: dict, first: int) -> dict:
         hi = np.array([(r.plant or {}).get(f"{name}_high", np.nan) for r in results])
         has = ok & np.isfinite(lo)
         cover[name] = [int(np.sum((truth[has] >= lo[has]) & (truth[has] <= hi[has]))), int(has.sum())]
+    kinds = [r.kind or "refused" for r, on in zip(results, sel) if on and r.reason is not None]
     return {"windows": int(sel.sum()), "accepted": int(ok.sum()), "kp_err": s.kp_error[ok].tolist(),
+            "refused": {k: kinds.count(k) for k in sorted(set(kinds))},
             "ki_err": s.ki_error[ok].tolist(), "in_spec": int(np.sum(s.meets_spec[ok])), "cover": cover}
 
 
@@ -77,7 +79,9 @@ def _merge(parts: list[dict]) -> dict:
            "accepted_share": acc / max(sum(p["windows"] for p in parts), 1),
            "kp_rms_pct": float(100 * np.sqrt(np.mean(kp ** 2))) if kp.size else None,
            "ki_rms_pct": float(100 * np.sqrt(np.mean(ki ** 2))) if ki.size else None,
-           "in_spec_share": sum(p["in_spec"] for p in parts) / max(acc, 1), "coverage": {}}
+           "in_spec_share": sum(p["in_spec"] for p in parts) / max(acc, 1), "coverage": {},
+           "refused": {k: sum(p["refused"].get(k, 0) for p in parts) for k in sorted({k for p in parts
+                                                                                      for k in p["refused"]})}}
     for name in ("kp", "ti", "mu"):
         hit, n = (sum(p["cover"][name][k] for p in parts) for k in (0, 1))
         out["coverage"][name] = hit / n if n else None

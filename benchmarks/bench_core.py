@@ -1,4 +1,4 @@
-"""Benchmark of the numerical core (issue #2, item 7): not a test, a measurement.
+"""Benchmark of the numerical core: not a test, a measurement.
 
 Prints the time of the tuning rule R over 41,000 Θ and of E1 generation for 41,000 scenarios, best of
 --repeat runs, with the number of threads NumPy may use. Targets on the 2-core machine: ≤ 0.1 s and ≤ 2 s.

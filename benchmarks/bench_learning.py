@@ -1,4 +1,4 @@
-"""Benchmark of the learned tuner (issue #3): inference time per window, single thread, against the
+"""Benchmark of the learned tuner: inference time per window, single thread, against the
 gray-box identification it replaces. Not a test: a measurement.
 
 Prints, for each model: median and p99 latency of one window (what the tuner node does every hop),

@@ -1,4 +1,4 @@
-"""Run-time figures of issue 4: lock-step steps per second, tuner time per window, CPU use in real time.
+"""Run-time figures: lock-step steps per second, tuner time per window, CPU use in real time.
 
     .venv/bin/python benchmarks/bench_runtime.py [--duration 60] [--repeats 3] [--realtime-s 20]
 

@@ -9,8 +9,8 @@ windows whose gains have a gain crossover within 80 ± 3° and none below 70° (
 estimates' accuracy; the extended gray-box (μ, ΔM, τ, d at the known speed) on the first --graybox-windows
 of the same windows and the ratio of the errors; inference per window (p50, one thread, one window at a
 time) and batched; the tuner's estimate (the network refined on the window by the car's output error, gains
-of the refined car), with the car's actuator lag and latency estimated or known. Targets (issue "Models for
-the real car"): kp and ki rms ≤ 1 % each, ≥ 99 % of windows within the spec, inference ≤ 0.5 ms p50.
+of the refined car), with the car's actuator lag and latency estimated or known. Targets: kp and ki rms ≤ 1 %
+each, ≥ 99 % of windows within the spec, inference ≤ 0.5 ms p50.
 """
 from __future__ import annotations
 

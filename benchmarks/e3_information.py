@@ -16,7 +16,7 @@ Cases: Θ = (μ, ΔM, τ) as the extended gray-box estimates it; τ known (measu
 τ and ΔM known; longer windows (500, 1000 samples: the first samples of 1000-sample windows of the same
 drives); and a PRBS dither added to the steer (0.25-1°). Reported per case: the rms over windows of the
 bound's standard deviation (what an efficient estimator's rms error would be), its median, and the share of
-windows whose bound allows ≤ 1 % on both kp and ki (the issue's target).
+windows whose bound allows ≤ 1 % on both kp and ki (the target).
 """
 from __future__ import annotations
 

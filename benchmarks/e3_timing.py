@@ -10,7 +10,7 @@ its own work, and figures taken beside other runs were 3-6x these. Reports, one 
 - the tuner's whole judgement of one window (`WindowTuner.judge`: the signal checks, the network, the
   refinement of its plant estimate on the window, the rule on the refined car and its gradient, the
   intervals), p50 and p99, with the car's actuator estimated and known.
-Target (issue "Models for the real car"): inference ≤ 0.5 ms p50.
+Target: inference ≤ 0.5 ms p50.
 """
 from __future__ import annotations
 

@@ -102,15 +102,16 @@ def main() -> None:
                                                          if k.startswith("position.")}})
     start_ns = np.round(g["position.window_start_s"] * 1e9).astype(np.int64)
     rows = score_windows(truth, start_ns, g["stamp_ns"], g["position.kp"], g["position.ti"])
-    kp_err = np.array([r["kp_error_pct"] for r in rows])
-    ti_err = np.array([r["ti_error_pct"] for r in rows])
+    steady = [r for r in rows if r["theta_constant"]]        # windows of one plant (not across the drop)
+    kp_err = np.array([r["kp_error_pct"] for r in steady])
+    ti_err = np.array([r["ti_error_pct"] for r in steady])
     out = {
         "duration_s": a.duration, "mu": a.mu, "samples": int(y.size), "sample_rate_hz": float(1 / np.mean(steps)),
         "stamp_steps_off_ts": int(np.count_nonzero(np.abs(steps - 0.02) > 1e-6)),
         "windows": windows, "accepted": accepted, "accepted_pct": 100.0 * accepted / windows if windows else None,
         "rejected_by_reason": dict(reasons),
-        "rms_kp_error_pct": float(np.sqrt(np.mean(kp_err ** 2))) if rows else None,
-        "rms_ti_error_pct": float(np.sqrt(np.mean(ti_err ** 2))) if rows else None,
+        "rms_kp_error_pct": float(np.sqrt(np.mean(kp_err ** 2))) if steady else None,
+        "rms_ti_error_pct": float(np.sqrt(np.mean(ti_err ** 2))) if steady else None,
         "plant_resyncs_logged": sum("re-anchored" in line for line in open(work / "plant.log")),
         "car": a.car, "reverted": int(np.sum(g["position.reverted"] == 1.0)) if "position.reverted" in g else 0,
         "learned": [line.strip() for line in open(work / "tuner.log") if "actuator" in line and "learn" in line],
@@ -127,7 +128,7 @@ def main() -> None:
                       plant={"mu": a.mu, **car, "events": events}, reference={"profile": "random", "frequency_hz": 1.0})
     with Graph(cfg) as gr:
         gr.run(wall_timeout_s=600)
-        table = window_table(gr.nodes["monitor"].arrays())
+        table = [r for r in window_table(gr.nodes["monitor"].arrays()) if r["theta_constant"]]
         counts = dict(gr.nodes["tuner"].counts)
     lk = np.array([r["kp_error_pct"] for r in table])
     lt = np.array([r["ti_error_pct"] for r in table])

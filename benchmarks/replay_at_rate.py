@@ -1,4 +1,4 @@
-"""A recorded demo played into a running tuner at the recorded pace and faster (issue 14, point 6).
+"""A recorded demo played into a running tuner at the recorded pace and faster.
 
     .venv/bin/python benchmarks/replay_at_rate.py [--duration 60] [--rates 1 2 4 8 0] [--json FILE]
 

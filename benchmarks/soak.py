@@ -1,4 +1,4 @@
-"""Soak (issue 5): the lock-step loop of the paper's twin for 1 hour of sim time with random μ and ΔM changes,
+"""Soak: the lock-step loop of the paper's twin for 1 hour of sim time with random μ and ΔM changes,
 recording a bag.
 
     .venv/bin/python benchmarks/soak.py [--hours 1] [--change-every 60] [--seed 7] [--out /tmp/soak]

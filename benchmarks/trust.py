@@ -66,7 +66,7 @@ def main() -> None:
     vs = _judge(tuner, d["u"], d["y"])
     ok = np.array([v.reason is None for v in vs])
     signal_ok = np.array([v.kind not in ("window", "speed") for v in vs])
-    # The signal checks (excitation, saturation: the tuner's gate before this issue) refuse some windows of the
+    # The signal checks (excitation, saturation: the tuner's gate before the trust checks) refuse some windows of the
     # family; the trust checks' share is of the windows they pass.
     fam = {"windows": a.windows, "accepted_share": float(ok.mean()), "refused_by": _kinds(vs),
            "passed_signal_checks": int(signal_ok.sum()),

@@ -17,3 +17,8 @@ def _own_ros_home(tmp_path_factory, monkeypatch):
     """Each test its own $ROS_HOME: what one test's nodes keep (the controller's gains, the tuner's learned
     actuator) never reaches another's."""
     monkeypatch.setenv("ROS_HOME", str(tmp_path_factory.mktemp("ros_home")))
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: a multi-process, training or long-graph test (scripts/test.sh --fast "
+                                       "leaves these out; the full suite and CI run them)")

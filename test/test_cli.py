@@ -10,6 +10,8 @@ import pytest
 
 from reference import paper_matrices, rule_via_control
 
+pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
+
 CLI = [sys.executable, "-m", "yaw_retuner.cli"]
 
 

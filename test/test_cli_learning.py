@@ -10,6 +10,8 @@ from yaw_retuner.core import generate_e1
 from yaw_retuner.core.datasets import save_npz
 from yaw_retuner.core.experiments import E1Spec
 
+pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
+
 CLI = [sys.executable, "-m", "yaw_retuner.cli"]
 
 

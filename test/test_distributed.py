@@ -1,4 +1,5 @@
 """Data-parallel training through torchrun: two gloo processes follow the one-process run's trajectory."""
+import pytest
 import os
 import subprocess
 import sys
@@ -8,6 +9,8 @@ import numpy as np
 from yaw_retuner.core.datasets import save_npz
 from yaw_retuner.core.experiments import E1Spec, generate_e1
 from yaw_retuner.learning.checkpoint import load_checkpoint
+
+pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
 
 # Same weights after every step up to the order of floating-point sums (each process sums half a batch):
 # measured here, the largest relative gap over 3 epochs is 4e-8; this bound leaves room for other CPUs.

@@ -1,4 +1,5 @@
-"""Faults the loop must survive (issue 5): the tuner process killed mid-run, bad gains, bad samples."""
+"""Faults the loop must survive: the tuner process killed mid-run, bad gains, bad samples."""
+import pytest
 import os
 import signal
 import subprocess
@@ -7,6 +8,8 @@ import time
 
 
 from yaw_retuner.nodes.graph import Graph, GraphConfig
+
+pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
 
 
 def test_the_loop_goes_on_with_the_last_applied_gains_when_the_tuner_process_is_killed():

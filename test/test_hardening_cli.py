@@ -1,4 +1,4 @@
-"""Files and commands against careless or hostile input (issue 14, points 7-13): every case exits 2 with one line,
+"""Files and commands against careless or hostile input: every case exits 2 with one line,
 leaves no output behind and never touches what is already there."""
 import io
 import json
@@ -15,6 +15,8 @@ import torch
 
 from yaw_retuner.core.datasets import load_npz, save_npz
 from yaw_retuner.resources import shipped_model
+
+pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
 
 CLI = [sys.executable, "-m", "yaw_retuner.cli"]
 

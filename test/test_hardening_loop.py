@@ -1,4 +1,4 @@
-"""The loop against hostile or broken input (issue 14, points 1-3): every field of a gains message range-checked,
+"""The loop against hostile or broken input: every field of a gains message range-checked,
 stamps far from the clock refused, a plant that restarts from sample 0 followed, gains kept across restarts."""
 import math
 

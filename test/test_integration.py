@@ -16,6 +16,8 @@ from yaw_retuner.nodes.controller import gains_problem
 from yaw_retuner.cli_runtime import BANDWIDTH_HZ
 from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
 
+pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
+
 EVENTS = ["20 mu 0.4", "40 mass_delta 200"]
 SEED = 0
 

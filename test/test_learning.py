@@ -127,6 +127,7 @@ def test_normaliser_rejects_bad_windows(u, y, match):
         Normaliser(0, 1, 0, 1).inputs(u, y, 250)
 
 
+@pytest.mark.slow
 def test_overfits_one_batch():
     torch.manual_seed(0)
     d = generate_e1(64, seed=4)

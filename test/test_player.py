@@ -1,4 +1,4 @@
-"""A recorded session played into a running tuner (issue 14, point 6): at the recorded pace and faster, the
+"""A recorded session played into a running tuner: at the recorded pace and faster, the
 tuner in another process sees every sample and reproduces every window of the online run, bit for bit."""
 import os
 import subprocess
@@ -17,6 +17,8 @@ from yaw_retuner.nodes.common import QOS_COMMAND, TOPICS, deep
 from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
 from yaw_retuner.nodes.player import load_messages
 from yaw_retuner.nodes.tuner import Tuner
+
+pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
 
 TUNER_INPUTS = ("/yaw_rate", "/steer", "/controller/gains")
 

@@ -1,4 +1,4 @@
-"""Sessions as bags (issue 5): the demo graph records a bag that rosbags and mcap_ros2 read like our reader;
+"""Sessions as bags: the demo graph records a bag that rosbags and mcap_ros2 read like our reader;
 `yaw-retuner replay` reproduces the online gains exactly and survives damaged bags; the recorder leaves a
 complete bag on SIGINT/SIGTERM; an unwritable output stops the demo before any node starts."""
 import json
@@ -14,6 +14,8 @@ import pytest
 
 from yaw_retuner.bags import read_bag
 from yaw_retuner.cli import main as cli
+
+pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 

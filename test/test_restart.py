@@ -1,4 +1,4 @@
-"""Fault injection across processes (issue 14, points 3 and 4): each node of a running lock-step loop is killed
+"""Fault injection across processes: each node of a running lock-step loop is killed
 with SIGKILL and started again; the loop resumes within seconds, and the gains in force survive the
 controller's restart. And an idle node stops on SIGINT with exit code 0, whenever the signal comes."""
 import os
@@ -17,6 +17,8 @@ from sensor_msgs.msg import JointState
 
 from yaw_retuner.core.loop_state import GainStore
 from yaw_retuner.nodes.common import QOS_COMMAND, QOS_LATCHED, TOPICS
+
+pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
 
 NODE_ARGS = {
     # The plant drives the loop (its own clock); it starts once the controller and the tuner listen.
@@ -123,7 +125,7 @@ def test_every_node_killed_and_restarted_in_turn_the_loop_resumes_and_the_gains_
 @pytest.mark.parametrize("attempt", range(3))
 def test_an_idle_node_stops_on_one_sigint_with_exit_code_0(tmp_path, attempt):
     """All five nodes start with no traffic at all; each gets one SIGINT at a random moment after it appeared
-    on the graph (the moment the signal came used to decide whether it stopped: issue 14, point 4)."""
+    on the graph (the moment the signal came used to decide whether it stopped)."""
     domain = 100 + (os.getpid() + attempt) % 50
     env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(domain), ROS_HOME=str(tmp_path))
     names = ("plant", "reference", "controller", "tuner", "recorder")

@@ -1,4 +1,4 @@
-"""Commands of the learning issue: train, predict, evaluate, and inspecting model files.
+"""The learning commands: train, predict, evaluate, and inspecting model files.
 
 torch is imported inside the commands, so `yaw-retuner rule` and `dataset` start without it.
 """

@@ -51,6 +51,18 @@ class ActuatorLearner:
             return Actuator(self.learned.lag, self.learned.delay)
         return Actuator.told(settings)          # told, or while learning the told part only (if any)
 
+    def learn_from(self, u, y, speed: float | None, plant: dict | None, settings: TunerSettings,
+                   kind: str | None) -> None:
+        """A judged window (`kind` of its refusal, None if accepted): its evidence on the actuator where it is
+        worth its cost, or, once learned, a check of the learned actuator; the state into `plant`."""
+        if not settings.learn_actuator or not plant or "actuator_lag" not in plant or speed is None:
+            return
+        if self.wants(settings):
+            self.observe(u, y, speed, plant, settings)
+        elif self.state(settings) == "learned":
+            self.check(u, y, speed, plant, settings, refused=kind == "consistency")
+        plant.update(self.status(settings))
+
     def wants(self, settings: TunerSettings) -> bool:
         """Whether the next window's evidence is worth its cost: while learning, and while told values are not
         yet confirmed."""

@@ -26,7 +26,8 @@ from .probation import Probation
 from .settings import TunerSettings
 from .stream import SampleStream
 
-__all__ = ["WindowResult", "WindowTuner", "Verdict", "oscillation_share", "judge_windows", "PLANT_KEYS"]
+__all__ = ["WindowResult", "WindowTuner", "Verdict", "oscillation_share", "judge_windows", "PLANT_KEYS",
+           "window_speed"]
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,18 @@ def oscillation_share(u: np.ndarray, crossover_hz: float, ts_s: float) -> float:
     return float(power[f >= 0.5 * crossover_hz].sum() / total)
 
 
+def window_speed(predictor, measured: np.ndarray, checks, tolerance: float) -> tuple[float | None, str | None]:
+    """The window's speed for a model over speeds (mean, checked against its trained range); for a model of one
+    speed, a refusal if the window was driven at another."""
+    if getattr(predictor, "takes_speed", False):
+        trained = predictor.label_bounds.get("speed")
+        return check_speed(measured, checks, None if trained is None else tuple(trained), tolerance)
+    speed = getattr(predictor, "trained_speed", None)
+    if speed is not None and not np.all(np.isnan(measured)):
+        return None, check_speed(measured, checks, (speed, speed), tolerance)[1]
+    return None, None
+
+
 def _refused(reason: str, kind: str, kp: float = math.nan, ti: float = math.nan, plant=None, network_s=0.0,
              speed=None) -> Verdict:
     return Verdict(kp, ti, reason, kind, plant, network_s, speed)
@@ -83,8 +96,6 @@ class WindowTuner:
         self.family = family_for(predictor, intervals)        # intervals: a calibration, several, or None
         self.rule_margin_deg, self.rule_crossover_hz = rule_targets(predictor)
         self.takes_speed = bool(getattr(predictor, "takes_speed", False))
-        self.speed_range = predictor.label_bounds.get("speed") if self.takes_speed else None
-        self.trained_speed = getattr(predictor, "trained_speed", None)
         self.stream, self.probation = SampleStream(predictor.window), Probation()
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
         f = self.family                                       # the car's actuator, learned over windows
@@ -165,7 +176,8 @@ class WindowTuner:
         reason = check_window(stamps, u, y, checks)
         if reason is not None:
             return _refused(reason, "window")
-        speed, reason = self._speed(stamps, speeds)
+        measured = self.stream.speeds_at(stamps) if speeds is None else np.asarray(speeds, float)
+        speed, reason = window_speed(self.predictor, measured, checks, s.bound_tolerance)
         if reason is not None:
             return _refused(reason, "speed")
         t0 = time.perf_counter()
@@ -184,33 +196,11 @@ class WindowTuner:
         j = self.family.judge(u, y, speed, kp, ti, plant, s, actuator or self.actuator)
         return Verdict(j.kp, j.ti, j.reason, j.kind, j.plant, network_s, speed)
 
-    def _learn(self, u: np.ndarray, y: np.ndarray, v: Verdict) -> None:
-        """The window's evidence on the car's actuator (after its own decision: it counts from the next one)."""
-        learner, s = self.learner, self.settings
-        if learner is None or not s.learn_actuator or not v.plant or "actuator_lag" not in v.plant or v.speed is None:
-            return
-        if learner.wants(s):
-            learner.observe(u, y, v.speed, v.plant, s)
-        elif learner.state(s) == "learned":
-            learner.check(u, y, v.speed, v.plant, s, refused=v.kind == "consistency")
-        v.plant.update(learner.status(s))
-
-    def _speed(self, stamps: np.ndarray, speeds: np.ndarray | None) -> tuple[float | None, str | None]:
-        """The window's speed for a model over speeds; for a model of one speed, a refusal if it was driven at
-        another."""
-        measured = self.stream.speeds_at(stamps) if speeds is None else np.asarray(speeds, float)
-        if self.takes_speed:
-            return check_speed(measured, self.checks, None if self.speed_range is None else tuple(self.speed_range),
-                               self.settings.bound_tolerance)
-        if self.trained_speed is not None and not np.all(np.isnan(measured)):
-            return None, check_speed(measured, self.checks, (self.trained_speed, self.trained_speed),
-                                     self.settings.bound_tolerance)[1]
-        return None, None
-
     def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
         self.counts["windows"] += 1
         v = self.judge(stamps, u, y)
-        self._learn(u, y, v)
+        if self.learner is not None:             # after the window's own decision: it counts from the next one
+            self.learner.learn_from(u, y, v.speed, v.plant, self.settings, v.kind)
         start, end, s = int(stamps[0]), int(stamps[-1]), self.settings
         self.probation.recent.append((start, end, v))
         trial = self.probation.change_at(start)
