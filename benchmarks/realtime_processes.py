@@ -116,8 +116,19 @@ def main() -> None:
         "car": a.car, "reverted": int(np.sum(g["position.reverted"] == 1.0)) if "position.reverted" in g else 0,
         "learned": [line.strip() for line in open(work / "tuner.log") if "actuator" in line and "learn" in line],
     }
-    if a.drop_at > 0:
-        after = [i for i, s0 in enumerate(start_ns) if s0 >= round(a.drop_at * 1e9)]
+    timing = b.topics.get("/plant/timing")
+    if timing is not None and timing.count:
+        t = timing.arrays()
+        out["late_steers"] = {"total": int(t["position.late_steers"].sum()),
+                              "samples": int(t["position.samples"].sum()),
+                              "missing": int(t["position.missing_steers"].sum()),
+                              "max_late_ms": float(t["position.max_late_ms"].max()),
+                              "per_250_samples": t["position.late_steers"].astype(int).tolist()}
+    if a.drop_at > 0:                       # the drop's stamp: the truth's change of mu (stamps are wall-clock based)
+        changed = np.flatnonzero(np.diff(th["position.mu"]) != 0)
+        drop_ns = int(th["stamp_ns"][changed[0] + 1]) if changed.size else None
+        out["drop_stamp_s"] = None if drop_ns is None else drop_ns * 1e-9
+        after = [] if drop_ns is None else [i for i, s0 in enumerate(start_ns) if s0 >= drop_ns]
         out["first_window_after_drop"] = rows[after[0]] if after else None
         out["windows_after_drop"] = [{k: r[k] for k in ("kp_error_pct", "ti_error_pct")} for r in
                                      (rows[i] for i in after[:4])]

@@ -31,6 +31,7 @@ TOPICS = {
     "gains": "/tuner/gains",                 # JointState [kp, ti, applied, window_start_s, apply_at_s]
     "plant_estimate": "/tuner/plant",        # JointState [mu, mass_delta kg, actuator_lag s, sensor_delay samples]
     "tuner_status": "/tuner/status",         # diagnostic_msgs/DiagnosticArray
+    "timing": "/plant/timing",               # JointState [samples, late_steers, missing_steers, max_late_ms], real time
 }
 MODES = ("lockstep", "realtime")
 TYPES = {
@@ -44,6 +45,7 @@ TYPES = {
     "gains": "sensor_msgs/msg/JointState",
     "plant_estimate": "sensor_msgs/msg/JointState",
     "tuner_status": "diagnostic_msgs/msg/DiagnosticArray",
+    "timing": "sensor_msgs/msg/JointState",
 }
 
 QOS_SENSOR = qos_profile_sensor_data                       # best effort, keep last 5
@@ -62,7 +64,7 @@ def deep(qos: QoSProfile, depth: int = SUBSCRIBER_DEPTH) -> QoSProfile:
 
 QOS = {"clock": QOS_CLOCK, "yaw_rate": QOS_SENSOR, "speed": QOS_SENSOR, "theta": QOS_LATCHED, "reference": QOS_COMMAND,
        "steer": QOS_COMMAND, "gains_applied": QOS_LATCHED, "gains": QOS_COMMAND, "plant_estimate": QOS_COMMAND,
-       "tuner_status": QOS_COMMAND}
+       "tuner_status": QOS_COMMAND, "timing": QOS_COMMAND}
 
 
 def stamp_ns(t) -> int:

@@ -90,6 +90,13 @@ class Plant(Node):
         self._events_given: list[PlantEvent] | None = None  # parsed by _validate, scheduled by _applied
         self._last_u, self._y_meas = 0.0, None
         self._stamp: int | None = None                      # of the sample last published (None: none yet)
+        # Real time: the steers that came after the tick that should have applied them (the plant held the older
+        # steer over that sample), counted over each TIMING_SAMPLES and published on /plant/timing.
+        self._u_stamp: int | None = None                    # the sample the latest steer answers
+        self._waiting: dict[int, int] = {}                  # sample stamp → wall time of its tick, steer not yet in
+        self.timing = {"samples": 0, "late_steers": 0, "missing_steers": 0, "max_late_ms": 0.0}
+        self.late_steers_total = 0
+        self.pub_timing = self.create_publisher(JointState, TOPICS["timing"], QOS_COMMAND)
         self.pub_y = self.create_publisher(Imu, TOPICS["yaw_rate"], QOS_SENSOR)
         self._imu = Imu()
         self._imu.header.frame_id = "base_link"
@@ -199,6 +206,11 @@ class Plant(Node):
                                     throttle_duration_sec=1.0)
             return
         u = values["steer"]
+        if self.mode != "lockstep":
+            self._u_stamp = stamp
+            tick = self._waiting.pop(stamp, None)
+            if tick is not None:                            # it came after its sample's tick: applied a sample late
+                self.timing["max_late_ms"] = max(self.timing["max_late_ms"], (self._now_ns() - tick) * 1e-6)
         if not math.isfinite(u):
             self.get_logger().error(f"steer rejected: not finite ({u!r}); holding {self._last_u:.4g} rad",
                                     throttle_duration_sec=1.0)
@@ -231,11 +243,27 @@ class Plant(Node):
         if self.finished:
             return
         if self._y_meas is not None:
+            self._count_late()
             self.cars.step(self._last_u)
             self.k += 1
         self._publish_sample_realtime()
         if self.duration_s > 0 and self.k * self.ts_ns >= round(self.duration_s * 1e9):
             self.finished = True
+
+    def _count_late(self) -> None:
+        """At the tick that steps sample k: was the steer answering k in? If not, the older one is held over k."""
+        t = self.timing
+        t["samples"] += 1
+        if self._u_stamp != self._stamp:
+            t["late_steers"] += 1
+            self.late_steers_total += 1
+            self._waiting[self._stamp] = self._now_ns()
+        for old in [s for s in self._waiting if s < self._stamp - 5 * self.ts_ns]:
+            del self._waiting[old]                          # never came: a steer lost, or answered to a newer one
+            t["missing_steers"] += 1
+        if t["samples"] >= TIMING_SAMPLES:
+            self.pub_timing.publish(named_vector(self._stamp, tuple(t), tuple(float(v) for v in t.values()), "plant"))
+            self.timing = {"samples": 0, "late_steers": 0, "missing_steers": 0, "max_late_ms": 0.0}
 
     def _publish_sample_realtime(self) -> None:
         self._apply_changes(self.k * self.ts_ns * 1e-9)
@@ -258,6 +286,9 @@ class Plant(Node):
                     throttle_duration_sec=5.0)
             self._t0 = now - self.k * self.ts_ns
         return self._t0 + self.k * self.ts_ns
+
+
+TIMING_SAMPLES = 250      # /plant/timing: one message per this many samples (a tuner window)
 
 
 def main(args=None) -> int:
