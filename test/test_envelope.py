@@ -16,7 +16,7 @@ from yaw_retuner.nodes.graph import Graph, GraphConfig
 from yaw_retuner.nodes.tuner import GAIN_NAMES
 from yaw_retuner.resources import shipped_model
 
-from test_hardening_loop import _hostile, _spin_until
+from graph_helpers import hostile_publisher, spin_until
 
 SHIPPED = GainEnvelope.load(shipped_model(ENVELOPE_FILE))
 
@@ -86,10 +86,10 @@ def _speed(node, v):
 
 def test_the_hostile_gains_message_is_refused_with_its_reason_and_the_steer_stays_calm(capfd):
     with Graph(GraphConfig(duration_s=4.0, tuner=None, log_level="warn")) as g:
-        pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
+        pub = hostile_publisher(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         c = g.nodes["controller"]
         before = c.pi.gains
-        _spin_until(g, lambda: c._speed is not None)                  # the plant's /speed is heard
+        spin_until(g, lambda: c._speed is not None)                  # the plant's /speed is heard
         pub.publish(named_vector(0, GAIN_NAMES, (10.0, 0.001, 1.0, 0.0, 1.0)))
         g.run(wall_timeout_s=60)
         steer = g.nodes["monitor"].arrays()["steer"]["steer"]
@@ -103,7 +103,7 @@ def test_the_hostile_gains_message_is_refused_with_its_reason_and_the_steer_stay
 def test_a_large_tuner_step_is_applied_in_part_and_logged(capfd):
     cfg = GraphConfig(duration_s=2.0, tuner=None, log_level="warn", controller={"max_gain_ratio": 2.0})
     with Graph(cfg) as g:
-        pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
+        pub = hostile_publisher(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         c = g.nodes["controller"]
         kp0, ti0 = c.pi.gains
         pub.publish(named_vector(0, GAIN_NAMES, (0.8, 0.3, 1.0, 0.0, 0.5)))

@@ -8,7 +8,6 @@ import pytest
 import yaml
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Imu
 
 from yaw_retuner.core.loop_state import GainStore, Timeline, stamp_problem
@@ -18,26 +17,9 @@ from yaw_retuner.nodes.graph import Graph, GraphConfig
 from yaw_retuner.nodes.plant import Plant
 from yaw_retuner.nodes.tuner import GAIN_NAMES
 
+from graph_helpers import hostile_publisher, spin_until
+
 TS_NS = 20_000_000
-
-
-def _hostile(g: Graph, topic: str, msg_type, qos: QoSProfile):
-    """A node of some other process on the domain, publishing on `topic`, matched before the loop starts."""
-    node = Node("hostile", context=g.context)
-    pub = node.create_publisher(msg_type, topic, qos)
-    g.executor.add_node(node)
-    g.nodes["hostile"] = node
-    g.spin_for(0.05)
-    assert pub.get_subscription_count() >= 1
-    return pub
-
-
-def _spin_until(g: Graph, cond, wall_s: float = 30.0) -> None:
-    import time
-    t0 = time.perf_counter()
-    while not cond():
-        g.executor.spin_once(timeout_sec=0.01)
-        assert time.perf_counter() - t0 < wall_s, "condition not reached"
 
 
 # -- the pure parts ---------------------------------------------------------------------------------------------
@@ -82,7 +64,7 @@ def test_gain_store_round_trip_is_a_ros_parameter_file(tmp_path):
 def test_a_gains_message_with_an_absurd_apply_time_is_refused_and_the_loop_goes_on(apply_at_s, why, capfd):
     cfg = GraphConfig(duration_s=3.0, tuner=None, log_level="warn")
     with Graph(cfg) as g:
-        pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
+        pub = hostile_publisher(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         c = g.nodes["controller"]
         before = c.pi.gains
         pub.publish(named_vector(0, GAIN_NAMES, (0.4, 0.2, 1.0, 0.0, apply_at_s)))
@@ -97,7 +79,7 @@ def test_a_gains_message_with_an_absurd_apply_time_is_refused_and_the_loop_goes_
 def test_the_queue_of_scheduled_swaps_is_bounded_and_applied_is_zero_or_one(capfd):
     cfg = GraphConfig(duration_s=1.0, tuner=None, log_level="error")
     with Graph(cfg) as g:
-        pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
+        pub = hostile_publisher(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         c = g.nodes["controller"]
         for i in range(MAX_SCHEDULED + 10):
             pub.publish(named_vector(0, GAIN_NAMES, (0.4, 0.2, 1.0, 0.0, 30.0 + i)))
@@ -105,7 +87,7 @@ def test_the_queue_of_scheduled_swaps_is_bounded_and_applied_is_zero_or_one(capf
         short = named_vector(0, GAIN_NAMES[:2], (0.4, 0.2))
         short.name = list(GAIN_NAMES)
         pub.publish(short)
-        _spin_until(g, lambda: len(c.scheduled) + c.rejected >= MAX_SCHEDULED + 12)
+        spin_until(g, lambda: len(c.scheduled) + c.rejected >= MAX_SCHEDULED + 12)
         assert len(c.scheduled) == MAX_SCHEDULED and c.rejected == 12
     err = capfd.readouterr().err
     assert "swaps already wait" in err and "neither 0 nor 1" in err and "5 names" in err
@@ -116,9 +98,9 @@ def test_the_queue_of_scheduled_swaps_is_bounded_and_applied_is_zero_or_one(capf
 def test_a_yaw_rate_stamped_far_in_the_future_is_refused_and_never_poisons_the_controller(mode, capfd):
     cfg = GraphConfig(duration_s=2.0 if mode == "lockstep" else 1.0, mode=mode, tuner=None, log_level="error")
     with Graph(cfg) as g:
-        pub = _hostile(g, TOPICS["yaw_rate"], Imu, QOS_SENSOR)
+        pub = hostile_publisher(g, TOPICS["yaw_rate"], Imu, QOS_SENSOR)
         c, plant = g.nodes["controller"], g.nodes["plant"]
-        _spin_until(g, lambda: c.timeline.last is not None)           # the loop runs, the clock is known
+        spin_until(g, lambda: c.timeline.last is not None)           # the loop runs, the clock is known
         bad = Imu()
         bad.header.stamp.sec = int(c.timeline.last * 1e-9) + 1_000_000
         for _ in range(3):
@@ -140,7 +122,7 @@ def test_a_restarted_plant_is_followed_by_the_controller_the_reference_and_the_t
                       controller={"state_dir": str(tmp_path)})
     with Graph(cfg) as g:
         old = g.nodes["plant"]
-        _spin_until(g, lambda: old.k >= 300)
+        spin_until(g, lambda: old.k >= 300)
         g.executor.remove_node(old)                                   # the plant dies in the middle of a sample
         old.destroy_node()
         new = Plant(parameter_overrides=[Parameter("duration_s", value=6.0), Parameter("wait_subscribers", value=3),

@@ -54,3 +54,58 @@ def test_importing_core_and_cli_loads_neither_rclpy_nor_torch():
             "print(','.join(m for m in ('rclpy', 'torch') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
     assert out.stdout.strip() == ""
+
+
+# The floors of the package, lowest first: a module imports only from its own floor's subpackage or from a
+# lower floor (docs/design.md §11). The top-level modules (replay, the CLI, commands/, …) sit above them all.
+FLOORS = {"files": 0, "resources": 0, "core": 1, "bags": 1, "identification": 2, "learning": 2, "retuner": 3,
+          "nodes": 4}
+TOP = 5
+
+
+def _package_imports(path: Path) -> list[tuple[str, ...]]:
+    """The in-package modules a source file imports (relative imports resolved), as path parts."""
+    rel = path.relative_to(PKG).with_suffix("").parts
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level > 0:
+            base = list(rel[:-1])[:len(rel) - node.level]
+            out.append(tuple(base + (node.module.split(".") if node.module else [])))
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("yaw_retuner."):
+            out.append(tuple(node.module.split(".")[1:]))
+    return [t for t in out if t]
+
+
+def test_imports_inside_the_package_only_go_down_a_floor_or_stay_in_their_subpackage():
+    bad = []
+    for f in sorted(PKG.rglob("*.py")):
+        rel = f.relative_to(PKG).with_suffix("").parts
+        mine = FLOORS.get(rel[0], TOP)
+        for target in _package_imports(f):
+            theirs = FLOORS.get(target[0], TOP)
+            if target[0] != rel[0] and theirs >= mine and not (mine == TOP and theirs == TOP):
+                bad.append(f"{'/'.join(rel)} imports {'.'.join(target)}")
+    assert bad == []
+
+
+def test_no_module_imports_a_private_name_of_another():
+    bad = []
+    for f in sorted(PKG.rglob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text(), filename=str(f))):
+            if isinstance(node, ast.ImportFrom) and (node.level > 0 or (node.module or "").startswith("yaw_retuner")):
+                bad += [f"{f.relative_to(PKG)}: {a.name}" for a in node.names
+                        if a.name.startswith("_") and not a.name.startswith("__")]
+    assert bad == []
+
+
+def test_the_floor_check_catches_an_upward_import(tmp_path, monkeypatch):
+    fake = tmp_path / "yaw_retuner"
+    (fake / "core").mkdir(parents=True)
+    (fake / "core" / "x.py").write_text("from ..nodes import tuner\nfrom ..retuner.settings import _private\n")
+    monkeypatch.setattr(sys.modules[__name__], "PKG", fake)
+    assert _package_imports(fake / "core" / "x.py") == [("nodes",), ("retuner", "settings")]
+    import pytest
+    with pytest.raises(AssertionError):
+        test_imports_inside_the_package_only_go_down_a_floor_or_stay_in_their_subpackage()
+    with pytest.raises(AssertionError):
+        test_no_module_imports_a_private_name_of_another()

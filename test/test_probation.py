@@ -20,7 +20,7 @@ from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
 from yaw_retuner.nodes.tuner import PUBLISHED_GAIN_NAMES
 from yaw_retuner.retuner import TunerSettings, Verdict, WindowTuner, oscillation_share
 
-from test_hardening_loop import _hostile
+from graph_helpers import hostile_publisher
 
 BAD = (0.75, 0.06)
 INJECT_AT_S = 12.0
@@ -185,7 +185,7 @@ def injected(tmp_path_factory):
                                                   "frequency_hz": 1.0}, log_level="warn", record=str(bag),
                       **paper_twin(tuner={"apply_mode": "live"}))
     with Graph(cfg) as g:
-        pub = _hostile(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
+        pub = hostile_publisher(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         # The test hook: a gain set as a tuner would publish it, applied at INJECT_AT_S.
         pub.publish(named_vector(0, PUBLISHED_GAIN_NAMES, (*BAD, 1.0, 0.0, INJECT_AT_S, 0.0)))
         g.run(wall_timeout_s=300)

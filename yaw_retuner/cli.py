@@ -19,8 +19,8 @@ from .core import DEFAULT_SPEC, NOMINAL, E1Spec, LoopShapingSpec, generate_e1
 from .core.analysis import loop_margins_tf
 from .core.car import MODELS, SENSOR_DELAYS, TYRES, transfer_functions
 from .core.rule import MIN_CROSSOVER_HZ, tune_transfer_functions
-from .cli_common import CliError, _finite, _nonneg_int, _positive_int, check_memory, check_output_file, plant_config
-from .cli_learning import _inspect_model, cmd_calibrate, cmd_evaluate, cmd_predict, cmd_train
+from .cli_common import CliError, finite_number, nonneg_int, positive_int, check_memory, check_output_file, plant_config
+from .cli_learning import inspect_model, cmd_calibrate, cmd_evaluate, cmd_predict, cmd_train
 from .cli_runtime import add_parsers as add_runtime_parsers
 from .core.datasets import DatasetError, load_npz, save_npz
 from .commands import identify
@@ -149,7 +149,7 @@ def cmd_dataset(args) -> int:
 
 def cmd_inspect(args) -> int:
     if str(args.file).endswith((".pt", ".ckpt")):
-        return _inspect_model(args)
+        return inspect_model(args)
     try:
         arrays, meta = load_npz(args.file)
     except DatasetError as e:
@@ -208,18 +208,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--plant", choices=MODELS, default="paper",
                    help="paper: the paper's Euler twin (default); car: the continuous car sampled exactly, with "
                    "actuator, latency and tyres")
-    r.add_argument("--mu", type=_finite, required=True, help="tyre-road friction scale (> 0; E1 range 0.3-1.1)")
-    r.add_argument("--mass-delta", type=_finite, required=True, help="extra mass [kg] (>= 0; E1 range 0-300)")
-    r.add_argument("--speed", type=_finite, default=NOMINAL.speed_mps, help="longitudinal speed [m/s] (default 20)")
-    r.add_argument("--actuator-lag", type=_finite, default=0.0, metavar="S",
+    r.add_argument("--mu", type=finite_number, required=True, help="tyre-road friction scale (> 0; E1 range 0.3-1.1)")
+    r.add_argument("--mass-delta", type=finite_number, required=True, help="extra mass [kg] (>= 0; E1 range 0-300)")
+    r.add_argument("--speed", type=finite_number, default=NOMINAL.speed_mps,
+                   help="longitudinal speed [m/s] (default 20)")
+    r.add_argument("--actuator-lag", type=finite_number, default=0.0, metavar="S",
                    help="car: steering-actuator time constant [s] (family 0-0.03; default 0)")
-    r.add_argument("--sensor-delay", type=_nonneg_int, default=0, metavar="SAMPLES",
+    r.add_argument("--sensor-delay", type=nonneg_int, default=0, metavar="SAMPLES",
                    help=f"car: yaw-rate latency in samples of 20 ms (family {SENSOR_DELAYS[0]}-{SENSOR_DELAYS[-1]}; "
                         "default 0)")
     r.add_argument("--tyre", choices=TYRES, default="linear",
                    help="car: tyre model (R designs for the zero-slip linearisation either way; default linear)")
-    r.add_argument("--crossover-hz", type=_finite, default=DEFAULT_SPEC.crossover_hz, help="target crossover [Hz]")
-    r.add_argument("--phase-margin", type=_finite, default=DEFAULT_SPEC.phase_margin_deg,
+    r.add_argument("--crossover-hz", type=finite_number, default=DEFAULT_SPEC.crossover_hz,
+                   help="target crossover [Hz]")
+    r.add_argument("--phase-margin", type=finite_number, default=DEFAULT_SPEC.phase_margin_deg,
                    help="target phase margin [deg]")
     r.add_argument("--compact", action="store_true", help="one-line JSON")
     r.set_defaults(func=cmd_rule)
@@ -231,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "of 1 m/s: the range of kp and Ti per speed. The controller refuses tuner gains "
                                    "outside it (widened by its envelope_margin). Ships as models/gain_envelope.json.")
     e.add_argument("--out", required=True, help="JSON file to write (e.g. models/gain_envelope.json)")
-    e.add_argument("--points", type=_positive_int, default=9, help="grid points of mu (default 9; mass: half)")
+    e.add_argument("--points", type=positive_int, default=9, help="grid points of mu (default 9; mass: half)")
     e.add_argument("--force", action="store_true", help="overwrite an existing --out")
     e.set_defaults(func=cmd_envelope)
 
@@ -241,13 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(speed, actuator lag, latency, linear and Pacejka tyres, plausible driving). "
                                    "Labels R on the true plant. Same seed, same file.")
     d.add_argument("--experiment", choices=EXPERIMENTS, required=True, help="experiment (docs/design.md §3)")
-    d.add_argument("--scenarios", type=_positive_int, required=True, help="number of windows M")
-    d.add_argument("--seed", type=_nonneg_int, required=True, help="seed of the random generator")
+    d.add_argument("--scenarios", type=positive_int, required=True, help="number of windows M")
+    d.add_argument("--seed", type=nonneg_int, required=True, help="seed of the random generator")
     d.add_argument("--out", required=True, help="output .npz file (written atomically)")
-    d.add_argument("--speed", type=_finite, help="e1, e2: longitudinal speed [m/s] (default 20)")
-    d.add_argument("--dither-deg", type=_finite, default=0.0,
+    d.add_argument("--speed", type=finite_number, help="e1, e2: longitudinal speed [m/s] (default 20)")
+    d.add_argument("--dither-deg", type=finite_number, default=0.0,
                    help="e2, e3: amplitude of a PRBS dither added to the steer [deg] (default 0: none)")
-    d.add_argument("--workers", type=_positive_int, default=2,
+    d.add_argument("--workers", type=positive_int, default=2,
                    help="e3: processes that simulate (default 2; the file is the same for any number)")
     d.add_argument("--force", action="store_true", help="replace OUT if it exists")
     d.set_defaults(func=cmd_dataset)
@@ -257,17 +259,17 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--arch", choices=("wavenet", "cnn"), required=True)
     t.add_argument("--data", required=True, help="dataset .npz from `yaw-retuner dataset`")
     t.add_argument("--out", required=True, help="model file to write (e.g. models/e1_wavenet.pt)")
-    t.add_argument("--epochs", type=_positive_int, default=50)
-    t.add_argument("--batch", type=_positive_int, default=128)
-    t.add_argument("--lr", type=_finite, default=1e-3)
+    t.add_argument("--epochs", type=positive_int, default=50)
+    t.add_argument("--batch", type=positive_int, default=128)
+    t.add_argument("--lr", type=finite_number, default=1e-3)
     t.add_argument("--schedule", choices=("cosine", "constant"), default="cosine")
-    t.add_argument("--seed", type=_nonneg_int, default=0)
-    t.add_argument("--threads", type=_positive_int, default=2)
+    t.add_argument("--seed", type=nonneg_int, default=0)
+    t.add_argument("--threads", type=positive_int, default=2)
     t.add_argument("--precision", choices=("fp32", "bf16"),
                    help="arithmetic of the forward/backward pass: fp32 (default) or bf16 autocast (CPUs with "
                    "AVX512-BF16/AMX; ~7x faster for the CNN here); weights and validation stay fp32; "
                    "--resume keeps the run's own unless given")
-    t.add_argument("--channels", type=_positive_int, help="WaveNet channels (paper: 4)")
+    t.add_argument("--channels", type=positive_int, help="WaveNet channels (paper: 4)")
     t.add_argument("--two-channel", action="store_true",
                    help="WaveNet input as 2 channels of length N instead of the paper's interleaved 2N")
     t.add_argument("--readout", choices=("last", "mean"), default="last",
@@ -277,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="two single-output WaveNets, one per gain, as in the paper (default: one net, two outputs)")
     t.add_argument("--fresh-windows", action="store_true",
                    help="draw new training windows from the twin every epoch (validation stays fixed)")
-    t.add_argument("--low-mass-fraction", type=_finite, default=0.0, metavar="F",
+    t.add_argument("--low-mass-fraction", type=finite_number, default=0.0, metavar="F",
                    help="E2 with --fresh-windows: share F of the windows with ΔM from the lowest tenth of its range "
                    "(the unloaded car, an edge of the range; default 0: uniform as the spec)")
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
@@ -290,12 +292,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the second gain the network outputs: log Ti (default) or log ki = log(kp/Ti)")
     t.add_argument("--aux", action="store_true",
                    help="also estimate the plant: mu, mass_delta, actuator_lag, sensor_delay (those the data has)")
-    t.add_argument("--aux-weight", type=_finite, default=0.5, help="weight of the plant estimates in the loss")
+    t.add_argument("--aux-weight", type=finite_number, default=0.5, help="weight of the plant estimates in the loss")
     t.add_argument("--init", metavar="MODEL", help="continue training from this model file's weights and "
                    "normalisation (same experiment); epochs are numbered after its own")
     t.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
     t.add_argument("--force", action="store_true", help="start over even if OUT or OUT.ckpt exists")
-    t.add_argument("--stop-after", type=_positive_int, help="stop after this many epochs of this run (resume later)")
+    t.add_argument("--stop-after", type=positive_int, help="stop after this many epochs of this run (resume later)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
@@ -304,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--model", required=True)
     pr.add_argument("--windows", required=True)
     pr.add_argument("--out", required=True)
-    pr.add_argument("--threads", type=_positive_int, default=1)
+    pr.add_argument("--threads", type=positive_int, default=1)
     pr.add_argument("--force", action="store_true", help="replace OUT if it exists")
     pr.add_argument("--checks", action="store_true",
                     help="judge each window with the tuner's own checks (window, bounds, consistency, intervals, "
@@ -327,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--windows", required=True)
     ca.add_argument("--out", required=True, help="calibration JSON (the tuner's default: MODEL.intervals.json; for "
                     "an E3 model's tuner estimating the actuator: MODEL.estimated.intervals.json)")
-    ca.add_argument("--level", type=_finite, default=0.95, help="coverage level (default 0.95)")
+    ca.add_argument("--level", type=finite_number, default=0.95, help="coverage level (default 0.95)")
     ca.add_argument("--force", action="store_true", help="replace OUT if it exists")
     ca.add_argument("--actuator", choices=("known", "estimated"), default="known",
                     help="an E3 model: calibrate the tuner told each car's actuator lag and latency (known, "
@@ -343,16 +345,16 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--experiment", choices=("e1", "e3"), default="e1")
     ev.add_argument("--out", help="results folder (default results/e1 or results/e3)")
     ev.add_argument("--test", help="test set .npz (default: generate --scenarios windows with --seed)")
-    ev.add_argument("--scenarios", type=_positive_int, default=1000)
-    ev.add_argument("--seed", type=_nonneg_int, default=2, help="test-set seed (default 2; training uses 1)")
+    ev.add_argument("--scenarios", type=positive_int, default=1000)
+    ev.add_argument("--seed", type=nonneg_int, default=2, help="test-set seed (default 2; training uses 1)")
     ev.add_argument("--wavenet", help="WaveNet model file (row WN)")
     ev.add_argument("--wavenet-paper", help="paper-size WaveNet model file (row WN-paper)")
     ev.add_argument("--cnn", help="CNN model file (row CNN)")
     ev.add_argument("--skip", nargs="*", default=[], choices=("gb", "gb-ext", "bb", "vrft", "tuner"),
                     help="baselines to leave out (gb-ext, and tuner, the E3 tuner's refined rows: e3 only)")
-    ev.add_argument("--limit", type=_positive_int, help="e1: use only the first N test windows")
-    ev.add_argument("--windows", type=_positive_int, default=240, help="e3: windows per plant group (default 240)")
-    ev.add_argument("--bb-windows", type=_positive_int, default=60,
+    ev.add_argument("--limit", type=positive_int, help="e1: use only the first N test windows")
+    ev.add_argument("--windows", type=positive_int, default=240, help="e3: windows per plant group (default 240)")
+    ev.add_argument("--bb-windows", type=positive_int, default=60,
                     help="e3: of those, how many the black-box workflow (~0.3 s each) identifies (default 60)")
     ev.add_argument("--groups", nargs="*", help="e3: only these plant groups (default: all)")
     ev.set_defaults(func=cmd_evaluate)

@@ -11,7 +11,7 @@ class CliError(Exception):
     """Bad input: reported as one line on stderr with exit code 2."""
 
 
-def _finite(text: str) -> float:
+def finite_number(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -31,11 +31,11 @@ def _int_at_least(text: str, minimum: int) -> int:
     return value
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
     return _int_at_least(text, 1)
 
 
-def _nonneg_int(text: str) -> int:
+def nonneg_int(text: str) -> int:
     return _int_at_least(text, 0)
 
 

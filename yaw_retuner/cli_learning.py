@@ -265,7 +265,7 @@ def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_pat
     return _write_calibration(args, out_path, est, col, scales, keep, source, actuator=args.actuator)
 
 
-def _check_model(path: str, experiments: tuple[str, ...], use: str) -> None:
+def check_model(path: str, experiments: tuple[str, ...], use: str) -> None:
     """Before any output exists: the file is a model trained on one of `experiments`."""
     from .learning.checkpoint import CheckpointError, load_checkpoint
     if not Path(path).is_file():
@@ -299,7 +299,7 @@ def cmd_evaluate_e3(args) -> int:
             tuners = {"tuner-E3": (e3, False), "tuner-E3, actuator known": (e3, True)}
     for name, path in given:
         if path:
-            _check_model(path, ("e2", "e3"), "the sim-to-real table (closed-loop windows)")
+            check_model(path, ("e2", "e3"), "the sim-to-real table (closed-loop windows)")
             models[name] = path
     methods = tuple(m for m in METHODS if m.lower() not in args.skip)
     if not models and not methods and not tuners:
@@ -337,7 +337,7 @@ def cmd_evaluate(args) -> int:
     models = {}
     for name, path in (("CNN", args.cnn), ("WN", args.wavenet), ("WN-paper", args.wavenet_paper)):
         if path:
-            _check_model(path, ("e1",), "Table II (E1 windows)")
+            check_model(path, ("e1",), "Table II (E1 windows)")
             models[name] = path
     baselines = tuple(b for b in ("GB", "BB", "VRFT") if b.lower() not in args.skip)
     if not models and not baselines:
@@ -369,7 +369,7 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def _inspect_model(args) -> int:
+def inspect_model(args) -> int:
     from .learning.checkpoint import CheckpointError, load_checkpoint
     try:
         ck = load_checkpoint(args.file)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import os
 
-from .cli_common import CliError, _finite, _nonneg_int, _positive_int, ensure_output_dir, plant_config
+from .cli_common import CliError, finite_number, nonneg_int, positive_int, ensure_output_dir, plant_config
 from .files import atomic_write_text
 from .resources import DEFAULT_TUNER_MODEL, TWIN_TUNER_MODEL, shipped_model
 
@@ -25,15 +25,15 @@ def add_parsers(sub) -> None:
                                    "--mu, --mass-delta and --speed. Writes DIR/summary.json and DIR/demo.png and "
                                    "prints a short summary.")
     d.add_argument("--out", required=True, help="output directory (created if needed)")
-    d.add_argument("--duration", type=_finite, default=60.0, help="sim time [s] (default 60)")
-    d.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the steering and the sensor noise")
-    d.add_argument("--steer-deg", type=_finite, default=2.0, help="rms of the random steering [deg] (default 2)")
-    d.add_argument("--bandwidth-hz", type=_finite, default=BANDWIDTH_HZ,
+    d.add_argument("--duration", type=finite_number, default=60.0, help="sim time [s] (default 60)")
+    d.add_argument("--seed", type=nonneg_int, default=0, help="seed of the steering and the sensor noise")
+    d.add_argument("--steer-deg", type=finite_number, default=2.0, help="rms of the random steering [deg] (default 2)")
+    d.add_argument("--bandwidth-hz", type=finite_number, default=BANDWIDTH_HZ,
                    help=f"bandwidth of the random steering [Hz] (default {BANDWIDTH_HZ:g})")
     d.add_argument("--model", default="", help="tuner model file (default: the scenario's shipped WaveNet, E3 for "
                    "the car, E2 for the paper's twin)")
     d.add_argument("--apply-mode", choices=("live", "log_only"), default="live")
-    d.add_argument("--hop", type=_positive_int, default=250, help="samples between tuner windows (default 250)")
+    d.add_argument("--hop", type=positive_int, default=250, help="samples between tuner windows (default 250)")
     d.add_argument("--event", action="append", metavar="'T NAME VALUE'",
                    help="a plant change instead of the scenario's (repeatable), e.g. --event '20 mu 0.4'; NAME is "
                    "mu, mass_delta, speed, actuator_lag, sensor_delay, tyre, noise_std or noise_snr_db")
@@ -43,19 +43,19 @@ def add_parsers(sub) -> None:
                    "friction drop then a load change, the E2 model (flags below override a scenario's plant)")
     d.add_argument("--plant", choices=("paper", "car"), default=None,
                    help="paper: the paper's Euler twin; car: the continuous car with actuator, latency, tyres")
-    d.add_argument("--mu", type=_finite, default=1.0, help="road friction at the start (default 1.0, dry)")
-    d.add_argument("--mass-delta", type=_finite, default=0.0, help="extra mass at the start [kg] (default 0)")
-    d.add_argument("--speed", type=_finite, default=20.0, help="speed at the start [m/s] (10-35; default 20)")
-    d.add_argument("--actuator-lag", type=_finite, default=None, metavar="S",
+    d.add_argument("--mu", type=finite_number, default=1.0, help="road friction at the start (default 1.0, dry)")
+    d.add_argument("--mass-delta", type=finite_number, default=0.0, help="extra mass at the start [kg] (default 0)")
+    d.add_argument("--speed", type=finite_number, default=20.0, help="speed at the start [m/s] (10-35; default 20)")
+    d.add_argument("--actuator-lag", type=finite_number, default=None, metavar="S",
                    help="car: steering-actuator time constant [s] (the scenario's)")
-    d.add_argument("--sensor-delay", type=_nonneg_int, default=None, metavar="SAMPLES",
+    d.add_argument("--sensor-delay", type=nonneg_int, default=None, metavar="SAMPLES",
                    help="car: yaw-rate latency [samples] (the scenario's)")
     d.add_argument("--tyre", choices=("linear", "pacejka"), default=None, help="car: tyre model (the scenario's)")
     d.add_argument("--actuator", choices=ACTUATOR_SETTINGS, default="learned",
                    help="car: the tuner starts knowing nothing of the car's actuator lag and latency and learns them "
                    "over its windows (learned, default), is told them as measured on the bench (known), or "
                    "estimates them on each window and never pools (estimated)")
-    d.add_argument("--max-lateral-accel", type=_finite, default=0.4, metavar="F",
+    d.add_argument("--max-lateral-accel", type=finite_number, default=0.4, metavar="F",
                    help="plausible driving: the driver's request peaks near F·μg and never passes it (0: off; "
                    "default 0.4, so that windows stay within 0.5 μg)")
     d.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
@@ -73,7 +73,7 @@ def add_parsers(sub) -> None:
     r.add_argument("bag", help="bag directory (metadata.yaml + .mcap) or a .mcap file")
     r.add_argument("--model", help="model file to score instead of the one used online")
     r.add_argument("--out", help="output directory (default: BAG_replay next to the bag)")
-    r.add_argument("--hop", type=_positive_int, help="samples between windows (default: the online tuner's)")
+    r.add_argument("--hop", type=positive_int, help="samples between windows (default: the online tuner's)")
     r.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("play", help="publish a recorded bag on its topics again, as ros2 bag play does",
@@ -81,13 +81,13 @@ def add_parsers(sub) -> None:
                                    "included) in receive order, at --rate times the recorded pace, each topic with its "
                                    "QoS. Use it to feed a running tuner (ros2 run yaw_retuner tuner) from a recording.")
     p.add_argument("bag", help="bag directory (metadata.yaml + .mcap) or a .mcap file")
-    p.add_argument("--rate", type=_finite, default=1.0,
+    p.add_argument("--rate", type=finite_number, default=1.0,
                    help="times the recorded pace (default 1; 0: as fast as it can)")
     p.add_argument("--topics", nargs="+", metavar="TOPIC",
                    help="only these topics (e.g. /yaw_rate /steer /speed /controller/gains; default: every loop topic)")
-    p.add_argument("--wait-subscribers", type=_nonneg_int, default=0, metavar="N",
+    p.add_argument("--wait-subscribers", type=nonneg_int, default=0, metavar="N",
                    help="start once every played topic has N subscribers (default 0: at once)")
-    p.add_argument("--wait-timeout", type=_finite, default=30.0, metavar="S",
+    p.add_argument("--wait-timeout", type=finite_number, default=30.0, metavar="S",
                    help="how long to wait for them (default 30)")
     p.set_defaults(func=cmd_play)
 
@@ -245,8 +245,8 @@ def cmd_replay(args) -> int:
         raise CliError(f"{bag} does not exist")
     _check_hop(args.hop)
     if args.model:
-        from .cli_learning import _check_model
-        _check_model(args.model, ("e2", "e3"), "the replay of a closed-loop session")
+        from .cli_learning import check_model
+        check_model(args.model, ("e2", "e3"), "the replay of a closed-loop session")
     out = ensure_output_dir(args.out or str(bag.with_name(bag.name.removesuffix(".mcap") + "_replay")))
 
     def predictor(path):

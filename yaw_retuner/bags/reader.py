@@ -25,7 +25,7 @@ from .metadata import METADATA_FILE, load_metadata
 from .msgdefs import normalise_type
 from .topic import TopicData, schema_fields
 
-__all__ = ["Bag", "read_bag", "require_topics"]
+__all__ = ["Bag", "read_bag", "require_topics", "locate_bag"]
 
 
 @dataclass
@@ -57,7 +57,7 @@ def _files_from_metadata(bag_dir: Path, info: dict) -> list[Path]:
     return files
 
 
-def _locate(path: Path, problems: list[str]) -> tuple[Path, list[Path], dict | None]:
+def locate_bag(path: Path, problems: list[str]) -> tuple[Path, list[Path], dict | None]:
     """The bag directory, its .mcap files and the parsed metadata.yaml (None if unusable)."""
     if not path.exists():
         raise BagNotFound(f"bag {path} does not exist")
@@ -179,7 +179,7 @@ def _check_counts(bag: Bag, failures: dict[str, list[str]]) -> None:
 def read_bag(path: str | Path) -> Bag:
     """Read a bag directory (or one .mcap file); see `Bag.problems` for what was skipped."""
     problems: list[str] = []
-    bag_dir, files, metadata = _locate(Path(path), problems)
+    bag_dir, files, metadata = locate_bag(Path(path), problems)
     bag = Bag(path=bag_dir, problems=problems, metadata=metadata, files=files)
     raw: dict[str, tuple[list, list, list]] = {}
     failures: dict[str, list[str]] = {}

@@ -18,7 +18,7 @@ from rclpy.node import Node
 
 from ..bags.errors import BagError
 from ..bags.mcap_scan import scan_mcap
-from ..bags.reader import _locate
+from ..bags.reader import locate_bag
 from .common import QOS, TOPICS, deep
 from .recorder import message_class
 
@@ -31,7 +31,7 @@ def load_messages(path: str | Path, topics: Iterable[str] | None = None) -> tupl
                                                                                   dict[str, str], list[str]]:
     """(log_time_ns, topic, cdr bytes) in receive order, the type of each topic, and what was skipped."""
     problems: list[str] = []
-    _, files, _ = _locate(Path(path), problems)
+    _, files, _ = locate_bag(Path(path), problems)
     wanted = None if topics is None else {t if t.startswith("/") else TOPICS.get(t, t) for t in topics}
     out, types = [], {}
     for file in files:
