@@ -84,10 +84,33 @@ def test_low_mass_fraction_moves_that_share_of_the_scenarios_to_the_unloaded_car
         generator_for(E1Spec().to_dict(), low_mass_fraction=0.2)
 
 
-def test_dither_adds_a_prbs_to_the_steer():
+def _dither_of(d: dict, ts: float = 0.02) -> np.ndarray:
+    """The steer less the PI's output, recovered from the windows: Δd_k = Δu_k − kp Δe_k − kp Ts/(2 Ti) (e_k +
+    e_{k−1}) (the PI's trapezoid; its integrator's start cancels), summed from d_0 = 0."""
+    e = d["reference"] - d["y"]
+    kp, ti = d["kp_loop"][:, None], d["ti_loop"][:, None]
+    step = np.diff(d["u"], axis=1) - kp * np.diff(e, axis=1) - kp * ts / (2 * ti) * (e[:, 1:] + e[:, :-1])
+    return np.concatenate([np.zeros((len(e), 1)), np.cumsum(step, axis=1)], axis=1)
+
+
+def test_dither_adds_a_prbs_of_its_amplitude_to_the_steer():
+    """Recovered through the loop's own equation, the dither of each window takes exactly the two values ±a
+    (a PRBS), both about equally often, switching at random; without a dither nothing is added."""
+    a = math.radians(0.5)
     plain = generate_e2(20, seed=3)
-    dith = generate_e2(20, seed=3, spec=E2Spec(dither_amplitude_rad=math.radians(0.5)))
-    assert not np.allclose(plain["u"], dith["u"])
+    dith = generate_e2(20, seed=3, spec=E2Spec(dither_amplitude_rad=a))
+    limit = E2Spec().steer_limit_rad - 2 * a                       # windows where the PI saturates hold its output
+    free = [i for i in range(20) if np.max(np.abs(plain["u"][i])) < limit and np.max(np.abs(dith["u"][i])) < limit]
+    assert len(free) >= 15
+    assert np.max(np.abs(_dither_of(plain)[free])) < 1e-12
+    d = _dither_of(dith)[free]
+    for row in d:
+        levels = np.unique(np.round(row / a, 9))                   # d − d_0: {0, ±2} a, whichever d_0 was
+        assert len(levels) == 2 and abs(levels[1] - levels[0]) == pytest.approx(2.0, abs=1e-6), levels
+        x = np.where(np.isclose(row, row.max(), atol=1e-9 * a), 1.0, -1.0)   # the PRBS in ±1
+        assert abs(x.mean()) < 0.25                                # balanced
+        switches = np.count_nonzero(np.diff(x))
+        assert 0.25 * len(x) < switches < 0.75 * len(x)            # about one switch every two samples
 
 
 @pytest.mark.parametrize("kind", PROFILES)

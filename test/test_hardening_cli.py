@@ -189,10 +189,13 @@ def test_evaluate_with_nothing_to_evaluate_or_a_wrong_model_writes_nothing(tmp_p
 
 # -- 11: bad output accepted ------------------------------------------------------------------------------------
 def test_demo_events_are_validated_before_any_node_starts(tmp_path):
-    t0 = time.monotonic()
-    clean_error(run("demo", "--out", tmp_path / "d", "--event", "10 mu -1"), "mu must lie in")
-    clean_error(run("demo", "--out", tmp_path / "d", "--hop", 1), "--hop")
-    assert time.monotonic() - t0 < 60
+    """No node logs a line (every node logs its start), and nothing is written: the refusal comes first."""
+    for args, words in ((("--event", "10 mu -1"), "mu must lie in"), (("--hop", 1), "--hop")):
+        proc = run("demo", "--out", tmp_path / "d", *args)
+        clean_error(proc, words)
+        out = proc.stdout + proc.stderr
+        assert not any(f"[{node}]" in out for node in ("plant", "reference", "controller", "tuner", "recorder"))
+        assert not (tmp_path / "d").exists() or not any((tmp_path / "d").iterdir())
 
 
 def test_resume_refuses_a_checkpoint_of_another_architecture(tmp_path, ws):
