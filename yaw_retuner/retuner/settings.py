@@ -74,7 +74,9 @@ class TunerSettings:
                                          "rule's", 0.0, 1.0)
     oscillation_limit: float = setting(0.8, "refuse (on probation: revert) a window with more than this share of "
                                        "steer power above half the crossover (0: off)", 0.0, 1.0, off=0.0)
-    probation: bool = setting(True, "the first window under new gains may revert them to the last good ones",
+    probation: bool = setting(True, "windows under new gains judge them: a contradicting one's own gains replace "
+                              "them; an oscillation, or two inconsistent windows on a steady plant, revert them to "
+                              "the last good ones",
                               off=False)
     car_refine_steps: int = setting(2, "models of the real-car family: Levenberg-Marquardt steps of the car's "
                                     "output error from the network's plant estimate, gains of the refined car "
