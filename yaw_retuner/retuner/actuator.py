@@ -32,11 +32,9 @@ class ActuatorLearner:
         self.verdict: str | None = None                   # on told values: "agrees" or "disagrees"
         self.misfits = 0                                  # consecutive windows the learned actuator misfits
         self.warn = warn or (lambda text: None)           # one line, at WARN, for what the user must know
-        self.events: list[str] = []
         self.changes = 0                                  # counts changes of the pool (the node keeps it then)
 
     def _say(self, text: str) -> None:
-        self.events.append(text)
         self.warn(text)
 
     def state(self, settings: TunerSettings) -> str:
@@ -75,9 +73,7 @@ class ActuatorLearner:
         """One window the network estimated, at its speed: its profile joins the pool if some car of the family
         explains it (the best latency's fit within the consistency limit)."""
         profiles = self._profiles(u, y, speed, plant)
-        best = min(p.cost for p in profiles)
-        ratio = math.sqrt(best / profiles[0].samples) / self.noise_std
-        if settings.consistency_limit > 0 and ratio > settings.consistency_limit:
+        if not self._explained(profiles, settings):
             return
         self.pool.add(profiles)
         self.changes += 1
@@ -99,6 +95,12 @@ class ActuatorLearner:
         start = {k: plant.get(f"{k}_network", plant[k]) for k in ("mu", "mass_delta", "actuator_lag", "sensor_delay")}
         return lag_profiles(u, y, speed, (start["mu"], start["mass_delta"], start["actuator_lag"]),
                             float(start["sensor_delay"]), params=self.vehicle)
+
+    def _explained(self, profiles: list, settings: TunerSettings) -> bool:
+        """Some car of the family (the best latency's fit) explains the window within the consistency limit."""
+        best = min(profiles, key=lambda p: p.cost)
+        ratio = math.sqrt(best.cost / best.samples) / self.noise_std
+        return settings.consistency_limit <= 0 or ratio <= settings.consistency_limit
 
     @staticmethod
     def known(est: PooledEstimate, settings: TunerSettings) -> bool:
@@ -123,9 +125,7 @@ class ActuatorLearner:
         if not refused:
             self.misfits = 0
             return
-        best = min(self._profiles(u, y, speed, plant), key=lambda p: p.cost)
-        ratio = math.sqrt(best.cost / best.samples) / self.noise_std
-        explained = settings.consistency_limit <= 0 or ratio <= settings.consistency_limit
+        explained = self._explained(self._profiles(u, y, speed, plant), settings)
         self.misfits = self.misfits + 1 if explained else 0
         if self.misfits >= RELEARN_AFTER:
             old = self.learned

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.analysis import twin_loop_margin
-from ..core.car import SENSOR_DELAYS
+from ..core.car import GRAVITY, SENSOR_DELAYS
 from ..core.experiments import spec_from_dict
 from ..core.rule import DEFAULT_SPEC, tune
 from ..core.window import check_estimate
@@ -26,10 +26,8 @@ from ..identification.graybox import car_refine
 from ..identification.information import rule_with_gradient
 from .settings import TunerSettings
 
-__all__ = ["Judged", "Actuator", "family_for", "BareFamily", "TwinFamily", "CarFamily", "GRAVITY", "rule_targets",
-           "family_calibrations", "interval_reason"]
-
-GRAVITY = 9.81
+__all__ = ["Judged", "Actuator", "family_for", "BareFamily", "TwinFamily", "CarFamily", "rule_targets",
+           "family_calibrations", "interval_reason", "actuator_setting"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +50,13 @@ class Actuator:
     @classmethod
     def told(cls, settings: TunerSettings) -> "Actuator":
         return cls.of(settings.actuator_lag, settings.sensor_delay)
+
+
+def actuator_setting(experiment: str | None, actuator_lag: float, sensor_delay: int) -> str | None:
+    """A tuner's actuator setting, which names the interval calibration it uses: for a model of the real-car
+    family the mode of its told actuator ("known" when lag and latency are both told, >= 0; else "estimated");
+    None for a model of the twin, which has no actuator."""
+    return Actuator.of(actuator_lag, sensor_delay).mode if experiment == "e3" else None
 
 
 @dataclass(frozen=True)

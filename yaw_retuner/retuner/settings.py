@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, fields
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD
 from ..core.window import WindowChecks
 
-__all__ = ["Setting", "TunerSettings", "APPLY_MODES", "MIN_HOP", "actuator_setting", "SETTINGS_TABLE",
+__all__ = ["Setting", "TunerSettings", "APPLY_MODES", "MIN_HOP", "SETTINGS_TABLE",
            "LEGACY_STATUS_KEYS"]
 
 APPLY_MODES = ("live", "log_only")
@@ -126,15 +126,6 @@ class TunerSettings:
                             max_saturated_fraction=self.max_saturated_fraction,
                             max_speed_change=self.max_speed_change)
 
-    @classmethod
-    def with_checks(cls, checks: WindowChecks, **values) -> "TunerSettings":
-        """Settings whose window checks are `checks` (SI units), the rest from `values` or the defaults."""
-        return cls(gap_tolerance=checks.gap_tolerance, min_steer_rms_deg=math.degrees(checks.min_steer_rms_rad),
-                   min_steer_frequency_hz=checks.min_steer_frequency_hz,
-                   steer_limit_deg=math.degrees(checks.steer_limit_rad),
-                   max_saturated_fraction=checks.max_saturated_fraction, max_speed_change=checks.max_speed_change,
-                   **values)
-
     def status_values(self) -> dict[str, str]:
         """Every setting as the text /tuner/status carries (repr: a float reads back bit for bit)."""
         return {f.name: getattr(self, f.name) if isinstance(getattr(self, f.name), str) else repr(getattr(self, f.name))
@@ -205,12 +196,3 @@ def _validate(name: str, typ, value, s: Setting) -> None:
 
 
 SETTINGS_TABLE = TunerSettings.table()
-
-
-def actuator_setting(experiment: str | None, actuator_lag: float, sensor_delay: int) -> str | None:
-    """A tuner's actuator setting, which names the interval calibration it uses: for a model of the real-car
-    family "known" when the car's actuator lag and latency are both told (>= 0), else "estimated"; None for a
-    model of the twin, which has no actuator."""
-    if experiment != "e3":
-        return None
-    return "known" if actuator_lag >= 0 and sensor_delay >= 0 else "estimated"
