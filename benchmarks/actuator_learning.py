@@ -12,7 +12,8 @@ for a car of 0 / 0 and the reverse, the two extreme cars). Reported per tyre mod
   from then on the accepted share, kp and ki rms against R of the true car, the share within 80 ± 3°, and
   the coverage of the 95 % intervals of kp, Ti and μ;
 - told: the same figures with the truth told from the first window;
-- mistold: the window of the WARN line, and the accepted share and the share within spec after it.
+- mistold: the window of the WARN line, and the accepted share and the share within spec after it;
+- tyres: the share of cars whose tyre model the pooled evidence named rightly, and after how many windows.
 Targets: d exact and τ ± 2 ms from ≤ 8 windows in ≥ 95 % of cars;
 then ≥ 95 % accepted, kp and ki ≤ 1 % rms, 100 % within spec; coverage 93-97 %; mistold: WARN within 8
 windows, then ≥ 90 % accepted in spec.
@@ -101,8 +102,8 @@ def main() -> int:
     p = Predictor(model, experiment="e3", threads=1)
     cals, _ = calibrations_for(model, "", ("known", "estimated"))
     rng = np.random.default_rng(a.seed)
-    per = {t: {"found8": 0, "cars": 0, "known_after": [], "learned": [], "told": [], "mistold": []}
-           for t in ("linear", "pacejka")}
+    per = {t: {"found8": 0, "cars": 0, "known_after": [], "learned": [], "told": [], "mistold": [],
+               "tyres_named_after": [], "tyres_right": 0} for t in ("linear", "pacejka")}
     t0 = time.perf_counter()
     for car in range(a.cars):
         tyre = "pacejka" if car % 2 else "linear"
@@ -120,6 +121,11 @@ def main() -> int:
             and abs(learned.lag - lag) <= 0.002
         g["found8"] += int(ok8)
         g["known_after"].append(known_at)
+        # the tyre model: the window after which the pooled evidence named it, and whether rightly
+        named_at = next((i + 1 for i, r in enumerate(res) if (r.plant or {}).get("tyres_state", 0.0) > 0), None)
+        named = {1.0: "linear", 2.0: "pacejka"}.get(res[-1].plant.get("tyres_state") if res[-1].plant else None)
+        g["tyres_named_after"].append(named_at)
+        g["tyres_right"] += int(named == tyre)
         if known_at is not None:
             g["learned"].append(_score(res, w, known_at))
         told = WindowTuner(p, TunerSettings(apply_mode="log_only", actuator_lag=lag, sensor_delay=delay), cals)
@@ -137,12 +143,14 @@ def main() -> int:
                                  **({} if warn_at is None else _merge([_score(rs, w, warn_at)]))})
         print(f"car {car:2d} {tyre:7s} lag {1e3 * lag:4.0f} ms d {delay}: known after {known_at} windows, "
               f"learned {'%.1f' % (1e3 * learned.lag) if learned else '-'} ms / {learned.delay if learned else '-'}"
-              f" {'ok' if ok8 else 'MISSED'}", flush=True)
+              f" {'ok' if ok8 else 'MISSED'}; tyres {named or '-'} after {named_at} windows", flush=True)
     out = {"cars": a.cars, "windows_per_car": a.windows, "seed": a.seed, "seconds": time.perf_counter() - t0}
     for tyre, g in per.items():
         out[tyre] = {"cars": g["cars"], "found_within_8_share": g["found8"] / max(g["cars"], 1),
                      "known_after_windows": g["known_after"], "learned": _merge(g["learned"]),
-                     "told": _merge(g["told"]), "mistold": g["mistold"]}
+                     "told": _merge(g["told"]), "mistold": g["mistold"],
+                     "tyres_right_share": g["tyres_right"] / max(g["cars"], 1),
+                     "tyres_named_after_windows": g["tyres_named_after"]}
         print(tyre, json.dumps({k: v for k, v in out[tyre].items() if k != "known_after_windows"}, indent=1))
     if a.json:
         with open(a.json, "w") as f:

@@ -90,12 +90,15 @@ def test_the_tuner_learns_an_unmeasured_car_then_uses_it_as_told(predictor, cali
     assert tuner.learner.state(tuner.settings) == "learning" and tuner.actuator.mode == "estimated"
     res = _feed(tuner, w)
     learner = tuner.learner
-    assert learner.state(tuner.settings) == "learned" and len(said) == 1 and "learned the car's actuator" in said[0]
+    assert learner.state(tuner.settings) == "learned"
+    assert [s for s in said if "actuator" in s] == [said[0]] and "learned the car's actuator" in said[0]
     assert abs(learner.learned.lag - 0.02) < 0.002 and learner.learned.delay == 1
     assert tuner.actuator.lag == learner.learned.lag and tuner.actuator.mode == "known"
+    assert tuner.actuator.lag_std == pytest.approx(learner.learned.lag_halfwidth / 1.959964)
     last = res[-1]
-    assert last.reason is None and last.plant["actuator_state"] == 1.0
-    assert last.plant["actuator_lag"] == learner.learned.lag and last.plant["sensor_delay"] == 1.0
+    assert last.reason is None and last.plant["actuator_state"] == 1.0 and last.plant["sensor_delay"] == 1.0
+    # the window fits the lag too, with the learned one as its prior
+    assert abs(last.plant["actuator_lag"] - learner.learned.lag) < 3 * tuner.actuator.lag_std
     # off: never learns
     off = WindowTuner(predictor, TunerSettings(apply_mode="log_only", learn_actuator=False), calibrations)
     _feed(off, w)
@@ -115,10 +118,10 @@ def test_a_wrongly_told_actuator_is_named_once_at_warn_and_overruled_by_the_wind
     assert len(disagree) == 1 and f"actuator_lag {told[0]:g} s, sensor_delay {told[1]}" in said[disagree[0]]
     assert tuner.learner.state(tuner.settings) == "learned"
     assert abs(tuner.actuator.lag - truth[0]) < 0.002 and tuner.actuator.delay == truth[1]
-    took = tuner.learner.pool.windows
+    took = next(i + 1 for i, r in enumerate(res) if r.plant and r.plant.get("actuator_state") == 1.0)
     assert took <= 8
     after = res[took:]
-    assert sum(r.reason is None for r in after) >= 0.75 * len(after)
+    assert sum(r.reason is None for r in after) >= 0.75 * len(after), [r.reason for r in after]
     # trust_told keeps the told values after the same warning
     kept = WindowTuner(predictor, TunerSettings(apply_mode="log_only", actuator_lag=told[0], sensor_delay=told[1],
                                                 trust_told=True), calibrations)

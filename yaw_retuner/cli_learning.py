@@ -245,7 +245,9 @@ def _write_calibration(args, out_path, est: dict, truth: dict, scales: dict, kee
 def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_path) -> int:
     """`calibrate` for a model of the real-car family: each window judged by the tuner's own code
     (`retuner.judge_windows`: the network refined on the window, its scales from the refinement's covariance),
-    told each car's actuator lag and latency or not (`--actuator`)."""
+    told each car's actuator lag and latency or not (`--actuator`); with `known` also its tyre model where the
+    file has it (`pacejka`): the calibration of a tuner that knows its car's hardware."""
+    import numpy as np
     from .retuner import judge_windows
     need = ("speed", "actuator_lag", "sensor_delay") if args.actuator == "known" else ("speed",)
     missing = [k for k in need if k not in arrays]
@@ -256,8 +258,14 @@ def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_pat
     m = u.shape[0]
     col = {k: _real_array(arrays, k, args.windows, shape=(m,)) for k in ("kp", "ti", "mu", "mass_delta", *need)}
     known = args.actuator == "known"
+    pacejka = None
+    if known and "pacejka" in arrays:
+        pacejka = np.asarray(arrays["pacejka"])
+        if pacejka.shape != (m,) or pacejka.dtype.kind not in "biu" or not np.isin(pacejka, (0, 1)).all():
+            raise CliError(f"{args.windows}: pacejka must be (M,) booleans, got {pacejka.dtype} {pacejka.shape}")
+        pacejka = pacejka.astype(bool)
     r = judge_windows(predictor, u, y, col["speed"], col["actuator_lag"] if known else None,
-                      col["sensor_delay"].astype(int) if known else None)
+                      col["sensor_delay"].astype(int) if known else None, pacejka=pacejka)
     keep = r["kind"] == ""                                     # the windows the tuner would accept
     est = {"kp": r["kp"], "ti": r["ti"], "mu": r["mu"], "mass_delta": r["mass_delta"]}
     scales = {"kp": r["log_kp_std"], "ti": r["log_ti_std"], "mu": r["mu_std"], "mass_delta": r["mass_delta_std"]}

@@ -25,7 +25,8 @@ from .vehicle import NOMINAL, VehicleParams, continuous_matrices, twin_polynomia
 
 __all__ = ["SPEED_RANGE", "ACTUATOR_LAG_RANGE", "SENSOR_DELAYS", "TYRES", "MODELS", "PACEJKA_SHAPE", "GRAVITY",
            "MAX_SENSOR_DELAY", "Plants", "sampled_matrices", "TransferFunctions", "PhaseCurve", "transfer_functions",
-           "twin_transfer_functions", "Cars", "pacejka_forces", "pacejka_rates"]
+           "twin_transfer_functions", "Cars", "pacejka_forces", "pacejka_rates", "charpoly3",
+           "TyreConstants", "tyre_constants"]
 
 SPEED_RANGE = (10.0, 35.0)            # m/s
 ACTUATOR_LAG_RANGE = (0.0, 0.030)     # s
@@ -147,7 +148,7 @@ def sampled_matrices(plants: Plants, params: VehicleParams = NOMINAL) -> tuple[n
     return ad, bd
 
 
-def _charpoly3(a: np.ndarray) -> np.ndarray:
+def charpoly3(a: np.ndarray) -> np.ndarray:
     """det(zI − A) of (..., 3, 3) as coefficients (..., 4), descending powers of z."""
     tr = a[..., 0, 0] + a[..., 1, 1] + a[..., 2, 2]
     minors = (a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
@@ -253,17 +254,17 @@ def transfer_functions(plants: Plants, params: VehicleParams = NOMINAL) -> Trans
     ad, bd = sampled_matrices(plants, params)
     if plants.model == "paper":
         return twin_transfer_functions(ad[:, :2, :2], bd[:, :2], params.ts_s, plants.sensor_delay)
-    den = _charpoly3(ad)
+    den = charpoly3(ad)
     a_fb = ad.copy()
     a_fb[:, :, 1] -= bd                                           # A − B C
-    num = _charpoly3(a_fb) - den
+    num = charpoly3(a_fb) - den
     num[:, 0] = 0.0                                               # z³ terms cancel exactly
     return TransferFunctions(num, den, plants.sensor_delay.copy(), params.ts_s)
 
 
 # -- Pacejka tyres ---------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class _TyreConstants:
+class TyreConstants:
     """Per plant (M,): α → x = B α for both axles, and the rates' coefficients of sin(C_s atan x)."""
 
     bf: np.ndarray
@@ -276,13 +277,13 @@ class _TyreConstants:
     qr: np.ndarray
 
 
-def _tyre_constants(plants: Plants, params: VehicleParams) -> _TyreConstants:
+def tyre_constants(plants: Plants, params: VehicleParams) -> TyreConstants:
     m = params.mass_kg + plants.mass_delta
     wheelbase = params.lf_m + params.lr_m
     fzf = m * GRAVITY * params.lr_m / wheelbase
     fzr = m * GRAVITY * params.lf_m / wheelbase
     v = plants.speed
-    return _TyreConstants(bf=params.cf_n_per_rad / (PACEJKA_SHAPE * fzf),
+    return TyreConstants(bf=params.cf_n_per_rad / (PACEJKA_SHAPE * fzf),
                           br=params.cr_n_per_rad / (PACEJKA_SHAPE * fzr),
                           lf_v=params.lf_m / v, lr_v=params.lr_m / v,
                           pf=plants.mu * fzf / (m * v), pr=plants.mu * fzr / (m * v),
@@ -296,17 +297,17 @@ def pacejka_forces(alpha_f, alpha_r, plants: Plants, params: VehicleParams = NOM
     wheelbase = params.lf_m + params.lr_m
     fzf = m * GRAVITY * params.lr_m / wheelbase
     fzr = m * GRAVITY * params.lf_m / wheelbase
-    c = _tyre_constants(plants, params)
+    c = tyre_constants(plants, params)
     return (plants.mu * fzf * np.sin(PACEJKA_SHAPE * np.arctan(c.bf * alpha_f)),
             plants.mu * fzr * np.sin(PACEJKA_SHAPE * np.arctan(c.br * alpha_r)))
 
 
 def pacejka_rates(plants: Plants, beta, r, delta, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
     """(β̇, ṙ) of the Pacejka car in continuous time at side slip β, yaw rate r and road-wheel steer δ."""
-    return _pacejka_rates(_tyre_constants(plants, params), beta, r, delta)
+    return _pacejka_rates(tyre_constants(plants, params), beta, r, delta)
 
 
-def _pacejka_rates(c: _TyreConstants, beta, r, delta):
+def _pacejka_rates(c: TyreConstants, beta, r, delta):
     sf = np.sin(PACEJKA_SHAPE * np.arctan(c.bf * (delta - beta - c.lf_v * r)))
     sr = np.sin(PACEJKA_SHAPE * np.arctan(c.br * (c.lr_v * r - beta)))
     return c.pf * sf + c.pr * sr - r, c.qf * sf - c.qr * sr
@@ -321,7 +322,7 @@ class _RK4Group:
     """
 
     def __init__(self, plants: Plants, params: VehicleParams, substeps: int, split: bool) -> None:
-        self.tyres = _tyre_constants(plants, params)
+        self.tyres = tyre_constants(plants, params)
         m, h = len(plants), params.ts_s / substeps
         bounds = np.broadcast_to(np.arange(substeps + 1) * h, (m, substeps + 1))
         if split:

@@ -6,6 +6,7 @@ N(z)/D(z) of `discrete_matrices` (`twin_polynomials`: the structure is exactly t
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,10 +14,11 @@ from scipy.optimize import least_squares
 from scipy.signal import lfilter
 
 from ..core.vehicle import NOMINAL, VehicleParams, discrete_matrices, twin_polynomials
+from .pacejka import pacejka_residual
 
 __all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "output_errors", "graybox_fit",
            "CarGrayBoxFit", "CAR_THETA0", "CAR_BOUNDS", "CAR_STEPS", "car_residuals", "car_residual", "car_refine",
-           "car_graybox_fit"]
+           "CAR_TYRES", "pacejka_steps", "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
 _SCALE = np.array([0.1, 100.0])          # typical sizes of mu and mass_delta, for the optimiser
@@ -121,6 +123,10 @@ class CarGrayBoxFit:
     # car_refine: (3, 3) covariance of (μ, ΔM, τ), σ̂² (JᵀJ)⁻¹ with σ̂ the residual's rms (zero rows and
     # columns for a parameter held fixed)
     cov: np.ndarray | None = None
+    tyre: str = "linear"          # car_refine: the tyre model whose fit is kept
+    # car_refine with both tyre models fitted: the log-likelihood ratio of the Pacejka car's fit against the
+    # linear car's, (N/2) log(cost_linear / cost_pacejka) (σ unknown); > 0 favours Pacejka tyres
+    tyre_log_ratio: float | None = None
 
 
 _CAR_SCALE = np.array([0.1, 100.0, 0.01])
@@ -189,11 +195,19 @@ def _bounded_step(h: np.ndarray, g: np.ndarray, lam: float, x: np.ndarray, lo: n
     return np.zeros(n)
 
 
+def _lag_prior_row(theta: np.ndarray, prior) -> np.ndarray:
+    """The prior on τ as one more residual: (τ − τ̂)·σ/σ_τ, in the output's units (prior = (τ̂, σ_τ, σ))."""
+    if prior is None:
+        return np.zeros((len(theta), 0))
+    mean, std, noise = prior
+    return ((theta[:, 2] - mean) * (noise / std))[:, None]
+
+
 def car_lm(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0, lag: float | None = None,
-           iterations: int = 3, params: VehicleParams = NOMINAL):
+           iterations: int = 3, params: VehicleParams = NOMINAL, lag_prior=None):
     """`car_refine`'s Levenberg-Marquardt iterations: (Θ, residual r, Jacobian of r in the scaled free
     parameters, cost rᵀr, evaluations, the last accepted step's largest scaled move, the free indices, their
-    scales)."""
+    scales). `lag_prior` (τ̂, σ_τ, σ): τ free with a Gaussian prior, a last row of r (and of the Jacobian)."""
     if not (isinstance(iterations, int) and iterations >= 0):
         raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
     lo, hi = CAR_BOUNDS
@@ -202,6 +216,10 @@ def car_lm(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0
         if not (np.isfinite(lag) and lo[2] <= lag <= hi[2]):
             raise ValueError(f"lag must be in [{lo[2]:g}, {hi[2]:g}] s, got {lag!r}")
         theta[2] = lag
+    if lag is not None and lag_prior is not None:
+        raise ValueError("lag fixes τ and lag_prior frees it: give one")
+    if lag_prior is not None and not (np.isfinite(lag_prior).all() and lag_prior[1] > 0 and lag_prior[2] > 0):
+        raise ValueError(f"lag_prior must be (mean, std > 0, noise std > 0), got {lag_prior!r}")
     free = [0, 1] if lag is not None else [0, 1, 2]
     scale = _CAR_SCALE[free]
 
@@ -209,7 +227,7 @@ def car_lm(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0
         pts = np.repeat(th[None], len(free) + 1, axis=0)
         for k, j in enumerate(free):
             pts[k + 1, j] += CAR_STEPS[j]
-        res = car_residuals(u, y, speed, sensor_delay, pts, params)
+        res = np.hstack([car_residuals(u, y, speed, sensor_delay, pts, params), _lag_prior_row(pts, lag_prior)])
         jac = (res[1:] - res[0]).T / CAR_STEPS[free] * scale      # (N, free), scaled parameters
         return res[0], jac
 
@@ -229,23 +247,78 @@ def car_lm(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0
     return theta, r, jac, cost, evaluations, moved, free, scale
 
 
+def pacejka_steps(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta, jac: np.ndarray, free,
+                  scale: np.ndarray, iterations: int = 2, params: VehicleParams = NOMINAL,
+                  lag_prior=None) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Gauss-Newton steps of the Pacejka car's output error from Θ (the linear car's fit), with the linear car's
+    Jacobian `jac` (N, free) in the scaled free parameters: near the fit the tyres' nonlinearity moves the
+    residual, not its sensitivities, so one evaluation per step suffices and the fixed point is the Pacejka
+    car's (its gradient with the linear Jacobian vanishes where the residual is the noise). A step that raises
+    the residual is refused. `lag_prior` as `car_lm`'s. Returns (Θ, residual, cost, evaluations)."""
+    lower, upper = CAR_BOUNDS
+    theta = np.array(theta, dtype=float)
+    free = list(free)
+
+    def residual(th):
+        return np.concatenate([pacejka_residual(u, y, speed, sensor_delay, th, params),
+                               _lag_prior_row(th[None], lag_prior)[0]])
+
+    r = residual(theta)
+    cost, evaluations = float(r @ r), 1
+    h = jac.T @ jac
+    for _ in range(iterations):
+        step = _bounded_step(h, jac.T @ r, 0.0, theta[free], lower[free], upper[free]) * scale
+        if not np.any(step):
+            break
+        cand = theta.copy()
+        cand[free] = np.clip(theta[free] + step, lower[free], upper[free])
+        rc = residual(cand)
+        evaluations += 1
+        if float(rc @ rc) > cost:
+            break
+        theta, r, cost = cand, rc, float(rc @ rc)
+    return theta, r, cost, evaluations
+
+
+CAR_TYRES = ("linear", "pacejka", "either")
+
+
 def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0, lag: float | None = None,
-               iterations: int = 3, params: VehicleParams = NOMINAL) -> CarGrayBoxFit:
+               iterations: int = 3, params: VehicleParams = NOMINAL, tyres: str = "linear",
+               pacejka_iterations: int = 2, lag_prior=None) -> CarGrayBoxFit:
     """A few Levenberg-Marquardt steps of the extended gray-box's output error from a warm start Θ0 = (μ, ΔM,
     τ) (a network's plant estimate): what the tuner of the real-car family runs on each window. `lag` fixes τ
     (the car's measured actuator lag) and leaves (μ, ΔM); the latency d is given. Each step samples the car
     and its forward-difference neighbours in one call; a step that raises the residual is refused and the
-    damping raised. Bounds as `car_graybox_fit`'s."""
+    damping raised. Bounds as `car_graybox_fit`'s. `lag_prior` (τ̂, σ_τ, σ) instead of `lag`: τ fitted too, with
+    a Gaussian prior (a lag learned to ± σ_τ), whose uncertainty the covariance then carries.
+
+    `tyres` "pacejka": the linear car's fit is continued by `pacejka_iterations` steps of the Pacejka car's
+    (`pacejka_steps`, from the linear fit and with its Jacobian); "either": both, and the tyre model with the
+    smaller residual is kept. In a curve the Pacejka tyre's local stiffness is below its zero-slip one, which the linear
+    car's fit then takes for a lower μ; the Pacejka car's μ is the zero-slip one. At low lateral acceleration
+    the two fits agree."""
+    if tyres not in CAR_TYRES:
+        raise ValueError(f"tyres must be one of {', '.join(CAR_TYRES)}, got {tyres!r}")
     theta, r, jac, cost, evaluations, moved, free, scale = car_lm(u, y, speed, sensor_delay, theta0, lag,
-                                                                  iterations, params)
-    sigma2 = cost / len(r)
+                                                                  iterations, params, lag_prior)
+    tyre, log_ratio, n = "linear", None, len(y)
+    if tyres != "linear":
+        th_p, r_p, cost_p, used = pacejka_steps(u, y, speed, sensor_delay, theta, jac, free, scale,
+                                                pacejka_iterations, params, lag_prior)
+        evaluations += used
+        log_ratio = 0.5 * n * math.log(max(cost, 1e-300) / max(cost_p, 1e-300))
+        if tyres == "pacejka" or cost_p < cost:
+            theta, r, cost, tyre = th_p, r_p, cost_p, "pacejka"
+    sigma2 = float(r[:n] @ r[:n]) / n                  # the window's own residual (without the prior's row)
     cov = np.zeros((3, 3))
     h = jac.T @ jac
     cov[np.ix_(free, free)] = sigma2 * np.linalg.pinv(h) * np.outer(scale, scale)
     # converged: the last accepted step moved no parameter by more than 1e-3 of its typical size
     return CarGrayBoxFit(mu=float(theta[0]), mass_delta=float(theta[1]), actuator_lag=float(theta[2]),
                          sensor_delay=int(sensor_delay), rms_residual=float(np.sqrt(sigma2)),
-                         evaluations=evaluations, converged=moved < 1e-3, cov=cov)
+                         evaluations=evaluations, converged=moved < 1e-3, cov=cov, tyre=tyre,
+                         tyre_log_ratio=log_ratio)
 
 
 def car_graybox_fit(u: np.ndarray, y: np.ndarray, speed: float, delays=(0, 1, 2), theta0=CAR_THETA0,

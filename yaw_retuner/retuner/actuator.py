@@ -1,9 +1,11 @@
-"""The tuner learns its car's actuator: the lag τ and latency d pooled over its windows
+"""The tuner learns its car's hardware: the actuator lag τ and latency d pooled over its windows
 (identification.actuator), used as if told once they are known well enough, checked against told values,
-kept across restarts, and learned again when the hardware changes.
+kept across restarts, and learned again when the hardware changes; and the tyre model, from the accepted
+windows' log-likelihood ratios of the Pacejka car's fit against the linear car's.
 
 States: `learning` (the windows are judged with τ fitted per window and the network's d, the estimated path),
 `learned` (τ̂, d̂ used as if told), `told` (the told values, confirmed by the windows or not yet contradicted).
+The tyres: undecided (each window fits both and keeps the better), then `linear` or `pacejka`.
 """
 from __future__ import annotations
 
@@ -13,15 +15,46 @@ import os
 from pathlib import Path
 
 from ..core.datasets import atomic_write_text
-from ..identification.actuator import PooledActuator, PooledEstimate, lag_profiles
+from ..identification.actuator import Z95, PooledActuator, PooledEstimate, lag_profiles
 from .families import Actuator
 from .settings import TunerSettings
 
-__all__ = ["ActuatorLearner", "ActuatorStore", "STATES", "STATE_VERSION", "RELEARN_AFTER"]
+__all__ = ["ActuatorLearner", "ActuatorStore", "TyreEvidence", "STATES", "TYRE_STATES", "STATE_VERSION",
+           "RELEARN_AFTER"]
 
 STATES = ("learning", "learned", "told")
 STATE_VERSION = 1
 RELEARN_AFTER = 3      # consecutive windows the learned actuator cannot explain but a free one can
+TYRE_STATES = (None, "linear", "pacejka")
+
+
+class TyreEvidence:
+    """The car's tyre model from its accepted windows: their summed log-likelihood ratios of the Pacejka car's
+    fit against the linear car's (`CarGrayBoxFit.tyre_log_ratio`), equal prior odds."""
+
+    def __init__(self, log_ratio: float = 0.0, windows: int = 0) -> None:
+        if not (math.isfinite(log_ratio) and isinstance(windows, int) and not isinstance(windows, bool)
+                and windows >= 0):
+            raise ValueError("tyre evidence: the log ratio must be finite and the windows a count")
+        self.log_ratio, self.windows = float(log_ratio), windows
+
+    def add(self, log_ratio: float) -> None:
+        if math.isfinite(log_ratio):
+            self.log_ratio += float(log_ratio)
+            self.windows += 1
+
+    def probability(self) -> float:
+        """P(Pacejka tyres | the windows)."""
+        z = self.log_ratio
+        return 1.0 / (1.0 + math.exp(-z)) if z >= 0 else math.exp(z) / (1.0 + math.exp(z))
+
+    def decided(self, settings: TunerSettings) -> str | None:
+        if self.windows < settings.learn_min_windows:
+            return None
+        p = self.probability()
+        if p >= settings.learned_tyre_probability:
+            return "pacejka"
+        return "linear" if 1.0 - p >= settings.learned_tyre_probability else None
 
 
 class ActuatorLearner:
@@ -33,6 +66,7 @@ class ActuatorLearner:
         self.misfits = 0                                  # consecutive windows the learned actuator misfits
         self.warn = warn or (lambda text: None)           # one line, at WARN, for what the user must know
         self.changes = 0                                  # counts changes of the pool (the node keeps it then)
+        self.tyres = TyreEvidence()
 
     def _say(self, text: str) -> None:
         self.warn(text)
@@ -43,30 +77,50 @@ class ActuatorLearner:
             return "told"
         return "learned" if self.learned is not None else "learning"
 
+    def tyre_model(self, settings: TunerSettings) -> str | None:
+        """The tyre model the windows named, where the settings leave it to them."""
+        return self.tyres.decided(settings) if settings.tyres == "learn" else None
+
     def actuator(self, settings: TunerSettings) -> Actuator:
-        """The lag and latency the refinement uses now."""
-        if self.state(settings) == "learned":
-            return Actuator(self.learned.lag, self.learned.delay)
-        return Actuator.told(settings)          # told, or while learning the told part only (if any)
+        """The lag, latency and tyre model the refinement uses now."""
+        tyres = self.tyre_model(settings)
+        if self.state(settings) == "learned":          # the lag with its uncertainty (95 % half-width / 1.96)
+            return Actuator(self.learned.lag, self.learned.delay, tyres, max(self.learned.lag_halfwidth / Z95, 1e-5))
+        told = Actuator.told(settings)          # told, or while learning the told part only (if any)
+        return Actuator(told.lag, told.delay, tyres)
 
     def learn_from(self, u, y, speed: float | None, plant: dict | None, settings: TunerSettings,
                    kind: str | None) -> None:
         """A judged window (`kind` of its refusal, None if accepted): its evidence on the actuator where it is
-        worth its cost, or, once learned, a check of the learned actuator; the state into `plant`."""
-        if not settings.learn_actuator or not plant or "actuator_lag" not in plant or speed is None:
+        worth its cost, or, once learned, a check of the learned actuator; an accepted window's evidence on the
+        tyres; the state into `plant`."""
+        if not plant or "actuator_lag" not in plant or speed is None:
             return
+        if kind is None and "tyre_log_ratio" in plant and settings.tyres == "learn" and \
+                self.tyres.decided(settings) is None:
+            self.tyres.add(plant["tyre_log_ratio"])
+            self.changes += 1
+            tyres = self.tyres.decided(settings)
+            if tyres is not None:
+                self._say(f"learned the car's tyres from {self.tyres.windows} windows: {tyres} (p "
+                          f"{max(self.tyres.probability(), 1 - self.tyres.probability()):.3f})")
+        if not settings.learn_actuator:
+            plant.update(self.status(settings))
+            return
+        if self.state(settings) == "learned":
+            self.check(u, y, speed, plant, settings, refused=kind == "consistency")
         if self.wants(settings):
             self.observe(u, y, speed, plant, settings)
-        elif self.state(settings) == "learned":
-            self.check(u, y, speed, plant, settings, refused=kind == "consistency")
         plant.update(self.status(settings))
 
     def wants(self, settings: TunerSettings) -> bool:
-        """Whether the next window's evidence is worth its cost: while learning, and while told values are not
-        yet confirmed."""
+        """Whether the next window's evidence is worth its cost: while learning, once learned until the lag's
+        interval has settled (`learned_lag_settle`), and while told values are not yet confirmed."""
         if not settings.learn_actuator:
             return False
         state = self.state(settings)
+        if state == "learned":
+            return self.learned.lag_halfwidth > settings.learned_lag_settle
         return state == "learning" or (state == "told" and self.verdict is None)
 
     def observe(self, u, y, speed: float, plant: dict, settings: TunerSettings) -> None:
@@ -82,7 +136,8 @@ class ActuatorLearner:
             return
         if settings.actuator_lag >= 0 and settings.sensor_delay >= 0 and self.verdict is None:
             self._check_told(est, settings)
-        if self.state(settings) == "learning" or (self.verdict == "disagrees" and not settings.trust_told):
+        if self.state(settings) in ("learning", "learned") or \
+                (self.verdict == "disagrees" and not settings.trust_told):
             if self.learned is None:
                 self._say(f"learned the car's actuator from {est.windows} windows: lag {_ms(est.lag)} +- "
                           f"{_ms(est.lag_halfwidth)} ms, latency {est.delay} samples "
@@ -143,16 +198,25 @@ class ActuatorLearner:
         return {"actuator_state": float(STATES.index(self.state(settings))), "actuator_windows": float(est.windows),
                 "actuator_lag_pooled": est.lag, "actuator_lag_halfwidth": est.lag_halfwidth,
                 "sensor_delay_pooled": float(est.delay),
-                "sensor_delay_probability": float(est.delay_probability[est.delay])}
+                "sensor_delay_probability": float(est.delay_probability[est.delay]),
+                "tyres_state": float(TYRE_STATES.index(self.tyres.decided(settings))),
+                "tyres_windows": float(self.tyres.windows), "tyres_pacejka_probability": self.tyres.probability()}
 
     def to_dict(self) -> dict:
-        return {"version": STATE_VERSION, "pool": self.pool.to_dict(), "learned": self.learned is not None}
+        return {"version": STATE_VERSION, "pool": self.pool.to_dict(), "learned": self.learned is not None,
+                "tyres": {"log_ratio": self.tyres.log_ratio, "windows": self.tyres.windows}}
 
     def restore(self, d: dict, settings: TunerSettings) -> None:
         """A state from `to_dict` (ValueError if it is not one)."""
         if not isinstance(d, dict) or d.get("version") != STATE_VERSION:
             raise ValueError(f"not an actuator state of version {STATE_VERSION}")
-        self.pool = PooledActuator.from_dict(d["pool"])
+        pool = PooledActuator.from_dict(d["pool"])
+        kept = d.get("tyres", {"log_ratio": 0.0, "windows": 0})     # a state kept before the tyres were learned
+        try:
+            tyres = TyreEvidence(float(kept["log_ratio"]), kept["windows"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"not an actuator state: tyres {kept!r} ({e})") from None
+        self.pool, self.tyres = pool, tyres
         self.pool.noise_std = self.noise_std
         est = self.pool.estimate()
         self.learned = est if d.get("learned") and self.known(est, settings) else None

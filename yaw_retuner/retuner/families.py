@@ -32,20 +32,23 @@ __all__ = ["Judged", "Actuator", "family_for", "BareFamily", "TwinFamily", "CarF
 
 @dataclass(frozen=True)
 class Actuator:
-    """The actuator lag [s] and latency [samples] a car family's refinement uses: None where estimated on the
-    window (lag fitted with μ and ΔM, latency the network's). `mode` names the interval calibration."""
+    """What a car family's refinement takes as known of the car's hardware: the actuator lag [s] and latency
+    [samples], None where estimated on the window (lag fitted with μ and ΔM, latency the network's), and the
+    tyre model ("linear" or "pacejka"; None: the settings' `tyres`). `mode` names the interval calibration."""
 
     lag: float | None = None
     delay: int | None = None
+    tyres: str | None = None
+    lag_std: float | None = None     # a learned lag's standard deviation [s]: the refinement takes it as a prior
 
     @property
     def mode(self) -> str:
         return "known" if self.lag is not None and self.delay is not None else "estimated"
 
     @classmethod
-    def of(cls, lag: float, delay: int) -> "Actuator":
+    def of(cls, lag: float, delay: int, tyres: str | None = None) -> "Actuator":
         """From told values, a negative one unknown."""
-        return cls(None if lag < 0 else float(lag), None if delay < 0 else int(delay))
+        return cls(None if lag < 0 else float(lag), None if delay < 0 else int(delay), tyres)
 
     @classmethod
     def told(cls, settings: TunerSettings) -> "Actuator":
@@ -200,22 +203,29 @@ class CarFamily(BareFamily):
         residual is the family's consistency check. The gains' and the plant's intervals come from the
         refinement's covariance and a calibration made for the same actuator setting."""
         spec = self.spec
+        sigma = settings.noise_std or float(spec.noise_std)
         delay = actuator.delay
         if delay is None:
             delay = int(np.clip(round(plant["sensor_delay"]), 0, max(SENSOR_DELAYS)))
-        f = car_refine(u, y, speed, delay, (plant["mu"], plant["mass_delta"], plant["actuator_lag"]),
-                       lag=actuator.lag, iterations=settings.car_refine_steps, params=spec.vehicle)
+        lag, start, prior = actuator.lag, plant["actuator_lag"], None
+        if lag is not None and actuator.lag_std:           # a learned lag: fitted with it as the prior
+            lag, start, prior = None, lag, (lag, actuator.lag_std, sigma)
+        f = car_refine(u, y, speed, delay, (plant["mu"], plant["mass_delta"], start), lag=lag,
+                       iterations=settings.car_refine_steps, params=spec.vehicle, lag_prior=prior,
+                       tyres=actuator.tyres or ("either" if settings.tyres == "learn" else settings.tyres))
         g_kp, g_ti, feasible, grad = rule_with_gradient(f.mu, f.mass_delta, speed, f.actuator_lag, delay,
                                                         spec.vehicle, spec.rule)
-        sigma = settings.noise_std or float(spec.noise_std)
         # the refined estimate's deviations: Θ's covariance through the rule's gradient (log Ti = log kp − log ki)
         g = np.vstack([grad[0, 0], grad[0, 0] - grad[0, 1]])
         s_kp, s_ti = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, f.cov, g), 0.0))
         network = {f"{k}_network": plant[k] for k in ("mu", "mass_delta", "actuator_lag", "sensor_delay")}
         plant = {**plant, **network, "mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
-                 "sensor_delay": float(delay), "residual_ratio": f.rms_residual / sigma, "kp_network": kp,
+                 "sensor_delay": float(delay), "pacejka": float(f.tyre == "pacejka"),
+                 "residual_ratio": f.rms_residual / sigma, "kp_network": kp,
                  "ti_network": ti, "log_kp_std": float(s_kp), "log_ti_std": float(s_ti),
                  "mu_std": math.sqrt(max(f.cov[0, 0], 0.0)), "mass_delta_std": math.sqrt(max(f.cov[1, 1], 0.0))}
+        if f.tyre_log_ratio is not None:
+            plant["tyre_log_ratio"] = f.tyre_log_ratio
         ratio = plant["residual_ratio"]
         if settings.consistency_limit > 0 and ratio > settings.consistency_limit:
             return Judged(kp, ti, plant, "consistency", (

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, fields
 
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD
 from ..core.window import WindowChecks
+from ..identification.graybox import CAR_TYRES
 
 __all__ = ["Setting", "TunerSettings", "APPLY_MODES", "MIN_HOP", "SETTINGS_TABLE",
            "LEGACY_STATUS_KEYS"]
@@ -81,6 +82,11 @@ class TunerSettings:
     car_refine_steps: int = setting(2, "models of the real-car family: Levenberg-Marquardt steps of the car's "
                                     "output error from the network's plant estimate, gains of the refined car "
                                     "(0: the network's gains)", 0, 10, "steps", off=0)
+    tyres: str = setting("learn", "models of the real-car family: the tyre model the refinement fits: linear, "
+                         "pacejka, either (both, the smaller residual kept), or learn (either, until the accepted "
+                         "windows' pooled evidence names the car's)", choices=CAR_TYRES + ("learn",), off="linear")
+    learned_tyre_probability: float = setting(0.99, "the car's tyre model is known once the pooled evidence gives "
+                                              "it at least this probability", 0.5, 1.0)
     actuator_lag: float = setting(-1.0, "models of the real-car family: the car's steering-actuator lag as told "
                                   "(-1: not told)", 0.0, 0.1, "s", unknown=-1.0)
     sensor_delay: int = setting(-1, "models of the real-car family: the car's yaw-rate latency as told (-1: not "
@@ -90,6 +96,9 @@ class TunerSettings:
                                    off=False)
     learned_lag_halfwidth: float = setting(0.002, "the pooled lag is known once its 95 % interval is narrower than "
                                            "+- this", 0.0001, 0.05, "s")
+    learned_lag_settle: float = setting(0.0005, "once known, the pool goes on taking windows until the lag's 95 % "
+                                        "interval is narrower than +- this (0: it stops when known)", 0.0, 0.05,
+                                        "s", off=0.0)
     learned_delay_probability: float = setting(0.99, "and the most probable latency has at least this "
                                                "probability", 0.5, 1.0)
     learn_min_windows: int = setting(3, "and at least this many windows were pooled", 1, 1000, "windows")

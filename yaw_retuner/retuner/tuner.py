@@ -232,16 +232,18 @@ class WindowTuner:
         return WindowResult(start, end, kp, ti, None, apply, self._apply_at(end), why, v.network_s, v.plant)
 
 
-PLANT_KEYS = ("mu", "mass_delta", "log_kp_std", "log_ti_std", "mu_std", "mass_delta_std", "residual_ratio",
+PLANT_KEYS = ("mu", "mass_delta", "log_kp_std", "log_ti_std", "mu_std", "mass_delta_std", "residual_ratio", "pacejka",
               "kp_low", "kp_high", "ti_low", "ti_high", "mu_low", "mu_high", "mass_delta_low", "mass_delta_high",
               "kp_halfwidth", "ti_halfwidth")
 
 
 def judge_windows(predictor, u: np.ndarray, y: np.ndarray, speed: np.ndarray, actuator_lag=None, sensor_delay=None,
-                  car_refine_steps: int = TunerSettings.car_refine_steps, intervals=None) -> dict[str, np.ndarray]:
+                  car_refine_steps: int = TunerSettings.car_refine_steps, intervals=None,
+                  pacejka=None) -> dict[str, np.ndarray]:
     """The tuner's gains for windows (M, N) of a model of the real-car family, each judged alone by `judge`
     with the signal checks off (every window is estimated; the trust checks stay on), at each window's speed
-    (M,); `actuator_lag`, `sensor_delay` (M,) tell it each car's actuator (None: estimated); `intervals` an
+    (M,); `actuator_lag`, `sensor_delay` (M,) tell it each car's actuator (None: estimated), `pacejka` (M,)
+    bool its tyre model (None: the settings' choice, each window fitting both); `intervals` an
     IntervalCalibration. Returns kp, ti (NaN where refused), kind (str, '' where accepted), the seconds per
     window (network included) and the plant estimate's PLANT_KEYS (NaN where not computed)."""
     m, n = np.shape(u)
@@ -254,7 +256,8 @@ def judge_windows(predictor, u: np.ndarray, y: np.ndarray, speed: np.ndarray, ac
            "seconds": np.zeros(m), **{k: np.full(m, np.nan) for k in PLANT_KEYS}}
     for i in range(m):
         actuator = Actuator.of(-1.0 if actuator_lag is None else actuator_lag[i],
-                               -1 if sensor_delay is None else sensor_delay[i])
+                               -1 if sensor_delay is None else sensor_delay[i],
+                               None if pacejka is None else ("pacejka" if pacejka[i] else "linear"))
         t0 = time.perf_counter()
         v = tuner.judge(stamps, u[i], y[i], np.full(n, float(speed[i])), actuator)
         out["seconds"][i] = time.perf_counter() - t0

@@ -1,0 +1,139 @@
+"""The output error of the Pacejka car, cheap enough for every window: the linear car's response plus the
+response to the tyres' departure from their zero-slip line, evaluated along the trajectory (a fixed-point
+iteration on the tyre forces).
+
+The Pacejka car is the linear car with each axle's force μ F_z sin(C_s atan(B α)) in place of μ C_0 α. Write
+the difference, normalised by μ F_z, as w(α) = sin(C_s atan(B α)) − C_s B α: then
+
+    ẋ = A x + b δ + G w(α(x, δ)),    x = [β, r],
+
+with G the force inputs of the rates (`car.tyre_constants`). Between two samples w is taken linear in time
+(first-order hold, exact for the linear part), so over one sample
+
+    x_{k+1} = A_d x_k + b_d u_k + Γ₀ w_k⁺ + Γ₁ (w_{k+1}⁻ − w_k⁺),
+
+where w_k⁺ is w at the start of sample k and w_{k+1}⁻ at its end (they differ for τ = 0, where δ jumps with u).
+Pass 1 evaluates w along the linear car's trajectory (first order in the tyres' nonlinearity); each further
+pass along the trajectory the previous one gave. Within plausible driving (peak lateral acceleration ≤ 0.5 μg)
+two passes leave less than 0.05 noise σ against the RK4 simulator (tested).
+
+The window's initial state is projected out as the linear car's is (`graybox.car_residuals`): the free
+responses of the state, read through the latency, and the d readings from before the window.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.signal import lfilter
+
+from ..core.car import PACEJKA_SHAPE, Plants, charpoly3, tyre_constants, sampled_matrices
+from ..core.vehicle import NOMINAL, VehicleParams, continuous_matrices
+
+__all__ = ["PACEJKA_PASSES", "pacejka_residual", "hold_inputs"]
+
+PACEJKA_PASSES = 2
+
+
+def _rank_one_numerators(ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
+    """(3, 4): the numerators of the transfer functions from the input bd to each state, over det(zI − A)."""
+    den = charpoly3(ad)
+    nums = np.empty((3, 4))
+    for j in range(3):
+        a_fb = ad.copy()
+        a_fb[:, j] -= bd                          # A − b e_jᵀ: e_jᵀ adj(zI − A) b = det(zI − A + b e_jᵀ) − det
+        nums[j] = charpoly3(a_fb) - den
+    nums[:, 0] = 0.0
+    return nums
+
+
+def _state_responses(ad: np.ndarray, bd: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The forced state trajectory (3, N+1) from x₀ = 0 and the free ones (3 states, 3 initial directions,
+    N+1), x_k = A^k e_i, for k = 0 … N."""
+    n = len(u)
+    den = charpoly3(ad)
+    ext = np.append(u, 0.0)
+    forced = np.stack([lfilter(num, den, ext) for num in _rank_one_numerators(ad, bd)])
+    impulse = np.zeros(n + 2)
+    impulse[0] = 1.0
+    free = np.empty((3, 3, n + 1))
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = 1.0
+        # e_jᵀ (zI − A)⁻¹ e_i has the impulse response e_jᵀ A^(k−1) e_i (k ≥ 1): x_k = A^k e_i is its sample k+1
+        for j, num in enumerate(_rank_one_numerators(ad, e)):
+            free[j, i] = lfilter(num, den, impulse)[1:]
+    return forced, free
+
+
+def hold_inputs(ac: np.ndarray, phi: np.ndarray, g: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """Γ₀ = ∫₀ᵀ e^{Aσ} dσ G and Γ₁ = ∫₀ᵀ e^{A(T−s)} (s/T) ds G (first-order hold), from Φ = e^{AT}:
+    Ψ = ∫₀ᵀ e^{Aσ} dσ = A⁻¹ (Φ − I) and ∫₀ᵀ σ e^{Aσ} dσ = A⁻¹ (T Φ − Ψ), so Γ₁ = (Ψ − A⁻¹ (Φ − Ψ/T)) G."""
+    inv = np.linalg.inv(ac)                    # the car's A is regular (a finite steady-state yaw gain)
+    psi = inv @ (phi - np.eye(2))
+    return psi @ g, (psi - inv @ (phi - psi / ts)) @ g
+
+
+def _tyre_gap(alpha: np.ndarray, b: float) -> np.ndarray:
+    """w(α) = sin(C_s atan(B α)) − C_s B α."""
+    x = b * alpha
+    return np.sin(PACEJKA_SHAPE * np.arctan(x)) - PACEJKA_SHAPE * x
+
+
+def _second_order_response(a2: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """x_{k+1} = A x_k + v_k from x₀ = 0 for a 2×2 A and inputs v (2, N): the states (2, N+1)."""
+    tr, det = a2[0, 0] + a2[1, 1], a2[0, 0] * a2[1, 1] - a2[0, 1] * a2[1, 0]
+    den = np.array([1.0, -tr, det])
+    # (zI − A)⁻¹ = adj / det(zI − A), adj = [[z − a11, a01], [a10, z − a00]]
+    v = np.pad(v, ((0, 0), (0, 1)))                          # x_N needs v up to v_{N−1} only
+    x0 = lfilter([0.0, 1.0, -a2[1, 1]], den, v[0]) + lfilter([0.0, 0.0, a2[0, 1]], den, v[1])
+    x1 = lfilter([0.0, 0.0, a2[1, 0]], den, v[0]) + lfilter([0.0, 1.0, -a2[0, 0]], den, v[1])
+    return np.stack([x0, x1])
+
+
+def pacejka_residual(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta,
+                     params: VehicleParams = NOMINAL, passes: int = PACEJKA_PASSES) -> np.ndarray:
+    """y minus the Pacejka car's response to u at Θ = (μ, ΔM, τ), at the known speed and latency d, with the
+    window's initial state projected out (N,)."""
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    mu, mass_delta, lag = (float(v) for v in theta)
+    d, n, ts = int(sensor_delay), len(y), params.ts_s
+    plant = Plants.make(mu, mass_delta, speed, lag, d, "pacejka")
+    ad, bd = (a[0] for a in sampled_matrices(plant, params))
+    forced, free = _state_responses(ad, bd, u)
+    c = tyre_constants(plant, params)
+    g = np.array([[c.pf[0], c.pr[0]], [c.qf[0], -c.qr[0]]])
+    ac, _ = continuous_matrices(mu, mass_delta, params, speed=speed)
+    gamma0, gamma1 = hold_inputs(ac[0] if ac.ndim == 3 else ac, ad[:2, :2], g, ts)
+
+    def seen(r_states: np.ndarray) -> np.ndarray:         # r(t_{k−d}) for k = 0 … N−1, zero before the window
+        return np.concatenate([np.zeros(d), r_states[: n - d]]) if d else r_states[:n]
+
+    columns = [seen(free[1, i]) for i in range(3)]
+    for j in range(d):                                     # the d readings taken before the window
+        e = np.zeros(n)
+        e[j] = 1.0
+        columns.append(e)
+    basis = np.stack(columns, axis=1)                      # (N, 3 + d)
+    target = y - seen(forced[1])
+    delta_x = np.zeros((2, n + 1))
+    if lag > 0:
+        start = end = None                                 # δ is a state, continuous in time
+    else:
+        start = end = u                                    # δ = u_k over the whole sample k
+    for done in range(passes + 1):
+        r = target - seen(delta_x[1])
+        coef, *_ = np.linalg.lstsq(basis, r, rcond=None)
+        if done == passes:
+            return r - basis @ coef
+        x = forced + np.einsum("jik,i->jk", free, coef[:3])
+        beta, yaw = x[0] + delta_x[0], x[1] + delta_x[1]
+        delta = x[2]
+        ds, de = (delta[:-1], delta[1:]) if start is None else (start, end)
+        wf_s = _tyre_gap(ds - beta[:-1] - c.lf_v[0] * yaw[:-1], c.bf[0])
+        wr_s = _tyre_gap(c.lr_v[0] * yaw[:-1] - beta[:-1], c.br[0])
+        wf_e = _tyre_gap(de - beta[1:] - c.lf_v[0] * yaw[1:], c.bf[0])
+        wr_e = _tyre_gap(c.lr_v[0] * yaw[1:] - beta[1:], c.br[0])
+        ws, we = np.stack([wf_s, wr_s]), np.stack([wf_e, wr_e])
+        v = (gamma0 - gamma1) @ ws + gamma1 @ we
+        delta_x = _second_order_response(ad[:2, :2], v)
+    raise AssertionError("unreachable")
