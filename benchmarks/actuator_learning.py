@@ -123,7 +123,7 @@ def main() -> int:
         g["known_after"].append(known_at)
         # the tyre model: the window after which the pooled evidence named it, and whether rightly
         named_at = next((i + 1 for i, r in enumerate(res) if (r.plant or {}).get("tyres_state", 0.0) > 0), None)
-        named = {1.0: "linear", 2.0: "pacejka"}.get(res[-1].plant.get("tyres_state") if res[-1].plant else None)
+        named = tuner.learner.tyres.decided(tuner.settings)
         g["tyres_named_after"].append(named_at)
         g["tyres_right"] += int(named == tyre)
         if known_at is not None:

@@ -1,6 +1,7 @@
 """The tuner learns its car's actuator: the windows' evidence on the lag τ and latency d pooled (profile
 likelihood, μ and ΔM free per window), checked against the information bound and the truth, kept across a
-restart, a wrongly told actuator named at WARN and overruled, and a changed one learned again."""
+restart, a wrongly told actuator named at WARN and overruled, and a changed one learned again; and its tyre
+model from the windows' log-likelihood ratios."""
 import json
 import math
 
@@ -14,7 +15,7 @@ from yaw_retuner.identification.intervals import calibrations_for
 from yaw_retuner.learning.predictor import Predictor
 from yaw_retuner.resources import shipped_model
 from yaw_retuner.retuner import TunerSettings, WindowTuner
-from yaw_retuner.retuner.actuator import RELEARN_AFTER, ActuatorStore
+from yaw_retuner.retuner.actuator import RELEARN_AFTER, ActuatorStore, TyreEvidence
 
 MODEL = str(shipped_model("e3_wavenet.pt"))
 TS_NS = 20_000_000
@@ -128,6 +129,61 @@ def test_a_wrongly_told_actuator_is_named_once_at_warn_and_overruled_by_the_wind
     _feed(kept, {k: v[:8] for k, v in w.items()})
     assert kept.learner.verdict == "disagrees" and kept.learner.state(kept.settings) == "told"
     assert (kept.actuator.lag, kept.actuator.delay) == told
+
+
+def test_tyre_evidence_is_a_log_likelihood_ratio_with_equal_priors():
+    s = TunerSettings()
+    e = TyreEvidence()
+    assert e.probability() == 0.5 and e.decided(s) is None
+    for r in (3.0, 1.0, 0.9):
+        e.add(r)
+    assert e.probability() == pytest.approx(1 / (1 + math.exp(-4.9)))      # 0.9926
+    assert e.decided(s) == "pacejka" and e.decided(TunerSettings(learned_tyre_probability=0.999)) is None
+    e.add(math.nan)                                                        # no evidence, not counted
+    assert e.windows == 3
+    lin = TyreEvidence(-800.0, 2)                                          # overwhelming, too few windows
+    assert lin.probability() == 0.0 and lin.decided(s) is None
+    lin.add(-1.0)
+    assert lin.decided(s) == "linear"
+    for bad in ((math.inf, 1), (0.0, -1), (0.0, 1.5), (0.0, True)):
+        with pytest.raises(ValueError, match="tyre evidence"):
+            TyreEvidence(*bad)
+
+
+@pytest.mark.parametrize("pacejka", [1.0, 0.0])
+def test_the_tuner_names_its_cars_tyres_once_it_knows_the_actuator_and_keeps_them(predictor, calibrations,
+                                                                                 pacejka):
+    w = _car(14, 61 + int(pacejka), 0.02, 1, pacejka)
+    tuner = WindowTuner(predictor, TunerSettings(apply_mode="log_only"), calibrations)
+    said = []
+    tuner.learner.warn = said.append
+    res = _feed(tuner, w)
+    learner, tyre = tuner.learner, "pacejka" if pacejka else "linear"
+    assert learner.tyres.decided(tuner.settings) == tyre and tuner.actuator.tyres == tyre
+    assert [t for t in said if "tyres" in t] == [next(t for t in said if "tyres" in t)]
+    assert f"learned the car's tyres from {learner.tyres.windows} windows: {tyre}" in " ".join(said)
+    # no evidence before the actuator was known: the windows judged with the lag fitted per window
+    known_at = next(i for i, r in enumerate(res) if r.plant and r.plant.get("actuator_state") == 1.0)
+    assert all(r.plant["tyres_windows"] == 0 for r in res[:known_at + 1] if r.plant and "tyres_windows" in r.plant)
+    named = next(i for i, r in enumerate(res) if r.plant and r.plant.get("tyres_state", 0) > 0)
+    assert res[named].plant["tyres_state"] == (2.0 if pacejka else 1.0)
+    later = [r for r in res[named + 1:] if r.plant and "pacejka" in r.plant]
+    assert later and all(r.plant["pacejka"] == pacejka for r in later) and \
+        all("tyre_log_ratio" not in r.plant for r in later if not pacejka)       # a linear car: one fit only
+    # kept with the actuator's state, and a state kept before the tyres were learned reads as no evidence
+    again = WindowTuner(predictor, TunerSettings(apply_mode="log_only"), calibrations)
+    again.learner.restore(json.loads(json.dumps(learner.to_dict())), again.settings)
+    assert again.actuator.tyres == tyre and again.learner.tyres.windows == learner.tyres.windows
+    old = {k: v for k, v in learner.to_dict().items() if k != "tyres"}
+    with pytest.raises(ValueError, match="tyres"):
+        again.learner.restore({**old, "tyres": {"log_ratio": "x", "windows": 1}}, again.settings)
+    assert again.learner.tyres.windows == learner.tyres.windows      # a refused state changes nothing
+    again.learner.restore(old, again.settings)
+    assert again.learner.tyres.windows == 0 and again.actuator.tyres is None
+    # a fixed choice is not learned
+    fixed = WindowTuner(predictor, TunerSettings(apply_mode="log_only", tyres="either"), calibrations)
+    _feed(fixed, {k: v[:8] for k, v in w.items()})
+    assert fixed.learner.tyres.windows == 0 and fixed.actuator.tyres is None
 
 
 def test_a_told_actuator_the_windows_confirm_is_kept_and_no_longer_checked(predictor, calibrations):

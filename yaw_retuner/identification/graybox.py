@@ -18,7 +18,7 @@ from .pacejka import pacejka_residual
 
 __all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "output_errors", "graybox_fit",
            "CarGrayBoxFit", "CAR_THETA0", "CAR_BOUNDS", "CAR_STEPS", "car_residuals", "car_residual", "car_refine",
-           "CAR_TYRES", "pacejka_steps", "car_graybox_fit"]
+           "CAR_TYRES", "fixed_jacobian_steps", "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
 _SCALE = np.array([0.1, 100.0])          # typical sizes of mu and mass_delta, for the optimiser
@@ -121,7 +121,7 @@ class CarGrayBoxFit:
     evaluations: int
     converged: bool
     # car_refine: (3, 3) covariance of (μ, ΔM, τ), σ̂² (JᵀJ)⁻¹ with σ̂ the residual's rms (zero rows and
-    # columns for a parameter held fixed)
+    # columns for a parameter held fixed, or a lag the fit holds at 0)
     cov: np.ndarray | None = None
     tyre: str = "linear"          # car_refine: the tyre model whose fit is kept
     # car_refine with both tyre models fitted: the log-likelihood ratio of the Pacejka car's fit against the
@@ -247,21 +247,23 @@ def car_lm(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0
     return theta, r, jac, cost, evaluations, moved, free, scale
 
 
-def pacejka_steps(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta, jac: np.ndarray, free,
-                  scale: np.ndarray, iterations: int = 2, params: VehicleParams = NOMINAL,
-                  lag_prior=None) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """Gauss-Newton steps of the Pacejka car's output error from Θ (the linear car's fit), with the linear car's
+def fixed_jacobian_steps(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta, jac: np.ndarray,
+                         free, scale: np.ndarray, iterations: int = 2, params: VehicleParams = NOMINAL,
+                         lag_prior=None, tyre: str = "pacejka") -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Gauss-Newton steps of the `tyre` car's output error from Θ (the linear car's fit), with the linear car's
     Jacobian `jac` (N, free) in the scaled free parameters: near the fit the tyres' nonlinearity moves the
     residual, not its sensitivities, so one evaluation per step suffices and the fixed point is the Pacejka
-    car's (its gradient with the linear Jacobian vanishes where the residual is the noise). A step that raises
-    the residual is refused. `lag_prior` as `car_lm`'s. Returns (Θ, residual, cost, evaluations)."""
+    car's (its gradient with the linear Jacobian vanishes where the residual is the noise). The linear car is
+    continued the same way, so that both tyre models' fits have had the same steps when they are compared. A
+    step that raises the residual is refused. `lag_prior` as `car_lm`'s. Returns (Θ, residual, cost,
+    evaluations)."""
     lower, upper = CAR_BOUNDS
     theta = np.array(theta, dtype=float)
     free = list(free)
+    model = pacejka_residual if tyre == "pacejka" else car_residual
 
     def residual(th):
-        return np.concatenate([pacejka_residual(u, y, speed, sensor_delay, th, params),
-                               _lag_prior_row(th[None], lag_prior)[0]])
+        return np.concatenate([model(u, y, speed, sensor_delay, th, params), _lag_prior_row(th[None], lag_prior)[0]])
 
     r = residual(theta)
     cost, evaluations = float(r @ r), 1
@@ -294,8 +296,8 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
     a Gaussian prior (a lag learned to ± σ_τ), whose uncertainty the covariance then carries.
 
     `tyres` "pacejka": the linear car's fit is continued by `pacejka_iterations` steps of the Pacejka car's
-    (`pacejka_steps`, from the linear fit and with its Jacobian); "either": both, and the tyre model with the
-    smaller residual is kept. In a curve the Pacejka tyre's local stiffness is below its zero-slip one, which the linear
+    (`fixed_jacobian_steps`, from the linear fit and with its Jacobian); "either": the linear car's is continued
+    by as many, and the tyre model with the smaller residual is kept. In a curve the Pacejka tyre's local stiffness is below its zero-slip one, which the linear
     car's fit then takes for a lower μ; the Pacejka car's μ is the zero-slip one. At low lateral acceleration
     the two fits agree."""
     if tyres not in CAR_TYRES:
@@ -304,16 +306,26 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
                                                                   iterations, params, lag_prior)
     tyre, log_ratio, n = "linear", None, len(y)
     if tyres != "linear":
-        th_p, r_p, cost_p, used = pacejka_steps(u, y, speed, sensor_delay, theta, jac, free, scale,
-                                                pacejka_iterations, params, lag_prior)
-        evaluations += used
-        log_ratio = 0.5 * n * math.log(max(cost, 1e-300) / max(cost_p, 1e-300))
-        if tyres == "pacejka" or cost_p < cost:
-            theta, r, cost, tyre = th_p, r_p, cost_p, "pacejka"
+        fits = {t: fixed_jacobian_steps(u, y, speed, sensor_delay, theta, jac, free, scale, pacejka_iterations,
+                                        params, lag_prior, t) for t in (("pacejka",) if tyres == "pacejka"
+                                                                         else ("linear", "pacejka"))}
+        evaluations += sum(f[3] for f in fits.values())
+        linear_cost = fits["linear"][2] if "linear" in fits else cost
+        log_ratio = 0.5 * n * math.log(max(linear_cost, 1e-300) / max(fits["pacejka"][2], 1e-300))
+        tyre = "pacejka" if tyres == "pacejka" or log_ratio > 0 else "linear"
+        theta, r, cost = fits[tyre][:3] if tyre in fits else (theta, r, cost)
     sigma2 = float(r[:n] @ r[:n]) / n                  # the window's own residual (without the prior's row)
+    # The covariance of the parameters the fit moves. A lag the fit holds at τ = 0 (the gradient pushing it
+    # below) is taken as known there, as a told one is: a lag is never negative, and a car without one (a
+    # quarter of the family) would otherwise get the prior's or the window's spread on both sides of zero.
+    # ΔM keeps its spread at its bound (an interval [0, 0] would not cover a light load).
+    lo, _ = CAR_BOUNDS
+    g = jac.T @ r
+    moving = np.array([not (j == 2 and theta[2] <= lo[2] and g[k] > 0) for k, j in enumerate(free)])
+    keep = [j for j, m in zip(free, moving) if m]
     cov = np.zeros((3, 3))
-    h = jac.T @ jac
-    cov[np.ix_(free, free)] = sigma2 * np.linalg.pinv(h) * np.outer(scale, scale)
+    cov[np.ix_(keep, keep)] = sigma2 * np.linalg.pinv((jac.T @ jac)[np.ix_(moving, moving)]) * \
+        np.outer(scale[moving], scale[moving])
     # converged: the last accepted step moved no parameter by more than 1e-3 of its typical size
     return CarGrayBoxFit(mu=float(theta[0]), mass_delta=float(theta[1]), actuator_lag=float(theta[2]),
                          sensor_delay=int(sensor_delay), rms_residual=float(np.sqrt(sigma2)),

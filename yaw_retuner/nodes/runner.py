@@ -54,6 +54,10 @@ def run_node(factory: Callable[..., Node], args=None) -> int:
             name = getattr(factory, "__name__", "node").lower()
             print(f"yaw_retuner {name}: error: {e}", file=sys.stderr)
             return 2
+        # The first log line of a process maps every loaded module to its file (rclpy's logger locates its
+        # caller with `inspect`): 0.2 s on a busy machine, measured. Paid here, not in the first timer callback
+        # that logs (it stalled the plant's 50 Hz tick and re-anchored its stamps at a parameter change).
+        node.get_logger().info("ready")
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not _stop.is_set() and rclpy.ok():

@@ -77,6 +77,15 @@ class ActuatorLearner:
             return "told"
         return "learned" if self.learned is not None else "learning"
 
+    def actuator_known(self, settings: TunerSettings) -> bool:
+        """Whether the windows are judged with a lag and latency the tuner can rely on: learned, or told and
+        confirmed (or taken as they are: `learn_actuator` off, `trust_told`). Only then is a window's evidence
+        on the tyres the tyres': with the lag fitted per window, a misfit lag also moves the tyres' likelihoods
+        (measured: +3.7 for a linear car whose window took 6 ms for its 30)."""
+        state = self.state(settings)
+        return state == "learned" or (state == "told" and (self.verdict == "agrees" or not settings.learn_actuator
+                                                           or settings.trust_told))
+
     def tyre_model(self, settings: TunerSettings) -> str | None:
         """The tyre model the windows named, where the settings leave it to them."""
         return self.tyres.decided(settings) if settings.tyres == "learn" else None
@@ -97,7 +106,7 @@ class ActuatorLearner:
         if not plant or "actuator_lag" not in plant or speed is None:
             return
         if kind is None and "tyre_log_ratio" in plant and settings.tyres == "learn" and \
-                self.tyres.decided(settings) is None:
+                self.tyres.decided(settings) is None and self.actuator_known(settings):
             self.tyres.add(plant["tyre_log_ratio"])
             self.changes += 1
             tyres = self.tyres.decided(settings)
