@@ -151,8 +151,8 @@ def test_tyre_evidence_is_a_log_likelihood_ratio_with_equal_priors():
 
 
 @pytest.mark.parametrize("pacejka", [1.0, 0.0])
-def test_the_tuner_names_its_cars_tyres_once_it_knows_the_actuator_and_keeps_them(predictor, calibrations,
-                                                                                 pacejka):
+def test_the_tuner_names_its_cars_tyres_once_it_knows_the_actuator_and_keeps_them(
+        predictor, calibrations, pacejka):
     w = _car(14, 61 + int(pacejka), 0.02, 1, pacejka)
     tuner = WindowTuner(predictor, TunerSettings(apply_mode="log_only"), calibrations)
     said = []

@@ -284,11 +284,11 @@ def tyre_constants(plants: Plants, params: VehicleParams) -> TyreConstants:
     fzr = m * GRAVITY * params.lf_m / wheelbase
     v = plants.speed
     return TyreConstants(bf=params.cf_n_per_rad / (PACEJKA_SHAPE * fzf),
-                          br=params.cr_n_per_rad / (PACEJKA_SHAPE * fzr),
-                          lf_v=params.lf_m / v, lr_v=params.lr_m / v,
-                          pf=plants.mu * fzf / (m * v), pr=plants.mu * fzr / (m * v),
-                          qf=params.lf_m * plants.mu * fzf / params.jz_kgm2,
-                          qr=params.lr_m * plants.mu * fzr / params.jz_kgm2)
+                         br=params.cr_n_per_rad / (PACEJKA_SHAPE * fzr),
+                         lf_v=params.lf_m / v, lr_v=params.lr_m / v,
+                         pf=plants.mu * fzf / (m * v), pr=plants.mu * fzr / (m * v),
+                         qf=params.lf_m * plants.mu * fzf / params.jz_kgm2,
+                         qr=params.lr_m * plants.mu * fzr / params.jz_kgm2)
 
 
 def pacejka_forces(alpha_f, alpha_r, plants: Plants, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:

@@ -297,18 +297,18 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
 
     `tyres` "pacejka": the linear car's fit is continued by `pacejka_iterations` steps of the Pacejka car's
     (`fixed_jacobian_steps`, from the linear fit and with its Jacobian); "either": the linear car's is continued
-    by as many, and the tyre model with the smaller residual is kept. In a curve the Pacejka tyre's local stiffness is below its zero-slip one, which the linear
-    car's fit then takes for a lower μ; the Pacejka car's μ is the zero-slip one. At low lateral acceleration
-    the two fits agree."""
+    by as many, and the tyre model with the smaller residual is kept. In a curve the Pacejka tyre's local
+    stiffness is below its zero-slip one, which the linear car's fit then takes for a lower μ; the Pacejka car's
+    μ is the zero-slip one. At low lateral acceleration the two fits agree."""
     if tyres not in CAR_TYRES:
         raise ValueError(f"tyres must be one of {', '.join(CAR_TYRES)}, got {tyres!r}")
     theta, r, jac, cost, evaluations, moved, free, scale = car_lm(u, y, speed, sensor_delay, theta0, lag,
                                                                   iterations, params, lag_prior)
     tyre, log_ratio, n = "linear", None, len(y)
     if tyres != "linear":
+        models = ("pacejka",) if tyres == "pacejka" else ("linear", "pacejka")
         fits = {t: fixed_jacobian_steps(u, y, speed, sensor_delay, theta, jac, free, scale, pacejka_iterations,
-                                        params, lag_prior, t) for t in (("pacejka",) if tyres == "pacejka"
-                                                                         else ("linear", "pacejka"))}
+                                        params, lag_prior, t) for t in models}
         evaluations += sum(f[3] for f in fits.values())
         linear_cost = fits["linear"][2] if "linear" in fits else cost
         log_ratio = 0.5 * n * math.log(max(linear_cost, 1e-300) / max(fits["pacejka"][2], 1e-300))
