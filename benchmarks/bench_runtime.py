@@ -63,7 +63,10 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--tuner-duration", type=float, default=300.0)
     ap.add_argument("--realtime-s", type=float, default=20.0)
+    ap.add_argument("--domain", type=int, default=94,
+                    help="ROS_DOMAIN_ID of the graphs (default 94: apart from a test suite running beside it)")
     args = ap.parse_args()
+    os.environ["ROS_DOMAIN_ID"] = str(args.domain)              # before any graph's rclpy context
     import torch
     torch.set_num_threads(1)
     out = {"lockstep_steps_per_s": {}}

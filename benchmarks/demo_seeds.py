@@ -92,7 +92,10 @@ def main() -> None:
                     help="car: the tuner learns the car's actuator, is told it, or estimates it per window (the "
                     "demo's --actuator)")
     ap.add_argument("--json", help="also write the result to this file")
+    ap.add_argument("--domain", type=int, default=93,
+                    help="ROS_DOMAIN_ID of the graphs (default 93: apart from a test suite running beside it)")
     args = ap.parse_args()
+    os.environ["ROS_DOMAIN_ID"] = str(args.domain)              # before any graph's rclpy context
     import torch
     torch.set_num_threads(1)
     out = {}

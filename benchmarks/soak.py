@@ -44,7 +44,10 @@ def main() -> None:
     ap.add_argument("--change-every", type=float, default=60.0, help="seconds of sim time between Θ changes")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--out", default="/tmp/yaw_retuner_soak")
+    ap.add_argument("--domain", type=int, default=95,
+                    help="ROS_DOMAIN_ID of the graphs (default 95: apart from a test suite running beside it)")
     args = ap.parse_args()
+    os.environ["ROS_DOMAIN_ID"] = str(args.domain)              # before any graph's rclpy context
     import torch
     torch.set_num_threads(1)
     out = Path(args.out)

@@ -432,3 +432,33 @@ def test_definitions_are_found_through_ament_prefix_path(tmp_path, monkeypatch):
     assert "MSG: builtin_interfaces/Time" in message_definition("my_msgs/msg/Gains")
     with pytest.raises(MessageTypeNotFound, match=str(tmp_path / "share/my_msgs/msg/Gains.json")):
         type_hash("my_msgs/msg/Gains")
+
+
+def test_metadata_paths_that_leave_the_bag_are_refused_and_no_foreign_bytes_are_quoted(recorded, tmp_path):
+    import yaml
+    path, _ = recorded
+    secret = tmp_path / "etc" / "passwd"
+    secret.parent.mkdir()
+    secret.write_text("root:x:0:0:root:/root:/bin/bash\n")
+    other = _copy_bag(path, tmp_path / "other")                  # a real MCAP, of another bag
+    for name in ("../etc/passwd", str(secret), "../other/session_0.mcap", str(other / "session_0.mcap")):
+        bag = _copy_bag(path, tmp_path / f"bag_{abs(hash(name))}")
+        meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+        info = meta["rosbag2_bagfile_information"]
+        info["relative_file_paths"] = [name]
+        info["files"][0]["path"] = name
+        (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+        with pytest.raises(BagError, match="lies outside the bag directory: refused") as e:
+            read_bag(bag)
+        assert "root:x" not in str(e.value)
+    link = _copy_bag(path, tmp_path / "linked")                  # a link in the bag that points out of it
+    (link / "session_0.mcap").unlink()
+    (link / "session_0.mcap").symlink_to(other / "session_0.mcap")
+    with pytest.raises(BagError, match="outside the bag directory"):
+        read_bag(link)
+    garbage = tmp_path / "garbage"
+    garbage.mkdir()
+    (garbage / "garbage_0.mcap").write_text("root:x:0:0:root:/root:/bin/bash\n")
+    with pytest.raises(NotAnMcapFile, match="does not start with the MCAP magic") as e:
+        read_bag(garbage)
+    assert "root:x" not in str(e.value)

@@ -241,3 +241,22 @@ def test_dataset_and_predict_refuse_an_existing_output_without_force(tmp_path, w
     p = tmp_path / "p.npz"
     save_npz(p, {"kp": np.ones(1)}, {})
     clean_error(run("predict", "--model", ws / "m.pt", "--windows", ws / "w.npz", "--out", p), "--force")
+
+
+@pytest.mark.parametrize("node, ros_args, message", [
+    ("controller", ["-p", "state_dir:="], "-p 'state_dir:=': an empty value is not a value"),
+    ("plant", ["-p", "mu:="], "-p 'mu:=': an empty value is not a value"),
+    ("tuner", ["--params-file", "MISSING"], "not a readable file"),
+    ("reference", ["-p", "profile"], "not NAME:=VALUE"),
+    ("recorder", ["-r", "__ns:=bad//ns"], "Couldn't parse remap rule"),     # left to rcl: still one line of ours
+])
+def test_every_node_refuses_malformed_ros_args_in_one_line_with_exit_2(tmp_path, node, ros_args, message):
+    args = [str(tmp_path / "missing.yaml") if a == "MISSING" else a for a in ros_args]
+    env = dict(os.environ, ROS_DOMAIN_ID="131", ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_HOME=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-m", f"yaw_retuner.nodes.{node}", "--ros-args", *args],
+                          capture_output=True, text=True, timeout=60, env=env)
+    ours = [line for line in proc.stderr.splitlines() if line.startswith(f"yaw_retuner {node}: error: ")]
+    assert proc.returncode == 2 and len(ours) == 1 and message in ours[0], proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+    if node != "recorder":                                     # found before rcl: nothing else is printed
+        assert proc.stderr.splitlines() == ours

@@ -139,7 +139,8 @@ def test_a_restarted_plant_is_followed_by_the_controller_the_reference_and_the_t
 
 
 # -- point 5: the lateness warning is about when the gains arrived, not about the next sample's stamp -----------
-def test_the_late_gains_warning_fires_only_for_gains_that_came_after_their_apply_time(capfd):
+def test_the_late_gains_warning_fires_only_for_gains_that_came_after_their_apply_time_and_stale_ones_are_refused(
+        capfd):
     import rclpy
     from rclpy.context import Context
     from yaw_retuner.nodes.controller import Controller
@@ -160,6 +161,13 @@ def test_the_late_gains_warning_fires_only_for_gains_that_came_after_their_apply
         c._answer(2_020_000_000, 0.0, 0.0)
         assert c.applied[-1][1] == 0.5
         assert "gains arrived 0.500 s after their apply time" in capfd.readouterr().err
+        # an hour-old message (replayed, or held back by an attacker): refused, the gains in force kept
+        c._answer(3_600_000_000_000, 0.0, 0.0)
+        c._on_gains(named_vector(0, GAIN_NAMES, (0.9, 0.05, 1.0, 0.0, 1.0)))
+        c._answer(3_600_020_000_000, 0.0, 0.0)
+        assert c.applied[-1][1] == 0.5 and c.pi.gains == (0.5, 0.2) and c.rejected == 1
+        err = capfd.readouterr().err
+        assert "3599 s before the loop's time" in err and "stale or replayed (max_apply_late_s 5)" in err
         c.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
@@ -179,3 +187,50 @@ def test_the_real_time_plant_stamps_a_perfect_grid_even_when_its_timer_fires_lat
     steps = np.diff(stamps)
     assert len(stamps) >= 60 and g.nodes["plant"].resyncs == 0
     assert np.all(steps == TS_NS), np.unique(steps)
+
+
+# -- a state file that is not a regular file: refused at start, and a keep that fails never ends the loop -------
+@pytest.mark.parametrize("kind", ["directory", "symlink", "fifo"])
+def test_a_state_file_that_is_not_a_regular_file_is_refused_at_start_and_the_loop_goes_on(tmp_path, capfd, kind):
+    import os
+    import rclpy
+    from rclpy.context import Context
+    from yaw_retuner.nodes.controller import Controller
+    state = tmp_path / "state"
+    state.mkdir()
+    path = state / "controller.yaml"
+    target = tmp_path / "elsewhere.yaml"
+    GainStore(tmp_path, "elsewhere").save(0.9, 0.05)          # a valid gains file, far from R
+    before = target.read_text()
+    {"directory": lambda: path.mkdir(), "symlink": lambda: path.symlink_to(target),
+     "fifo": lambda: os.mkfifo(path)}[kind]()
+    context = Context()
+    rclpy.init(args=["--ros-args", "--log-level", "info"], context=context, domain_id=198,
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        c = Controller(parameter_overrides=[Parameter("state_dir", value=str(state))], context=context)
+        err = capfd.readouterr().err
+        names = {"directory": "directory", "symlink": "symbolic link", "fifo": "FIFO"}
+        assert f"controller.yaml is a {names[kind]}, not a regular file: the gains are not restored" in err
+        assert c.pi.gains != (0.9, 0.05) and c.applied[0][3] == "initial"
+        c._answer(20_000_000, 0.0, 0.0)
+        c.set_parameters([Parameter("kp", value=0.4)])          # a swap: it would keep the gains
+        c._answer(40_000_000, 0.0, 0.0)
+        assert c.pi.gains[0] == 0.4
+        # a regular file at start, replaced by a directory while running: the keep fails, is logged, the loop goes on
+        c.destroy_node()
+        other = tmp_path / "other"
+        other.mkdir()
+        c = Controller(parameter_overrides=[Parameter("state_dir", value=str(other))], context=context)
+        c._answer(20_000_000, 0.0, 0.0)
+        (other / "controller.yaml").mkdir()
+        c.set_parameters([Parameter("kp", value=0.45)])
+        c._answer(40_000_000, 0.0, 0.0)
+        c._answer(60_000_000, 0.0, 0.0)
+        assert c.pi.gains[0] == 0.45
+        assert "cannot keep the gains in" in capfd.readouterr().err
+        c.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    assert target.read_text() == before                          # nothing written through the link
+    assert {"directory": path.is_dir, "symlink": path.is_symlink, "fifo": path.is_fifo}[kind]()

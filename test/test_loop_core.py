@@ -50,6 +50,11 @@ def test_apply_time_problem():
     assert "negative" in apply_time_problem(-0.1, 0, 60_000_000_000)
     assert "not finite" in apply_time_problem(math.nan, 0, 60_000_000_000)
     assert "after the loop's time" in apply_time_problem(100.0, 9_000_000_000, 60_000_000_000)
+    # an hour-old (replayed) message: refused with a maximum age, taken without one
+    assert apply_time_problem(1.0, 3_601_000_000_000, 60_000_000_000) is None
+    assert "stale or replayed (max_apply_late_s 5)" in apply_time_problem(1.0, 3_601_000_000_000, 60_000_000_000,
+                                                                          5_000_000_000)
+    assert apply_time_problem(5.0, 9_900_000_000, 60_000_000_000, 5_000_000_000) is None   # 4.9 s: in time
 
 
 def test_lockstep_pairs_match_either_order_and_forget_what_was_answered():

@@ -329,4 +329,5 @@ def test_a_speed_model_on_the_car_uses_the_measured_speed_and_is_replayed_exactl
                                 "ti_network", "log_kp_std", "log_ti_std", "mu_std", "mass_delta_std", "mu_network",
                                 "mass_delta_network", "actuator_lag_network", "sensor_delay_network",
                                 "actuator_state", "actuator_windows", "actuator_lag_pooled", "actuator_lag_halfwidth",
-                                "sensor_delay_pooled", "sensor_delay_probability"}
+                                "sensor_delay_pooled", "sensor_delay_probability", "pacejka", "tyre_log_ratio",
+                                "tyres_state", "tyres_windows", "tyres_pacejka_probability"}

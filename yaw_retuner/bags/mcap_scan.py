@@ -94,8 +94,8 @@ def scan_mcap(path: Path) -> McapContents:
                 contents.problems.append(f"{name} is truncated to {size} bytes, inside the MCAP magic: "
                                          "no messages")
                 return contents
-            raise NotAnMcapFile(f"{path} is not an MCAP file: it starts with {magic[:8]!r}, "
-                                f"not the MCAP magic {MAGIC!r}")
+            raise NotAnMcapFile(f"{path} is not an MCAP file: it does not start with the MCAP magic "
+                                f"({size} bytes)")                      # none of its bytes quoted: not ours
         fh.seek(0)
         reader = StreamReader(fh, emit_chunks=True, record_size_limit=size)
         good_end = len(MAGIC)

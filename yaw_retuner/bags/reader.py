@@ -47,10 +47,14 @@ def _files_from_metadata(bag_dir: Path, info: dict) -> list[Path]:
         raise BagError(f"bag {bag_dir} is compressed per file ({info.get('compression_format')}): "
                        "decompress it first")
     names = info.get("relative_file_paths") or [f.get("path") for f in info.get("files") or []]
-    files = []
+    files, inside = [], bag_dir.resolve()
     for name in names:
         candidates = [bag_dir / str(name), bag_dir.parent / str(name)]   # old bags: "<bag>/<file>"
-        found = next((c for c in candidates if c.is_file()), None)
+        outside = [c for c in candidates if not c.resolve().is_relative_to(inside)]
+        if len(outside) == len(candidates):       # "../x", an absolute path, a link out: not this bag's file
+            raise BagError(f"metadata.yaml of {bag_dir} names {name}, which lies outside the bag directory: "
+                           "refused")
+        found = next((c for c in candidates if c not in outside and c.is_file()), None)
         if found is None:
             raise BagNotFound(f"metadata.yaml of {bag_dir} names {name}, which is missing from {bag_dir}")
         files.append(found)

@@ -34,8 +34,10 @@ def gains_problem(kp: float, ti: float) -> str | None:
     return None
 
 
-def apply_time_problem(at_s: float, loop_ns: int, max_ahead_ns: int) -> str | None:
-    """None if a swap may be scheduled at `at_s` [s] while the loop is at `loop_ns`, else the reason."""
+def apply_time_problem(at_s: float, loop_ns: int, max_ahead_ns: int, max_late_ns: int | None = None) -> str | None:
+    """None if a swap may be scheduled at `at_s` [s] while the loop is at `loop_ns`, else the reason: not finite,
+    negative, further ahead than `max_ahead_ns`, or further behind than `max_late_ns` (None: any age; a stale
+    or replayed message is not a decision about the loop as it is now)."""
     if not math.isfinite(at_s):
         return f"apply_at_s = {at_s!r} is not finite"
     if at_s < 0:
@@ -44,6 +46,9 @@ def apply_time_problem(at_s: float, loop_ns: int, max_ahead_ns: int) -> str | No
     if ahead > max_ahead_ns * 1e-9:
         return (f"apply_at_s = {at_s:.6g} lies {ahead:.4g} s after the loop's time {loop_ns * 1e-9:.6g} s "
                 f"(max_apply_ahead_s {max_ahead_ns * 1e-9:g})")
+    if max_late_ns is not None and -ahead > max_late_ns * 1e-9:
+        return (f"apply_at_s = {at_s:.6g} lies {-ahead:.4g} s before the loop's time {loop_ns * 1e-9:.6g} s: "
+                f"stale or replayed (max_apply_late_s {max_late_ns * 1e-9:g})")
     return None
 
 

@@ -21,15 +21,24 @@ class DatasetError(ValueError):
     """A dataset file that is missing, unreadable or not what was asked for."""
 
 
+def not_regular(path: str | os.PathLike) -> str | None:
+    """What `path` is if it exists and is not a regular file (a symbolic link counts, whatever it points to):
+    "directory", "symbolic link", "FIFO", "device", "socket" or "special file"; None otherwise."""
+    path = Path(path)
+    if not os.path.lexists(path) or (path.is_file() and not path.is_symlink()):
+        return None
+    return ("symbolic link" if path.is_symlink() else "directory" if path.is_dir() else "FIFO" if path.is_fifo()
+            else "device" if path.is_char_device() or path.is_block_device()
+            else "socket" if path.is_socket() else "special file")
+
+
 def check_writable(path: str | os.PathLike) -> Path:
     """Fail early, before any work, if `path` cannot be created or replaced."""
     path = Path(path)
-    if path.is_dir():
+    if path.is_dir() and not path.is_symlink():
         raise DatasetError(f"{path} is a directory, not a file name")
-    if os.path.lexists(path) and (path.is_symlink() or not path.is_file()):
-        kind = ("symbolic link" if path.is_symlink() else "FIFO" if path.is_fifo()
-                else "device" if path.is_char_device() or path.is_block_device()
-                else "socket" if path.is_socket() else "special file")
+    kind = not_regular(path)
+    if kind is not None:
         raise DatasetError(f"{path} exists and is a {kind}, not a regular file: refusing to replace it")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():

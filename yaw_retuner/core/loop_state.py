@@ -15,7 +15,7 @@ from pathlib import Path
 
 import yaml
 
-from .datasets import atomic_write_text
+from .datasets import atomic_write_text, not_regular
 
 __all__ = ["Timeline", "stamp_problem", "GainStore", "default_state_dir", "RESTART_NS"]
 
@@ -72,12 +72,18 @@ class GainStore:
         self.node = node
         self.path = Path(directory) / f"{node}.yaml"
 
+    def problem(self) -> str | None:
+        """Why the file cannot be kept or read, if something other than a regular file stands in its place."""
+        kind = not_regular(self.path)
+        return None if kind is None else f"{self.path} is a {kind}, not a regular file"
+
     def load(self) -> tuple[float, float] | None:
         """(kp, ti) from the file; None if there is none; ValueError if it is unusable."""
+        problem = self.problem()
+        if problem:
+            raise ValueError(problem)
         if not self.path.exists():
             return None
-        if not self.path.is_file():
-            raise ValueError(f"{self.path} is not a regular file")
         try:
             doc = yaml.safe_load(self.path.read_text())
             params = doc[self.node]["ros__parameters"]

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..core.car import SENSOR_DELAYS
 from ..core.vehicle import NOMINAL, VehicleParams
-from .graybox import CAR_BOUNDS, car_lm
+from .graybox import CAR_BOUNDS, car_lm, choose_tyres
 
 __all__ = ["LagProfile", "lag_profiles", "PooledActuator", "PooledEstimate", "Z95"]
 
@@ -48,17 +48,22 @@ class LagProfile:
 
 
 def lag_profiles(u: np.ndarray, y: np.ndarray, speed: float, theta0, delay0: float, delays=SENSOR_DELAYS,
-                 iterations: int = 3, params: VehicleParams = NOMINAL) -> list[LagProfile]:
+                 iterations: int = 3, params: VehicleParams = NOMINAL, tyres: str = "linear") -> list[LagProfile]:
     """The window's profile in τ at each latency of `delays`, each fit started at Θ0 = (μ, ΔM, τ) (the network's
     or the refinement's) with τ moved by the latency it trades against: τ0 + (delay0 − d)·Ts, `delay0` the
-    latency Θ0 was estimated at (a sample of latency and a lag of one sample look alike at low frequency)."""
+    latency Θ0 was estimated at (a sample of latency and a lag of one sample look alike at low frequency).
+    `tyres` other than linear continues each fit as the refinement's (`graybox.choose_tyres`); the tuner's pool
+    uses the linear car: on the family's Pacejka cars `either` moved the learned τ's error from 0.22 to
+    0.20 ms rms, at two more simulations per latency and window."""
     ts = params.ts_s
     lo, hi = CAR_BOUNDS
     out = []
     for d in delays:
         start = np.array([theta0[0], theta0[1], theta0[2] + (delay0 - d) * ts], float)
-        theta, r, jac, cost, _, _, _, scale = car_lm(u, y, speed, int(d), np.clip(start, lo, hi), None,
-                                                     iterations, params)
+        theta, r, jac, cost, _, _, free, scale = car_lm(u, y, speed, int(d), np.clip(start, lo, hi), None,
+                                                        iterations, params)
+        theta, r, cost, *_ = choose_tyres(u, y, speed, int(d), theta, r, cost, jac, free, scale, tyres,
+                                          params=params)
         a, b = jac[:, :2], jac[:, 2] / scale[2]                  # b: dr/dτ [per s]
         coef, *_ = np.linalg.lstsq(a, np.column_stack([b, r]), rcond=None)
         pb, pr = b - a @ coef[:, 0], r - a @ coef[:, 1]

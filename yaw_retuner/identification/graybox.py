@@ -18,7 +18,7 @@ from .pacejka import pacejka_residual
 
 __all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "output_errors", "graybox_fit",
            "CarGrayBoxFit", "CAR_THETA0", "CAR_BOUNDS", "CAR_STEPS", "car_residuals", "car_residual", "car_refine",
-           "CAR_TYRES", "fixed_jacobian_steps", "car_graybox_fit"]
+           "CAR_TYRES", "PACEJKA_STEPS", "fixed_jacobian_steps", "choose_tyres", "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
 _SCALE = np.array([0.1, 100.0])          # typical sizes of mu and mass_delta, for the optimiser
@@ -171,6 +171,9 @@ def car_residual(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, 
 
 
 CAR_STEPS = np.array([1e-4, 0.05, 1e-6])     # forward-difference steps of μ, ΔM [kg], τ [s]
+# fixed-Jacobian steps of the tyre models from the linear car's fit: one reaches what two and three do (kp 0.53 %,
+# ki 0.41 % rms on 150 Pacejka windows of the family, the actuator told)
+PACEJKA_STEPS = 1
 
 
 def _bounded_step(h: np.ndarray, g: np.ndarray, lam: float, x: np.ndarray, lo: np.ndarray,
@@ -248,7 +251,7 @@ def car_lm(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0
 
 
 def fixed_jacobian_steps(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta, jac: np.ndarray,
-                         free, scale: np.ndarray, iterations: int = 2, params: VehicleParams = NOMINAL,
+                         free, scale: np.ndarray, iterations: int = PACEJKA_STEPS, params: VehicleParams = NOMINAL,
                          lag_prior=None, tyre: str = "pacejka") -> tuple[np.ndarray, np.ndarray, float, int]:
     """Gauss-Newton steps of the `tyre` car's output error from Θ (the linear car's fit), with the linear car's
     Jacobian `jac` (N, free) in the scaled free parameters: near the fit the tyres' nonlinearity moves the
@@ -285,9 +288,29 @@ def fixed_jacobian_steps(u: np.ndarray, y: np.ndarray, speed: float, sensor_dela
 CAR_TYRES = ("linear", "pacejka", "either")
 
 
+def choose_tyres(u, y, speed: float, sensor_delay: int, theta, r, cost: float, jac, free, scale, tyres: str,
+                 iterations: int = PACEJKA_STEPS, params: VehicleParams = NOMINAL, lag_prior=None):
+    """The linear car's fit (Θ, r, cost, its Jacobian) continued for the `tyres` asked (CAR_TYRES): unchanged
+    for "linear"; `fixed_jacobian_steps` of the Pacejka car for "pacejka"; of both for "either", keeping the one
+    with the smaller residual. Returns (Θ, r, cost, the tyre model kept, the log-likelihood ratio of the
+    Pacejka fit against the linear (N/2) log(S_linear / S_Pacejka), None for "linear", evaluations)."""
+    if tyres not in CAR_TYRES:
+        raise ValueError(f"tyres must be one of {', '.join(CAR_TYRES)}, got {tyres!r}")
+    if tyres == "linear" or iterations <= 0:
+        return theta, r, cost, "linear", None, 0
+    models = ("pacejka",) if tyres == "pacejka" else ("linear", "pacejka")
+    fits = {t: fixed_jacobian_steps(u, y, speed, sensor_delay, theta, jac, free, scale, iterations, params,
+                                    lag_prior, t) for t in models}
+    linear_cost = fits["linear"][2] if "linear" in fits else cost
+    log_ratio = 0.5 * len(y) * math.log(max(linear_cost, 1e-300) / max(fits["pacejka"][2], 1e-300))
+    tyre = "pacejka" if tyres == "pacejka" or log_ratio > 0 else "linear"
+    th, res, c, _ = fits[tyre]
+    return th, res, c, tyre, log_ratio, sum(f[3] for f in fits.values())
+
+
 def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0, lag: float | None = None,
                iterations: int = 3, params: VehicleParams = NOMINAL, tyres: str = "linear",
-               pacejka_iterations: int = 2, lag_prior=None) -> CarGrayBoxFit:
+               pacejka_iterations: int = PACEJKA_STEPS, lag_prior=None) -> CarGrayBoxFit:
     """A few Levenberg-Marquardt steps of the extended gray-box's output error from a warm start Θ0 = (μ, ΔM,
     τ) (a network's plant estimate): what the tuner of the real-car family runs on each window. `lag` fixes τ
     (the car's measured actuator lag) and leaves (μ, ΔM); the latency d is given. Each step samples the car
@@ -304,16 +327,10 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
         raise ValueError(f"tyres must be one of {', '.join(CAR_TYRES)}, got {tyres!r}")
     theta, r, jac, cost, evaluations, moved, free, scale = car_lm(u, y, speed, sensor_delay, theta0, lag,
                                                                   iterations, params, lag_prior)
-    tyre, log_ratio, n = "linear", None, len(y)
-    if tyres != "linear":
-        models = ("pacejka",) if tyres == "pacejka" else ("linear", "pacejka")
-        fits = {t: fixed_jacobian_steps(u, y, speed, sensor_delay, theta, jac, free, scale, pacejka_iterations,
-                                        params, lag_prior, t) for t in models}
-        evaluations += sum(f[3] for f in fits.values())
-        linear_cost = fits["linear"][2] if "linear" in fits else cost
-        log_ratio = 0.5 * n * math.log(max(linear_cost, 1e-300) / max(fits["pacejka"][2], 1e-300))
-        tyre = "pacejka" if tyres == "pacejka" or log_ratio > 0 else "linear"
-        theta, r, cost = fits[tyre][:3] if tyre in fits else (theta, r, cost)
+    n = len(y)
+    theta, r, cost, tyre, log_ratio, used = choose_tyres(u, y, speed, sensor_delay, theta, r, cost, jac, free,
+                                                         scale, tyres, pacejka_iterations, params, lag_prior)
+    evaluations += used
     sigma2 = float(r[:n] @ r[:n]) / n                  # the window's own residual (without the prior's row)
     # The covariance of the parameters the fit moves. A lag the fit holds at τ = 0 (the gradient pushing it
     # below) is taken as known there, as a told one is: a lag is never negative, and a car without one (a

@@ -33,34 +33,27 @@ __all__ = ["PACEJKA_PASSES", "pacejka_residual", "hold_inputs"]
 PACEJKA_PASSES = 2
 
 
-def _rank_one_numerators(ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
-    """(3, 4): the numerators of the transfer functions from the input bd to each state, over det(zI − A)."""
-    den = charpoly3(ad)
-    nums = np.empty((3, 4))
-    for j in range(3):
-        a_fb = ad.copy()
-        a_fb[:, j] -= bd                          # A − b e_jᵀ: e_jᵀ adj(zI − A) b = det(zI − A + b e_jᵀ) − det
-        nums[j] = charpoly3(a_fb) - den
-    nums[:, 0] = 0.0
-    return nums
-
-
 def _state_responses(ad: np.ndarray, bd: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The forced state trajectory (3, N+1) from x₀ = 0 and the free ones (3 states, 3 initial directions,
-    N+1), x_k = A^k e_i, for k = 0 … N."""
+    N+1), x_k = A^k e_i, for k = 0 … N. Every entry of A^k obeys the recurrence of det(zI − A) (Cayley-Hamilton):
+    the powers past A² come from one filter over the nine entries, started at A⁰, A¹, A²; the forced response
+    is the convolution of u with A^(k−1) b."""
     n = len(u)
+    a2 = ad @ ad
+    first = np.stack([np.eye(3), ad, a2]).reshape(3, 9).T                 # (9 entries, k = 0, 1, 2)
     den = charpoly3(ad)
-    ext = np.append(u, 0.0)
-    forced = np.stack([lfilter(num, den, ext) for num in _rank_one_numerators(ad, bd)])
-    impulse = np.zeros(n + 2)
-    impulse[0] = 1.0
-    free = np.empty((3, 3, n + 1))
-    for i in range(3):
-        e = np.zeros(3)
-        e[i] = 1.0
-        # e_jᵀ (zI − A)⁻¹ e_i has the impulse response e_jᵀ A^(k−1) e_i (k ≥ 1): x_k = A^k e_i is its sample k+1
-        for j, num in enumerate(_rank_one_numerators(ad, e)):
-            free[j, i] = lfilter(num, den, impulse)[1:]
+    powers = np.empty((9, n + 1))
+    powers[:, :3] = first[:, : min(3, n + 1)]
+    if n + 1 > 3:
+        # the filter's state after outputs y_0, y_1, y_2 (direct form II transposed, b = [1])
+        zi = -np.stack([den[1] * first[:, 2] + den[2] * first[:, 1] + den[3] * first[:, 0],
+                        den[2] * first[:, 2] + den[3] * first[:, 1], den[3] * first[:, 2]], axis=1)
+        powers[:, 3:] = lfilter([1.0], den, np.zeros((9, n - 2)), axis=1, zi=zi)[0]
+    free = powers.reshape(3, 3, n + 1)                                     # [state j, direction i, k]
+    impulse = np.einsum("jik,i->jk", free[:, :, :n], bd)                   # A^k b, k = 0 … N−1
+    forced = np.zeros((3, n + 1))
+    for j in range(3):
+        forced[j, 1:] = np.convolve(impulse[j], u)[:n]                     # x_k = Σ_m A^(k−1−m) b u_m
     return forced, free
 
 

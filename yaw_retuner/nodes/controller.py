@@ -62,6 +62,10 @@ class Controller(Node):
         self.max_ahead_ns = round(1e9 * float_param(
             self, "max_apply_ahead_s", 60.0, 0.0, 86_400.0,
             "refuse gains whose apply time lies further than this after the loop's time [s]", read_only=True))
+        self.max_late_ns = round(1e9 * float_param(
+            self, "max_apply_late_s", 5.0, 0.0, 86_400.0,
+            "refuse gains that arrive more than this after their apply time [s] (default: one window)",
+            read_only=True))
         state_dir = string_param(self, "state_dir", default_state_dir(),
                                  "directory of controller.yaml, the gains in force kept across restarts (empty: none)",
                                  read_only=True)
@@ -80,6 +84,10 @@ class Controller(Node):
             raise StartupError(f"gain_envelope: {e}") from e
         self._speed: float | None = None                    # measured, for the envelope
         self.store = GainStore(Path(state_dir)) if state_dir else None
+        if self.store is not None and self.store.problem():    # a link, FIFO or directory: neither read nor written
+            self.get_logger().error(f"{self.store.problem()}: the gains are not restored from it and not kept "
+                                    "(remove it, or give another state_dir)")
+            self.store = None
         source = "initial"
         if self.store is not None and restore:
             kp, ti, source = self._restore(kp, ti)
@@ -132,7 +140,7 @@ class Controller(Node):
             return
         try:
             self.store.save(kp, ti)
-        except OSError as e:
+        except (OSError, ValueError) as e:               # a keep that fails is logged; the loop goes on
             self.get_logger().error(f"cannot keep the gains in {self.store.path}: {e}", throttle_duration_sec=10.0)
 
     def _now_ns(self) -> int | None:
@@ -171,7 +179,8 @@ class Controller(Node):
             return                                              # a log-only proposal
         else:
             loop = self.timeline.last if self.timeline.last is not None else (self._now_ns() or 0)
-            problem = gains_problem(g["kp"], g["ti"]) or apply_time_problem(g["apply_at_s"], loop, self.max_ahead_ns)
+            problem = gains_problem(g["kp"], g["ti"]) or \
+                apply_time_problem(g["apply_at_s"], loop, self.max_ahead_ns, self.max_late_ns)
         if problem is None and self.envelope is not None:
             problem = self.envelope.problem(g["kp"], g["ti"], self._speed, self.envelope_margin)
         if problem is None and self.scheduled.full():

@@ -1,6 +1,7 @@
 """Start-up and shut-down of one node as a process (`ros2 run yaw_retuner <node>`).
 
-A bad parameter or model is reported on stderr with exit code 2 before the node spins; SIGINT and
+A bad parameter or model, or `--ros-args` rcl cannot parse, is reported on stderr in one line with exit code 2
+before the node spins; SIGINT and
 SIGTERM stop it cleanly with exit code 0, at any moment from start-up on.
 
 Why the node spins in bounded waits: rclpy's C handler (installed by `rclpy.init`, chained to Python's)
@@ -14,6 +15,8 @@ the request is seen within that time whichever way the signal went.
 """
 from __future__ import annotations
 
+import os
+import re
 import signal
 import sys
 import threading
@@ -41,17 +44,58 @@ def _request_stop(signum, frame) -> None:
     _stop.set()
 
 
+def ros_args_error(e: Exception) -> str:
+    """rcl's message for arguments it cannot parse, without its source locations, with a hint for the empty
+    value a shell makes of `name:=''`."""
+    text = str(e).removeprefix("failed to initialize rcl: ")
+    text = re.sub(r"(,? Error: error not set)?, at /\S+:\d+", "", text).strip().rstrip(",")
+    m = re.search(r"'-p ([\w.]+):='", text)
+    if m:
+        text += f" (an empty value is not a value: for an empty string write -p \"{m.group(1)}:=''\")"
+    return text
+
+
+def ros_args_problem(argv: list[str]) -> str | None:
+    """What rcl would refuse in `--ros-args` (and log a line of its own for): a parameter with an empty value, a
+    parameters file that cannot be read. None if neither."""
+    on, tokens = False, iter(argv)
+    for tok in tokens:
+        if tok == "--ros-args":
+            on = True
+        elif tok == "--":
+            on = False
+        elif on and tok in ("-p", "--param"):
+            rule = next(tokens, "")
+            if rule.endswith(":=") or ":=" not in rule:
+                name = rule.split(":=")[0] or "NAME"
+                return (f"{tok} {rule!r}: an empty value is not a value (for an empty string write "
+                        f"-p \"{name}:=''\")" if rule.endswith(":=") else f"{tok} {rule!r}: not NAME:=VALUE")
+        elif on and tok == "--params-file":
+            path = next(tokens, "")
+            if not os.path.isfile(path) or not os.access(path, os.R_OK):
+                return f"--params-file {path!r}: not a readable file"
+    return None
+
+
 def run_node(factory: Callable[..., Node], args=None) -> int:
     _stop.clear()
     signal.signal(signal.SIGINT, _request_stop)          # before rclpy.init, which chains to these
     signal.signal(signal.SIGTERM, _request_stop)
-    rclpy.init(args=args)
+    name = getattr(factory, "__name__", "node").lower()
+    problem = ros_args_problem(list(sys.argv if args is None else args))
+    if problem:
+        print(f"yaw_retuner {name}: error: {problem}", file=sys.stderr)
+        return 2
+    try:
+        rclpy.init(args=args)
+    except _rclpy.RCLError as e:                         # --ros-args rcl cannot parse: one line, exit 2
+        print(f"yaw_retuner {name}: error: {ros_args_error(e)}", file=sys.stderr)
+        return 2
     node = executor = None
     try:
         try:
             node = factory()
         except (StartupError, ValueError, ParameterException, OSError) as e:
-            name = getattr(factory, "__name__", "node").lower()
             print(f"yaw_retuner {name}: error: {e}", file=sys.stderr)
             return 2
         # The first log line of a process maps every loaded module to its file (rclpy's logger locates its

@@ -212,7 +212,7 @@ class CarFamily(BareFamily):
             lag, start, prior = None, lag, (lag, actuator.lag_std, sigma)
         f = car_refine(u, y, speed, delay, (plant["mu"], plant["mass_delta"], start), lag=lag,
                        iterations=settings.car_refine_steps, params=spec.vehicle, lag_prior=prior,
-                       tyres=actuator.tyres or ("either" if settings.tyres == "learn" else settings.tyres))
+                       tyres=settings.tyres_to_fit(actuator.tyres))
         g_kp, g_ti, feasible, grad = rule_with_gradient(f.mu, f.mass_delta, speed, f.actuator_lag, delay,
                                                         spec.vehicle, spec.rule)
         # the refined estimate's deviations: Θ's covariance through the rule's gradient (log Ti = log kp − log ki)

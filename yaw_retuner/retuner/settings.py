@@ -135,6 +135,11 @@ class TunerSettings:
                             max_saturated_fraction=self.max_saturated_fraction,
                             max_speed_change=self.max_speed_change)
 
+    def tyres_to_fit(self, named: str | None = None) -> str:
+        """The tyre model a fit uses (one of CAR_TYRES): the one the windows named, else `either` while the tyres
+        are learned, else the setting's."""
+        return named or ("either" if self.tyres == "learn" else self.tyres)
+
     def status_values(self) -> dict[str, str]:
         """Every setting as the text /tuner/status carries (repr: a float reads back bit for bit)."""
         return {f.name: getattr(self, f.name) if isinstance(getattr(self, f.name), str) else repr(getattr(self, f.name))
