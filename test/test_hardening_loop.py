@@ -234,3 +234,35 @@ def test_a_state_file_that_is_not_a_regular_file_is_refused_at_start_and_the_loo
         rclpy.try_shutdown(context=context)
     assert target.read_text() == before                          # nothing written through the link
     assert {"directory": path.is_dir, "symlink": path.is_symlink, "fifo": path.is_fifo}[kind]()
+
+
+# -- restored gains pass the envelope as any others -----------------------------------------------------------
+def test_restored_gains_outside_the_envelope_or_not_numbers_are_not_used(tmp_path, capfd):
+    import rclpy
+    from rclpy.context import Context
+    from yaw_retuner.nodes.controller import Controller
+    context = Context()
+    rclpy.init(args=["--ros-args", "--log-level", "info"], context=context, domain_id=197,
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        fresh = Controller(parameter_overrides=[Parameter("state_dir", value="")], context=context)
+        start = fresh.pi.gains                                    # the kp and ti parameters: R on a dry road
+        fresh.destroy_node()
+        store = GainStore(tmp_path)
+        store.save(9.9, 0.001)                                   # in the parameters' ranges, far outside R's image
+        c = Controller(parameter_overrides=[Parameter("state_dir", value=str(tmp_path))], context=context)
+        err = capfd.readouterr().err
+        assert c.pi.gains == start and c.applied[0][3] == "initial"
+        assert f"kept gains in {store.path} not used (kp = 9.9, Ti = 0.001 s): kp = 9.9 outside" in err
+        assert "what the rule gives the family at any speed" in err
+        c.destroy_node()
+        store.path.write_text("controller:\n  ros__parameters:\n    kp: true\n    ti: 0.3\n")
+        c = Controller(parameter_overrides=[Parameter("state_dir", value=str(tmp_path))], context=context)
+        assert c.pi.gains == start and "kp is True, not a number" in capfd.readouterr().err
+        c.destroy_node()
+        store.save(start[0] * 1.1, start[1])                      # inside: restored
+        c = Controller(parameter_overrides=[Parameter("state_dir", value=str(tmp_path))], context=context)
+        assert c.pi.gains == (start[0] * 1.1, start[1]) and c.applied[0][3] == "restored"
+        c.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

@@ -1,6 +1,7 @@
 """The trust layer's parts: conformal intervals and their calibration file, the fast margin check against
 python-control, and `predict --checks` / `calibrate` deciding with the tuner's own code."""
 import json
+import re
 import math
 
 import control
@@ -68,6 +69,19 @@ def test_a_broken_or_foreign_calibration_is_refused_with_its_name(tmp_path):
         IntervalCalibration.load(tmp_path / "neg.json")
     with pytest.raises(IntervalError, match="calibrated for another model"):
         IntervalCalibration.load(sidecar_path(MODEL), shipped_model("e2_cnn.pt"))
+    # values no calibration produces, with the model's own sha256 (q 1e-12 turned the width check off in silence)
+    for name, bad, why in (("tiny", {"q": {**shipped["q"], "ti": 1e-12}}, "quantile ti = 1e-12 outside [0.5, 50]"),
+                           ("huge", {"q": {**shipped["q"], "mu": 1e6}}, "quantile mu = 1e+06 outside"),
+                           ("floor", {"floor": {**shipped["floor"], "kp": 3.0}}, "floor kp = 3 above 0.5"),
+                           ("few", {"windows": 5}, "5 windows are too few for a 95% interval"),
+                           ("level", {"level": 0.2}, "level 0.2 outside [0.5, 1)")):
+        (tmp_path / f"{name}.json").write_text(json.dumps({**shipped, **bad}))
+        with pytest.raises(IntervalError, match=f"{name}.json: {re.escape(why)}.*not what a calibration"):
+            IntervalCalibration.load(tmp_path / f"{name}.json")
+    e3 = shipped_model("e3_wavenet.pt")
+    for path in (sidecar_path(MODEL), sidecar_path(e3, "known"), sidecar_path(e3, "estimated")):
+        cal = IntervalCalibration.load(path)                      # the shipped ones are plausible
+        assert cal.implausible() is None and f"from {cal.windows} windows" in cal.describe()
 
 
 @pytest.mark.parametrize("mu, md, fk, ft", [(0.7, 150, 1, 1), (0.3, 0, 1.5, 0.7), (1.1, 300, 3, 0.5),

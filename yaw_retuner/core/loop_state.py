@@ -87,6 +87,9 @@ class GainStore:
         try:
             doc = yaml.safe_load(self.path.read_text())
             params = doc[self.node]["ros__parameters"]
+            for name in ("kp", "ti"):
+                if isinstance(params[name], bool) or not isinstance(params[name], (int, float)):
+                    raise ValueError(f"{name} is {params[name]!r}, not a number")
             kp, ti = float(params["kp"]), float(params["ti"])
         except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{self.path}: not a gains file ({type(e).__name__}: {str(e)[:120]})") from e

@@ -26,6 +26,7 @@ __all__ = ["IntervalCalibration", "IntervalError", "calibrate", "conformal_quant
            "calibration_for", "calibrations_for", "CALIBRATION_VERSION"]
 
 CALIBRATION_VERSION = 1
+Q_MIN, Q_MAX, FLOOR_MAX = 0.5, 50.0, 0.5        # what a calibration can produce (IntervalCalibration.implausible)
 GAINS = ("kp", "ti")
 PLANT = ("mu", "mass_delta")
 
@@ -100,6 +101,29 @@ class IntervalCalibration:
     # a twin model's.
     actuator: str | None = None
 
+    def implausible(self) -> str | None:
+        """Why these values cannot come from `calibrate`, if they cannot. A quantile below Q_MIN would mean the
+        windows' 95 % errors stay within half of their own scale, a covariance 4x too pessimistic on every
+        window (genuine ones: 1.6-2.7); above Q_MAX, 50 scales; a floor above FLOOR_MAX, a median error of
+        the network of 50 %; fewer windows than the level needs."""
+        if not 0.5 <= self.level < 1.0:
+            return f"level {self.level!r} outside [0.5, 1)"
+        if self.windows < math.ceil(1 / (1 - self.level)):
+            return f"{self.windows} windows are too few for a {self.level:.0%} interval"
+        for name, v in self.q.items():
+            if not Q_MIN <= v <= Q_MAX:
+                return f"quantile {name} = {v:.3g} outside [{Q_MIN:g}, {Q_MAX:g}]"
+        for name, v in self.floor.items():
+            if v > FLOOR_MAX:
+                return f"floor {name} = {v:.3g} above {FLOOR_MAX:g}"
+        return None
+
+    def describe(self) -> str:
+        """One line for the log: the setting it is for, its level, windows and quantiles."""
+        q = ", ".join(f"{k} {v:.3g}" for k, v in self.q.items())
+        return (f"{self.level:.0%} intervals for the actuator {self.actuator or '(twin)'} from {self.windows} "
+                f"windows ({self.source}): q {q}")
+
     def gain_halfwidth(self, name: str, log_std: float) -> float:
         """Half-width of the interval of log(gain): q·sqrt(s² + c²)."""
         return self.q[name] * math.sqrt(log_std ** 2 + self.floor[name] ** 2)
@@ -144,6 +168,9 @@ class IntervalCalibration:
         if not all(math.isfinite(v) and v > 0 for v in cal.q.values()) or \
                 not all(math.isfinite(v) and v >= 0 for v in cal.floor.values()):
             raise IntervalError(f"{path}: quantiles must be finite and > 0, floors finite and >= 0")
+        problem = cal.implausible()
+        if problem:
+            raise IntervalError(f"{path}: {problem}: not what a calibration of this method produces")
         if model is not None and cal.model_sha256 != _sha256(model):
             raise IntervalError(f"{path} was calibrated for another model than {model} (sha256 differs): "
                                 "run `yaw-retuner calibrate` for this one")

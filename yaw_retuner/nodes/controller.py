@@ -128,8 +128,11 @@ class Controller(Node):
         if kept is None:
             return kp, ti, "initial"
         problem = gains_problem(*kept)
+        if problem is None and self.envelope is not None:      # restored gains pass the envelope as any others
+            problem = self.envelope.problem(kept[0], kept[1], None, self.envelope_margin)
         if problem:
-            self.get_logger().error(f"kept gains in {self.store.path} not used: {problem}")
+            self.get_logger().warning(f"kept gains in {self.store.path} not used (kp = {kept[0]:.5g}, Ti = "
+                                      f"{kept[1]:.5g} s): {problem}; starting from kp = {kp:.5g}, Ti = {ti:.5g} s")
             return kp, ti, "initial"
         self.get_logger().info(f"gains restored from {self.store.path}: kp = {kept[0]:.5g}, Ti = {kept[1]:.5g} s "
                                "(restore_gains:=false starts from the kp and ti parameters)")

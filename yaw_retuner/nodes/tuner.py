@@ -123,6 +123,12 @@ class Tuner(Node):
         except IntervalError as e:
             raise StartupError(str(e)) from e
         self.intervals_path = os.pathsep.join(paths)
+        if cals:
+            self.get_logger().info(f"interval calibrations: {', '.join(paths)}")
+        for cal in cals.values():
+            self.get_logger().info(cal.describe())
+        if not cals:
+            self.get_logger().info("no interval calibration: windows are not refused for their intervals' width")
         return cals
 
     def _restore_actuator(self) -> None:
