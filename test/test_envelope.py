@@ -119,3 +119,34 @@ def test_the_envelope_can_be_switched_off_and_a_missing_file_stops_the_start(tmp
     with pytest.raises(StartupError, match="gain_envelope"):
         with Graph(GraphConfig(duration_s=1.0, tuner=None, controller={"gain_envelope": str(tmp_path / "x.json")})):
             pass
+
+
+def test_the_pair_check_refuses_pairs_r_never_gives_and_admits_every_pair_it_gives():
+    from yaw_retuner.core.car import Plants
+    from yaw_retuner.core.envelope import PairCheck, StepBudget
+    from yaw_retuner.core.rule import tune_plants
+    check = PairCheck()
+    for kp, ti in ((1.043, 0.0501), (1.122, 0.02406)):          # inside the kp and Ti ranges one by one
+        why = check.problem(kp, ti, 20.0)
+        assert why and "the best phase margin they give a plant of the family is" in why and "at least 70" in why
+    for speed in (None, math.nan, -1.0):
+        assert "no measured speed" in check.problem(0.3, 0.3, speed)
+    rng = np.random.default_rng(3)
+    m = 40
+    for plants in (Plants.make(rng.uniform(0.3, 1.1, m), rng.uniform(0, 300, m), rng.uniform(10, 35, m),
+                               rng.uniform(0, 0.03, m), rng.integers(0, 3, m)),
+                   Plants.make(rng.uniform(0.3, 1.1, m), rng.uniform(0, 300, m), rng.uniform(10, 35, m),
+                               model="paper")):
+        g = tune_plants(plants)
+        for i in range(m):
+            assert check.problem(float(g.kp[i]), float(g.ti[i]), float(plants.speed[i])) is None, i
+    # the step limit holds over a window of time, however many swaps come in it
+    budget = StepBudget(4.0, 5_000_000_000)
+    first = budget.limit(0, (0.2, 0.1), (1.0, 0.01))
+    assert first == (0.8, 0.025, True)
+    budget.applied(0, (0.2, 0.1), first[:2])
+    again = budget.limit(60_000_000, first[:2], (1.0, 0.01))       # 60 ms later: still 4x of (0.2, 0.1)
+    assert again == (0.8, 0.025, True)
+    budget.applied(60_000_000, first[:2], again[:2])
+    later = budget.limit(5_100_000_000, again[:2], (1.0, 0.01))    # past the window: from the gains then
+    assert later == (1.0, 0.01, False)

@@ -138,6 +138,13 @@ def test_a_restarted_plant_is_followed_by_the_controller_the_reference_and_the_t
         assert g.nodes["reference"].next_k >= 300
 
 
+def _speed(v: float):
+    from geometry_msgs.msg import TwistStamped
+    m = TwistStamped()
+    m.twist.linear.x = v
+    return m
+
+
 # -- point 5: the lateness warning is about when the gains arrived, not about the next sample's stamp -----------
 def test_the_late_gains_warning_fires_only_for_gains_that_came_after_their_apply_time_and_stale_ones_are_refused(
         capfd):
@@ -151,6 +158,7 @@ def test_the_late_gains_warning_fires_only_for_gains_that_came_after_their_apply
     try:
         c = Controller(parameter_overrides=[Parameter("state_dir", value="")], context=context)
         c.get_logger().set_level(rclpy.logging.LoggingSeverity.INFO)
+        c._on_speed(_speed(20.0))                             # gains are judged at a measured speed
         c._answer(500_000_000, 0.0, 0.0)                      # the loop is at 0.5 s
         c._on_gains(named_vector(0, GAIN_NAMES, (0.4, 0.2, 1.0, 0.0, 1.0)))     # early: for 1.0 s
         c._answer(1_060_000_000, 0.0, 0.0)                    # samples 1.00-1.04 s lost: applied at 1.06 s
@@ -263,6 +271,44 @@ def test_restored_gains_outside_the_envelope_or_not_numbers_are_not_used(tmp_pat
         store.save(start[0] * 1.1, start[1])                      # inside: restored
         c = Controller(parameter_overrides=[Parameter("state_dir", value=str(tmp_path))], context=context)
         assert c.pi.gains == (start[0] * 1.1, start[1]) and c.applied[0][3] == "restored"
+        c.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+# -- gains judged as a pair, at a measured speed ----------------------------------------------------------------
+def test_a_dangerous_pair_is_refused_and_without_a_measured_speed_the_gains_are_held(capfd):
+    import rclpy
+    from rclpy.context import Context
+    from yaw_retuner.core.car import Plants
+    from yaw_retuner.core.rule import tune_plants
+    from yaw_retuner.nodes.controller import Controller
+    context = Context()
+    rclpy.init(args=["--ros-args", "--log-level", "info"], context=context, domain_id=196,
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        c = Controller(parameter_overrides=[Parameter("state_dir", value="")], context=context)
+        start = c.pi.gains
+        c._on_speed(_speed(20.0))
+        c._answer(1_000_000_000, 0.0, 0.0)
+        for k in range(2):                                       # the attack: two messages, 60 ms ahead
+            c._on_gains(named_vector(0, GAIN_NAMES, (1.043, 0.0501, 1.0, 0.0, 1.06 + 0.02 * k)))
+        c._on_speed(_speed(math.nan))                            # and with the speed jammed
+        c._on_gains(named_vector(0, GAIN_NAMES, (1.122, 0.02406, 1.0, 0.0, 1.1)))
+        good = tune_plants(Plants.make(0.6, 100.0, 20.0, 0.01, 1))
+        c._on_gains(named_vector(0, GAIN_NAMES, (float(good.kp[0]), float(good.ti[0]), 1.0, 0.0, 1.1)))
+        for k in range(1, 10):
+            c._answer(1_000_000_000 + k * 20_000_000, 0.0, 0.0)
+        assert c.pi.gains == start and c.rejected == 4
+        err = capfd.readouterr().err
+        assert err.count("the best phase margin they give a plant of the family is") == 2
+        assert err.count("no measured speed to judge the gains at: the gains in force are held") == 2
+        c._on_speed(_speed(20.0))                                 # measured again: R's pair is taken
+        c._on_gains(named_vector(0, GAIN_NAMES, (float(good.kp[0]), float(good.ti[0]), 1.0, 0.0, 1.3)))
+        for k in range(10, 20):
+            c._answer(1_000_000_000 + k * 20_000_000, 0.0, 0.0)
+        want = (min(float(good.kp[0]), 4 * start[0]), min(float(good.ti[0]), 4 * start[1]))   # 4x per 5 s at most
+        assert c.pi.gains == pytest.approx(want)
         c.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)

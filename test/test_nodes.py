@@ -193,6 +193,7 @@ def test_controller_rejects_invalid_gains_and_applies_a_valid_one_at_its_sample(
                         _gains(1.0, ti=math.inf), _gains(math.nan), _gains(1.0, names=("kp", "ti"))):
                 pub.publish(bad)
             pub.publish(_gains(1.0, applied=0.0))                          # log-only: ignored, not an error
+            _spin_until(g, lambda: g.nodes["controller"]._speed is not None)  # gains are judged at a speed
             pub.publish(_gains(2.0, kp=0.31, ti=0.125))
             g.run(wall_timeout_s=60)
             c = g.nodes["controller"]

@@ -176,6 +176,10 @@ def test_the_oscillation_detector_fires_on_a_swinging_steer_and_not_on_driving()
 def test_the_injected_gains_are_bad_for_the_plant():
     pm, _ = twin_loop_margin(*BAD, *discrete_matrices(1.0, 0.0), 0.02)
     assert pm < 45.0                                                # the spec is 80°
+    # The controller's pair check refuses them itself (55° at best on the family at 20 m/s): the graph below
+    # turns it off, so that what it tests is the tuner's probation, the second net behind the controller.
+    from yaw_retuner.core.envelope import PairCheck
+    assert "the best phase margin they give a plant of the family is 55.0 deg" in PairCheck().problem(*BAD, 20.0)
 
 
 @pytest.fixture(scope="module")
@@ -183,7 +187,7 @@ def injected(tmp_path_factory):
     bag = tmp_path_factory.mktemp("probation") / "bag"
     cfg = GraphConfig(duration_s=30.0, reference={"profile": "random", "seed": 3, "amplitude_deg": 2.0,
                                                   "frequency_hz": 1.0}, log_level="warn", record=str(bag),
-                      **paper_twin(tuner={"apply_mode": "live"}))
+                      **paper_twin(controller={"pair_min_margin_deg": 0.0}, tuner={"apply_mode": "live"}))
     with Graph(cfg) as g:
         pub = hostile_publisher(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         # The test hook: a gain set as a tuner would publish it, applied at INJECT_AT_S.

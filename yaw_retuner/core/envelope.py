@@ -9,9 +9,10 @@ models/gain_envelope.json; a test recomputes rows of it. At run time the control
 bracket the measured speed (the lower bounds' minimum, the upper bounds' maximum) and widens them by a
 stated margin; before any speed is measured, the envelope over all speeds.
 
-A second, independent limit: one swap moves each gain by at most a factor (`limit_step`), so that even gains
-inside the envelope cannot jump from one corner of it to the other in one step; a larger change takes
-several swaps.
+The envelope bounds kp and Ti one by one; `PairCheck` judges the pair, by the margin it gives the family's
+plants at the measured speed. A third, independent limit: the swaps within a window of time move each gain by
+at most a factor (`StepBudget`, `limit_step`), so that even gains inside the envelope cannot jump from one
+corner of it to the other at once; a larger change takes several windows.
 """
 from __future__ import annotations
 
@@ -22,11 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .car import ACTUATOR_LAG_RANGE, SENSOR_DELAYS, SPEED_RANGE, Plants
+from .analysis import loop_margins_tf
+from .car import ACTUATOR_LAG_RANGE, SENSOR_DELAYS, SPEED_RANGE, Plants, transfer_functions
 from .rule import tune_plants
 from .vehicle import MASS_DELTA_RANGE, MU_RANGE
 
-__all__ = ["ENVELOPE_FILE", "ENVELOPE_SPEEDS", "GainEnvelope", "compute_envelope", "limit_step"]
+__all__ = ["ENVELOPE_FILE", "ENVELOPE_SPEEDS", "GainEnvelope", "compute_envelope", "limit_step", "PairCheck",
+           "PAIR_MIN_MARGIN_DEG", "StepBudget"]
 
 ENVELOPE_FILE = "gain_envelope.json"
 ENVELOPE_SPEEDS = tuple(float(v) for v in np.arange(SPEED_RANGE[0], SPEED_RANGE[1] + 0.5, 1.0))
@@ -141,3 +144,78 @@ def limit_step(current: tuple[float, float], proposed: tuple[float, float],
     for old, new in zip(current, proposed):
         out.append(min(max(new, old / max_ratio), old * max_ratio))
     return out[0], out[1], (out[0], out[1]) != (proposed[0], proposed[1])
+
+
+PAIR_MIN_MARGIN_DEG = 70.0     # the least phase margin a pair must give on some plant of the family
+
+
+class PairCheck:
+    """The gains judged as a pair: (kp, Ti) is admitted at a measured speed only if, on some plant of a grid of
+    the family at that speed (the twin and the car: μ, ΔM, lag, latency over their ranges), the loop is stable
+    with a phase margin of at least `min_margin_deg` at every gain crossover. Every pair R gives has 80° on its
+    own plant and at least 80° on some plant of the grid (measured: 80.3° at worst over 600 plants of the
+    family); a pair that is inside the kp and Ti ranges separately but that R never gives (kp 1.04, Ti 0.050 at
+    20 m/s: 25° at 17.5 Hz on its plant, 48° at best on the grid) is refused. The grid's transfer functions
+    are kept per speed (to 0.1 m/s)."""
+
+    def __init__(self, min_margin_deg: float = PAIR_MIN_MARGIN_DEG, points: int = 5,
+                 grid_points: int = 400) -> None:
+        self.min_margin_deg, self.points, self.grid_points = float(min_margin_deg), int(points), int(grid_points)
+        self._tf: dict[float, object] = {}
+
+    def _plants(self, speed: float):
+        key = round(speed, 1)
+        if key not in self._tf:
+            if len(self._tf) > 64:
+                self._tf.clear()
+            mu = np.linspace(*MU_RANGE, self.points)
+            dm = np.linspace(*MASS_DELTA_RANGE, 3)
+            lag = np.linspace(*ACTUATOR_LAG_RANGE, 3)
+            m, d, a, k = np.meshgrid(mu, dm, lag, np.array(SENSOR_DELAYS), indexing="ij")
+            car = transfer_functions(Plants.make(m.ravel(), d.ravel(), key, a.ravel(), k.ravel().astype(int)))
+            m2, d2 = np.meshgrid(mu, dm, indexing="ij")
+            twin = transfer_functions(Plants.make(m2.ravel(), d2.ravel(), key, model="paper"))
+            self._tf[key] = (car, twin)
+        return self._tf[key]
+
+    def best_margin(self, kp: float, ti: float, speed: float) -> float:
+        """The largest phase margin [deg] the pair gives a plant of the grid at `speed` with a stable loop."""
+        best = -math.inf
+        for tf in self._plants(speed):
+            lm = loop_margins_tf(kp, ti, tf, grid_points=self.grid_points)
+            ok = np.asarray(lm.stable) & np.isfinite(lm.phase_margin_deg)
+            if ok.any():
+                best = max(best, float(np.max(np.asarray(lm.phase_margin_deg)[ok])))
+        return best
+
+    def problem(self, kp: float, ti: float, speed: float | None) -> str | None:
+        if speed is None or not math.isfinite(speed) or speed <= 0:
+            return "no measured speed to judge the gains at: the gains in force are held"
+        best = self.best_margin(kp, ti, speed)
+        if best < self.min_margin_deg:
+            what = "no plant of the family gives a stable loop" if best == -math.inf else \
+                f"the best phase margin they give a plant of the family is {best:.1f} deg"
+            return (f"kp = {kp:.4g}, Ti = {ti:.4g} s at {speed:.3g} m/s: {what} (at least "
+                    f"{self.min_margin_deg:g} deg; R gives 80 deg on its own plant)")
+        return None
+
+
+class StepBudget:
+    """The step limit over a window of time, not per message: the gains put in force within `window_ns` stay
+    within the factor `max_ratio` of the gains in force at the window's start (the oldest swap's predecessor
+    in it), however many swaps come."""
+
+    def __init__(self, max_ratio: float, window_ns: int) -> None:
+        self.max_ratio, self.window_ns = float(max_ratio), int(window_ns)
+        self._swaps: list[tuple[int, tuple[float, float], tuple[float, float]]] = []   # (stamp, before, after)
+
+    def limit(self, stamp: int, current: tuple[float, float],
+              proposed: tuple[float, float]) -> tuple[float, float, bool]:
+        """`proposed` limited against the reference gains of the window ending at `stamp`."""
+        self._swaps = [s for s in self._swaps if s[0] > stamp - self.window_ns]
+        reference = self._swaps[0][1] if self._swaps else current
+        kp, ti, limited = limit_step(reference, proposed, self.max_ratio)
+        return kp, ti, limited
+
+    def applied(self, stamp: int, before: tuple[float, float], after: tuple[float, float]) -> None:
+        self._swaps.append((stamp, before, after))

@@ -27,7 +27,7 @@ from sensor_msgs.msg import Imu, JointState
 
 from ..core.control_loop import (KP_RANGE, MAX_REQUESTS, MAX_SCHEDULED, TI_RANGE, Dither, GainSchedule,
                                  LockstepPairs, Swap, apply_time_problem, gains_problem)
-from ..core.envelope import ENVELOPE_FILE, GainEnvelope, limit_step
+from ..core.envelope import ENVELOPE_FILE, PAIR_MIN_MARGIN_DEG, GainEnvelope, PairCheck, StepBudget
 from ..core.loop_state import GainStore, Timeline, default_state_dir, stamp_problem
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
 from ..core.plant_config import NODE_PLANT_MODEL, PlantConfig
@@ -76,8 +76,16 @@ class Controller(Node):
                                 read_only=True)
         self.envelope_margin = float_param(self, "envelope_margin", 0.25, 0.0, 10.0,
                                            "relative widening of the envelope's bounds", read_only=True)
-        self.max_gain_ratio = float_param(self, "max_gain_ratio", 4.0, 0.0, 1e6, "one tuner swap moves each gain by "
-                                          "at most this factor (0: no limit)", read_only=True)
+        self.max_gain_ratio = float_param(self, "max_gain_ratio", 4.0, 0.0, 1e6, "the tuner's swaps move each gain "
+                                          "by at most this factor within max_gain_ratio_window_s (0: no limit)",
+                                          read_only=True)
+        window = float_param(self, "max_gain_ratio_window_s", 5.0, 0.0, 3600.0, "the window of time over which "
+                             "max_gain_ratio holds, however many swaps come in it [s]", read_only=True)
+        self.budget = StepBudget(self.max_gain_ratio, round(window * 1e9))
+        margin = float_param(self, "pair_min_margin_deg", PAIR_MIN_MARGIN_DEG, 0.0, 89.0, "tuner gains are taken "
+                             "only if, at the measured speed, some plant of the family has a stable loop with at "
+                             "least this phase margin under them (0: off)", read_only=True)
+        self.pair_check = PairCheck(margin) if margin > 0 else None
         try:
             self.envelope = None if envelope == "none" else GainEnvelope.load(envelope or shipped_model(ENVELOPE_FILE))
         except (ValueError, FileNotFoundError) as e:
@@ -186,6 +194,8 @@ class Controller(Node):
                 apply_time_problem(g["apply_at_s"], loop, self.max_ahead_ns, self.max_late_ns)
         if problem is None and self.envelope is not None:
             problem = self.envelope.problem(g["kp"], g["ti"], self._speed, self.envelope_margin)
+        if problem is None and self.pair_check is not None:      # the pair, at the measured speed (none: held)
+            problem = self.pair_check.problem(g["kp"], g["ti"], self._speed)
         if problem is None and self.scheduled.full():
             problem = f"{len(self.scheduled)} swaps already wait for their apply time"
         if problem:
@@ -198,13 +208,16 @@ class Controller(Node):
     def _take_scheduled(self, stamp: int) -> None:
         for swap in self.scheduled.due(stamp):
             kp, ti, source = swap.kp, swap.ti, swap.source
+            before = self.pi.gains
             if source == "tuner":
-                kp, ti, limited = limit_step(self.pi.gains, (kp, ti), self.max_gain_ratio)
+                kp, ti, limited = self.budget.limit(stamp, before, (kp, ti))
                 if limited:
                     self.get_logger().warning(
                         f"tuner gains kp = {swap.kp:.5g}, Ti = {swap.ti:.5g} s limited to kp = {kp:.5g}, "
-                        f"Ti = {ti:.5g} s (max_gain_ratio {self.max_gain_ratio:g} per swap)")
+                        f"Ti = {ti:.5g} s (max_gain_ratio {self.max_gain_ratio:g} within "
+                        f"{self.budget.window_ns * 1e-9:g} s)")
                     self.limited += 1
+                self.budget.applied(stamp, before, (kp, ti))
             late = swap.late_ns(round(self.pi.ts_s * 1e9))
             if late is not None:
                 self.get_logger().warning(f"gains arrived {late * 1e-9:.3f} s after their apply time")
