@@ -260,3 +260,34 @@ def test_the_replay_of_the_bag_makes_the_same_decisions_and_the_same_replacement
     accepted = [w["plant_estimate"] for w in r["windows"] if w["kind"] is None]
     assert [p["kp_low"] for p in accepted] == est["position.kp_low"].tolist()
     assert all(p["mu_low"] <= p["mu"] <= p["mu_high"] for p in accepted)
+
+
+def test_forged_controller_gains_faster_than_a_window_are_one_source_and_leave_the_hop_schedule_alone():
+    """Alternating gains on /controller/gains every 5 ms for 12 s (as a forger would publish them) and one
+    stamped 20 s in the past: no revert, one probation at most, the windows every hop (250 samples), those the
+    storm overlaps refused as one oscillating source; before the fix the tuner reverted ~50 times in 0.65 s and
+    judged a window every sample."""
+    tuner = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0, hop=250))
+    tuner.controller_changed(0, (0.3, 0.1))
+    results, ts = [], 20_000_000
+    rng = np.random.default_rng(5)
+    for k in range(2500):                                        # 50 s of samples
+        s = k * ts
+        if 1000 <= k < 1600:                                      # 12 s of forged changes, 4 per sample
+            for j in range(4):
+                bad = (0.9, 0.05) if (4 * k + j) % 2 else (0.2, 0.3)
+                r = tuner.controller_changed(s + j * 5_000_000, bad)
+                assert r is None
+        if k == 1800:
+            assert tuner.controller_changed(s - 20_000_000_000, (0.7, 0.04)) is None      # 20 s old: stale
+        tuner.add(s, "u", 0.03 * math.sin(0.2 * k) + 0.01 * rng.standard_normal())
+        r = tuner.add(s, "y", 0.01 * rng.standard_normal())
+        if r is not None:
+            results.append(r)
+    ends = np.array([r.end_ns for r in results]) // ts
+    assert not any(r.reverted for r in results) and tuner.counts["reverted"] == 0
+    assert len(results) <= 10 and np.all(np.diff(ends) >= 250), ends          # every hop, never every sample
+    storm = [r for r in results if r.kind == "source"]
+    assert storm and all("changed" in r.reason and "one oscillating source" in r.reason for r in storm)
+    assert all(r.end_ns // ts < 1000 or r.start_ns // ts > 1850 for r in results if r.kind != "source")
+    assert sum(c.open for c in tuner.probation.changes) <= 1 and tuner.counts["stale_changes"] == 1

@@ -152,6 +152,11 @@ class SampleBuffer:
     def drop_before(self, stamp_ns: int) -> None:
         """Forget the samples older than `stamp_ns`; the next window is due once the buffer is full again."""
         n = min(self.count, self.size)
+        if n == 0 or self.last_stamp is None:
+            return
+        order = np.roll(np.arange(self.size), -self._next)[self.size - n:]
+        if self._stamps[order].min() >= stamp_ns:
+            return                       # nothing older: the hop count stands (a swap does not make a window due)
         stamps, u, y = self.take()
         keep = stamps[self.size - n:] >= stamp_ns
         kept = [(s, a, b) for s, a, b, k in zip(stamps[self.size - n:], u[self.size - n:], y[self.size - n:], keep)

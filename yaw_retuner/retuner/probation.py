@@ -21,7 +21,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-__all__ = ["Change", "Probation", "STEADY_MU"]
+__all__ = ["Change", "Probation", "ForeignChanges", "STEADY_MU"]
 
 STEADY_MU = 0.1      # two windows' μ̂ within this relative change: the plant under them is the same
 
@@ -134,3 +134,35 @@ class Probation:
                 return (f"the window under them estimates {name} {new:.4g}, outside the interval of the applied "
                         f"{old:.4g} (+-{100 * (w_new + w_old):.1f} % together)")
         return None
+
+
+class ForeignChanges:
+    """Changes of the gains this tuner did not cause (not its request, not a step the controller limited on the
+    way to it, not a revert landing). One per window is an operator or another tuner, on probation like any
+    change; more are one oscillating source (a forged /controller/gains at 200 Hz): those get no probation
+    (each would revert, or cite a window it did not judge), and the windows they overlap are refused."""
+
+    def __init__(self) -> None:
+        self.last_ns: int | None = None
+        self.span: tuple[int, int, int] | None = None     # (from, until, changes) of the oscillating source
+
+    def storm(self, change: Change, requested: tuple[float, float] | None, window_ns: int) -> bool:
+        """Whether `change` is part of such a storm (then closed: no probation)."""
+        if not change.open or change.limited or change.gains == requested:
+            return False
+        t = change.since
+        if self.last_ns is not None and t - self.last_ns < window_ns:
+            change.open = False
+            lo, _, n = self.span or (self.last_ns, t, 1)
+            self.span = (min(lo, self.last_ns), t + window_ns, n + 1)
+            self.last_ns = t
+            return True
+        self.last_ns = t
+        return False
+
+    def reason(self, start: int, end: int) -> str | None:
+        """Why a window [start, end] is not judged, if the storm overlaps it."""
+        if self.span is None or end < self.span[0] or start > self.span[1]:
+            return None
+        return (f"the gains in force changed {self.span[2]} times from another source than this tuner, faster "
+                "than one window: one oscillating source, the window is not judged")

@@ -22,7 +22,7 @@ import numpy as np
 from ..core.window import check_estimate, check_speed, check_window, relative_change, should_apply
 from .actuator import ActuatorLearner
 from .families import Actuator, CarFamily, family_for, rule_targets
-from .probation import Probation
+from .probation import ForeignChanges, Probation
 from .settings import TunerSettings
 from .stream import SampleStream
 
@@ -102,6 +102,7 @@ class WindowTuner:
         self.learner = ActuatorLearner(f.spec.vehicle, self.settings.noise_std or f.spec.noise_std) \
             if isinstance(f, CarFamily) else None
         self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0, "reverted": 0}
+        self.foreign = ForeignChanges()
 
     def update(self, **changed) -> None:
         """New values of some settings (validated as a whole: ValueError leaves the old ones)."""
@@ -133,9 +134,20 @@ class WindowTuner:
     def controller_changed(self, stamp_ns: int, gains: tuple[float, float]) -> WindowResult | None:
         """The gains in force changed from sample `stamp_ns` on (a /controller/gains message). Returns a revert
         when a window under the new gains was judged before this message came (topics are not ordered among
-        each other) and fails their probation."""
+        each other) and fails their probation.
+
+        A change stamped more than a window before the newest sample is stale (or forged) and ignored. Changes
+        this tuner did not cause that come faster than one per window are one oscillating source: no probation
+        for them, no swap of the stream (the hop schedule stands), and the windows they overlap are refused."""
+        window_ns = self.checks.window * round(self.checks.ts_s * 1e9)
+        last = self.stream.buffer.last_stamp
+        if last is not None and stamp_ns < last - window_ns:
+            self.counts["stale_changes"] = self.counts.get("stale_changes", 0) + 1
+            return None
         change = self.probation.changed(stamp_ns, (float(gains[0]), float(gains[1])))
         if change is None:
+            return None
+        if self.foreign.storm(change, self.probation.requested, window_ns):
             return None
         self.stream.swap(stamp_ns)
         for start, end, v in (self.probation.recent if change.open else ()):
@@ -198,7 +210,8 @@ class WindowTuner:
 
     def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
         self.counts["windows"] += 1
-        v = self.judge(stamps, u, y)
+        storm = self.foreign.reason(int(stamps[0]), int(stamps[-1]))
+        v = _refused(storm, "source") if storm else self.judge(stamps, u, y)
         if self.learner is not None:             # after the window's own decision: it counts from the next one
             self.learner.learn_from(u, y, v.speed, v.plant, self.settings, v.kind)
         start, end, s = int(stamps[0]), int(stamps[-1]), self.settings
