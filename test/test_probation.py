@@ -291,3 +291,25 @@ def test_forged_controller_gains_faster_than_a_window_are_one_source_and_leave_t
     assert storm and all("changed" in r.reason and "one oscillating source" in r.reason for r in storm)
     assert all(r.end_ns // ts < 1000 or r.start_ns // ts > 1850 for r in results if r.kind != "source")
     assert sum(c.open for c in tuner.probation.changes) <= 1 and tuner.counts["stale_changes"] == 1
+
+
+def test_a_yaw_rate_sample_sent_twice_with_another_value_is_named_as_a_second_source():
+    tuner = WindowTuner(_Fixed(), TunerSettings(min_steer_frequency_hz=0.0, hop=250))
+    tuner.controller_changed(0, (0.3, 0.1))
+    rng = np.random.default_rng(6)
+    results = []
+    for k in range(750):
+        s = k * 20_000_000
+        y = 0.01 * rng.standard_normal()
+        if k == 100:
+            tuner.add(s, "y", y + 0.05)                  # a second source's sample, overwritten by the plant's
+        tuner.add(s, "y", y)
+        if k == 400:
+            tuner.add(s, "y", y)                         # a watchdog's re-send: the same value, nothing to say
+        r = tuner.add(s, "u", 0.03 * math.sin(0.2 * k) + 0.01 * rng.standard_normal())
+        if k == 600:
+            tuner.add(s, "y", y - 0.05)                  # after the sample was paired: still the same stamp
+        results.append(r) if r is not None else None
+    kinds = [(r.start_ns // 20_000_000, r.kind, r.reason) for r in results]
+    assert [k[1] for k in kinds] == ["source", None, "source"], kinds
+    assert "1 of the window's samples came twice with different values" in kinds[0][2]

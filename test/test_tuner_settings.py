@@ -95,3 +95,16 @@ def test_the_node_declares_the_table_and_validates_run_time_changes_with_it():
             t.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def test_a_run_time_change_that_loosens_a_safety_check_is_named():
+    from yaw_retuner.retuner.settings import SAFETY_SETTINGS
+    s = TunerSettings()
+    assert s.loosened(s) == []
+    looser = TunerSettings(probation=False, consistency_limit=0.0, max_interval=0.2, oscillation_limit=0.0,
+                           margin_tolerance_deg=0.0, crossover_tolerance=0.5, bound_tolerance=1.0, trust_told=True)
+    lines = s.loosened(looser)
+    assert len(lines) == len(SAFETY_SETTINGS) and "probation off" in lines and "consistency_limit off" in lines
+    assert "max_interval 0.05 -> 0.2" in lines and "trust_told off" not in lines
+    assert looser.loosened(s) == []                                   # tightening is no news
+    assert TunerSettings(consistency_limit=0.0).loosened(TunerSettings(consistency_limit=2.0)) == []  # off -> on

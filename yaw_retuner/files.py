@@ -16,7 +16,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
 
-__all__ = ["atomic_file", "atomic_write_text", "prepare_output_dir", "current_umask"]
+__all__ = ["atomic_file", "atomic_write_text", "prepare_output_dir", "current_umask", "read_side_file",
+           "SIDE_FILE_LIMIT"]
+
+SIDE_FILE_LIMIT = 1 << 20  # bytes: the state, calibration and envelope files are a few kB; 1 MB is not one of them
 
 _PROBE_BYTES = 65536       # what the output-directory probe writes: a full disk fails here, not after the work
 
@@ -92,3 +95,13 @@ def prepare_output_dir(path: str | os.PathLike) -> Path:
             err = OSError(why)
         raise err from None
     return p
+
+
+def read_side_file(path: str | os.PathLike, limit: int = SIDE_FILE_LIMIT) -> str:
+    """The text of a small side file (a state file, a calibration, an envelope), refused (ValueError) before
+    it is read when it is larger than `limit` bytes: a 20 MB state file took 20 s to parse, and held up
+    SIGINT that long. OSError and UnicodeDecodeError pass through."""
+    size = os.stat(path).st_size
+    if size > limit:
+        raise ValueError(f"{path} is {size:,} bytes, more than the {limit:,} such a file can need: not read")
+    return Path(path).read_text()

@@ -23,8 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import read_side_file
 from .analysis import loop_margins_tf
 from .car import ACTUATOR_LAG_RANGE, SENSOR_DELAYS, SPEED_RANGE, Plants, transfer_functions
+from .control_loop import KP_RANGE, TI_RANGE
 from .rule import tune_plants
 from .vehicle import MASS_DELTA_RANGE, MU_RANGE
 
@@ -66,8 +68,14 @@ class GainEnvelope:
             raise ValueError("an envelope's speeds and bounds must be finite and > 0")
         if np.any(np.diff(self.speed) <= 0):
             raise ValueError("an envelope's speeds must increase")
-        if np.any(self.kp_lo > self.kp_hi) or np.any(self.ti_lo > self.ti_hi):
-            raise ValueError("an envelope's lower bounds must not exceed its upper bounds")
+        if np.any(self.kp_lo >= self.kp_hi) or np.any(self.ti_lo >= self.ti_hi):
+            raise ValueError("an envelope's lower bounds must lie below its upper bounds (a zero-width row would "
+                             "refuse every gain)")
+        for name, lo, hi, (a, b) in (("kp", self.kp_lo, self.kp_hi, KP_RANGE),
+                                     ("Ti", self.ti_lo, self.ti_hi, TI_RANGE)):
+            if np.any(lo < a) or np.any(hi > b):
+                raise ValueError(f"an envelope's {name} bounds must lie in the controller's range [{a:g}, {b:g}] "
+                                 f"(got [{lo.min():.3g}, {hi.max():.3g}]): a wider one bounds nothing")
 
     def bounds(self, speed: float | None, margin: float) -> tuple[float, float, float, float]:
         """(kp_lo, kp_hi, ti_lo, ti_hi) at `speed` (None: over all speeds), each widened by the factor
@@ -112,7 +120,7 @@ class GainEnvelope:
     def load(cls, path: str | Path) -> GainEnvelope:
         """From a JSON file; ValueError (with the file's name) if it is unreadable or not an envelope."""
         try:
-            return cls.from_dict(json.loads(Path(path).read_text()))
+            return cls.from_dict(json.loads(read_side_file(path)))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import yaml
 
+from ..files import read_side_file
 from .datasets import atomic_write_text, not_regular
 
 __all__ = ["Timeline", "stamp_problem", "GainStore", "default_state_dir", "RESTART_NS"]
@@ -66,11 +67,13 @@ def default_state_dir() -> str:
 
 
 class GainStore:
-    """The gains in force, kept in `<directory>/<node>.yaml` as ROS parameters (written atomically)."""
+    """The gains in force, kept in `<directory>/<stem>.yaml` as ROS parameters of `node` (written atomically).
+    The stem is the node's fully qualified name (`controller`, `car1__controller` for /car1/controller), so that
+    two controllers sharing a directory keep two files."""
 
-    def __init__(self, directory: str | os.PathLike, node: str = "controller") -> None:
+    def __init__(self, directory: str | os.PathLike, node: str = "controller", stem: str | None = None) -> None:
         self.node = node
-        self.path = Path(directory) / f"{node}.yaml"
+        self.path = Path(directory) / f"{stem or node}.yaml"
 
     def problem(self) -> str | None:
         """Why the file cannot be kept or read, if something other than a regular file stands in its place."""
@@ -85,7 +88,7 @@ class GainStore:
         if not self.path.exists():
             return None
         try:
-            doc = yaml.safe_load(self.path.read_text())
+            doc = yaml.safe_load(read_side_file(self.path))
             params = doc[self.node]["ros__parameters"]
             for name in ("kp", "ti"):
                 if isinstance(params[name], bool) or not isinstance(params[name], (int, float)):

@@ -8,7 +8,7 @@ runs the same ones, so online and offline windows are identical.
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -81,6 +81,10 @@ class SamplePairer:
         self.last_emitted: int | None = None
         self.dropped = 0
         self.restarts = 0              # times the stamps went back by more than restart_ns
+        # stamps whose half came twice with different values: two sources on one topic (a watchdog's re-send
+        # repeats the value); the newest few, for the window that holds them
+        self.conflicts: deque[int] = deque(maxlen=64)
+        self._last_sample: tuple[int, float, float] | None = None
 
     def add(self, stamp_ns: int, name: str, value: float) -> tuple[int, float, float] | None:
         """Add half a sample ("u" or "y"); return (stamp_ns, u, y) when it completes one, else None.
@@ -92,8 +96,13 @@ class SamplePairer:
             self.last_emitted = None
             self.restarts += 1
         if self.last_emitted is not None and stamp_ns <= self.last_emitted:
+            last = self._last_sample
+            if last is not None and stamp_ns == last[0] and float(value) != last[1 if name == "u" else 2]:
+                self.conflicts.append(stamp_ns)          # the sample just paired, again with another value
             return None                                  # a repeat (watchdog re-send) or a stale message
         entry = self._pending.setdefault(stamp_ns, {})
+        if name in entry and entry[name] != float(value):
+            self.conflicts.append(stamp_ns)
         entry[name] = float(value)
         if "u" in entry and "y" in entry:
             # Everything older than a completed sample can no longer complete in order: drop it.
@@ -102,6 +111,7 @@ class SamplePairer:
                 self.dropped += 1
             del self._pending[stamp_ns]
             self.last_emitted = stamp_ns
+            self._last_sample = (stamp_ns, entry["u"], entry["y"])
             return stamp_ns, entry["u"], entry["y"]
         while len(self._pending) > self.horizon:
             self._pending.popitem(last=False)

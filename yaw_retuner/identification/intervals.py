@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import read_side_file
+
 __all__ = ["IntervalCalibration", "IntervalError", "calibrate", "conformal_quantile", "sidecar_path",
            "calibration_for", "calibrations_for", "CALIBRATION_VERSION"]
 
@@ -148,11 +150,14 @@ class IntervalCalibration:
     def load(cls, path: str | Path, model: str | Path | None = None) -> "IntervalCalibration":
         """Read a calibration; with `model`, refuse one made for another model file."""
         try:
-            d = json.loads(Path(path).read_text())
+            d = json.loads(read_side_file(path))
         except OSError as e:
             raise IntervalError(f"cannot read the interval calibration {path}: {e.strerror or e}") from None
         except json.JSONDecodeError as e:
             raise IntervalError(f"{path} is not JSON: {e}") from None
+        except (ValueError, UnicodeDecodeError) as e:         # too large to be one, or not text
+            raise IntervalError(str(e) if isinstance(e, ValueError) and not isinstance(e, UnicodeDecodeError)
+                                else f"{path} is not text: {e}") from None
         try:
             if d.get("version") != CALIBRATION_VERSION:
                 raise IntervalError(f"{path}: calibration version {d.get('version')!r}, this program reads "

@@ -91,7 +91,8 @@ class Controller(Node):
         except (ValueError, FileNotFoundError) as e:
             raise StartupError(f"gain_envelope: {e}") from e
         self._speed: float | None = None                    # measured, for the envelope
-        self.store = GainStore(Path(state_dir)) if state_dir else None
+        stem = self.get_fully_qualified_name().strip("/").replace("/", "__")
+        self.store = GainStore(Path(state_dir), self.get_name(), stem) if state_dir else None
         if self.store is not None and self.store.problem():    # a link, FIFO or directory: neither read nor written
             self.get_logger().error(f"{self.store.problem()}: the gains are not restored from it and not kept "
                                     "(remove it, or give another state_dir)")

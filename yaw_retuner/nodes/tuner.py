@@ -176,8 +176,11 @@ class Tuner(Node):
         changed = self._changed(params)
         if not changed:
             return
+        before = self.core.settings
         self.core.update(**changed)
         self._settings_kv = self._settings()
+        for line in before.loosened(self.core.settings):           # who may do this is SROS2's to decide
+            self.get_logger().warning(f"a safety check was loosened at run time: {line}")
 
     def _settings(self) -> list[KeyValue]:
         # The settings a replay needs to make the same decisions (replay.py reads them back).
@@ -219,6 +222,10 @@ class Tuner(Node):
             self._keep_actuator()
         if res.reason is not None:
             self.get_logger().warning(f"window ending {res.end_ns * 1e-9:.3f} s rejected: {res.reason}")
+            steers = self.count_publishers(TOPICS["steer"])
+            if steers > 1:                      # the likely cause, said beside the window's own reason
+                self.get_logger().warning(f"{steers} publishers on {TOPICS['steer']}: the windows pair the yaw rate "
+                                          "with the steer of more than one source", throttle_duration_sec=10.0)
             self._status(DiagnosticStatus.WARN, res.why, res.kp, res.ti)
         else:
             self.inference_s.append(res.network_s)

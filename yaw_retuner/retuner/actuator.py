@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 from ..core.datasets import atomic_write_text
+from ..files import read_side_file
 from ..identification.actuator import Z95, PooledActuator, PooledEstimate, lag_profiles
 from .families import Actuator
 from .settings import TunerSettings
@@ -248,8 +249,8 @@ class ActuatorStore:
         if self.path.is_symlink() or not self.path.is_file():
             raise ValueError(f"{self.path} is not a regular file")
         try:
-            d = json.loads(self.path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            d = json.loads(read_side_file(self.path))
+        except (OSError, ValueError) as e:                # unreadable, not text, not JSON, too large
             raise ValueError(f"{self.path}: not an actuator state ({type(e).__name__}: {str(e)[:120]})") from e
         if not isinstance(d, dict):
             raise ValueError(f"{self.path}: not an actuator state")

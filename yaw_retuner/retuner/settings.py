@@ -14,7 +14,13 @@ from ..core.window import WindowChecks
 from ..identification.graybox import CAR_TYRES
 
 __all__ = ["Setting", "TunerSettings", "APPLY_MODES", "MIN_HOP", "SETTINGS_TABLE",
-           "LEGACY_STATUS_KEYS"]
+           "LEGACY_STATUS_KEYS", "SAFETY_SETTINGS"]
+
+# The settings that guard what the tuner publishes, and which way is looser: "up" a larger value (0 is off),
+# "off" false, "on" true. A run-time change that loosens one is logged at WARN (`TunerSettings.loosened`).
+SAFETY_SETTINGS = {"probation": "off", "consistency_limit": "up", "max_interval": "up", "oscillation_limit": "up",
+                   "margin_tolerance_deg": "up", "crossover_tolerance": "up", "bound_tolerance": "up",
+                   "trust_told": "on"}
 
 APPLY_MODES = ("live", "log_only")
 MIN_HOP = 10          # samples between windows: below it the network runs nearly every sample (0.2 s at 50 Hz)
@@ -134,6 +140,18 @@ class TunerSettings:
                             steer_limit_rad=math.radians(self.steer_limit_deg),
                             max_saturated_fraction=self.max_saturated_fraction,
                             max_speed_change=self.max_speed_change)
+
+    def loosened(self, new: "TunerSettings") -> list[str]:
+        """The safety settings (SAFETY_SETTINGS) that `new` loosens against these: one line each."""
+        out = []
+        for name, way in SAFETY_SETTINGS.items():
+            a, b = getattr(self, name), getattr(new, name)
+            looser = (way == "off" and a and not b) or (way == "on" and b and not a) or \
+                (way == "up" and a != b and (b == 0 or (a != 0 and b > a)))
+            if looser:
+                what = "off" if (way == "up" and b == 0) or way == "off" else f"{a!r} -> {b!r}"
+                out.append(f"{name} {what}")
+        return out
 
     def tyres_to_fit(self, named: str | None = None) -> str:
         """The tyre model a fit uses (one of CAR_TYRES): the one the windows named, else `either` while the tyres

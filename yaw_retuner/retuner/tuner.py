@@ -210,8 +210,12 @@ class WindowTuner:
 
     def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
         self.counts["windows"] += 1
-        storm = self.foreign.reason(int(stamps[0]), int(stamps[-1]))
-        v = _refused(storm, "source") if storm else self.judge(stamps, u, y)
+        start, end = int(stamps[0]), int(stamps[-1])
+        twice = sum(start <= t <= end for t in self.stream.pairer.conflicts)
+        source = self.foreign.reason(start, end) or (
+            f"{twice} of the window's samples came twice with different values: a second source on /yaw_rate or "
+            "/steer" if twice else None)
+        v = _refused(source, "source") if source else self.judge(stamps, u, y)
         if self.learner is not None:             # after the window's own decision: it counts from the next one
             self.learner.learn_from(u, y, v.speed, v.plant, self.settings, v.kind)
         start, end, s = int(stamps[0]), int(stamps[-1]), self.settings
