@@ -248,7 +248,7 @@ def test_dataset_and_predict_refuse_an_existing_output_without_force(tmp_path, w
     ("plant", ["-p", "mu:="], "-p 'mu:=': an empty value is not a value"),
     ("tuner", ["--params-file", "MISSING"], "not a readable file"),
     ("reference", ["-p", "profile"], "not NAME:=VALUE"),
-    ("recorder", ["-r", "__ns:=bad//ns"], "Couldn't parse remap rule"),     # left to rcl: still one line of ours
+    ("recorder", ["-r", "__ns:=bad//ns"], "Couldn't parse remap rule"),     # rcl refuses it; its own lines held
 ])
 def test_every_node_refuses_malformed_ros_args_in_one_line_with_exit_2(tmp_path, node, ros_args, message):
     args = [str(tmp_path / "missing.yaml") if a == "MISSING" else a for a in ros_args]
@@ -258,5 +258,4 @@ def test_every_node_refuses_malformed_ros_args_in_one_line_with_exit_2(tmp_path,
     ours = [line for line in proc.stderr.splitlines() if line.startswith(f"yaw_retuner {node}: error: ")]
     assert proc.returncode == 2 and len(ours) == 1 and message in ours[0], proc.stderr
     assert "Traceback" not in proc.stderr and proc.stdout == ""
-    if node != "recorder":                                     # found before rcl: nothing else is printed
-        assert proc.stderr.splitlines() == ours
+    assert proc.stderr.splitlines() == ours                   # nothing else: rcl's own lines are held back

@@ -19,6 +19,7 @@ import os
 import re
 import signal
 import sys
+import tempfile
 import threading
 from typing import Callable
 
@@ -77,6 +78,32 @@ def ros_args_problem(argv: list[str]) -> str | None:
     return None
 
 
+class _stderr_held:
+    """File descriptor 2 sent to a temporary file for a block: what the C libraries write there comes out after
+    the block (`drop()` discards it: a refusal is then said in one line of ours)."""
+
+    def __enter__(self):
+        sys.stderr.flush()
+        self._saved, self._file, self._keep = os.dup(2), tempfile.TemporaryFile(), True
+        os.dup2(self._file.fileno(), 2)
+        return self
+
+    def drop(self) -> None:
+        self._keep = False
+
+    def __exit__(self, *exc) -> None:
+        sys.stderr.flush()
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        if self._keep:
+            self._file.seek(0)
+            text = self._file.read()
+            if text:
+                sys.stderr.buffer.write(text)
+                sys.stderr.flush()
+        self._file.close()
+
+
 def run_node(factory: Callable[..., Node], args=None) -> int:
     _stop.clear()
     signal.signal(signal.SIGINT, _request_stop)          # before rclpy.init, which chains to these
@@ -86,10 +113,15 @@ def run_node(factory: Callable[..., Node], args=None) -> int:
     if problem:
         print(f"yaw_retuner {name}: error: {problem}", file=sys.stderr)
         return 2
-    try:
-        rclpy.init(args=args)
-    except _rclpy.RCLError as e:                         # --ros-args rcl cannot parse: one line, exit 2
-        print(f"yaw_retuner {name}: error: {ros_args_error(e)}", file=sys.stderr)
+    refused = None
+    with _stderr_held() as held:                         # rcl logs its own lines when it refuses arguments
+        try:
+            rclpy.init(args=args)
+        except _rclpy.RCLError as e:                     # --ros-args rcl cannot parse: one line, exit 2
+            held.drop()
+            refused = ros_args_error(e)
+    if refused is not None:
+        print(f"yaw_retuner {name}: error: {refused}", file=sys.stderr)
         return 2
     node = executor = None
     try:
