@@ -207,8 +207,8 @@ def test_a_state_file_that_is_not_a_regular_file_is_refused_at_start_and_the_loo
     state = tmp_path / "state"
     state.mkdir()
     path = state / "controller.yaml"
-    target = tmp_path / "elsewhere.yaml"
-    GainStore(tmp_path, "elsewhere").save(0.9, 0.05)          # a valid gains file, far from R
+    (tmp_path / "elsewhere").mkdir()
+    target = GainStore(tmp_path / "elsewhere").save(0.9, 0.05)   # a valid gains file of a controller, far from R
     before = target.read_text()
     {"directory": lambda: path.mkdir(), "symlink": lambda: path.symlink_to(target),
      "fifo": lambda: os.mkfifo(path)}[kind]()
