@@ -291,3 +291,16 @@ def test_identify_reads_a_recorded_drive_and_a_windows_file_and_refuses_bad_inpu
     assert "no such file" in capfd.readouterr().err
     assert cli(["identify", str(tmp_path / "w.npz"), "--model", str(shipped_model("e2_wavenet.pt"))]) == 2
     assert "only a model of the real-car family" in capfd.readouterr().err
+
+
+def test_a_learned_lag_is_the_refinements_prior_unless_switched_off(predictor, calibrations):
+    w = _car(6, 21, 0.02, 1)
+    on = WindowTuner(predictor, TunerSettings(apply_mode="log_only"), calibrations)
+    _feed(on, w)
+    assert on.learner.state(on.settings) == "learned" and on.actuator.lag_std > 0
+    off = WindowTuner(predictor, TunerSettings(apply_mode="log_only", learned_lag_prior=False), calibrations)
+    res = _feed(off, w)
+    assert off.learner.state(off.settings) == "learned" and off.actuator.lag_std is None
+    last = res[-1]
+    assert last.plant["actuator_lag"] == off.learner.learned.lag          # held at the learned value
+    assert TunerSettings.from_status({}).learned_lag_prior is False      # a session recorded before the setting

@@ -95,7 +95,8 @@ class ActuatorLearner:
         """The lag, latency and tyre model the refinement uses now."""
         tyres = self.tyre_model(settings)
         if self.state(settings) == "learned":          # the lag with its uncertainty (95 % half-width / 1.96)
-            return Actuator(self.learned.lag, self.learned.delay, tyres, max(self.learned.lag_halfwidth / Z95, 1e-5))
+            std = max(self.learned.lag_halfwidth / Z95, 1e-5) if settings.learned_lag_prior else None
+            return Actuator(self.learned.lag, self.learned.delay, tyres, std)
         told = Actuator.told(settings)          # told, or while learning the told part only (if any)
         return Actuator(told.lag, told.delay, tyres)
 
