@@ -144,9 +144,9 @@ def test_the_pair_check_refuses_pairs_r_never_gives_and_admits_every_pair_it_giv
     budget = StepBudget(4.0, 5_000_000_000)
     first = budget.limit(0, (0.2, 0.1), (1.0, 0.01))
     assert first == (0.8, 0.025, True)
-    budget.applied(0, (0.2, 0.1), first[:2])
+    budget.applied(0, (0.2, 0.1))
     again = budget.limit(60_000_000, first[:2], (1.0, 0.01))       # 60 ms later: still 4x of (0.2, 0.1)
     assert again == (0.8, 0.025, True)
-    budget.applied(60_000_000, first[:2], again[:2])
+    budget.applied(60_000_000, first[:2])
     later = budget.limit(5_100_000_000, again[:2], (1.0, 0.01))    # past the window: from the gains then
     assert later == (1.0, 0.01, False)

@@ -26,7 +26,7 @@ from .vehicle import NOMINAL, VehicleParams, continuous_matrices, twin_polynomia
 __all__ = ["SPEED_RANGE", "ACTUATOR_LAG_RANGE", "SENSOR_DELAYS", "TYRES", "MODELS", "PACEJKA_SHAPE", "GRAVITY",
            "MAX_SENSOR_DELAY", "Plants", "sampled_matrices", "TransferFunctions", "PhaseCurve", "transfer_functions",
            "twin_transfer_functions", "Cars", "pacejka_forces", "pacejka_rates", "charpoly3",
-           "TyreConstants", "tyre_constants"]
+           "TyreConstants", "tyre_constants", "slip_angles"]
 
 SPEED_RANGE = (10.0, 35.0)            # m/s
 ACTUATOR_LAG_RANGE = (0.0, 0.030)     # s
@@ -307,9 +307,15 @@ def pacejka_rates(plants: Plants, beta, r, delta, params: VehicleParams = NOMINA
     return _pacejka_rates(tyre_constants(plants, params), beta, r, delta)
 
 
+def slip_angles(c: TyreConstants, beta, r, delta):
+    """(α_f, α_r) [rad] of the front and rear axle at side slip β, yaw rate r and road-wheel steer δ."""
+    return delta - beta - c.lf_v * r, c.lr_v * r - beta
+
+
 def _pacejka_rates(c: TyreConstants, beta, r, delta):
-    sf = np.sin(PACEJKA_SHAPE * np.arctan(c.bf * (delta - beta - c.lf_v * r)))
-    sr = np.sin(PACEJKA_SHAPE * np.arctan(c.br * (c.lr_v * r - beta)))
+    alpha_f, alpha_r = slip_angles(c, beta, r, delta)
+    sf = np.sin(PACEJKA_SHAPE * np.arctan(c.bf * alpha_f))
+    sr = np.sin(PACEJKA_SHAPE * np.arctan(c.br * alpha_r))
     return c.pf * sf + c.pr * sr - r, c.qf * sf - c.qr * sr
 
 

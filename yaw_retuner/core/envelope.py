@@ -38,13 +38,15 @@ ENVELOPE_SPEEDS = tuple(float(v) for v in np.arange(SPEED_RANGE[0], SPEED_RANGE[
 FORMAT = "yaw_retuner.gain_envelope"
 
 
-def _grid(model: str, speed: float, points: int) -> Plants:
+def _grid(model: str, speed: float, points: int, lags: int = 4) -> Plants:
+    """The family's grid at one speed: `points` values of μ, about half as many of ΔM (at least 3); the car's
+    also `lags` actuator lags and every latency."""
     mu = np.linspace(*MU_RANGE, points)
     dm = np.linspace(*MASS_DELTA_RANGE, max(3, points // 2))
     if model == "paper":
         m, d = np.meshgrid(mu, dm, indexing="ij")
         return Plants.make(m.ravel(), d.ravel(), np.full(m.size, speed), model="paper")
-    lag = np.linspace(*ACTUATOR_LAG_RANGE, 4)
+    lag = np.linspace(*ACTUATOR_LAG_RANGE, lags)
     m, d, a, s = np.meshgrid(mu, dm, lag, np.array(SENSOR_DELAYS), indexing="ij")
     return Plants.make(m.ravel(), d.ravel(), np.full(m.size, speed), a.ravel(), s.ravel().astype(int), model="car")
 
@@ -176,14 +178,8 @@ class PairCheck:
         if key not in self._tf:
             if len(self._tf) > 64:
                 self._tf.clear()
-            mu = np.linspace(*MU_RANGE, self.points)
-            dm = np.linspace(*MASS_DELTA_RANGE, 3)
-            lag = np.linspace(*ACTUATOR_LAG_RANGE, 3)
-            m, d, a, k = np.meshgrid(mu, dm, lag, np.array(SENSOR_DELAYS), indexing="ij")
-            car = transfer_functions(Plants.make(m.ravel(), d.ravel(), key, a.ravel(), k.ravel().astype(int)))
-            m2, d2 = np.meshgrid(mu, dm, indexing="ij")
-            twin = transfer_functions(Plants.make(m2.ravel(), d2.ravel(), key, model="paper"))
-            self._tf[key] = (car, twin)
+            self._tf[key] = (transfer_functions(_grid("car", key, self.points, lags=3)),
+                             transfer_functions(_grid("paper", key, self.points)))
         return self._tf[key]
 
     def best_margin(self, kp: float, ti: float, speed: float) -> float:
@@ -215,15 +211,14 @@ class StepBudget:
 
     def __init__(self, max_ratio: float, window_ns: int) -> None:
         self.max_ratio, self.window_ns = float(max_ratio), int(window_ns)
-        self._swaps: list[tuple[int, tuple[float, float], tuple[float, float]]] = []   # (stamp, before, after)
+        self._swaps: list[tuple[int, tuple[float, float]]] = []   # (stamp, the gains before that swap)
 
     def limit(self, stamp: int, current: tuple[float, float],
               proposed: tuple[float, float]) -> tuple[float, float, bool]:
         """`proposed` limited against the reference gains of the window ending at `stamp`."""
         self._swaps = [s for s in self._swaps if s[0] > stamp - self.window_ns]
-        reference = self._swaps[0][1] if self._swaps else current
-        kp, ti, limited = limit_step(reference, proposed, self.max_ratio)
-        return kp, ti, limited
+        return limit_step(self._swaps[0][1] if self._swaps else current, proposed, self.max_ratio)
 
-    def applied(self, stamp: int, before: tuple[float, float], after: tuple[float, float]) -> None:
-        self._swaps.append((stamp, before, after))
+    def applied(self, stamp: int, before: tuple[float, float]) -> None:
+        """A swap at `stamp` from the gains `before`."""
+        self._swaps.append((stamp, before))

@@ -155,9 +155,10 @@ class IntervalCalibration:
             raise IntervalError(f"cannot read the interval calibration {path}: {e.strerror or e}") from None
         except json.JSONDecodeError as e:
             raise IntervalError(f"{path} is not JSON: {e}") from None
-        except (ValueError, UnicodeDecodeError) as e:         # too large to be one, or not text
-            raise IntervalError(str(e) if isinstance(e, ValueError) and not isinstance(e, UnicodeDecodeError)
-                                else f"{path} is not text: {e}") from None
+        except UnicodeDecodeError as e:
+            raise IntervalError(f"{path} is not text: {e}") from None
+        except ValueError as e:                              # too large to be one
+            raise IntervalError(str(e)) from None
         try:
             if d.get("version") != CALIBRATION_VERSION:
                 raise IntervalError(f"{path}: calibration version {d.get('version')!r}, this program reads "

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import lfilter
 
-from ..core.car import PACEJKA_SHAPE, Plants, charpoly3, tyre_constants, sampled_matrices
+from ..core.car import PACEJKA_SHAPE, Plants, charpoly3, sampled_matrices, slip_angles, tyre_constants
 from ..core.vehicle import NOMINAL, VehicleParams, continuous_matrices
 
 __all__ = ["PACEJKA_PASSES", "pacejka_residual", "hold_inputs"]
@@ -65,10 +65,13 @@ def hold_inputs(ac: np.ndarray, phi: np.ndarray, g: np.ndarray, ts: float) -> tu
     return psi @ g, (psi - inv @ (phi - psi / ts)) @ g
 
 
-def _tyre_gap(alpha: np.ndarray, b: float) -> np.ndarray:
-    """w(α) = sin(C_s atan(B α)) − C_s B α."""
-    x = b * alpha
-    return np.sin(PACEJKA_SHAPE * np.arctan(x)) - PACEJKA_SHAPE * x
+def _tyre_gaps(c, beta, r, delta) -> np.ndarray:
+    """w(α) = sin(C_s atan(B α)) − C_s B α of both axles (2, …), the plant's tyre constants `c` (one plant)."""
+    out = []
+    for alpha, b in zip(slip_angles(c, beta, r, delta), (c.bf[0], c.br[0])):
+        x = b * alpha
+        out.append(np.sin(PACEJKA_SHAPE * np.arctan(x)) - PACEJKA_SHAPE * x)
+    return np.stack(out)
 
 
 def _second_order_response(a2: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -96,7 +99,7 @@ def pacejka_residual(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: i
     c = tyre_constants(plant, params)
     g = np.array([[c.pf[0], c.pr[0]], [c.qf[0], -c.qr[0]]])
     ac, _ = continuous_matrices(mu, mass_delta, params, speed=speed)
-    gamma0, gamma1 = hold_inputs(ac[0] if ac.ndim == 3 else ac, ad[:2, :2], g, ts)
+    gamma0, gamma1 = hold_inputs(ac, ad[:2, :2], g, ts)
 
     def seen(r_states: np.ndarray) -> np.ndarray:         # r(t_{k−d}) for k = 0 … N−1, zero before the window
         return np.concatenate([np.zeros(d), r_states[: n - d]]) if d else r_states[:n]
@@ -109,24 +112,13 @@ def pacejka_residual(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: i
     basis = np.stack(columns, axis=1)                      # (N, 3 + d)
     target = y - seen(forced[1])
     delta_x = np.zeros((2, n + 1))
-    if lag > 0:
-        start = end = None                                 # δ is a state, continuous in time
-    else:
-        start = end = u                                    # δ = u_k over the whole sample k
-    for done in range(passes + 1):
-        r = target - seen(delta_x[1])
-        coef, *_ = np.linalg.lstsq(basis, r, rcond=None)
-        if done == passes:
-            return r - basis @ coef
+    for _ in range(passes):
+        coef = np.linalg.lstsq(basis, target - seen(delta_x[1]), rcond=None)[0]
         x = forced + np.einsum("jik,i->jk", free, coef[:3])
         beta, yaw = x[0] + delta_x[0], x[1] + delta_x[1]
-        delta = x[2]
-        ds, de = (delta[:-1], delta[1:]) if start is None else (start, end)
-        wf_s = _tyre_gap(ds - beta[:-1] - c.lf_v[0] * yaw[:-1], c.bf[0])
-        wr_s = _tyre_gap(c.lr_v[0] * yaw[:-1] - beta[:-1], c.br[0])
-        wf_e = _tyre_gap(de - beta[1:] - c.lf_v[0] * yaw[1:], c.bf[0])
-        wr_e = _tyre_gap(c.lr_v[0] * yaw[1:] - beta[1:], c.br[0])
-        ws, we = np.stack([wf_s, wr_s]), np.stack([wf_e, wr_e])
-        v = (gamma0 - gamma1) @ ws + gamma1 @ we
-        delta_x = _second_order_response(ad[:2, :2], v)
-    raise AssertionError("unreachable")
+        # δ at the start and the end of each sample: a state, continuous in time; without lag u_k over sample k
+        ds, de = (x[2, :-1], x[2, 1:]) if lag > 0 else (u, u)
+        ws, we = _tyre_gaps(c, beta[:-1], yaw[:-1], ds), _tyre_gaps(c, beta[1:], yaw[1:], de)
+        delta_x = _second_order_response(ad[:2, :2], (gamma0 - gamma1) @ ws + gamma1 @ we)
+    r = target - seen(delta_x[1])
+    return r - basis @ np.linalg.lstsq(basis, r, rcond=None)[0]

@@ -218,7 +218,7 @@ class Controller(Node):
                         f"Ti = {ti:.5g} s (max_gain_ratio {self.max_gain_ratio:g} within "
                         f"{self.budget.window_ns * 1e-9:g} s)")
                     self.limited += 1
-                self.budget.applied(stamp, before, (kp, ti))
+                self.budget.applied(stamp, before)
             late = swap.late_ns(round(self.pi.ts_s * 1e9))
             if late is not None:
                 self.get_logger().warning(f"gains arrived {late * 1e-9:.3f} s after their apply time")

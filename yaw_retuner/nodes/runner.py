@@ -46,14 +46,10 @@ def _request_stop(signum, frame) -> None:
 
 
 def ros_args_error(e: Exception) -> str:
-    """rcl's message for arguments it cannot parse, without its source locations, with a hint for the empty
-    value a shell makes of `name:=''`."""
+    """rcl's message for arguments it cannot parse, without its source locations (the empty value a shell
+    makes of `name:=''` is caught before, by `ros_args_problem`)."""
     text = str(e).removeprefix("failed to initialize rcl: ")
-    text = re.sub(r"(,? Error: error not set)?, at /\S+:\d+", "", text).strip().rstrip(",")
-    m = re.search(r"'-p ([\w.]+):='", text)
-    if m:
-        text += f" (an empty value is not a value: for an empty string write -p \"{m.group(1)}:=''\")"
-    return text
+    return re.sub(r"(,? Error: error not set)?, at /\S+:\d+", "", text).strip().rstrip(",")
 
 
 def ros_args_problem(argv: list[str]) -> str | None:
