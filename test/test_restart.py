@@ -180,9 +180,25 @@ threading.Thread(target=stop_behind_the_executors_back, daemon=True).start()
 sys.exit(runner.run_node(Reference))
 """
 
+# The third (CI, 2026-12-21): a SIGINT while the executor was being built. rclpy's handler shut the context
+# down under it, its guard condition could not be made, and the half-made executor's finaliser printed a
+# traceback ("no attribute '_sigint_gc'").
+_SIGNAL_WHILE_THE_EXECUTOR_IS_BUILT = """
+import os, signal, sys, time
+from yaw_retuner.nodes import runner
+from yaw_retuner.nodes.reference import Reference
+real_executor = runner.SingleThreadedExecutor
+def executor(*args, **kwargs):
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(0.5)                      # time for a signal thread to shut the context down, if one does
+    return real_executor(*args, **kwargs)
+runner.SingleThreadedExecutor = executor
+sys.exit(runner.run_node(Reference))
+"""
 
-@pytest.mark.parametrize("script", [_SIGNAL_DURING_INIT, _SHUTDOWN_WITHOUT_WAKE],
-                         ids=["signal-during-init", "shutdown-without-wake"])
+
+@pytest.mark.parametrize("script", [_SIGNAL_DURING_INIT, _SHUTDOWN_WITHOUT_WAKE, _SIGNAL_WHILE_THE_EXECUTOR_IS_BUILT],
+                         ids=["signal-during-init", "shutdown-without-wake", "signal-while-the-executor-is-built"])
 def test_a_stop_is_never_lost(tmp_path, script):
     env = dict(os.environ, ROS_DOMAIN_ID=str(150 + os.getpid() % 50), ROS_HOME=str(tmp_path))
     p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -194,3 +210,4 @@ def test_a_stop_is_never_lost(tmp_path, script):
         pytest.fail(f"the node did not stop:\n{p.communicate()[0][-2000:]}")
     out = p.communicate()[0]
     assert rc == 0, out
+    assert "Traceback" not in out and "context is invalid" not in out, out

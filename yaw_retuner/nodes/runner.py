@@ -4,14 +4,12 @@ A bad parameter or model, or `--ros-args` rcl cannot parse, is reported on stder
 before the node spins; SIGINT and
 SIGTERM stop it cleanly with exit code 0, at any moment from start-up on.
 
-Why the node spins in bounded waits: rclpy's C handler (installed by `rclpy.init`, chained to Python's)
-shuts the context down and wakes the executor through a guard condition from a thread of its own. The
-Python handler this module installs used to do nothing, leaving the stop to that wake-up alone, and two
-windows lost it: a signal that came before `rclpy.init` had installed rclpy's handler (during the context's
-start-up) reached only the no-op, and a wake-up that came while the executor was between two waits (the
-context still valid at its check, the guard condition already consumed) left the next wait without end.
-Now the Python handler records the request, and the executor never waits longer than `STOP_POLL_S`, so
-the request is seen within that time whichever way the signal went.
+Why rclpy's own signal handlers are not installed: its C handler shuts the context down from a thread of
+its own, at any moment. A signal that came while the executor was being built (its guard conditions need a
+valid context) left a half-made executor whose finaliser printed a traceback, and one that came between two
+waits left the next wait without end. Here SIGINT and SIGTERM only record the request (`_request_stop`), the
+executor never waits longer than `STOP_POLL_S`, and the context is shut down by this module, in the main
+thread, after the loop has ended: a stop is seen within that time at whatever moment the signal came.
 """
 from __future__ import annotations
 
@@ -28,6 +26,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 __all__ = ["run_node", "StartupError", "STOP_POLL_S"]
 
@@ -102,7 +101,7 @@ class _stderr_held:
 
 def run_node(factory: Callable[..., Node], args=None) -> int:
     _stop.clear()
-    signal.signal(signal.SIGINT, _request_stop)          # before rclpy.init, which chains to these
+    signal.signal(signal.SIGINT, _request_stop)
     signal.signal(signal.SIGTERM, _request_stop)
     name = getattr(factory, "__name__", "node").lower()
     problem = ros_args_problem(list(sys.argv if args is None else args))
@@ -112,7 +111,7 @@ def run_node(factory: Callable[..., Node], args=None) -> int:
     refused = None
     with _stderr_held() as held:                         # rcl logs its own lines when it refuses arguments
         try:
-            rclpy.init(args=args)
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         except _rclpy.RCLError as e:                     # --ros-args rcl cannot parse: one line, exit 2
             held.drop()
             refused = ros_args_error(e)
@@ -136,11 +135,6 @@ def run_node(factory: Callable[..., Node], args=None) -> int:
             executor.spin_once(timeout_sec=STOP_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except _rclpy.RCLError:
-        # SIGINT shuts the context down from the signal handler; an executor wait that starts in that
-        # moment fails with "context is not valid" instead of raising the shutdown exception.
-        if rclpy.ok():
-            raise
     finally:
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
