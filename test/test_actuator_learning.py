@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from yaw_retuner.core.e3 import E3Spec, generate_e3
-from yaw_retuner.identification.actuator import PooledActuator, lag_profiles
+from yaw_retuner.identification.actuator import Z95, LagProfile, PooledActuator, lag_profiles
 from yaw_retuner.identification.information import car_information
 from yaw_retuner.identification.intervals import calibrations_for
 from yaw_retuner.learning.predictor import Predictor
@@ -77,6 +77,8 @@ def test_the_pooled_lag_and_latency_converge_on_the_truth_and_the_interval_shrin
         assert widths[7] / widths[1] == pytest.approx(math.sqrt(2 / 8), rel=0.35)
     state = PooledActuator.from_dict(json.loads(json.dumps(pool.to_dict())))
     assert state.estimate() == pool.estimate()
+    kept_before = {k: v for k, v in pool.to_dict().items() if k != "minima"}     # a pool kept before the scatter
+    assert PooledActuator.from_dict(kept_before).scatter_factor(delay) == 1.0
     for bad in ({"sums": {}}, {**pool.to_dict(), "sums": {"7": [1.0, 2.0, 3.0]}},
                 {**pool.to_dict(), "sums": {"0": [math.nan, 1.0, 1.0]}}):
         with pytest.raises(ValueError, match="pooled actuator state"):
@@ -291,6 +293,30 @@ def test_identify_reads_a_recorded_drive_and_a_windows_file_and_refuses_bad_inpu
     assert "no such file" in capfd.readouterr().err
     assert cli(["identify", str(tmp_path / "w.npz"), "--model", str(shipped_model("e2_wavenet.pt"))]) == 2
     assert "only a model of the real-car family" in capfd.readouterr().err
+
+
+def _profile(delay, tau, h, cost=1e-3):
+    """A window's profile with its own minimum at `tau` (g = 0 there)."""
+    return LagProfile(delay, tau, cost, 0.0, h, 0.7, 100.0, 250)
+
+
+def test_windows_that_disagree_more_than_their_curvature_says_widen_the_pooled_interval():
+    """The Birge ratio: windows whose own minima scatter as their curvature says keep the Fisher half-width;
+    minima scattered 3x wider widen it by about 3; the latency's probability is untouched by the factor."""
+    rng = np.random.default_rng(3)
+    h = 1e-3 / (250 - 3) / 1e-3 ** 2         # with the window's residual variance (cost / (n − 3)): σ_τ = 1 ms
+    for spread, factor in ((1.0, 1.0), (3.0, 3.0)):
+        pool = PooledActuator(delays=(0, 1), noise_std=1.1e-3)
+        for _ in range(400):
+            tau = 0.02 + spread * 1e-3 * rng.standard_normal()
+            pool.add([_profile(0, tau, h), _profile(1, tau - 0.02, h, cost=2e-3)])
+        e = pool.estimate()
+        fisher = Z95 / math.sqrt(pool.sums[0][0])
+        assert e.delay == 0 and e.lag_halfwidth / fisher == pytest.approx(max(factor, 1.0), rel=0.1)
+        assert pool.scatter_factor(0) >= 1.0
+    one = PooledActuator(delays=(0,))
+    one.add([_profile(0, 0.01, h)])
+    assert one.scatter_factor(0) == 1.0                      # one window: no scatter to speak of
 
 
 def test_a_learned_lag_is_the_refinements_prior_unless_switched_off(predictor, calibrations):

@@ -54,6 +54,53 @@ def test_a_calibration_covers_fresh_windows_of_the_same_kind(tmp_path):
         calibrate(*[{k: v[:10] for k, v in d.items()} for d in draw(10)], model, "x")
 
 
+def test_a_calibration_per_tyre_model_covers_each_group_where_one_for_both_does_not(tmp_path):
+    """Two groups of windows whose errors are 1 and 1.5 of their scale: one quantile for both over-covers the
+    first and under-covers the second; the per-tyre ones cover each, and a window takes its fit's."""
+    rng = np.random.default_rng(9)
+
+    def draw(n):
+        tyres = np.where(np.arange(n) % 2 == 0, "linear", "pacejka")
+        k = np.where(tyres == "pacejka", 1.5, 1.0)
+        s = rng.uniform(0.002, 0.02, n)
+        truth = {"kp": np.full(n, 0.3), "ti": np.full(n, 0.1), "mu": np.full(n, 0.7), "mass_delta": np.full(n, 100.)}
+        est = {"kp": 0.3 * np.exp(k * s * rng.standard_normal(n)), "ti": 0.1 * np.exp(k * s * rng.standard_normal(n)),
+               "mu": 0.7 + k * s * rng.standard_normal(n), "mass_delta": 100 + k * 5 * rng.standard_normal(n)}
+        return (est, truth, {"kp": s, "ti": s, "mu": s, "mass_delta": np.full(n, 5.0)}), tyres
+
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"weights")
+    data, tyres = draw(4000)
+    cal = calibrate(*data, model, "synthetic", tyres=tyres)
+    assert set(cal.by_tyre) == {"linear", "pacejka"} and cal.by_tyre["linear"]["windows"] == 2000
+    assert cal.for_tyre("pacejka").q["kp"] > 1.15 * cal.for_tyre("linear").q["kp"]
+    assert cal.for_tyre(None) is cal and cal.for_tyre("linear").by_tyre == {}
+    (est, truth, scales), tyres = draw(4000)
+
+    def cover(c, sel):
+        lo, hi, _ = np.vectorize(lambda v, s: c.gain_interval("kp", v, s))(est["kp"][sel], scales["kp"][sel])
+        return np.mean((truth["kp"][sel] >= lo) & (truth["kp"][sel] <= hi))
+
+    for t in ("linear", "pacejka"):
+        assert 0.93 <= cover(cal.for_tyre(t), tyres == t) <= 0.97
+    assert cover(cal, tyres == "linear") > 0.97 and cover(cal, tyres == "pacejka") < 0.93
+    cal.save(tmp_path / "c.json")
+    assert IntervalCalibration.load(tmp_path / "c.json", model) == cal
+    d = json.loads((tmp_path / "c.json").read_text())
+    (tmp_path / "slick.json").write_text(json.dumps({**d, "by_tyre": {"slick": d["by_tyre"]["linear"]}}))
+    with pytest.raises(IntervalError, match="by_tyre names \\['slick'\\]"):
+        IntervalCalibration.load(tmp_path / "slick.json", model)
+    bad = {**d, "by_tyre": {"pacejka": {**d["by_tyre"]["pacejka"], "q": {**d["by_tyre"]["pacejka"]["q"], "ti": 1e-9}}}}
+    (tmp_path / "tiny.json").write_text(json.dumps(bad))
+    with pytest.raises(IntervalError, match="tyres pacejka: quantile ti"):
+        IntervalCalibration.load(tmp_path / "tiny.json", model)
+    old = {k: v for k, v in d.items() if k != "by_tyre"}              # a calibration made before the groups
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    assert IntervalCalibration.load(tmp_path / "old.json", model).for_tyre("pacejka").q == cal.q
+    with pytest.raises(ValueError, match="tyres must be"):
+        calibrate(*data, model, "synthetic", tyres=tyres[:10])
+
+
 def test_a_broken_or_foreign_calibration_is_refused_with_its_name(tmp_path):
     with pytest.raises(IntervalError, match="cannot read the interval calibration .*nope.json"):
         IntervalCalibration.load(tmp_path / "nope.json")

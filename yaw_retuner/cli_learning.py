@@ -226,12 +226,14 @@ def cmd_calibrate(args) -> int:
 
 
 def _write_calibration(args, out_path, est: dict, truth: dict, scales: dict, keep, source: str,
-                       actuator: str | None = None) -> int:
-    """`calibrate`'s end: the calibration of the kept windows, written to OUT, and its summary printed."""
+                       actuator: str | None = None, tyres=None) -> int:
+    """`calibrate`'s end: the calibration of the kept windows (and of each tyre model of their fits, `tyres`),
+    written to OUT, and its summary printed."""
     from .identification.intervals import calibrate
     try:
         cal = calibrate({k: v[keep] for k, v in est.items()}, {k: truth[k][keep] for k in est},
-                        {k: v[keep] for k, v in scales.items()}, args.model, source, args.level, actuator=actuator)
+                        {k: v[keep] for k, v in scales.items()}, args.model, source, args.level, actuator=actuator,
+                        tyres=None if tyres is None else tyres[keep])
         cal.save(out_path)
     except ValueError as e:
         raise CliError(f"{args.windows}: {e}") from None
@@ -270,7 +272,9 @@ def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_pat
     est = {"kp": r["kp"], "ti": r["ti"], "mu": r["mu"], "mass_delta": r["mass_delta"]}
     scales = {"kp": r["log_kp_std"], "ti": r["log_ti_std"], "mu": r["mu_std"], "mass_delta": r["mass_delta_std"]}
     source = f"{Path(args.windows).name}: e3 windows, seed {meta.get('seed')}, actuator {args.actuator}"
-    return _write_calibration(args, out_path, est, col, scales, keep, source, actuator=args.actuator)
+    fit_tyres = np.where(r["pacejka"] == 1.0, "pacejka", "linear")     # the tyre model of each window's fit
+    return _write_calibration(args, out_path, est, col, scales, keep, source, actuator=args.actuator,
+                              tyres=fit_tyres)
 
 
 def check_model(path: str, experiments: tuple[str, ...], use: str) -> None:

@@ -14,8 +14,13 @@ likelihood of the extended gray-box's output error, with μ and ΔM free per win
   variance at its best d where the car model fits worse than the noise: tyres past their linear range);
 - over windows, per d: S_d(τ) = Σ S_i,d(τ) / σ_i², minimised in closed form (τ̂_d, clipped to the box); the
   latency's probability is p_d ∝ exp(−S_d(τ̂_d) / 2) (equal prior), and τ̂'s 95 % interval at d̂ is
-  ± 1.96 / sqrt(Σ h / σ_i²): the Fisher information of the windows together. benchmarks/actuator_learning.py
-  measures it against the truth.
+  ± 1.96 / sqrt(Σ h / σ_i²): the Fisher information of the windows together,
+- widened by the windows' scatter (the Birge ratio): χ² = Σ h_i (m_i − τ̂)² / σ_i², m_i each window's own
+  minimum, is S_d's minimum less the sum of the windows' minima; where χ² / (n − 1) > 1 the windows disagree
+  more than their curvatures say (a misfit that moves each window's τ its own way: Pacejka tyres under the
+  linear car's profile), and the half-width is multiplied by sqrt(χ² / (n − 1)). Measured on the family's
+  Pacejka cars before it: the pooled τ̂'s error was 1.25 of its stated σ in the first windows after it was
+  known (1.07 later). benchmarks/actuator_learning.py measures the interval against the truth.
 """
 from __future__ import annotations
 
@@ -91,6 +96,8 @@ class PooledActuator:
     noise_std: float = 0.0011
     sums: dict = field(default_factory=dict)     # d → [A, B, C]
     windows: int = 0
+    minima: dict | None = field(default_factory=dict)   # d → Σ of the windows' own minima / σ_i² (None: a pool
+    #                                                     kept before they were summed; its scatter is unknown)
 
     def add(self, profiles: list[LagProfile]) -> None:
         """One window's profiles (one per latency of `delays`)."""
@@ -102,7 +109,19 @@ class PooledActuator:
             s[0] += p.h / var
             s[1] += (p.h * p.tau - p.g) / var
             s[2] += (p.cost - 2 * p.g * p.tau + p.h * p.tau ** 2) / var
+            if self.minima is not None:                  # the window's own minimum of S at this d
+                own = p.cost - (p.g * p.g / p.h if p.h > 0 else 0.0)
+                self.minima[p.delay] = self.minima.get(p.delay, 0.0) + own / var
         self.windows += 1
+
+    def scatter_factor(self, delay: int) -> float:
+        """The Birge ratio at latency `delay`: sqrt(χ² / (n − 1)) of the windows' own minima about the pooled one,
+        at least 1 (1 with fewer than two windows, or a pool whose minima were not kept)."""
+        if self.windows < 2 or self.minima is None or delay not in self.minima:
+            return 1.0
+        a, b, c = self.sums[delay]
+        chi2 = (c - b * b / a if a > 0 else c) - self.minima[delay]
+        return math.sqrt(max(1.0, chi2 / (self.windows - 1)))
 
     def estimate(self) -> PooledEstimate:
         lo, hi = float(CAR_BOUNDS[0][2]), float(CAR_BOUNDS[1][2])
@@ -119,22 +138,27 @@ class PooledActuator:
         prob = {int(d): v / total for d, v in w.items()}
         best = max(prob, key=prob.get)
         a = self.sums[best][0]
-        return PooledEstimate(self.windows, best, prob, tau[best], Z95 / math.sqrt(a) if a > 0 else math.inf,
-                              {int(d): t for d, t in tau.items()})
+        half = Z95 * self.scatter_factor(best) / math.sqrt(a) if a > 0 else math.inf
+        return PooledEstimate(self.windows, best, prob, tau[best], half, {int(d): t for d, t in tau.items()})
 
     def to_dict(self) -> dict:
-        return {"delays": list(self.delays), "noise_std": self.noise_std, "windows": self.windows,
-                "sums": {str(d): list(v) for d, v in self.sums.items()}}
+        d = {"delays": list(self.delays), "noise_std": self.noise_std, "windows": self.windows,
+             "sums": {str(d): list(v) for d, v in self.sums.items()}}
+        if self.minima is not None:
+            d["minima"] = {str(k): v for k, v in self.minima.items()}
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "PooledActuator":
         """ValueError on anything that is not a pooled state of this program."""
         try:
             sums = {int(k): [float(x) for x in v] for k, v in dict(d["sums"]).items()}
-            p = cls(tuple(int(x) for x in d["delays"]), float(d["noise_std"]), sums, int(d["windows"]))
+            minima = {int(k): float(v) for k, v in dict(d["minima"]).items()} if "minima" in d else None
+            p = cls(tuple(int(x) for x in d["delays"]), float(d["noise_std"]), sums, int(d["windows"]), minima)
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"not a pooled actuator state ({type(e).__name__}: {e})") from None
         if p.windows < 0 or not all(len(v) == 3 and all(math.isfinite(x) for x in v) for v in sums.values()) \
-                or not set(sums) <= set(p.delays) or (p.windows and set(sums) != set(p.delays)):
+                or not set(sums) <= set(p.delays) or (p.windows and set(sums) != set(p.delays)) or \
+                (minima is not None and (set(minima) != set(sums) or not all(map(math.isfinite, minima.values())))):
             raise ValueError("not a pooled actuator state (sums of other latencies, or not finite)")
         return p

@@ -10,6 +10,12 @@ over-covers the others; the floor makes the coverage even across them (measured 
 The score of a calibration window is |error| / s; q is its ⌈(n + 1)·0.95⌉-th smallest value, and a fresh
 window's interval is estimate · exp(± q·s) for the gains (± q·s for μ and ΔM). On exchangeable windows
 (fresh windows of the same family) the coverage is then at least 95 % and at most 95 % + 1/(n + 1).
+
+A calibration of a model of the real-car family also holds one per tyre model the refinement fitted (`by_tyre`:
+the windows whose fit was the linear car's, and the Pacejka car's), and a window's interval takes the one of
+its own fit: the Pacejka car's output error is a model of the tyre's curve fitted on a few steps from the linear
+fit, and its errors are larger for the same scale (measured in docs/trust.md). One calibration for both made the
+Pacejka windows' intervals cover 93-94 % and the linear windows' 95-96 %.
 """
 from __future__ import annotations
 
@@ -17,7 +23,7 @@ import hashlib
 import json
 import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +37,7 @@ CALIBRATION_VERSION = 1
 Q_MIN, Q_MAX, FLOOR_MAX = 0.5, 50.0, 0.5        # what a calibration can produce (IntervalCalibration.implausible)
 GAINS = ("kp", "ti")
 PLANT = ("mu", "mass_delta")
+TYRE_GROUPS = ("linear", "pacejka")     # the tyre models of a refinement's fit (graybox.CarGrayBoxFit.tyre)
 
 
 class IntervalError(ValueError):
@@ -102,6 +109,16 @@ class IntervalCalibration:
     # each car's lag and latency told, "estimated"); the tuner uses the calibration only with the same. None:
     # a twin model's.
     actuator: str | None = None
+    # tyre model of the window's fit → {"q": ..., "floor": ..., "windows": n}: the same calibration of those
+    # windows alone (models of the real-car family; empty: one calibration for every window)
+    by_tyre: dict = field(default_factory=dict)
+
+    def for_tyre(self, tyre: str | None) -> "IntervalCalibration":
+        """The calibration of the windows whose fit had this tyre model, where there is one; else this one."""
+        part = self.by_tyre.get(tyre) if tyre else None
+        if part is None:
+            return self
+        return replace(self, q=dict(part["q"]), floor=dict(part["floor"]), windows=int(part["windows"]), by_tyre={})
 
     def implausible(self) -> str | None:
         """Why these values cannot come from `calibrate`, if they cannot. A quantile below Q_MIN would mean the
@@ -110,7 +127,7 @@ class IntervalCalibration:
         the network of 50 %; fewer windows than the level needs."""
         if not 0.5 <= self.level < 1.0:
             return f"level {self.level!r} outside [0.5, 1)"
-        if self.windows < math.ceil(1 / (1 - self.level)):
+        if self.windows < min_windows(self.level):
             return f"{self.windows} windows are too few for a {self.level:.0%} interval"
         for name, v in self.q.items():
             if not Q_MIN <= v <= Q_MAX:
@@ -118,6 +135,10 @@ class IntervalCalibration:
         for name, v in self.floor.items():
             if v > FLOOR_MAX:
                 return f"floor {name} = {v:.3g} above {FLOOR_MAX:g}"
+        for tyre in self.by_tyre:
+            problem = self.for_tyre(tyre).implausible()
+            if problem:
+                return f"tyres {tyre}: {problem}"
         return None
 
     def describe(self) -> str:
@@ -166,13 +187,21 @@ class IntervalCalibration:
             cal = cls(level=float(d["level"]), q={k: float(d["q"][k]) for k in GAINS + PLANT},
                       floor={k: float(d["floor"][k]) for k in GAINS}, windows=int(d["windows"]),
                       model_sha256=str(d["model_sha256"]), source=str(d["source"]),
-                      actuator=None if d.get("actuator") is None else str(d["actuator"]))
+                      actuator=None if d.get("actuator") is None else str(d["actuator"]),
+                      by_tyre={str(t): {"q": {k: float(v["q"][k]) for k in GAINS + PLANT},
+                                        "floor": {k: float(v["floor"][k]) for k in GAINS},
+                                        "windows": int(v["windows"])}
+                               for t, v in dict(d.get("by_tyre") or {}).items()})
+            if not set(cal.by_tyre) <= set(TYRE_GROUPS):
+                raise IntervalError(f"{path}: by_tyre names {sorted(cal.by_tyre)}, this program knows "
+                                    f"{', '.join(TYRE_GROUPS)}")
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             if isinstance(e, IntervalError):
                 raise
             raise IntervalError(f"{path}: not an interval calibration ({type(e).__name__}: {e})") from None
-        if not all(math.isfinite(v) and v > 0 for v in cal.q.values()) or \
-                not all(math.isfinite(v) and v >= 0 for v in cal.floor.values()):
+        parts = [cal] + [cal.for_tyre(t) for t in cal.by_tyre]
+        if not all(math.isfinite(v) and v > 0 for c in parts for v in c.q.values()) or \
+                not all(math.isfinite(v) and v >= 0 for c in parts for v in c.floor.values()):
             raise IntervalError(f"{path}: quantiles must be finite and > 0, floors finite and >= 0")
         problem = cal.implausible()
         if problem:
@@ -184,15 +213,39 @@ class IntervalCalibration:
 
 
 def calibrate(estimates: dict, truth: dict, scales: dict, model: str | Path, source: str,
-              level: float = 0.95, actuator: str | None = None) -> IntervalCalibration:
+              level: float = 0.95, actuator: str | None = None, tyres=None) -> IntervalCalibration:
     """The calibration from windows' estimates, true values and scales (dicts of (M,) arrays keyed by
-    kp, ti, mu, mass_delta; the gains' scales are the log-gain deviations s_Θ)."""
+    kp, ti, mu, mass_delta; the gains' scales are the log-gain deviations s_Θ). `tyres` (M,) the tyre model
+    of each window's fit (TYRE_GROUPS): also one calibration per tyre model of at least `min_windows(level)`
+    windows."""
     if not 0.5 <= level < 1.0:
         raise ValueError(f"level must lie in [0.5, 1), got {level!r}")
     n = len(estimates["kp"])
-    if n < math.ceil(1 / (1 - level)):
+    if n < min_windows(level):
         raise ValueError(f"{n} windows are too few for a {level:.0%} interval (need at least "
-                         f"{math.ceil(1 / (1 - level))})")
+                         f"{min_windows(level)})")
+    q, floor = _quantiles(estimates, truth, scales, level)
+    by_tyre = {}
+    if tyres is not None:
+        tyres = np.asarray(tyres)
+        if tyres.shape != (n,) or not np.isin(tyres, TYRE_GROUPS).all():
+            raise ValueError(f"tyres must be ({n},) of {', '.join(TYRE_GROUPS)}")
+        for t in TYRE_GROUPS:
+            sel = tyres == t
+            if sel.sum() >= min_windows(level):
+                part = ({k: np.asarray(v)[sel] for k, v in d.items()} for d in (estimates, truth, scales))
+                tq, tf = _quantiles(*part, level)
+                by_tyre[t] = {"q": tq, "floor": tf, "windows": int(sel.sum())}
+    return IntervalCalibration(level=float(level), q=q, floor=floor, windows=int(n), model_sha256=_sha256(model),
+                               source=source, actuator=actuator, by_tyre=by_tyre)
+
+
+def min_windows(level: float) -> int:
+    """The fewest windows a `level` interval can be calibrated on."""
+    return math.ceil(1 / (1 - level))
+
+
+def _quantiles(estimates: dict, truth: dict, scales: dict, level: float) -> tuple[dict, dict]:
     q, floor = {}, {}
     for g in GAINS:
         err = np.abs(np.log(np.asarray(estimates[g], float) / np.asarray(truth[g], float)))
@@ -201,5 +254,4 @@ def calibrate(estimates: dict, truth: dict, scales: dict, model: str | Path, sou
     for k in PLANT:
         err = np.abs(np.asarray(estimates[k], float) - np.asarray(truth[k], float))
         q[k] = conformal_quantile(err / np.asarray(scales[k], float), level)
-    return IntervalCalibration(level=float(level), q=q, floor=floor, windows=int(n), model_sha256=_sha256(model),
-                               source=source, actuator=actuator)
+    return q, floor

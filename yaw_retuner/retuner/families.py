@@ -240,8 +240,8 @@ class CarFamily(BareFamily):
         if reason is not None:
             return Judged(kp, ti, plant, "bounds", reason)
         cal = self.calibrations.get(actuator.mode)
-        if cal is not None:
-            reason = interval_reason(cal, settings, plant, kp, ti, s_kp, s_ti, plant["mu_std"],
+        if cal is not None:                             # the calibration of windows whose fit had this tyre model
+            reason = interval_reason(cal.for_tyre(f.tyre), settings, plant, kp, ti, s_kp, s_ti, plant["mu_std"],
                                      plant["mass_delta_std"])
             if reason is not None:
                 return Judged(kp, ti, plant, "interval", reason)
