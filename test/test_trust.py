@@ -75,6 +75,7 @@ def test_a_calibration_per_tyre_model_covers_each_group_where_one_for_both_does_
     assert set(cal.by_tyre) == {"linear", "pacejka"} and cal.by_tyre["linear"]["windows"] == 2000
     assert cal.for_tyre("pacejka").q["kp"] > 1.15 * cal.for_tyre("linear").q["kp"]
     assert cal.for_tyre(None) is cal and cal.for_tyre("linear").by_tyre == {}
+    assert "; pacejka tyres (2000 windows): q kp" in cal.describe()
     (est, truth, scales), tyres = draw(4000)
 
     def cover(c, sel):

@@ -144,8 +144,10 @@ class IntervalCalibration:
     def describe(self) -> str:
         """One line for the log: the setting it is for, its level, windows and quantiles."""
         q = ", ".join(f"{k} {v:.3g}" for k, v in self.q.items())
+        groups = "; ".join(f"{t} tyres ({p['windows']} windows): q kp {p['q']['kp']:.3g}, ti {p['q']['ti']:.3g}"
+                           for t, p in self.by_tyre.items())
         return (f"{self.level:.0%} intervals for the actuator {self.actuator or '(twin)'} from {self.windows} "
-                f"windows ({self.source}): q {q}")
+                f"windows ({self.source}): q {q}" + (f"; {groups}" if groups else ""))
 
     def gain_halfwidth(self, name: str, log_std: float) -> float:
         """Half-width of the interval of log(gain): q·sqrt(s² + c²)."""
