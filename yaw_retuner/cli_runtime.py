@@ -149,7 +149,9 @@ def _check_hop(hop: int | None) -> None:
         raise CliError(f"--hop must be at least {MIN_HOP} samples, got {hop}")
 
 
-def cmd_demo(args) -> int:
+def _demo_inputs(args) -> tuple[list, object, dict, str]:
+    """The demo's flags checked before anything is written: the events, the plant, the controller's start and
+    the model's experiment."""
     _check_hop(args.hop)
     resolve_scenario(args)
     if not 0 < args.steer_deg <= 30:
@@ -179,6 +181,11 @@ def cmd_demo(args) -> int:
     if experiment not in ("e2", "e3"):
         raise CliError(f"--model: {args.model} was trained on {experiment}, open-loop windows; the tuner in the "
                        "loop needs a model of closed-loop windows (e2 or e3)")
+    return events, plant, controller, experiment
+
+
+def cmd_demo(args) -> int:
+    events, plant, controller, experiment = _demo_inputs(args)
     out = ensure_output_dir(args.out)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 

@@ -71,25 +71,7 @@ class Controller(Node):
                                  read_only=True)
         restore = bool_param(self, "restore_gains", True,
                              "start from the gains kept in state_dir, over the kp and ti parameters", read_only=True)
-        envelope = string_param(self, "gain_envelope", "", "tuner gains outside what the rule gives the family at the "
-                                "measured speed are refused: the envelope file ('': the shipped one; 'none': off)",
-                                read_only=True)
-        self.envelope_margin = float_param(self, "envelope_margin", 0.25, 0.0, 10.0,
-                                           "relative widening of the envelope's bounds", read_only=True)
-        self.max_gain_ratio = float_param(self, "max_gain_ratio", 4.0, 0.0, 1e6, "the tuner's swaps move each gain "
-                                          "by at most this factor within max_gain_ratio_window_s (0: no limit)",
-                                          read_only=True)
-        window = float_param(self, "max_gain_ratio_window_s", 5.0, 0.0, 3600.0, "the window of time over which "
-                             "max_gain_ratio holds, however many swaps come in it [s]", read_only=True)
-        self.budget = StepBudget(self.max_gain_ratio, round(window * 1e9))
-        margin = float_param(self, "pair_min_margin_deg", PAIR_MIN_MARGIN_DEG, 0.0, 89.0, "tuner gains are taken "
-                             "only if, at the measured speed, some plant of the family has a stable loop with at "
-                             "least this phase margin under them (0: off)", read_only=True)
-        self.pair_check = PairCheck(margin) if margin > 0 else None
-        try:
-            self.envelope = None if envelope == "none" else GainEnvelope.load(envelope or shipped_model(ENVELOPE_FILE))
-        except (ValueError, FileNotFoundError) as e:
-            raise StartupError(f"gain_envelope: {e}") from e
+        self._declare_guards()
         self._speed: float | None = None                    # measured, for the envelope
         stem = self.get_fully_qualified_name().strip("/").replace("/", "__")
         self.store = GainStore(Path(state_dir), self.get_name(), stem) if state_dir else None
@@ -126,6 +108,28 @@ class Controller(Node):
         if source != "initial":
             self._mirror(kp, ti)
         self.pub_gains.publish(named_vector(0, ("kp", "ti"), (kp, ti), source))
+
+    def _declare_guards(self) -> None:
+        """The parameters of what a tuner's gains must pass: the envelope, the step budget and the pair check."""
+        envelope = string_param(self, "gain_envelope", "", "tuner gains outside what the rule gives the family at the "
+                                "measured speed are refused: the envelope file ('': the shipped one; 'none': off)",
+                                read_only=True)
+        self.envelope_margin = float_param(self, "envelope_margin", 0.25, 0.0, 10.0,
+                                           "relative widening of the envelope's bounds", read_only=True)
+        self.max_gain_ratio = float_param(self, "max_gain_ratio", 4.0, 0.0, 1e6, "the tuner's swaps move each gain "
+                                          "by at most this factor within max_gain_ratio_window_s (0: no limit)",
+                                          read_only=True)
+        window = float_param(self, "max_gain_ratio_window_s", 5.0, 0.0, 3600.0, "the window of time over which "
+                             "max_gain_ratio holds, however many swaps come in it [s]", read_only=True)
+        self.budget = StepBudget(self.max_gain_ratio, round(window * 1e9))
+        margin = float_param(self, "pair_min_margin_deg", PAIR_MIN_MARGIN_DEG, 0.0, 89.0, "tuner gains are taken "
+                             "only if, at the measured speed, some plant of the family has a stable loop with at "
+                             "least this phase margin under them (0: off)", read_only=True)
+        self.pair_check = PairCheck(margin) if margin > 0 else None
+        try:
+            self.envelope = None if envelope == "none" else GainEnvelope.load(envelope or shipped_model(ENVELOPE_FILE))
+        except (ValueError, FileNotFoundError) as e:
+            raise StartupError(f"gain_envelope: {e}") from e
 
     # -- kept gains -----------------------------------------------------------------------------------------
     def _restore(self, kp: float, ti: float) -> tuple[float, float, str]:

@@ -83,6 +83,28 @@ def window_speed(predictor, measured: np.ndarray, checks, tolerance: float) -> t
     return None, None
 
 
+def network_estimate(predictor, u: np.ndarray, y: np.ndarray,
+                     speed: float | None) -> tuple[float, float, dict | None, float]:
+    """The network's gains of one window, its plant estimate (models over speeds) and the seconds it took."""
+    t0 = time.perf_counter()
+    plant = None
+    if getattr(predictor, "takes_speed", False):
+        est = predictor.predict_plant(u, y, speed=speed)
+        kp_a, ti_a = est.pop("kp"), est.pop("ti")
+        plant = {k: float(v[0]) for k, v in est.items()} or None
+    else:
+        kp_a, ti_a = predictor.predict(u, y)
+    return float(kp_a[0]), float(ti_a[0]), plant, time.perf_counter() - t0
+
+
+def source_reason(foreign: ForeignChanges, conflicts, start: int, end: int) -> str | None:
+    """Why the window [start, end] is not one source's: foreign gain changes in it, or samples that came twice
+    with different values."""
+    twice = sum(start <= t <= end for t in conflicts)
+    return foreign.reason(start, end) or (f"{twice} of the window's samples came twice with different values: a "
+                                          "second source on /yaw_rate or /steer" if twice else None)
+
+
 def _refused(reason: str, kind: str, kp: float = math.nan, ti: float = math.nan, plant=None, network_s=0.0,
              speed=None) -> Verdict:
     return Verdict(kp, ti, reason, kind, plant, network_s, speed)
@@ -95,7 +117,6 @@ class WindowTuner:
         self.checks = self.settings.checks(predictor.window, predictor.ts_s)
         self.family = family_for(predictor, intervals)        # intervals: a calibration, several, or None
         self.rule_margin_deg, self.rule_crossover_hz = rule_targets(predictor)
-        self.takes_speed = bool(getattr(predictor, "takes_speed", False))
         self.stream, self.probation = SampleStream(predictor.window), Probation()
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
         f = self.family                                       # the car's actuator, learned over windows
@@ -192,16 +213,7 @@ class WindowTuner:
         speed, reason = window_speed(self.predictor, measured, checks, s.bound_tolerance)
         if reason is not None:
             return _refused(reason, "speed")
-        t0 = time.perf_counter()
-        plant = None
-        if self.takes_speed:
-            est = self.predictor.predict_plant(u, y, speed=speed)
-            kp_a, ti_a = est.pop("kp"), est.pop("ti")
-            plant = {k: float(v[0]) for k, v in est.items()} or None
-        else:
-            kp_a, ti_a = self.predictor.predict(u, y)
-        network_s = time.perf_counter() - t0
-        kp, ti = float(kp_a[0]), float(ti_a[0])
+        kp, ti, plant, network_s = network_estimate(self.predictor, u, y, speed)
         reason = check_estimate(kp, ti, self.predictor.label_bounds, s.bound_tolerance)
         if reason is not None:
             return _refused(reason, "bounds", kp, ti, plant, network_s, speed)
@@ -210,15 +222,11 @@ class WindowTuner:
 
     def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
         self.counts["windows"] += 1
-        start, end = int(stamps[0]), int(stamps[-1])
-        twice = sum(start <= t <= end for t in self.stream.pairer.conflicts)
-        source = self.foreign.reason(start, end) or (
-            f"{twice} of the window's samples came twice with different values: a second source on /yaw_rate or "
-            "/steer" if twice else None)
+        start, end, s = int(stamps[0]), int(stamps[-1]), self.settings
+        source = source_reason(self.foreign, self.stream.pairer.conflicts, start, end)
         v = _refused(source, "source") if source else self.judge(stamps, u, y)
         if self.learner is not None:             # after the window's own decision: it counts from the next one
-            self.learner.learn_from(u, y, v.speed, v.plant, self.settings, v.kind)
-        start, end, s = int(stamps[0]), int(stamps[-1]), self.settings
+            self.learner.learn_from(u, y, v.speed, v.plant, s, v.kind)
         self.probation.recent.append((start, end, v))
         trial = self.probation.change_at(start)
         trial = trial if trial is not None and trial.open else None
