@@ -22,14 +22,15 @@ import numpy as np
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin  # noqa: E402
+from yaw_retuner.core.scenario import PAPER_TWIN  # noqa: E402
+from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 
 EVENTS = ["20 mu 0.4", "40 mass_delta 200"]
 
 
 def lockstep(duration: float, executor: str, tuner: dict | None) -> float:
     cfg = GraphConfig(duration_s=duration, executor=executor, monitor=False, log_level="warn",
-                      **paper_twin(plant={"events": EVENTS}, tuner=tuner))
+                      **PAPER_TWIN.graph(plant={"events": EVENTS}, tuner=tuner))
     with Graph(cfg) as g:
         wall = g.run(wall_timeout_s=600)
         return g.nodes["plant"].k / wall
@@ -37,7 +38,7 @@ def lockstep(duration: float, executor: str, tuner: dict | None) -> float:
 
 def tuner_times(duration: float) -> dict:
     cfg = GraphConfig(duration_s=duration, monitor=False, log_level="warn",   # log only: no swaps, no restarts
-                      **paper_twin(plant={"events": EVENTS}, tuner={"hop": 25, "apply_mode": "log_only"}))
+                      **PAPER_TWIN.graph(plant={"events": EVENTS}, tuner={"hop": 25, "apply_mode": "log_only"}))
     with Graph(cfg) as g:
         g.run(wall_timeout_s=600)
         t = g.nodes["tuner"]
@@ -48,7 +49,7 @@ def tuner_times(duration: float) -> dict:
 
 
 def realtime(seconds: float) -> dict:
-    cfg = GraphConfig(duration_s=seconds, mode="realtime", monitor=False, log_level="warn", **paper_twin())
+    cfg = GraphConfig(duration_s=seconds, mode="realtime", monitor=False, log_level="warn", **PAPER_TWIN.graph())
     with Graph(cfg) as g:
         c0, t0 = time.process_time(), time.perf_counter()
         g.run(wall_timeout_s=seconds * 3 + 30)

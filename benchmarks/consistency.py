@@ -42,11 +42,12 @@ def main() -> None:
     from yaw_retuner.identification.consistency import check_consistency, twin_inverse
     from yaw_retuner.identification.graybox import graybox_fit
     from yaw_retuner.learning.predictor import Predictor
-    from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
+    from yaw_retuner.core.scenario import PAPER_TWIN
+    from yaw_retuner.resources import shipped_model
     from yaw_retuner.retuner import TunerSettings
 
     limit = TunerSettings.consistency_limit
-    p = Predictor(shipped_model(TWIN_TUNER_MODEL), experiment="e2", threads=1)
+    p = Predictor(shipped_model(PAPER_TWIN.tuner_model), experiment="e2", threads=1)
     sigma = float(p.spec["noise_std"])
     inv = twin_inverse()
     out: dict = {"limit": limit, "model": p.path}

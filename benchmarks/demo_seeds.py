@@ -19,10 +19,7 @@ import numpy as np
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from yaw_retuner.cli_runtime import (ACTUATOR_SETTINGS, SCENARIOS, controller_start, default_events,  # noqa: E402
-                                     tuner_actuator)
-from yaw_retuner.core.plant_config import PlantConfig  # noqa: E402
-from yaw_retuner.resources import shipped_model  # noqa: E402
+from yaw_retuner.core.scenario import ACTUATOR_SETTINGS, SCENARIOS, tuner_actuator  # noqa: E402
 from yaw_retuner.demo_report import summarise  # noqa: E402
 from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 
@@ -30,18 +27,11 @@ from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, lateral: float = 0.4,
         scenario: str = "paper", actuator: str = "learned") -> dict:
     sc = SCENARIOS[scenario]
-    start = PlantConfig(model=sc["plant"], tyre=sc["tyre"], actuator_lag=sc["actuator_lag"],
-                        sensor_delay=sc["sensor_delay"])
-    plant = {"events": default_events(60.0, scenario), "seed": seed, "plant": sc["plant"], "tyre": sc["tyre"],
-             "actuator_lag": sc["actuator_lag"], "sensor_delay": sc["sensor_delay"]}
-    controller = controller_start(start)
-    tuner = {**tuner_actuator(start, actuator), **(tuner or {})}         # as the demo's --actuator
-    model = model or str(shipped_model(sc["model"]))
-    experiment = "e2" if scenario == "paper" else "e3"
-    cfg = GraphConfig(duration_s=60.0, log_level="error", plant=plant, controller=controller,
+    tuner = {**tuner_actuator(sc.plant, actuator), **(tuner or {}), **({"model": model} if model else {})}
+    cfg = GraphConfig(duration_s=60.0, log_level="error",
                       reference={"profile": "random", "seed": seed, "amplitude_deg": 2.0, "frequency_hz": bandwidth,
                                  "max_lateral_accel": lateral},
-                      tuner={"model": model, "experiment": experiment, **(tuner or {})})
+                      **sc.graph(plant={"events": sc.event_lines(60.0), "seed": seed}, tuner=tuner))
     with Graph(cfg) as g:
         g.run(wall_timeout_s=300)
         s = summarise(g.nodes["monitor"].arrays(), dict(g.nodes["tuner"].counts))

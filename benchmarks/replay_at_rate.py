@@ -29,7 +29,8 @@ from sensor_msgs.msg import JointState  # noqa: E402
 
 from yaw_retuner.bags import read_bag  # noqa: E402
 from yaw_retuner.nodes.common import QOS_COMMAND, TOPICS, deep  # noqa: E402
-from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin  # noqa: E402
+from yaw_retuner.core.scenario import PAPER_TWIN  # noqa: E402
+from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 
 INPUTS = ("/yaw_rate", "/steer", "/controller/gains")
 
@@ -38,7 +39,7 @@ def play_once(bag: Path, rate: float, domain: int) -> dict:
     from yaw_retuner.nodes.tuner import Tuner
     context = Context()
     rclpy.init(context=context, domain_id=domain, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    params = paper_twin(tuner={"hop": 250})["tuner"]               # the E2 tuner of the recorded twin
+    params = PAPER_TWIN.graph(tuner={"hop": 250})["tuner"]               # the E2 tuner of the recorded twin
     tuner = Tuner(parameter_overrides=[Parameter(k, value=v) for k, v in params.items()], context=context)
     listen = Node("listen", context=context)
     got = {}
@@ -81,8 +82,8 @@ def main() -> None:
     bag = work / "bag"
     t = a.duration
     cfg = GraphConfig(duration_s=t, record=str(bag), log_level="error",
-                      **paper_twin(plant={"events": [f"{t / 3:g} mu 0.4", f"{2 * t / 3:g} mass_delta 200"]},
-                                   tuner={"hop": 250}))
+                      **PAPER_TWIN.graph(plant={"events": [f"{t / 3:g} mu 0.4", f"{2 * t / 3:g} mass_delta 200"]},
+                                         tuner={"hop": 250}))
     with Graph(cfg) as g:
         wall = g.run(wall_timeout_s=600)
     gains = read_bag(bag).topics["/tuner/gains"].arrays()

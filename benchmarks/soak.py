@@ -20,7 +20,8 @@ import numpy as np
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin  # noqa: E402
+from yaw_retuner.core.scenario import PAPER_TWIN  # noqa: E402
+from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
 
 
 def rss_mb() -> float:
@@ -57,8 +58,8 @@ def main() -> None:
     duration = args.hours * 3600
     cfg = GraphConfig(duration_s=duration, monitor=False, log_level="error", record=str(bag),
                       reference={"seed": args.seed},
-                      **paper_twin(plant={"events": events(args.hours, args.change_every, args.seed),
-                                          "seed": args.seed}))
+                      **PAPER_TWIN.graph(plant={"events": events(args.hours, args.change_every, args.seed),
+                                                "seed": args.seed}))
     with Graph(cfg) as g:
         plant = g.nodes["plant"]
         t0 = time.perf_counter()

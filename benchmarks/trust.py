@@ -53,13 +53,14 @@ def main() -> None:
     from yaw_retuner.core.e3 import E3Spec, generate_e3
     from yaw_retuner.core.vehicle import discrete_matrices
     from yaw_retuner.learning.predictor import Predictor
-    from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
+    from yaw_retuner.core.scenario import PAPER_TWIN
+    from yaw_retuner.resources import shipped_model
 
-    model = str(shipped_model(TWIN_TUNER_MODEL))
+    model = str(shipped_model(PAPER_TWIN.tuner_model))
     p = Predictor(model, experiment="e2", threads=1)
     tuner = trust_tuner(p, model, "")
     calibration = next(iter(tuner.family.calibrations.values()), None)
-    out: dict = {"model": "models/" + shipped_model(TWIN_TUNER_MODEL).name, "settings": asdict(tuner.settings),
+    out: dict = {"model": "models/" + shipped_model(PAPER_TWIN.tuner_model).name, "settings": asdict(tuner.settings),
                  "intervals": calibration.to_dict() if calibration else None}
 
     d = generate_e2(a.windows, 424242)

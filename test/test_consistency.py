@@ -12,7 +12,8 @@ from yaw_retuner.core.rule import tune
 from yaw_retuner.identification.consistency import TwinInverse, check_consistency, twin_inverse
 from yaw_retuner.identification.graybox import output_error
 from yaw_retuner.learning.predictor import Predictor
-from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
+from yaw_retuner.core.scenario import PAPER_TWIN
+from yaw_retuner.resources import shipped_model
 from yaw_retuner.retuner import TunerSettings, WindowTuner
 
 SIGMA = E2Spec().noise_std
@@ -82,7 +83,7 @@ def _feed(tuner, u, y, t0=0):
 
 
 def test_the_tuner_refuses_the_lagged_car_and_publishes_the_twins_estimate_otherwise(family, lagged):
-    p = Predictor(shipped_model(TWIN_TUNER_MODEL), experiment="e2", threads=1)
+    p = Predictor(shipped_model(PAPER_TWIN.tuner_model), experiment="e2", threads=1)
     checks = TunerSettings(min_steer_frequency_hz=0.0)
     ok = _feed(WindowTuner(p, checks), family["u"][0], family["y"][0])
     assert ok.reason is None and set(ok.plant) == {"mu", "mass_delta", "residual_ratio", "kp_network",

@@ -1,6 +1,6 @@
 """Closed loop, all nodes in one executor, lock-step: the demo scenario re-tunes to the rule's gains.
 
-First the paper's twin (`paper_twin`): μ 1.0 → 0.4 at 20 s, ΔM 0 → 200 kg at 40 s, random steering (2° rms,
+First the paper's twin (`PAPER_TWIN`): μ 1.0 → 0.4 at 20 s, ΔM 0 → 200 kg at 40 s, random steering (2° rms,
 1 Hz), seed 0, the E2 WaveNet, live; then the default demo (the real car's drive) and the nodes' own defaults.
 """
 import math
@@ -14,7 +14,8 @@ from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
 from yaw_retuner.demo_report import summarise
 from yaw_retuner.nodes.controller import gains_problem
 from yaw_retuner.cli_runtime import BANDWIDTH_HZ
-from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
+from yaw_retuner.core.scenario import PAPER_TWIN
+from yaw_retuner.nodes.graph import Graph, GraphConfig
 
 pytestmark = pytest.mark.slow       # multi-process, command-line or long-graph: scripts/test.sh --fast leaves it out
 
@@ -25,7 +26,7 @@ SEED = 0
 def _config(duration=60.0):
     return GraphConfig(duration_s=duration, reference={"profile": "random", "seed": SEED, "amplitude_deg": 2.0,
                                                        "frequency_hz": BANDWIDTH_HZ},
-                       **paper_twin(plant={"events": EVENTS, "seed": SEED}, tuner={"apply_mode": "live"}))
+                       **PAPER_TWIN.graph(plant={"events": EVENTS, "seed": SEED}, tuner={"apply_mode": "live"}))
 
 
 @pytest.fixture(scope="module")

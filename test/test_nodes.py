@@ -18,7 +18,8 @@ from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
 from yaw_retuner.core.plant_config import sensor_noise_rng
 from yaw_retuner.core.signals import prbs_windows
 from yaw_retuner.nodes.common import QOS_COMMAND, QOS_SENSOR, TOPICS, named_vector, ns_to_time
-from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
+from yaw_retuner.core.scenario import PAPER_TWIN
+from yaw_retuner.nodes.graph import Graph, GraphConfig
 from yaw_retuner.nodes.runner import StartupError
 from yaw_retuner.nodes.tuner import Tuner
 
@@ -39,8 +40,8 @@ def _spin_until(graph, cond, wall_s=10.0):
 def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample(dither_deg, offset):
     n, plant_seed, ref_seed = 500, 3, 5
     cfg = GraphConfig(duration_s=n * 0.02, reference={"seed": ref_seed, "max_lateral_accel": 0.0},
-                      **paper_twin(plant={"seed": plant_seed}, tuner=None,
-                                   controller={"dither_deg": dither_deg, "dither_offset": offset}))
+                      **PAPER_TWIN.graph(plant={"seed": plant_seed}, tuner=None,
+                                         controller={"dither_deg": dither_deg, "dither_offset": offset}))
     with Graph(cfg) as g:
         g.run(wall_timeout_s=60)
         a = g.nodes["monitor"].arrays()
@@ -142,7 +143,7 @@ def test_a_steer_before_the_first_sample_is_ignored():
 
 
 def test_parameters_are_validated_through_the_parameter_service():
-    with Graph(GraphConfig(duration_s=1e6, monitor=False, **paper_twin(tuner=None))) as g:
+    with Graph(GraphConfig(duration_s=1e6, monitor=False, **PAPER_TWIN.graph(tuner=None))) as g:
         helper = rclpy.create_node("param_helper", context=g.context)
         g.executor.add_node(helper)
         try:
@@ -338,7 +339,7 @@ def test_tuner_log_only_publishes_without_applying(context):
 
 
 def test_a_noise_free_plant_starts_and_measures_the_clean_yaw_rate():
-    with Graph(GraphConfig(duration_s=1.0, **paper_twin(plant={"noise_std": 0.0}, tuner=None))) as g:
+    with Graph(GraphConfig(duration_s=1.0, **PAPER_TWIN.graph(plant={"noise_std": 0.0}, tuner=None))) as g:
         g.run(wall_timeout_s=60)
         assert g.nodes["plant"].noise_std == 0.0 and not g.nodes["plant"].has_parameter("noise_snr_db")
         a = g.nodes["monitor"].arrays()

@@ -14,7 +14,8 @@ from sensor_msgs.msg import JointState
 
 from yaw_retuner.bags import read_bag
 from yaw_retuner.nodes.common import QOS_COMMAND, TOPICS, deep
-from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
+from yaw_retuner.core.scenario import PAPER_TWIN
+from yaw_retuner.nodes.graph import Graph, GraphConfig
 from yaw_retuner.nodes.player import load_messages
 from yaw_retuner.nodes.tuner import Tuner
 
@@ -27,7 +28,7 @@ TUNER_INPUTS = ("/yaw_rate", "/steer", "/controller/gains")
 def online_bag(tmp_path_factory):
     bag = tmp_path_factory.mktemp("online") / "bag"
     cfg = GraphConfig(duration_s=40.0, record=str(bag), log_level="error",
-                      **paper_twin(plant={"events": ["13 mu 0.4", "26 mass_delta 200"]}, tuner={"hop": 250}))
+                      **PAPER_TWIN.graph(plant={"events": ["13 mu 0.4", "26 mass_delta 200"]}, tuner={"hop": 250}))
     with Graph(cfg) as g:
         g.run(wall_timeout_s=120)
     return bag
@@ -58,8 +59,9 @@ def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online
     domain = 30 + (os.getpid() + int(rate)) % 60
     context = Context()
     rclpy.init(context=context, domain_id=domain, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-    tuner = Tuner(parameter_overrides=[rclpy.parameter.Parameter(k, value=v)
-                                       for k, v in paper_twin(tuner={"hop": 250})["tuner"].items()], context=context)
+    params = PAPER_TWIN.graph(tuner={"hop": 250})["tuner"]
+    tuner = Tuner(parameter_overrides=[rclpy.parameter.Parameter(k, value=v) for k, v in params.items()],
+                  context=context)
     listen = Node("listen", context=context)
     got: dict[int, tuple[float, float]] = {}
     listen.create_subscription(JointState, TOPICS["gains"],

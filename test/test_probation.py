@@ -16,7 +16,8 @@ from yaw_retuner.core.analysis import twin_loop_margin
 from yaw_retuner.core.rule import tune
 from yaw_retuner.core.vehicle import discrete_matrices
 from yaw_retuner.nodes.common import QOS_COMMAND, TOPICS, named_vector
-from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
+from yaw_retuner.core.scenario import PAPER_TWIN
+from yaw_retuner.nodes.graph import Graph, GraphConfig
 from yaw_retuner.nodes.tuner import PUBLISHED_GAIN_NAMES
 from yaw_retuner.retuner import TunerSettings, Verdict, WindowTuner, oscillation_share
 
@@ -187,7 +188,7 @@ def injected(tmp_path_factory):
     bag = tmp_path_factory.mktemp("probation") / "bag"
     cfg = GraphConfig(duration_s=30.0, reference={"profile": "random", "seed": 3, "amplitude_deg": 2.0,
                                                   "frequency_hz": 1.0}, log_level="warn", record=str(bag),
-                      **paper_twin(controller={"pair_min_margin_deg": 0.0}, tuner={"apply_mode": "live"}))
+                      **PAPER_TWIN.graph(controller={"pair_min_margin_deg": 0.0}, tuner={"apply_mode": "live"}))
     with Graph(cfg) as g:
         pub = hostile_publisher(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         # The test hook: a gain set as a tuner would publish it, applied at INJECT_AT_S.
@@ -248,8 +249,9 @@ def test_the_replay_of_the_bag_makes_the_same_decisions_and_the_same_replacement
     from yaw_retuner.bags import read_bag
     from yaw_retuner.learning.predictor import Predictor
     from yaw_retuner.replay import replay_bag
-    from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
-    r = replay_bag(injected["bag"], lambda path: Predictor(path or shipped_model(TWIN_TUNER_MODEL), threads=1))
+    from yaw_retuner.core.scenario import PAPER_TWIN
+    from yaw_retuner.resources import shipped_model
+    r = replay_bag(injected["bag"], lambda path: Predictor(path or shipped_model(PAPER_TWIN.tuner_model), threads=1))
     replayed = [(round(w["stamp_s"] * 1e9), w["decision"]) for w in r["windows"]]
     assert replayed == injected["decisions"] and r["summary"]["reverted"] == 0
     status = read_bag(injected["bag"]).topics["/tuner/status"].messages

@@ -71,16 +71,16 @@ def test_replay_makes_the_online_decisions_under_non_default_tuner_settings(tmp_
     # The tuner publishes its checks and hysteresis in /tuner/status; the replay reads them back, so a
     # stricter excitation check, a wider hysteresis and merging give the same rejections, estimates and
     # applications offline.
-    from yaw_retuner.cli_runtime import default_events
-    from yaw_retuner.nodes.graph import Graph, GraphConfig, paper_twin
+    from yaw_retuner.core.scenario import PAPER_TWIN
+    from yaw_retuner.nodes.graph import Graph, GraphConfig
     from yaw_retuner.replay import replay_bag
     from yaw_retuner.learning.predictor import Predictor
     bag = tmp_path / "bag"
     cfg = GraphConfig(duration_s=30.0, log_level="error", record=str(bag),
                       reference={"profile": "random", "seed": 5, "frequency_hz": 1.0},
-                      **paper_twin(plant={"events": default_events(30.0), "seed": 5},
-                                   tuner={"min_steer_frequency_hz": 1.3, "hysteresis": 0.05, "hop": 125,
-                                          "merge_tolerance": 0.03}))
+                      **PAPER_TWIN.graph(plant={"events": PAPER_TWIN.event_lines(30.0), "seed": 5},
+                                         tuner={"min_steer_frequency_hz": 1.3, "hysteresis": 0.05, "hop": 125,
+                                                "merge_tolerance": 0.03}))
     with Graph(cfg) as g:
         g.run(wall_timeout_s=120)
         counts = dict(g.nodes["tuner"].counts)

@@ -16,10 +16,11 @@ from yaw_retuner.core.vehicle import NOMINAL, discrete_matrices
 from yaw_retuner.identification.intervals import (IntervalCalibration, IntervalError, calibrate,
                                                   conformal_quantile, sidecar_path)
 from yaw_retuner.learning.predictor import Predictor
-from yaw_retuner.resources import TWIN_TUNER_MODEL, shipped_model
+from yaw_retuner.core.scenario import PAPER_TWIN
+from yaw_retuner.resources import shipped_model
 from yaw_retuner.retuner import TunerSettings, WindowTuner
 
-MODEL = shipped_model(TWIN_TUNER_MODEL)
+MODEL = shipped_model(PAPER_TWIN.tuner_model)
 
 
 def test_the_conformal_quantile_is_the_ceil_n_plus_1_level_th_score():

@@ -10,7 +10,8 @@ import os
 
 from .cli_common import CliError, finite_number, nonneg_int, positive_int, ensure_output_dir, plant_config
 from .files import atomic_write_text
-from .resources import DEFAULT_TUNER_MODEL, TWIN_TUNER_MODEL, shipped_model
+from .core.scenario import ACTUATOR_SETTINGS, NODE_DEFAULTS, SCENARIOS, controller_start, tuner_actuator
+from .resources import shipped_model
 
 
 def add_parsers(sub) -> None:
@@ -96,51 +97,23 @@ BANDWIDTH_HZ = 1.0
 
 
 def default_events(duration_s: float, scenario: str = "paper") -> list[str]:
-    if scenario == "car":
-        t = duration_s
-        return [f"{t / 4:g} mu 0.4", f"{t / 2:g} mass_delta 200", f"{3 * t / 4:g} speed 28"]
-    return [f"{duration_s / 3:g} mu 0.4", f"{2 * duration_s / 3:g} mass_delta 200"]
-
-
-# The demo's scenarios: the plant, its start and the tuner model (the events: default_events).
-SCENARIOS = {
-    "paper": {"plant": "paper", "tyre": "linear", "actuator_lag": 0.0, "sensor_delay": 0, "model": TWIN_TUNER_MODEL},
-    "car": {"plant": "car", "tyre": "pacejka", "actuator_lag": 0.02, "sensor_delay": 1, "model": DEFAULT_TUNER_MODEL},
-}
+    """The demo's events for a drive of `duration_s` in a scenario (`core.scenario.SCENARIOS`)."""
+    return SCENARIOS[scenario].event_lines(duration_s)
 
 
 def resolve_scenario(args) -> None:
     """Fill the plant flags left out with the scenario's values, in place."""
     sc = SCENARIOS[args.scenario]
-    for key in ("plant", "tyre", "actuator_lag", "sensor_delay"):
+    values = {"plant": sc.plant.model, "tyre": sc.plant.tyre, "actuator_lag": sc.plant.actuator_lag,
+              "sensor_delay": sc.plant.sensor_delay}
+    for key, value in values.items():
         if getattr(args, key) is None:
-            setattr(args, key, sc[key])
+            setattr(args, key, value)
     if not args.model:
         try:
-            args.model = str(shipped_model(sc["model"]))
+            args.model = str(shipped_model(sc.tuner_model))
         except FileNotFoundError as e:
             raise CliError(str(e)) from None
-
-
-def controller_start(plant) -> dict:
-    """The demo's controller starts from R of the same plant (a PlantConfig) on a dry, unloaded road."""
-    kp, ti = plant.dry_road_gains()
-    return {"kp": kp, "ti": ti}
-
-
-ACTUATOR_SETTINGS = ("learned", "known", "estimated")
-
-
-def tuner_actuator(plant, actuator: str) -> dict:
-    """The tuner's parameters for the car's actuator: learned (the tuner's defaults), told its lag and latency
-    (known), or estimated on each window without learning."""
-    if actuator not in ACTUATOR_SETTINGS:
-        raise ValueError(f"actuator must be one of {', '.join(ACTUATOR_SETTINGS)}, got {actuator!r}")
-    if plant.model != "car" or actuator == "learned":
-        return {}
-    if actuator == "estimated":
-        return {"learn_actuator": False}
-    return {"actuator_lag": float(plant.actuator_lag), "sensor_delay": int(plant.sensor_delay)}
 
 
 def _check_hop(hop: int | None) -> None:
@@ -260,7 +233,7 @@ def cmd_replay(args) -> int:
         from .core.vehicle import NOMINAL
         from .learning.predictor import Predictor
         # One thread, as the tuner node: identical arithmetic, identical gains.
-        return Predictor(path or shipped_model(), ts_s=NOMINAL.ts_s, threads=1)
+        return Predictor(path or shipped_model(NODE_DEFAULTS.tuner_model), ts_s=NOMINAL.ts_s, threads=1)
 
     try:
         result = replay_bag(bag, predictor, model=args.model, hop=args.hop)

@@ -4,17 +4,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-__all__ = ["DEFAULT_TUNER_MODEL", "DEFAULT_TUNER_EXPERIMENT", "TWIN_TUNER_MODEL", "shipped_model"]
-
-# The tuner node's default: the speed-aware WaveNet of the real-car family (docs/learning.md, "The real car").
-DEFAULT_TUNER_MODEL = "e3_wavenet.pt"
-DEFAULT_TUNER_EXPERIMENT = "e3"
-# The closed-loop WaveNet of the paper's twin (docs/design.md §6): the demo's `--scenario paper`.
-TWIN_TUNER_MODEL = "e2_wavenet.pt"
+__all__ = ["shipped_model"]
 
 
-def shipped_model(name: str = DEFAULT_TUNER_MODEL) -> Path:
-    """Path of a shipped model; FileNotFoundError naming the places looked in."""
+def shipped_model(name: str) -> Path:
+    """Path of a shipped model (which scenario uses which: core.scenario); FileNotFoundError naming the places
+    looked in."""
     places = [Path(__file__).resolve().parents[1] / "models"]
     try:
         from ament_index_python.packages import PackageNotFoundError, get_package_share_directory

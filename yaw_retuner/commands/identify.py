@@ -53,9 +53,10 @@ def _windows_of(source: str, predictor) -> list[tuple]:
 def run(args) -> int:
     from ..identification.intervals import IntervalError, calibrations_for
     from ..learning.predictor import CheckpointError, Predictor
+    from ..core.scenario import NODE_DEFAULTS
     from ..resources import shipped_model
     from ..retuner.identify import identify_actuator
-    model = args.model or str(shipped_model())
+    model = args.model or str(shipped_model(NODE_DEFAULTS.tuner_model))
     try:
         predictor = Predictor(model, threads=1)
     except (CheckpointError, ValueError, OSError) as e:

@@ -19,14 +19,11 @@ from .car import MAX_SENSOR_DELAY, MODELS, SPEED_RANGE, TYRES, Plants
 from .vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU, VehicleParams, discrete_matrices
 
 __all__ = ["SENSOR_NOISE_STREAM", "sensor_noise_rng",
-           "NOISE_RMS_REF", "NODE_PLANT_MODEL", "DEFAULT_NOISE_STD", "PLANT_RANGES", "range_problem", "EVENT_NAMES",
+           "NOISE_RMS_REF", "DEFAULT_NOISE_STD", "PLANT_RANGES", "range_problem", "EVENT_NAMES",
            "TRUTH_NAMES", "PlantConfig", "PlantEvent", "PlantChanges", "parse_events", "snr_to_std", "std_to_snr",
            "theta_problem", "truth_vector", "PlantHistory"]
 
 NOISE_RMS_REF = 0.0345          # rad/s
-# The plant node's default model: the car of the real-car family at PlantConfig's nominal values, the plant the
-# tuner node's default model (the E3 WaveNet) was trained for. The offline commands default to the paper's twin.
-NODE_PLANT_MODEL = "car"
 DEFAULT_NOISE_STD = 0.0011      # rad/s: median σ of E1 windows, a realistic yaw-rate sensor
 EVENT_NAMES = ("mu", "mass_delta", "speed", "noise_std", "noise_snr_db", "actuator_lag", "sensor_delay", "tyre")
 # /plant/theta: the whole ground truth, as numbers (tyre: index in TYRES; model: index in MODELS).

@@ -30,7 +30,8 @@ from ..core.control_loop import (KP_RANGE, MAX_REQUESTS, MAX_SCHEDULED, TI_RANGE
 from ..core.envelope import ENVELOPE_FILE, PAIR_MIN_MARGIN_DEG, GainEnvelope, PairCheck, StepBudget
 from ..core.loop_state import GainStore, Timeline, default_state_dir, stamp_problem
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
-from ..core.plant_config import NODE_PLANT_MODEL, PlantConfig
+from ..core.plant_config import PlantConfig
+from ..core.scenario import NODE_DEFAULTS
 from ..core.signals import PRBS_PERIOD
 from ..resources import shipped_model
 from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, \
@@ -46,7 +47,7 @@ class Controller(Node):
         super().__init__("controller", **kwargs)
         self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES, read_only=True)
         ts_s = float_param(self, "ts_s", PlantConfig.ts_s, 1e-4, 0.1, "sample time [s]", read_only=True)
-        kp0, ti0 = PlantConfig(model=NODE_PLANT_MODEL, ts_s=ts_s).dry_road_gains()   # the plant node's default
+        kp0, ti0 = NODE_DEFAULTS.with_plant(ts_s=ts_s).plant.dry_road_gains()        # the plant node's default
         kp = float_param(self, "kp", kp0, *KP_RANGE, "proportional gain [rad/(rad/s)] (default: the rule's on the "
                          "plant node's default car)")
         ti = float_param(self, "ti", ti0, *TI_RANGE, "integral time [s]")

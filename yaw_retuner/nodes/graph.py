@@ -19,29 +19,9 @@ from .plant import Plant
 from .reference import Reference
 from .tuner import Tuner
 
-__all__ = ["GraphConfig", "Graph", "paper_twin"]
+__all__ = ["GraphConfig", "Graph"]
 
 EXECUTORS = ("events", "single")
-_DEFAULT = object()
-
-
-def paper_twin(plant: dict | None = None, controller: dict | None = None, tuner=_DEFAULT) -> dict:
-    """GraphConfig's plant, controller and tuner for the loop of the paper's twin, with overrides.
-
-    The nodes' defaults are the real car and the E3 WaveNet; this is the twin, the controller at R of the
-    twin on a dry road, and the E2 WaveNet (`tuner` None: no tuner). `GraphConfig(**paper_twin(...))`.
-    """
-    from ..core.plant_config import PlantConfig
-    from ..resources import TWIN_TUNER_MODEL, shipped_model
-    kp, ti = PlantConfig(model="paper").dry_road_gains()
-    out = {"plant": {"plant": "paper", **(plant or {})},
-           "controller": {"kp": kp, "ti": ti, **(controller or {})}}
-    if tuner is None:
-        out["tuner"] = None
-    else:
-        out["tuner"] = {"model": str(shipped_model(TWIN_TUNER_MODEL)), "experiment": "e2",
-                        **({} if tuner is _DEFAULT else tuner)}
-    return out
 
 
 @dataclass

@@ -13,7 +13,7 @@ the wall-clock time of sample 0 (re-anchored if the timer falls behind by more t
 Changes (parameters, or the `events` list "T_S NAME VALUE": mu, mass_delta, speed, actuator_lag,
 sensor_delay, tyre, noise_std or noise_snr_db) take effect from the next published sample; that sample's
 stamp is the stamp of the new truth on /plant/theta. The state is kept, as on a moving car. The parameters'
-defaults (but the model's, NODE_PLANT_MODEL) and checks are core.plant_config.PlantConfig's, and the pending
+defaults are core.scenario.NODE_DEFAULTS' plant, its checks core.plant_config.PlantConfig's, and the pending
 changes core's PlantChanges.
 """
 from __future__ import annotations
@@ -30,7 +30,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 
 from ..core.car import ACTUATOR_LAG_RANGE, MODELS, TYRES, Cars, Plants
-from ..core.plant_config import (EVENT_NAMES, NODE_PLANT_MODEL, NOISE_RMS_REF, PLANT_RANGES, TRUTH_NAMES,
+from ..core.scenario import NODE_DEFAULTS
+from ..core.plant_config import (EVENT_NAMES, NOISE_RMS_REF, PLANT_RANGES, TRUTH_NAMES,
                                  PlantChanges, PlantConfig, PlantEvent, parse_events,
                                  sensor_noise_rng)
 from .common import (MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param,
@@ -45,9 +46,9 @@ RESYNC_SAMPLES = 3          # real time: re-anchor the stamp grid when the timer
 class Plant(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("plant", **kwargs)
-        d = PlantConfig()                                   # the defaults, in one place
+        d = NODE_DEFAULTS.plant                             # the defaults, in one place
         self.mode = string_param(self, "mode", "lockstep", "timing mode", MODES, read_only=True)
-        model = string_param(self, "plant", NODE_PLANT_MODEL, "car: the sampled continuous car with actuator, "
+        model = string_param(self, "plant", d.model, "car: the sampled continuous car with actuator, "
                              "latency and tyres; paper: the paper's Euler twin", MODELS, read_only=True)
         ts_s = float_param(self, "ts_s", d.ts_s, 1e-4, 0.1, "sample time [s]", read_only=True)
         R = PLANT_RANGES

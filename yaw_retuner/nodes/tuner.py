@@ -29,7 +29,8 @@ from ..core.plant_config import PlantConfig
 from ..identification.intervals import IntervalError, calibrations_for
 from ..core.window import WindowChecks
 from ..learning.predictor import Predictor
-from ..resources import DEFAULT_TUNER_EXPERIMENT, DEFAULT_TUNER_MODEL, shipped_model
+from ..core.scenario import NODE_DEFAULTS
+from ..resources import shipped_model
 from ..retuner import SETTINGS_TABLE, TunerSettings, WindowTuner
 from ..retuner.actuator import ActuatorStore
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, int_param, \
@@ -60,12 +61,25 @@ def declare_settings(node: Node) -> TunerSettings:
         raise StartupError(str(e)) from e
 
 
+def model_path(value: str) -> str:
+    """The tuner's `model` parameter as a file: empty, the node's default; a bare file name that is not a file
+    here but a shipped model's (as a params file names it), that one; else the path as given."""
+    if not value:
+        return str(shipped_model(NODE_DEFAULTS.tuner_model))
+    if os.sep not in value and not os.path.exists(value):
+        try:
+            return str(shipped_model(value))
+        except FileNotFoundError:
+            pass
+    return value
+
+
 class Tuner(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("tuner", **kwargs)
-        path = string_param(self, "model", "", f"model file (empty: the shipped {DEFAULT_TUNER_MODEL}, the "
-                            "WaveNet of the real-car family)", read_only=True)
-        experiment = string_param(self, "experiment", DEFAULT_TUNER_EXPERIMENT, "experiment the model must have "
+        path = string_param(self, "model", "", f"model file, or the name of a shipped one (empty: the shipped "
+                            f"{NODE_DEFAULTS.tuner_model}, the WaveNet of the real-car family)", read_only=True)
+        experiment = string_param(self, "experiment", NODE_DEFAULTS.experiment, "experiment the model must have "
                                   "been trained on (e3: the real-car family; e2: the paper's twin)", read_only=True)
         window = int_param(self, "window", WindowChecks.window, 2, 100_000, "samples per window", read_only=True)
         ts_s = float_param(self, "ts_s", PlantConfig.ts_s, 1e-4, 0.1, "sample time [s]; the model's must match",
@@ -78,7 +92,7 @@ class Tuner(Node):
                                  "tuner learned of the car's actuator, kept across restarts (empty: none)",
                                  read_only=True)
         try:
-            self.predictor = Predictor(path or shipped_model(), experiment=experiment, ts_s=ts_s,
+            self.predictor = Predictor(model_path(path), experiment=experiment, ts_s=ts_s,
                                        window=window, threads=min(threads, os.cpu_count() or 1))
         except (ValueError, OSError) as e:
             raise StartupError(f"cannot use the model: {e}") from e
