@@ -46,7 +46,6 @@ def main() -> None:
     a = ap.parse_args()
     import torch
     torch.set_num_threads(1)
-    from yaw_retuner.cli_learning import trust_tuner
     from yaw_retuner.core.analysis import loop_margins, loop_margins_tf
     from yaw_retuner.core.car import Plants, transfer_functions
     from yaw_retuner.core.e2 import generate_e2
@@ -55,10 +54,11 @@ def main() -> None:
     from yaw_retuner.learning.predictor import Predictor
     from yaw_retuner.core.scenario import PAPER_TWIN
     from yaw_retuner.resources import shipped_model
+    from yaw_retuner.retuner import offline_tuner
 
     model = str(shipped_model(PAPER_TWIN.tuner_model))
     p = Predictor(model, experiment="e2", threads=1)
-    tuner = trust_tuner(p, model, "")
+    tuner = offline_tuner(p, model, "")
     calibration = next(iter(tuner.family.calibrations.values()), None)
     out: dict = {"model": "models/" + shipped_model(PAPER_TWIN.tuner_model).name, "settings": asdict(tuner.settings),
                  "intervals": calibration.to_dict() if calibration else None}
@@ -95,7 +95,7 @@ def main() -> None:
     fam["accepted_worst_pm_deg"] = float(np.nanmin(m.phase_margin_deg))
     out["in_family"] = fam
     # The excitation check's frequency floor switched off: do the intervals take its place?
-    loose = trust_tuner(p, model, "")
+    loose = offline_tuner(p, model, "")
     loose.update(min_steer_frequency_hz=0.0)
     vl = _judge(loose, d["u"], d["y"])
     okl = np.array([v.reason is None for v in vl])

@@ -13,7 +13,7 @@ from yaw_retuner.core import NOMINAL, PIController, Twin, discrete_matrices, tun
 from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
 from yaw_retuner.demo_report import summarise
 from yaw_retuner.nodes.controller import gains_problem
-from yaw_retuner.cli_runtime import BANDWIDTH_HZ
+from yaw_retuner.commands.demo import BANDWIDTH_HZ
 from yaw_retuner.core.scenario import PAPER_TWIN
 from yaw_retuner.nodes.graph import Graph, GraphConfig
 

@@ -32,7 +32,7 @@ def test_identification_is_torch_and_ros_free_and_torch_stays_in_learning():
         assert not _imports(f) & FORBIDDEN_IN_CORE, f
     for f in sorted(PKG.rglob("*.py")):
         rel = f.relative_to(PKG)
-        if rel.parts[0] in ("learning", "nodes") or rel.name in ("evaluation.py", "cli_learning.py", "cli_runtime.py"):
+        if rel.parts[0] in ("learning", "nodes") or rel.name == "evaluation.py":
             continue
         assert "torch" not in _imports(f), f"{rel} imports torch"
 

@@ -1,10 +1,14 @@
-"""Shared pieces of the command line: the error type and argument parsers."""
+"""Shared pieces of the command line: the program's name, the error type, argument parsers and the checks
+several commands make (commands/ holds one module per command)."""
 from __future__ import annotations
 
 import argparse
 import math
 import os
 from pathlib import Path
+
+
+PROG = "yaw-retuner"
 
 
 class CliError(Exception):
@@ -119,3 +123,52 @@ def plant_config(args, **given):
         return config.checked()
     except ValueError as e:
         raise CliError(str(e)) from None
+
+
+def real_array(arrays: dict, key: str, path, shape: tuple | None = None, ndim: int | None = None):
+    """arrays[key] as float64, refused with one line unless real numbers (not bool, complex, strings), finite,
+    of the shape asked for."""
+    import numpy as np
+    v = arrays[key]
+    if v.dtype == bool or not (np.issubdtype(v.dtype, np.integer) or np.issubdtype(v.dtype, np.floating)):
+        raise CliError(f"{path}: {key} must hold real numbers, holds {v.dtype}")
+    if ndim is not None and v.ndim != ndim or shape is not None and v.shape != shape:
+        raise CliError(f"{path}: {key} has shape {v.shape}, expected {shape or f'{ndim} dimensions'}")
+    v = v.astype(np.float64)
+    if not np.all(np.isfinite(v)):
+        raise CliError(f"{path}: {key} holds {int(np.count_nonzero(~np.isfinite(v)))} values that are not finite "
+                       "(NaN or inf)")
+    return v
+
+
+def trust_tuner(predictor, model: str, intervals: str | None, actuator: tuple[float, int] = (-1.0, -1)):
+    """The tuner's decision code with its default settings, for commands that judge windows offline; the
+    model's interval calibration (`intervals`: a file, '' for the model's own next to it, 'none' for none);
+    the car's actuator lag [s] and latency [samples] where known (-1: estimated)."""
+    from .identification.intervals import IntervalError
+    from .retuner import offline_tuner
+    try:
+        return offline_tuner(predictor, model, intervals, actuator)
+    except IntervalError as e:
+        raise CliError(str(e)) from None
+    except ValueError as e:
+        raise CliError(f"--actuator-lag / --sensor-delay: {e}") from None
+
+
+def check_model(path: str, experiments: tuple[str, ...], use: str) -> None:
+    """Before any output exists: the file is a model trained on one of `experiments`."""
+    from .learning.checkpoint import CheckpointError, load_checkpoint
+    if not Path(path).is_file():
+        raise CliError(f"no such model file: {path}")
+    try:
+        exp = load_checkpoint(path)["experiment"].get("experiment")
+    except CheckpointError as e:
+        raise CliError(str(e)) from None
+    if exp not in experiments:
+        raise CliError(f"{path} was trained on {exp}; {use} needs a model of {' or '.join(experiments)}")
+
+
+def check_hop(hop: int | None) -> None:
+    from .retuner import MIN_HOP
+    if hop is not None and hop < MIN_HOP:
+        raise CliError(f"--hop must be at least {MIN_HOP} samples, got {hop}")

@@ -21,13 +21,13 @@ import numpy as np
 
 from ..core.window import check_estimate, check_speed, check_window, relative_change, should_apply
 from .actuator import ActuatorLearner
-from .families import Actuator, CarFamily, family_for, rule_targets
+from .families import Actuator, CarFamily, actuator_setting, family_for, rule_targets
 from .probation import ForeignChanges, Probation
 from .settings import TunerSettings
 from .stream import SampleStream
 
 __all__ = ["WindowResult", "WindowTuner", "Verdict", "oscillation_share", "judge_windows", "PLANT_KEYS",
-           "window_speed"]
+           "window_speed", "offline_tuner", "network_estimate", "source_reason"]
 
 
 @dataclass(frozen=True)
@@ -260,6 +260,18 @@ class WindowTuner:
 PLANT_KEYS = ("mu", "mass_delta", "log_kp_std", "log_ti_std", "mu_std", "mass_delta_std", "residual_ratio", "pacejka",
               "kp_low", "kp_high", "ti_low", "ti_high", "mu_low", "mu_high", "mass_delta_low", "mass_delta_high",
               "kp_halfwidth", "ti_halfwidth")
+
+
+def offline_tuner(predictor, model: str, intervals: str | None,
+                  actuator: tuple[float, int] = (-1.0, -1)) -> WindowTuner:
+    """The tuner's decision code with its default settings (log only), for judging windows offline; the model's
+    interval calibration (`intervals`: a file, '' for the model's own next to it, 'none' for none) of the
+    actuator setting; the car's actuator lag [s] and latency [samples] where known (-1: estimated).
+    IntervalError for a calibration that cannot be used, ValueError for an actuator out of range."""
+    from ..identification.intervals import calibration_for
+    cal, _ = calibration_for(model, intervals, actuator_setting(predictor.experiment, *actuator))
+    settings = TunerSettings(apply_mode="log_only", actuator_lag=float(actuator[0]), sensor_delay=int(actuator[1]))
+    return WindowTuner(predictor, settings, intervals=cal)
 
 
 def judge_windows(predictor, u: np.ndarray, y: np.ndarray, speed: np.ndarray, actuator_lag=None, sensor_delay=None,

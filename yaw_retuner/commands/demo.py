@@ -1,30 +1,26 @@
-"""Run-time commands: `demo` (all nodes in one process, one executor), `replay` (a bag through the tuner
-offline) and `play` (a bag published again, as ros2 bag play does).
-
-rclpy and torch are imported inside the command, so the other commands start without them.
-"""
+"""`yaw-retuner demo`: all nodes in one process and one executor, a drive with changes (rclpy and torch imported
+inside)."""
 from __future__ import annotations
 
 import json
 import os
 
-from .cli_common import CliError, finite_number, nonneg_int, positive_int, ensure_output_dir, plant_config
-from .files import atomic_write_text
-from .core.scenario import ACTUATOR_SETTINGS, NODE_DEFAULTS, SCENARIOS, controller_start, tuner_actuator
-from .resources import shipped_model
+from ..cli_common import CliError, check_hop, ensure_output_dir, finite_number, nonneg_int, plant_config, \
+    positive_int
+from ..core.scenario import ACTUATOR_SETTINGS, SCENARIOS, controller_start, tuner_actuator
+from ..files import atomic_write_text
+from ..resources import shipped_model
+
+NAME = "demo"
+HELP = "the closed loop with the learned re-tuner on a real car's drive: friction drop, extra load, speed change"
+DESCRIPTION = ('Runs plant, reference, controller and tuner in one process and one executor (lock-step by default), '
+               'with random steering. The changes, unless --event gives others: --scenario car (default), mu -> 0.4 at'
+               ' a quarter of the duration, mass_delta -> 200 kg at half and speed -> 28 m/s at three quarters; '
+               '--scenario paper, mu -> 0.4 at a third and mass_delta -> 200 kg at two thirds. The plant starts from '
+               '--mu, --mass-delta and --speed. Writes DIR/summary.json and DIR/demo.png and prints a short summary.')
 
 
-def add_parsers(sub) -> None:
-    d = sub.add_parser("demo", help="the closed loop with the learned re-tuner on a real car's drive: friction "
-                       "drop, extra load, speed change",
-                       description="Runs plant, reference, controller and tuner in one process and one executor "
-                                   "(lock-step by default), with random steering. The changes, unless --event gives "
-                                   "others: --scenario car (default), mu -> 0.4 at a quarter of the duration, "
-                                   "mass_delta -> 200 kg at half and speed -> 28 m/s at three quarters; --scenario "
-                                   "paper, mu -> 0.4 at a third and mass_delta -> 200 kg at two thirds. The plant "
-                                   "starts from "
-                                   "--mu, --mass-delta and --speed. Writes DIR/summary.json and DIR/demo.png and "
-                                   "prints a short summary.")
+def add_arguments(d) -> None:
     d.add_argument("--out", required=True, help="output directory (created if needed)")
     d.add_argument("--duration", type=finite_number, default=60.0, help="sim time [s] (default 60)")
     d.add_argument("--seed", type=nonneg_int, default=0, help="seed of the steering and the sensor noise")
@@ -63,34 +59,6 @@ def add_parsers(sub) -> None:
     d.add_argument("--executor", choices=("events", "single"), default="events")
     d.add_argument("--verbose", action="store_true", help="show the nodes' info messages (default: warnings)")
     d.add_argument("--no-record", action="store_true", help="do not record the session as a bag in DIR")
-    d.set_defaults(func=cmd_demo)
-
-    r = sub.add_parser("replay", help="re-run the tuner offline over a recorded bag and score it",
-                       description="Feeds the recorded /steer and /yaw_rate into the tuner's window logic (the "
-                                   "online model by default, or --model) and reports per window the online gains, "
-                                   "the replayed gains, R(Θ true) from /plant/theta and the relative errors. "
-                                   "Writes OUT/replay.json and OUT/replay.png. Exit 0: done; 1: done, but the bag "
-                                   "had problems (listed); 2: nothing could be replayed.")
-    r.add_argument("bag", help="bag directory (metadata.yaml + .mcap) or a .mcap file")
-    r.add_argument("--model", help="model file to score instead of the one used online")
-    r.add_argument("--out", help="output directory (default: BAG_replay next to the bag)")
-    r.add_argument("--hop", type=positive_int, help="samples between windows (default: the online tuner's)")
-    r.set_defaults(func=cmd_replay)
-
-    p = sub.add_parser("play", help="publish a recorded bag on its topics again, as ros2 bag play does",
-                       description="Publishes the bag's messages of the loop's topics (their recorded bytes, stamps "
-                                   "included) in receive order, at --rate times the recorded pace, each topic with its "
-                                   "QoS. Use it to feed a running tuner (ros2 run yaw_retuner tuner) from a recording.")
-    p.add_argument("bag", help="bag directory (metadata.yaml + .mcap) or a .mcap file")
-    p.add_argument("--rate", type=finite_number, default=1.0,
-                   help="times the recorded pace (default 1; 0: as fast as it can)")
-    p.add_argument("--topics", nargs="+", metavar="TOPIC",
-                   help="only these topics (e.g. /yaw_rate /steer /speed /controller/gains; default: every loop topic)")
-    p.add_argument("--wait-subscribers", type=nonneg_int, default=0, metavar="N",
-                   help="start once every played topic has N subscribers (default 0: at once)")
-    p.add_argument("--wait-timeout", type=finite_number, default=30.0, metavar="S",
-                   help="how long to wait for them (default 30)")
-    p.set_defaults(func=cmd_play)
 
 
 BANDWIDTH_HZ = 1.0
@@ -116,16 +84,10 @@ def resolve_scenario(args) -> None:
             raise CliError(str(e)) from None
 
 
-def _check_hop(hop: int | None) -> None:
-    from .retuner import MIN_HOP
-    if hop is not None and hop < MIN_HOP:
-        raise CliError(f"--hop must be at least {MIN_HOP} samples, got {hop}")
-
-
 def _demo_inputs(args) -> tuple[list, object, dict, str]:
     """The demo's flags checked before anything is written: the events, the plant, the controller's start and
     the model's experiment."""
-    _check_hop(args.hop)
+    check_hop(args.hop)
     resolve_scenario(args)
     if not 0 < args.steer_deg <= 30:
         raise CliError(f"--steer-deg must lie in (0, 30] deg, got {args.steer_deg:g}")
@@ -133,7 +95,7 @@ def _demo_inputs(args) -> tuple[list, object, dict, str]:
         raise CliError(f"--bandwidth-hz must lie in (0, 10] Hz, got {args.bandwidth_hz:g}")
     if not 0 < args.duration <= 86400:
         raise CliError(f"--duration must lie in (0, 86400] s, got {args.duration:g}")
-    from .core.plant_config import parse_events
+    from ..core.plant_config import parse_events
     events = args.event if args.event else default_events(args.duration, args.scenario)
     if not 0 <= args.max_lateral_accel <= 0.5:
         raise CliError(f"--max-lateral-accel must lie in [0, 0.5], got {args.max_lateral_accel:g}")
@@ -146,7 +108,7 @@ def _demo_inputs(args) -> tuple[list, object, dict, str]:
     if args.model and not os.path.isfile(args.model):
         raise CliError(f"model file {args.model} does not exist")
     # The scenario's shipped model or the one given: it says its experiment.
-    from .learning.checkpoint import CheckpointError, load_checkpoint
+    from ..learning.checkpoint import CheckpointError, load_checkpoint
     try:
         experiment = str(load_checkpoint(args.model)["experiment"]["experiment"])
     except (CheckpointError, KeyError, TypeError) as e:
@@ -157,18 +119,18 @@ def _demo_inputs(args) -> tuple[list, object, dict, str]:
     return events, plant, controller, experiment
 
 
-def cmd_demo(args) -> int:
+def run(args) -> int:
     events, plant, controller, experiment = _demo_inputs(args)
     out = ensure_output_dir(args.out)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-    from .demo_report import decision_row, human_summary, plot_run, summarise
-    from .nodes.graph import Graph, GraphConfig
-    from .nodes.runner import StartupError
+    from ..demo_report import decision_row, human_summary, plot_run, summarise
+    from ..nodes.graph import Graph, GraphConfig
+    from ..nodes.runner import StartupError
 
     bag = None
     if not args.no_record:
-        from .nodes.recorder import default_bag_name
+        from ..nodes.recorder import default_bag_name
         bag = out / default_bag_name()
     cfg = GraphConfig(duration_s=args.duration, mode=args.mode, executor=args.executor, record=bag,
                       log_level="info" if args.verbose else "warn",
@@ -214,68 +176,4 @@ def cmd_demo(args) -> int:
     print(human_summary(summary))
     print(f"{steps} samples ({args.duration:g} s sim time) in {wall:.2f} s wall; wrote {out / 'summary.json'} "
           f"and {out / 'demo.png'}" + (f"; recorded {bag}" if bag is not None else ""))
-    return 0
-
-
-def cmd_replay(args) -> int:
-    from pathlib import Path
-    from .replay import ReplayError, replay_bag
-    bag = Path(args.bag)
-    if not bag.exists():
-        raise CliError(f"{bag} does not exist")
-    _check_hop(args.hop)
-    if args.model:
-        from .cli_learning import check_model
-        check_model(args.model, ("e2", "e3"), "the replay of a closed-loop session")
-    out = ensure_output_dir(args.out or str(bag.with_name(bag.name.removesuffix(".mcap") + "_replay")))
-
-    def predictor(path):
-        from .core.vehicle import NOMINAL
-        from .learning.predictor import Predictor
-        # One thread, as the tuner node: identical arithmetic, identical gains.
-        return Predictor(path or shipped_model(NODE_DEFAULTS.tuner_model), ts_s=NOMINAL.ts_s, threads=1)
-
-    try:
-        result = replay_bag(bag, predictor, model=args.model, hop=args.hop)
-    except (ReplayError, ValueError, OSError) as e:
-        raise CliError(str(e)) from None
-    atomic_write_text(out / "replay.json", json.dumps(result, indent=1) + "\n", perm=0o666)
-    from .demo_report import plot_replay
-    plot_replay(result, out / "replay.png")
-    import sys
-    for p in result["problems"]:
-        print(f"yaw-retuner replay: warning: {p}", file=sys.stderr)
-    s = result["summary"]
-    print(f"{bag}: {s['windows']} windows replayed with {result['model']} ({s['rejected']} rejected); "
-          f"{s['matched_online']} match an online estimate" + (
-              f", identical: {'yes' if s['identical_to_online'] else 'NO'} (max |dkp| {s['max_abs_diff_kp']:.3g}, "
-              f"|dTi| {s['max_abs_diff_ti']:.3g})" if s["matched_online"] else ""))
-    if s["rms_kp_error_pct"] is not None:
-        print(f"rms error vs R(Θ true) over {s['windows_theta_constant']} windows of constant Θ: replayed kp "
-              f"{s['rms_kp_error_pct']:.2f} %, Ti {s['rms_ti_error_pct']:.2f} %" + (
-                  f"; online kp {s['online_rms_kp_error_pct']:.2f} %, Ti {s['online_rms_ti_error_pct']:.2f} %"
-                  if s["online_rms_kp_error_pct"] is not None else ""))
-    print(f"wrote {out / 'replay.json'} and {out / 'replay.png'}")
-    return 1 if result["problems"] else 0
-
-
-def cmd_play(args) -> int:
-    from pathlib import Path
-    if not 0 <= args.rate <= 1000:
-        raise CliError(f"--rate must lie in [0, 1000], got {args.rate:g}")
-    if not 0 < args.wait_timeout <= 3600:
-        raise CliError(f"--wait-timeout must lie in (0, 3600] s, got {args.wait_timeout:g}")
-    bag = Path(args.bag)
-    if not bag.exists():
-        raise CliError(f"{bag} does not exist")
-    import sys
-    from .bags.errors import BagError
-    from .nodes.player import play_bag
-    try:
-        res = play_bag(bag, rate=args.rate, topics=args.topics, wait_subscribers=args.wait_subscribers,
-                       wait_timeout_s=args.wait_timeout,
-                       warn=lambda p: print(f"yaw-retuner play: warning: {p}", file=sys.stderr))
-    except (BagError, OSError, ValueError, TimeoutError) as e:
-        raise CliError(str(e)) from None
-    print(f"{bag}: {res['published']} messages on {res['topics']} topics in {res['wall_s']:.2f} s")
     return 0
