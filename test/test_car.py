@@ -62,6 +62,41 @@ def test_rule_agrees_with_an_independent_implementation_over_the_family():
         assert_allclose([res.kp[i], res.ti[i], res.crossover_hz[i]], [kp, ti, fc], rtol=1e-4, err_msg=str(row))
 
 
+def _bisected_crossover(tf, spec, rows):
+    """The reduced crossover as the rule found it before its search was vectorised: the grid scan, then 60
+    halvings of the bracket, one look-up each (a reference, not the product's code)."""
+    import math
+    from yaw_retuner.core.rule import MIN_CONTROLLER_LAG_DEG, MIN_CROSSOVER_HZ
+    target, limit = math.radians(-180.0 + spec.phase_margin_deg), -math.radians(MIN_CONTROLLER_LAG_DEG)
+    w_min = 2.0 * math.pi * min(MIN_CROSSOVER_HZ, spec.crossover_hz)
+    ws = np.geomspace(w_min, spec.omega_c, 65)
+    below = np.linspace(1e-3 * w_min, w_min, 17)[:-1]
+    curve = tf.phase_curve(np.concatenate([below, ws]))
+    ok = target - (curve.curve[rows][:, below.size:] - ws * tf.ts_s * tf.delay[rows, None]) <= limit
+    j = ws.size - 1 - np.argmax(ok[:, ::-1], axis=1)
+    lo, hi = np.log(ws[j]), np.log(ws[np.minimum(j + 1, ws.size - 1)])
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        good = target - curve.at(np.exp(mid), rows) <= limit
+        lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
+    return np.exp(lo) / (2 * math.pi)
+
+
+def test_the_reduced_crossovers_search_equals_sixty_halvings_on_the_table_and_1000_random_plants():
+    from yaw_retuner.core.rule import DEFAULT_SPEC
+    rng = np.random.default_rng(11)
+    m = 1000
+    plants = [_plants([row[:5] for row in TABLE]),
+              Plants.make(rng.uniform(0.3, 1.1, m), rng.uniform(0, 300, m), rng.uniform(*SPEED_RANGE, m),
+                          rng.uniform(*ACTUATOR_LAG_RANGE, m), rng.integers(0, 3, m), "linear")]
+    for p in plants:
+        res = tune_plants(p)
+        rows = np.flatnonzero(res.crossover_reduced)
+        assert rows.size > 0
+        ref = _bisected_crossover(transfer_functions(p), DEFAULT_SPEC, rows)
+        assert_allclose(res.crossover_hz[rows], ref, rtol=1e-9)
+
+
 def test_gains_meet_the_margin_at_every_crossover_python_control():
     import control
     rows = CORNERS + [row[:5] for row in TABLE]

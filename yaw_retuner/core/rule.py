@@ -85,6 +85,9 @@ def _closed_form(tf: TransferFunctions, omega: np.ndarray, phi_c: np.ndarray) ->
     return np.cos(phi_c) / np.abs(tf.response(omega)), 1.0 / (w_prime * np.tan(-phi_c))
 
 
+SPLIT, ROUNDS = 64, 10      # the reduced crossover's search: 64 parts per round, 10 rounds (64^10 = 2^60)
+
+
 def tune_transfer_functions(tf: TransferFunctions, spec: LoopShapingSpec = DEFAULT_SPEC, reduce: bool = True,
                             min_crossover_hz: float = MIN_CROSSOVER_HZ, grid: int = 64) -> RuleResult:
     """R on sampled plants z^−d N/D, with the reduced crossover where the plant lags too much at ωc.
@@ -113,10 +116,20 @@ def tune_transfer_functions(tf: TransferFunctions, spec: LoopShapingSpec = DEFAU
         j = ws.size - 1 - np.argmax(ok[:, ::-1], axis=1)                      # last grid point that is ok
         rows, j = rows[has], j[has]
         lo, hi = np.log(ws[j]), np.log(ws[np.minimum(j + 1, ws.size - 1)])
-        for _ in range(60):                                                  # far below 1e-6 relative
-            mid = 0.5 * (lo + hi)
-            good = target - curve.at(np.exp(mid), rows) <= limit
-            lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
+        # The bracket cut into SPLIT parts per round, all of them evaluated in one call: ROUNDS rounds narrow it
+        # as far as 60 halvings did (SPLIT^ROUNDS = 2^60), in a sixth of the calls.
+        cut = np.arange(1, SPLIT) / SPLIT
+        grid_rows = np.broadcast_to(rows[:, None], (rows.size, SPLIT - 1))
+        for _ in range(ROUNDS):
+            t = lo[:, None] + (hi - lo)[:, None] * cut                          # interior points, ascending
+            good = target - curve.at(np.exp(t), grid_rows) <= limit
+            last = SPLIT - 2 - np.argmax(good[:, ::-1], axis=1)                # last good point, if any
+            anyg = good.any(axis=1)
+            k = np.arange(rows.size)
+            new_lo = np.where(anyg, t[k, last], lo)
+            new_hi = np.where(anyg, np.where(last + 1 < SPLIT - 1, t[k, np.minimum(last + 1, SPLIT - 2)], hi),
+                              t[:, 0])
+            lo, hi = new_lo, new_hi
         omega[rows] = np.exp(lo)
         phi[rows] = target - curve.at(omega[rows], rows)
         found[rows] = True
