@@ -241,18 +241,20 @@ def _read_only_place() -> Path | None:
     return None
 
 
-def test_demo_with_an_unwritable_output_fails_before_any_node_starts(tmp_path, capsys):
+def test_demo_with_an_unwritable_output_fails_before_any_node_starts(tmp_path, capsys, monkeypatch):
+    import yaw_retuner.nodes.graph as graph
+    started = []                                   # every graph the demo would build: none may be
+    monkeypatch.setattr(graph, "Graph", lambda cfg: started.append(cfg))
     target = _read_only_place()
     assert target is not None
-    t0 = time.perf_counter()
     assert cli(["demo", "--out", str(target), "--duration", "5"]) == 2
-    assert time.perf_counter() - t0 < 5
+    assert started == []
     err = capsys.readouterr().err
     assert "not writable" in err and "Traceback" not in err
     f = tmp_path / "a_file"
     f.write_text("x")
     assert cli(["demo", "--out", str(f), "--duration", "5"]) == 2
-    assert "not a directory" in capsys.readouterr().err
+    assert "not a directory" in capsys.readouterr().err and started == []
 
 
 @pytest.fixture
