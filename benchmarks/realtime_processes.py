@@ -33,6 +33,7 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 from yaw_retuner.bags import read_bag  # noqa: E402
 from yaw_retuner.core.plant_config import PlantHistory  # noqa: E402
+from yaw_retuner.core.scenario import CAR  # noqa: E402
 from yaw_retuner.demo_report import score_windows  # noqa: E402
 
 
@@ -58,7 +59,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_DOMAIN_ID=str(a.domain), ROS_HOME=str(work / "ros_home"))
     bag = work / "bag"
-    car = {"actuator_lag": 0.02, "sensor_delay": 1, "tyre": "pacejka"} if a.car == "demo" else {}
+    car = CAR.graph(tuner=None)["plant"] if a.car == "demo" else {}     # the demo's car: what differs from the node's
     events = [f"{a.drop_at:g} mu {a.drop_mu:g}"] if a.drop_at > 0 else []
     plant_args = [x for k, v in car.items() for x in ("-p", f"{k}:={v}")]
     if events:

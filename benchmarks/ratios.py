@@ -1,0 +1,197 @@
+"""Benchmark: the project's speed figures as ratios to references measured in the same run. Not a test.
+
+    .venv/bin/python benchmarks/ratios.py [--seconds 8] [--windows 60] [--graybox-windows 20]
+                                          [--json results/benchmarks/ratios.json]
+
+Machines differ about 4x from day to day; only figures taken in one run compare. In one run, one torch
+thread, graphs on their own ROS_DOMAIN_ID (--domain):
+- the bare rclpy ping-pong: two nodes in one EventsExecutor, a message and its answer (round trips/s): the
+  middleware's own limit, the reference of the lock-step loops;
+- lock-step steps/s of the paper's twin and of the demo's car (core.scenario), each with and without the
+  tuner, against the ping-pong, and the car's wall time against the twin's;
+- the networks, one window at a time, p50: the E1 WaveNet's NumPy fast path (the reference), the E3
+  WaveNet's fast path and its PyTorch path, and the matrix-product floor of the E3 WaveNet's layers (its
+  matmuls alone, same shapes);
+- the E3 tuner's whole decision (`WindowTuner.judge`, the actuator told, the tyres learned), p50, against
+  the extended gray-box (`car_graybox_fit`, every latency) on the same windows, p50.
+Targets (the issue of the fast tuner): decision >= 100x faster than the gray-box; E3 fast path <= 1.5x the E1
+fast path and <= 4x its floor; lock-step with the tuner on the car >= 0.6x the ping-pong; the car's graph
+<= 1.2x the twin's wall time.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def p50_ms(f, repeat: int) -> float:
+    f()                                                         # warm (plans, caches)
+    t = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        f()
+        t.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(t))
+
+
+def ping_pong(seconds: float) -> float:
+    """Round trips/s of two nodes answering each other in one EventsExecutor."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.experimental import EventsExecutor
+    from std_msgs.msg import Int64
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        a, b = rclpy.create_node("ping", context=ctx), rclpy.create_node("pong", context=ctx)
+        ping, pong = a.create_publisher(Int64, "/bench/ping", 10), b.create_publisher(Int64, "/bench/pong", 10)
+        count = [0]
+
+        def answer(m):
+            pong.publish(m)
+
+        def again(m):
+            count[0] += 1
+            ping.publish(Int64(data=m.data + 1))
+
+        b.create_subscription(Int64, "/bench/ping", answer, 10)
+        a.create_subscription(Int64, "/bench/pong", again, 10)
+        ex = EventsExecutor(context=ctx)
+        ex.add_node(a)
+        ex.add_node(b)
+        t0 = time.perf_counter()
+        while b.count_subscribers("/bench/pong") == 0 or a.count_subscribers("/bench/ping") == 0:
+            ex.spin_once(timeout_sec=0.01)
+            if time.perf_counter() - t0 > 10:
+                raise TimeoutError("the ping-pong nodes did not see each other")
+        ping.publish(Int64(data=0))
+        t0, n0 = time.perf_counter(), count[0]
+        while time.perf_counter() - t0 < seconds:
+            ex.spin_once(timeout_sec=0.1)
+        rate = (count[0] - n0) / (time.perf_counter() - t0)
+        ex.shutdown()
+        a.destroy_node()
+        b.destroy_node()
+        return rate
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def lockstep(scenario, seconds: float, tuner: bool) -> tuple[float, float]:
+    """(steps/s, wall s) of the scenario's graph in lock-step for `seconds` of sim time, no monitor."""
+    from yaw_retuner.nodes.graph import Graph, GraphConfig
+    cfg = GraphConfig(duration_s=seconds, monitor=False, log_level="error",
+                      reference={"profile": "random", "seed": 1, "max_lateral_accel": 0.4},
+                      **scenario.graph(plant={"events": scenario.event_lines(seconds), "seed": 1},
+                                       tuner={} if tuner else None))
+    with Graph(cfg) as g:
+        wall = g.run(wall_timeout_s=600)
+        return g.nodes["plant"].k / wall, wall
+
+
+def matmul_floor_ms(net, repeat: int) -> float:
+    """The matrix products of one window through a NumPy WaveNet's layers, nothing else."""
+    nets = net.nets
+    work = []
+    for n in nets:
+        t = n.length
+        for i, (_, _, _, w) in enumerate(n.convs):
+            work.append((w, np.ones((1, w.shape[1], t), np.float32), np.empty((1, w.shape[0], t), np.float32)))
+            if i:
+                r = n.rs[i - 1]
+                work.append((r, np.ones((1, r.shape[1], t), np.float32), np.empty((1, r.shape[0], t), np.float32)))
+
+    def run():
+        for w, x, out in work:
+            np.matmul(w, x, out=out)
+    return p50_ms(run, repeat)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=8.0, help="ping-pong seconds; lock-step runs 4x this of sim time")
+    ap.add_argument("--windows", type=int, default=60, help="windows for the network and the decision")
+    ap.add_argument("--graybox-windows", type=int, default=20, help="of those, how many the gray-box fits")
+    ap.add_argument("--domain", type=int, default=96, help="ROS_DOMAIN_ID of the graphs (default 96)")
+    ap.add_argument("--json", help="also write the result to this file")
+    a = ap.parse_args()
+    os.environ["ROS_DOMAIN_ID"] = str(a.domain)
+    import torch
+    torch.set_num_threads(1)
+    from yaw_retuner.core.e3 import E3Spec, generate_e3
+    from yaw_retuner.core.scenario import CAR, PAPER_TWIN
+    from yaw_retuner.identification.graybox import car_graybox_fit
+    from yaw_retuner.identification.intervals import calibrations_for
+    from yaw_retuner.learning.predictor import Predictor
+    from yaw_retuner.resources import shipped_model
+    from yaw_retuner.retuner import TunerSettings, WindowTuner
+
+    t_start = time.perf_counter()
+    out = {"date": datetime.date.today().isoformat(), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+           "python": platform.python_version()}
+    out["ping_pong_round_trips_per_s"] = rate = ping_pong(a.seconds)
+    sim = 4 * a.seconds
+    loops = {}
+    for sc in (PAPER_TWIN, CAR):
+        for tuner in (False, True):
+            steps, wall = lockstep(sc, sim, tuner)
+            name = f"{sc.name}, {'with' if tuner else 'without'} tuner"
+            loops[name] = {"steps_per_s": steps, "wall_s": wall, "ratio_to_ping_pong": steps / rate}
+    out["lockstep"] = loops
+    out["car_wall_over_twin_wall_with_tuner"] = loops["car, with tuner"]["wall_s"] / loops["paper, with tuner"][
+        "wall_s"]
+
+    w = generate_e3(a.windows, seed=17, spec=E3Spec(actuator_lag_range=(0.02, 0.02), sensor_delays=(1,)))
+    u, y, v = w["u"], w["y"], w["speed"]
+    e1 = Predictor(shipped_model("e1_wavenet.pt"), threads=1)
+    e3 = Predictor(shipped_model("e3_wavenet.pt"), threads=1)
+    e3_torch = Predictor(shipped_model("e3_wavenet.pt"), threads=1, optimise=False)
+    k = iter(range(10 ** 9))
+    pick = lambda: next(k) % a.windows          # noqa: E731
+    net = {"e1_fast_ms": p50_ms(lambda: e1.predict(u[pick()], y[pick()]), 200),
+           "e3_fast_ms": p50_ms(lambda: (lambda i: e3.predict(u[i], y[i], speed=v[i]))(pick()), 200),
+           "e3_torch_ms": p50_ms(lambda: (lambda i: e3_torch.predict(u[i], y[i], speed=v[i]))(pick()), 200),
+           "e3_matmul_floor_ms": matmul_floor_ms(e3._numpy, 200)}
+    net["e3_fast_over_e1_fast"] = net["e3_fast_ms"] / net["e1_fast_ms"]
+    net["e3_fast_over_floor"] = net["e3_fast_ms"] / net["e3_matmul_floor_ms"]
+    net["e3_torch_over_fast"] = net["e3_torch_ms"] / net["e3_fast_ms"]
+    out["network"] = net
+
+    cals, _ = calibrations_for(str(shipped_model("e3_wavenet.pt")), "", ("known", "estimated"))
+    tuner = WindowTuner(e3, TunerSettings(apply_mode="log_only", actuator_lag=0.02, sensor_delay=1), cals)
+    n = u.shape[1]
+    stamps = np.arange(n, dtype=np.int64) * 20_000_000
+    decide = [p50_ms(lambda i=i: tuner.judge(stamps, u[i], y[i], np.full(n, v[i])), 3) for i in range(a.windows)]
+    fits = [p50_ms(lambda i=i: car_graybox_fit(u[i], y[i], float(v[i])), 1) for i in range(a.graybox_windows)]
+    out["decision"] = {"judge_ms_p50": float(np.median(decide)), "graybox_ms_p50": float(np.median(fits)),
+                       "graybox_over_judge": float(np.median(fits) / np.median(decide))}
+    out["seconds"] = time.perf_counter() - t_start
+
+    print(f"{out['date']}, {out['machine']}; one run, {out['seconds']:.0f} s")
+    print(f"ping-pong: {rate:,.0f} round trips/s (reference of the loops)")
+    for name, r in loops.items():
+        print(f"lock-step {name}: {r['steps_per_s']:,.0f} steps/s = {r['ratio_to_ping_pong']:.2f}x the ping-pong")
+    print(f"the car's graph with the tuner: {out['car_wall_over_twin_wall_with_tuner']:.2f}x the twin's wall time")
+    print(f"network, one window p50: E1 fast {net['e1_fast_ms']:.3f} ms (reference); E3 fast {net['e3_fast_ms']:.3f} "
+          f"ms = {net['e3_fast_over_e1_fast']:.2f}x E1, {net['e3_fast_over_floor']:.2f}x its matmul floor "
+          f"({net['e3_matmul_floor_ms']:.3f} ms); E3 PyTorch {net['e3_torch_ms']:.3f} ms = "
+          f"{net['e3_torch_over_fast']:.2f}x its fast path")
+    d = out["decision"]
+    print(f"E3 decision p50 {d['judge_ms_p50']:.1f} ms; extended gray-box p50 {d['graybox_ms_p50']:.0f} ms = "
+          f"{d['graybox_over_judge']:.0f}x the decision")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
