@@ -87,3 +87,23 @@ def test_bad_specs_are_rejected():
         LoopShapingSpec(crossover_hz=float("nan"))
     with pytest.raises(ValueError, match="Nyquist"):
         tune_from_response(1 + 0j, 0.02, LoopShapingSpec(crossover_hz=30.0))
+
+
+def test_the_family_path_on_the_paper_twin_is_the_twins_closed_form():
+    """`tune_plants` on "paper" plants (the family's representation) gives `tune`'s gains (the paper's closed form
+    on the twin's state-space response, which the E1/E2 labels come from) within 1e-12, at the twin's speed and
+    at others."""
+    from yaw_retuner.core.car import Plants
+    from yaw_retuner.core.rule import tune_plants
+    rng = np.random.default_rng(2)
+    m = 1000
+    mu, dm, vx = rng.uniform(0.3, 1.1, m), rng.uniform(0, 300, m), rng.uniform(10, 35, m)
+    family = tune_plants(Plants.make(mu, dm, np.full(m, NOMINAL.speed_mps), model="paper"))
+    twin = tune(mu, dm, NOMINAL)
+    assert np.array_equal(family.feasible, twin.feasible) and family.feasible.all()
+    assert_allclose(family.kp, twin.kp, rtol=1e-12)
+    assert_allclose(family.ti, twin.ti, rtol=1e-12)
+    moving = tune_plants(Plants.make(mu[:50], dm[:50], vx[:50], model="paper"))
+    at_speed = [tune(a, b, NOMINAL.with_speed(v)) for a, b, v in zip(mu[:50], dm[:50], vx[:50])]
+    assert_allclose(moving.kp, [r.kp for r in at_speed], rtol=1e-12)
+    assert_allclose(moving.ti, [r.ti for r in at_speed], rtol=1e-12)
