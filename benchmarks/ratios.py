@@ -154,11 +154,15 @@ def main() -> int:
     e1 = Predictor(shipped_model("e1_wavenet.pt"), threads=1)
     e3 = Predictor(shipped_model("e3_wavenet.pt"), threads=1)
     e3_torch = Predictor(shipped_model("e3_wavenet.pt"), threads=1, optimise=False)
-    k = iter(range(10 ** 9))
-    pick = lambda: next(k) % a.windows          # noqa: E731
-    net = {"e1_fast_ms": p50_ms(lambda: e1.predict(u[pick()], y[pick()]), 200),
-           "e3_fast_ms": p50_ms(lambda: (lambda i: e3.predict(u[i], y[i], speed=v[i]))(pick()), 200),
-           "e3_torch_ms": p50_ms(lambda: (lambda i: e3_torch.predict(u[i], y[i], speed=v[i]))(pick()), 200),
+
+    def windows_in_turn(predict):
+        """One call per window, the next window each time."""
+        turn = iter(range(10 ** 9))
+        return lambda: (lambda i: predict(u[i], y[i], i))(next(turn) % a.windows)
+
+    net = {"e1_fast_ms": p50_ms(windows_in_turn(lambda u_, y_, i: e1.predict(u_, y_)), 200),
+           "e3_fast_ms": p50_ms(windows_in_turn(lambda u_, y_, i: e3.predict(u_, y_, speed=v[i])), 200),
+           "e3_torch_ms": p50_ms(windows_in_turn(lambda u_, y_, i: e3_torch.predict(u_, y_, speed=v[i])), 200),
            "e3_matmul_floor_ms": matmul_floor_ms(e3._numpy, 200)}
     net["e3_fast_over_e1_fast"] = net["e3_fast_ms"] / net["e1_fast_ms"]
     net["e3_fast_over_floor"] = net["e3_fast_ms"] / net["e3_matmul_floor_ms"]

@@ -64,11 +64,6 @@ def add_arguments(d) -> None:
 BANDWIDTH_HZ = 1.0
 
 
-def default_events(duration_s: float, scenario: str = "paper") -> list[str]:
-    """The demo's events for a drive of `duration_s` in a scenario (`core.scenario.SCENARIOS`)."""
-    return SCENARIOS[scenario].event_lines(duration_s)
-
-
 def resolve_scenario(args) -> None:
     """Fill the plant flags left out with the scenario's values, in place."""
     sc = SCENARIOS[args.scenario]
@@ -96,7 +91,7 @@ def _demo_inputs(args) -> tuple[list, object, dict, str]:
     if not 0 < args.duration <= 86400:
         raise CliError(f"--duration must lie in (0, 86400] s, got {args.duration:g}")
     from ..core.plant_config import parse_events
-    events = args.event if args.event else default_events(args.duration, args.scenario)
+    events = args.event if args.event else SCENARIOS[args.scenario].event_lines(args.duration)
     if not 0 <= args.max_lateral_accel <= 0.5:
         raise CliError(f"--max-lateral-accel must lie in [0, 0.5], got {args.max_lateral_accel:g}")
     plant = plant_config(args)              # the one carrier: each range under its flag, the twin's limits

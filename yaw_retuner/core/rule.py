@@ -118,18 +118,17 @@ def tune_transfer_functions(tf: TransferFunctions, spec: LoopShapingSpec = DEFAU
         lo, hi = np.log(ws[j]), np.log(ws[np.minimum(j + 1, ws.size - 1)])
         # The bracket cut into SPLIT parts per round, all of them evaluated in one call: ROUNDS rounds narrow it
         # as far as 60 halvings did (SPLIT^ROUNDS = 2^60), in a sixth of the calls.
-        cut = np.arange(1, SPLIT) / SPLIT
+        cut = np.arange(SPLIT + 1) / SPLIT
         grid_rows = np.broadcast_to(rows[:, None], (rows.size, SPLIT - 1))
+        k = np.arange(rows.size)
+        good = np.ones((rows.size, SPLIT + 1), bool)              # lo is good and hi is not, as in a bisection
+        good[:, -1] = False
         for _ in range(ROUNDS):
-            t = lo[:, None] + (hi - lo)[:, None] * cut                          # interior points, ascending
-            good = target - curve.at(np.exp(t), grid_rows) <= limit
-            last = SPLIT - 2 - np.argmax(good[:, ::-1], axis=1)                # last good point, if any
-            anyg = good.any(axis=1)
-            k = np.arange(rows.size)
-            new_lo = np.where(anyg, t[k, last], lo)
-            new_hi = np.where(anyg, np.where(last + 1 < SPLIT - 1, t[k, np.minimum(last + 1, SPLIT - 2)], hi),
-                              t[:, 0])
-            lo, hi = new_lo, new_hi
+            t = lo[:, None] + (hi - lo)[:, None] * cut                         # the bracket's points, ascending
+            t[:, 0], t[:, -1] = lo, hi
+            good[:, 1:-1] = target - curve.at(np.exp(t[:, 1:-1]), grid_rows) <= limit
+            last = SPLIT - 1 - np.argmax(good[:, -2::-1], axis=1)             # the last good point
+            lo, hi = t[k, last], t[k, last + 1]
         omega[rows] = np.exp(lo)
         phi[rows] = target - curve.at(omega[rows], rows)
         found[rows] = True
