@@ -47,16 +47,24 @@ def test_the_player_publishes_the_recorded_bytes_in_receive_order(online_bag):
     assert sum(t == "/yaw_rate" for _, t, _ in msgs) >= 2000
 
 
-# The recording ran ~12x real time, so 1x here is ~1,200 messages/s and 2x ~25x a real car's rate. At 4x
-# (~4,800/s) a clean-clone CI run once lost a best-effort yaw-rate sample in transport, which no tuner can
-# recover (benchmarks/replay_at_rate.py measures the higher rates without failing the suite).
-@pytest.mark.parametrize("rate", [1.0, 2.0])
-def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online_bag, rate):
+# Played at 600 and 1,200 messages/s (6x and 12x a real car's rate), whatever pace the lock-step recording ran
+# at on the day: `--rate` is relative to it. A recording that ran 23x real time made "1x" ~2,200/s and "2x"
+# ~4,600/s, where best-effort yaw-rate samples were lost in transport by the thousand (twice in a day's full
+# runs), which no tuner can recover; benchmarks/replay_at_rate.py measures the higher rates.
+def _rate_for(bag, messages_per_s: float) -> float:
+    msgs, _, _ = load_messages(bag, TUNER_INPUTS)
+    recorded = len(msgs) / max((msgs[-1][0] - msgs[0][0]) * 1e-9, 1e-9)      # messages/s as recorded
+    return messages_per_s / recorded
+
+
+@pytest.mark.parametrize("messages_per_s", [600.0, 1200.0])
+def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online_bag, messages_per_s):
+    rate = _rate_for(online_bag, messages_per_s)
     online = _online_windows(online_bag)
     # Of the 7 windows: the one across the friction drop is inconsistent (once: probation waits), one steers
     # too slowly, two after the load are refused as too uncertain; three publish gains.
     assert len(online) >= 3
-    domain = 30 + (os.getpid() + int(rate)) % 60
+    domain = 30 + (os.getpid() + int(messages_per_s) // 600) % 60
     context = Context()
     rclpy.init(context=context, domain_id=domain, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     params = PAPER_TWIN.graph(tuner={"hop": 250})["tuner"]
@@ -71,7 +79,8 @@ def test_a_bag_played_into_a_running_tuner_reproduces_every_online_window(online
     ex.add_node(tuner)
     ex.add_node(listen)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
-    player = subprocess.Popen([sys.executable, "-m", "yaw_retuner.cli", "play", str(online_bag), "--rate", str(rate),
+    player = subprocess.Popen([sys.executable, "-m", "yaw_retuner.cli", "play", str(online_bag),
+                               "--rate", f"{rate:.6g}",
                                "--topics", *TUNER_INPUTS, "--wait-subscribers", "1"],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
