@@ -26,7 +26,8 @@ if [ "$want" != "$have" ]; then
 #!$venv/bin/python
 import sys
 from yaw_retuner.cli import main
-sys.exit(main())
+if __name__ == "__main__":       # a Dask worker process started by spawn re-imports this file
+    sys.exit(main())
 PY
   chmod +x "$venv/bin/yaw-retuner"
   echo "$want" > "$venv/.yaw-retuner-stamp"

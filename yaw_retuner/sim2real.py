@@ -22,6 +22,7 @@ from .core.car import Plants
 from .core.e3 import E3Spec, generate_e3
 from .core.rule import tune_transfer_functions
 from .core.scoring import score_gains
+from .parallel import Tasks, chunks
 
 __all__ = ["GROUPS", "Group", "group_windows", "run_sim2real", "write_sim2real"]
 
@@ -79,7 +80,7 @@ def _baseline(name: str, d: dict, spec: E3Spec, val: dict | None,
     from .identification.blackbox import blackbox_fit
     from .identification.graybox import car_graybox_fit, graybox_fit
     from .identification.vrft import vrft_pi
-    m = len(d["mu"])
+    m = len(d["u"])
     kp, ti, secs = np.full(m, np.nan), np.full(m, np.nan), np.full(m, np.nan)
     ts = spec.vehicle.ts_s
     for i in range(min(m, limit)):
@@ -172,34 +173,83 @@ def _figures(kp, ti, secs, plants: Plants, spec: E3Spec) -> dict:
         "_kp_error": s.kp_error, "_ki_error": s.ki_error, "_pm": s.phase_margin_deg}
 
 
-def run_sim2real(windows: int, seed: int, models: dict[str, str], methods=METHODS, bb_windows: int = 60,
-                 groups=GROUPS, progress=None, tuners: dict[str, tuple[str, bool]] | None = None) -> dict:
-    """{group: {method: figures}} plus the run's settings; `tuners`: name → (model of the family, actuator
-    known) for the tuner's own refined estimate."""
+CHUNK = 30                 # windows per task of a per-window method (GB-ext: ~10 s of work on this machine)
+_SLICED = ("u", "y", "speed", "actuator_lag", "sensor_delay")
+
+
+def _group_data(group: Group, windows: int, gseed: int, validation: bool) -> tuple[dict, dict | None]:
+    """Task: a group's windows (and the black-box workflow's validation windows of the same plants)."""
     from threadpoolctl import threadpool_limits
-    out = {"windows_per_group": windows, "bb_windows_per_group": bb_windows, "seed": seed, "groups": {}}
     with threadpool_limits(1):
-        for gi, group in enumerate(groups):
-            gseed = seed + 101 * gi
-            d = group_windows(group, windows, gseed)
-            plants = _true_plants(d, group.spec)
-            val = None
-            if "BB" in methods:
-                val = generate_e3(windows, gseed, group.spec, signal_seed=gseed + VALIDATION_SEED_OFFSET)
-            res = {}
-            for name, path in models.items():
-                res[name] = _figures(*_network(path, d), plants, group.spec)
-            for name, (path, known) in (tuners or {}).items():
-                res[name] = _figures(*_tuner(path, known, d), plants, group.spec)
-            for name in methods:
-                limit = bb_windows if name == "BB" else windows
-                res[name] = _figures(*_baseline(name, d, group.spec, val, limit), plants, group.spec)
-            out["groups"][group.name] = {"in_family": group.in_family, "spec": group.spec.to_dict(),
-                                         "lateral_accel_peak_max": float(d["lateral_accel_peak"].max()),
-                                         "crossover_reduced_share": float(np.mean(d["crossover_reduced"])),
-                                         "methods": res}
-            if progress is not None:
-                progress(group.name)
+        d = group_windows(group, windows, gseed)
+        val = generate_e3(windows, gseed, group.spec, signal_seed=gseed + VALIDATION_SEED_OFFSET) if validation \
+            else None
+    return d, val
+
+
+def _method(kind: str, name: str, what, d: dict, spec: E3Spec, val: dict | None,
+            limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Task: kp, Ti, seconds per window of one method on windows `d` (a whole group for a network, a chunk of
+    it otherwise); `what` the model file (network), (model, actuator known) (tuner), unused for a baseline."""
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(1):
+        if kind == "network":
+            return _network(what, d)
+        if kind == "tuner":
+            return _tuner(*what, d)
+        return _baseline(name, d, spec, val, limit)
+
+
+def _plan(d: dict, val, models: dict, tuners: dict, methods, windows: int, bb_windows: int, spec: E3Spec):
+    """The method tasks of one group: (method name, slice of its windows, task arguments)."""
+    cut = chunks(windows, CHUNK)
+
+    def part(x: dict | None, sl: slice):
+        return None if x is None else {k: x[k][sl] for k in _SLICED if k in x}
+    plan = [(name, slice(0, windows), ("network", name, path, d, spec, None, windows)) for name, path in models.items()]
+    plan += [(name, sl, ("tuner", name, tn, part(d, sl), spec, None, 0)) for name, tn in tuners.items() for sl in cut]
+    for name in methods:
+        limit = bb_windows if name == "BB" else windows
+        plan += [(name, sl, ("baseline", name, None, part(d, sl), spec, part(val, sl), limit - sl.start))
+                 for sl in cut if sl.start < limit]
+    return plan
+
+
+def run_sim2real(windows: int, seed: int, models: dict[str, str], methods=METHODS, bb_windows: int = 60,
+                 groups=GROUPS, progress=None, tuners: dict[str, tuple[str, bool]] | None = None,
+                 scheduler: str | None = None) -> dict:
+    """{group: {method: figures}} plus the run's settings; `tuners`: name → (model of the family, actuator
+    known) for the tuner's own refined estimate. A group's windows are seeded from the group (its place in
+    GROUPS), each method runs on them in chunks of CHUNK windows as independent tasks (`parallel.Tasks`: in this
+    process, or on `scheduler`), so every figure but the times is the same whatever ran the tasks."""
+    tuners = tuners or {}
+    out = {"windows_per_group": windows, "bb_windows_per_group": bb_windows, "seed": seed, "groups": {}}
+    seeds = [seed + 101 * (GROUPS.index(g) if g in GROUPS else i) for i, g in enumerate(groups)]
+    with Tasks(scheduler) as tasks:
+        data = tasks.map(_group_data, [(g, windows, s, "BB" in methods) for g, s in zip(groups, seeds)],
+                         desc="groups' windows", unit="group")
+        plan = [(gi, name, sl, args) for gi, (g, (d, val)) in enumerate(zip(groups, data))
+                for name, sl, args in _plan(d, val, models, tuners, methods, windows, bb_windows, g.spec)]
+        left = [sum(1 for p in plan if p[0] == gi) for gi in range(len(groups))]
+
+        def done(i, _):
+            left[plan[i][0]] -= 1
+            if left[plan[i][0]] == 0 and progress is not None:
+                progress(groups[plan[i][0]].name)
+        results = tasks.map(_method, [p[3] for p in plan], desc="methods", done=done)
+    for gi, (group, (d, _)) in enumerate(zip(groups, data)):
+        plants = _true_plants(d, group.spec)
+        res = {}
+        for name in (*models, *tuners, *methods):
+            kp, ti, secs = (np.full(windows, np.nan) for _ in range(3))
+            for (pg, pname, sl, _), r in zip(plan, results):
+                if pg == gi and pname == name:
+                    kp[sl], ti[sl], secs[sl] = r
+            res[name] = _figures(kp, ti, secs, plants, group.spec)
+        out["groups"][group.name] = {"in_family": group.in_family, "spec": group.spec.to_dict(),
+                                     "lateral_accel_peak_max": float(d["lateral_accel_peak"].max()),
+                                     "crossover_reduced_share": float(np.mean(d["crossover_reduced"])),
+                                     "methods": res}
     return out
 
 
