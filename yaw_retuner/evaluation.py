@@ -47,13 +47,13 @@ def _rms_pct(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(e * e)) * 100.0) if e.size else math.nan
 
 
-def _bar(total: int, desc: str):
+def _bar(total: int, desc: str, show: bool = True):
     from tqdm import tqdm
-    return tqdm(total=total, desc=desc, unit="win", file=sys.stderr, leave=False, delay=1.0)
+    return tqdm(total=total, desc=desc, unit="win", file=sys.stderr, leave=False, delay=1.0, disable=not show)
 
 
 def run_baseline(name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec = E1Spec(), u_val: np.ndarray | None = None,
-                 y_val: np.ndarray | None = None) -> MethodResult:
+                 y_val: np.ndarray | None = None, progress: bool = True) -> MethodResult:
     """GB, BB or VRFT over windows (M, N), one at a time, timed; the twin and the rule of `spec`."""
     from .identification.blackbox import blackbox_fit
     from .identification.graybox import graybox_fit
@@ -62,7 +62,7 @@ def run_baseline(name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec = E1Spec(
     kp, ti, secs = np.full(m, np.nan), np.full(m, np.nan), np.empty(m)
     structures: dict[str, int] = {}
     params, rule, ts_s = spec.vehicle, spec.rule, spec.vehicle.ts_s
-    with _bar(m, name) as bar:
+    with _bar(m, name, progress) as bar:
         for i in range(m):
             t0 = time.perf_counter()
             if name == "GB":
@@ -105,20 +105,50 @@ def run_model(name: str, path: str, u: np.ndarray, y: np.ndarray) -> MethodResul
                                "config": dict(p.config.__dict__), "recorded_metrics": p.metrics})
 
 
-def evaluate(test: dict, spec: E1Spec, models: dict[str, str], baselines: tuple[str, ...], seed: int) -> dict:
+CHUNK = 50                 # windows per task of a baseline (BB: ~15 s of work on this machine)
+
+
+def _task(kind: str, name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec, u_val, y_val) -> MethodResult:
+    """Task: a baseline on a chunk of windows, or a model (`name`: its label, `kind` 'model:PATH') on all."""
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(1):
+        if kind.startswith("model:"):
+            return run_model(name, kind.removeprefix("model:"), u, y)
+        return run_baseline(name, u, y, spec, u_val, y_val, progress=False)
+
+
+def _joined(parts: list[MethodResult]) -> MethodResult:
+    """One baseline's chunks as one result, in window order (its chosen models counted over all of them)."""
+    counts: dict[str, int] = {}
+    for p in parts:
+        for k, v in p.extra.get("chosen_models", {}).items():
+            counts[k] = counts.get(k, 0) + v
+    extra = {"chosen_models": dict(sorted(counts.items(), key=lambda kv: -kv[1]))} if counts else {}
+    joined = (np.concatenate([getattr(p, k) for p in parts]) for k in ("kp", "ti", "seconds"))
+    return MethodResult(parts[0].name, *joined, extra=extra)
+
+
+def evaluate(test: dict, spec: E1Spec, models: dict[str, str], baselines: tuple[str, ...], seed: int,
+             scheduler: str | None = None) -> dict:
+    """Table II's figures: each baseline on chunks of CHUNK windows and each model on all, as independent tasks
+    (`parallel.Tasks`: in this process, or on `scheduler`); every figure but the times is the same whatever ran
+    them."""
+    from .parallel import Tasks, chunks
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     u, y = test["u"], test["y"]
-    results: list[MethodResult] = []
+    u_val = y_val = None
     if "BB" in baselines:
         u_val, y_val = e1_windows(test["mu"], test["mass_delta"], seed + VALIDATION_SEED_OFFSET, spec)
-    if "GB" in baselines:
-        results.append(run_baseline("GB", u, y, spec))
-    if "BB" in baselines:
-        results.append(run_baseline("BB", u, y, spec, u_val, y_val))
-    if "VRFT" in baselines:
-        results.append(run_baseline("VRFT", u, y, spec))
-    for name, path in models.items():
-        results.append(run_model(name, path, u, y))
+    plan = [(name, ("baseline", name, u[sl], y[sl], spec, None if u_val is None else u_val[sl],
+                    None if y_val is None else y_val[sl]))
+            for name in ("GB", "BB", "VRFT") if name in baselines for sl in chunks(len(u), CHUNK)]
+    plan += [(name, ("model:" + path, name, u, y, spec, None, None)) for name, path in models.items()]
+    with Tasks(scheduler) as tasks:
+        done = tasks.map(_task, [args for _, args in plan], desc="Table II")
+    results = []
+    for name in dict.fromkeys(name for name, _ in plan):
+        parts = [r for (n, _), r in zip(plan, done) if n == name]
+        results.append(parts[0] if name in models else _joined(parts))
     a, b = discrete_matrices(test["mu"], test["mass_delta"], spec.vehicle)
     out = {"windows": int(len(u)), "spec": spec.to_dict(), "seed": seed, "methods": {}}
     for r in results:

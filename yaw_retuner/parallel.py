@@ -11,6 +11,11 @@ connects to a running scheduler (`dask scheduler` on one machine, `dask worker t
 others, every one with this package installed in the same environment). A worker that dies mid-task (killed, out
 of memory) loses nothing: the scheduler runs its tasks again elsewhere (up to `distributed.scheduler.allowed-failures`
 deaths per task, 3 by default). A task that raises is retried `retries` times, then its error ends the job.
+
+One exception to "the same bits": the black-box workflow's prediction-error step (scipy's MINPACK,
+`least_squares(method="lm")`) rounds with the memory addresses of its own work arrays, so on an ill-conditioned
+window its last digits depend on the process's heap, serial runs included (measured: one E1 window's fit took one
+of three values, 1e-7 apart, over six PYTHONHASHSEEDs of the same serial run). Its figures agree to 1e-6.
 """
 from __future__ import annotations
 
