@@ -43,6 +43,22 @@ def nonneg_int(text: str) -> int:
     return _int_at_least(text, 0)
 
 
+def scheduler(text: str) -> str:
+    """--scheduler: local, local:N or tcp://HOST:PORT (yaw_retuner.parallel)."""
+    from .parallel import SchedulerError, check_scheduler
+    try:
+        return check_scheduler(text)
+    except SchedulerError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_scheduler(parser, what: str) -> None:
+    parser.add_argument("--scheduler", type=scheduler, metavar="local[:N]|tcp://HOST:PORT",
+                        help=f"run {what} as tasks on Dask: a local cluster of N worker processes (default: one per "
+                             "core) or a running `dask scheduler`; the figures are the serial run's (default: serial, "
+                             "in this process)")
+
+
 def ensure_output_dir(path: str) -> Path:
     """Create `path` if needed and prove it writable with a probe file, before any work starts."""
     from .files import prepare_output_dir

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..cli_common import CliError, check_output_file, finite_number, real_array, trust_tuner
+from ..cli_common import CliError, add_scheduler, check_output_file, finite_number, real_array, trust_tuner
 from ..core.datasets import DatasetError, load_npz
 
 NAME = "calibrate"
@@ -23,12 +23,11 @@ def add_arguments(ca) -> None:
     ca.add_argument("--actuator", choices=("known", "estimated"), default="known",
                     help="an E3 model: calibrate the tuner told each car's actuator lag and latency (known, "
                          "default) or estimating them; the tuner uses the calibration with that setting only")
+    add_scheduler(ca, "the windows' checks")
 
 
 def run(args) -> int:
     """Calibrate a twin model's 95 % intervals on windows with known plants (identification/intervals.py)."""
-    import numpy as np
-    from ..identification.consistency import check_consistency
     from ..learning.predictor import CheckpointError, Predictor
     out_path = check_output_file(args.out, {"--windows": args.windows, "--model": args.model}, force=args.force)
     if not 0.5 <= args.level < 1:
@@ -54,16 +53,11 @@ def run(args) -> int:
     m = u.shape[0]
     truth = {k: real_array(arrays, k, args.windows, shape=(m,)) for k in ("kp", "ti", "mu", "mass_delta")}
     kp, ti = predictor.predict(u, y)
-    sigma = float(predictor.spec["noise_std"])
-    est = {k: np.empty(m) for k in truth}
-    scales = {k: np.empty(m) for k in truth}
-    keep = np.zeros(m, bool)
-    for i in range(m):
-        c = check_consistency(u[i], y[i], kp[i], ti[i], sigma, tuner.family.inverse, tuner.settings.refine_steps)
-        keep[i] = c.ratio <= tuner.settings.consistency_limit          # the windows the tuner would accept
-        est["kp"][i], est["ti"][i], est["mu"][i], est["mass_delta"][i] = kp[i], ti[i], c.mu, c.mass_delta
-        scales["kp"][i], scales["ti"][i] = c.log_gain_std(tuner.family.inverse)
-        scales["mu"][i], scales["mass_delta"][i] = np.sqrt(np.maximum(np.diag(c.cov), 0.0))
+    from ..retuner.batch import consistency_all
+    c = consistency_all(args.model, spec.get("experiment"), u, y, kp, ti, args.scheduler)
+    keep = c["keep"]
+    est = {"kp": kp, "ti": ti, "mu": c["mu"], "mass_delta": c["mass_delta"]}
+    scales = {k: c[f"{k}_scale"] for k in truth}
     return _write_calibration(args, out_path, est, truth, scales, keep,
                               f"{Path(args.windows).name}: {spec.get('experiment')} windows, seed {meta.get('seed')}")
 
@@ -93,7 +87,7 @@ def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_pat
     told each car's actuator lag and latency or not (`--actuator`); with `known` also its tyre model where the
     file has it (`pacejka`): the calibration of a tuner that knows its car's hardware."""
     import numpy as np
-    from ..retuner import judge_windows
+    from ..retuner.batch import judge_all
     need = ("speed", "actuator_lag", "sensor_delay") if args.actuator == "known" else ("speed",)
     missing = [k for k in need if k not in arrays]
     if missing:
@@ -109,8 +103,8 @@ def _calibrate_e3(args, predictor, arrays: dict, meta: dict, spec: dict, out_pat
         if pacejka.shape != (m,) or pacejka.dtype.kind not in "biu" or not np.isin(pacejka, (0, 1)).all():
             raise CliError(f"{args.windows}: pacejka must be (M,) booleans, got {pacejka.dtype} {pacejka.shape}")
         pacejka = pacejka.astype(bool)
-    r = judge_windows(predictor, u, y, col["speed"], col["actuator_lag"] if known else None,
-                      col["sensor_delay"].astype(int) if known else None, pacejka=pacejka)
+    r = judge_all(args.model, spec.get("experiment"), u, y, col["speed"], col["actuator_lag"] if known else None,
+                  col["sensor_delay"].astype(int) if known else None, pacejka, args.scheduler)
     keep = r["kind"] == ""                                     # the windows the tuner would accept
     est = {"kp": r["kp"], "ti": r["ti"], "mu": r["mu"], "mass_delta": r["mass_delta"]}
     scales = {"kp": r["log_kp_std"], "ti": r["log_ti_std"], "mu": r["mu_std"], "mass_delta": r["mass_delta_std"]}
