@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/demo_seeds.py [--scenario paper|car] [--seeds 16] [--bandwidths 1.0 0.5]
                                               [--model FILE] [--max-lateral-accel 0.4] [--json FILE]
+                                              [--scheduler local[:N]|tcp://HOST:PORT]
 
 For each seed (driver and sensor noise) and steering bandwidth: the first window fully after each change
 (the friction drop, the load change, and on the car the speed change; their errors against R(Θ true), and
@@ -21,14 +22,22 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 from yaw_retuner.core.scenario import ACTUATOR_SETTINGS, SCENARIOS, tuner_actuator  # noqa: E402
 from yaw_retuner.demo_report import summarise  # noqa: E402
+from yaw_retuner.cli_common import scheduler  # noqa: E402
 from yaw_retuner.nodes.graph import Graph, GraphConfig  # noqa: E402
+from yaw_retuner.parallel import Tasks  # noqa: E402
+
+DOMAINS = 32               # ROS domains the drives cycle through (more than any one host runs at once)
 
 
 def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, lateral: float = 0.4,
-        scenario: str = "paper", actuator: str = "learned") -> dict:
+        scenario: str = "paper", actuator: str = "learned", domain_id: int | None = None) -> dict:
+    """One demo drive (a task: its own graph, context and ROS domain; seeded by `seed` alone)."""
+    import torch
+    torch.set_num_threads(1)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")   # a worker started elsewhere too
     sc = SCENARIOS[scenario]
     tuner = {**tuner_actuator(sc.plant, actuator), **(tuner or {}), **({"model": model} if model else {})}
-    cfg = GraphConfig(duration_s=60.0, log_level="error",
+    cfg = GraphConfig(duration_s=60.0, log_level="error", domain_id=domain_id,
                       reference={"profile": "random", "seed": seed, "amplitude_deg": 2.0, "frequency_hz": bandwidth,
                                  "max_lateral_accel": lateral},
                       **sc.graph(plant={"events": sc.event_lines(60.0), "seed": seed}, tuner=tuner))
@@ -83,17 +92,23 @@ def main() -> None:
                     "demo's --actuator)")
     ap.add_argument("--json", help="also write the result to this file")
     ap.add_argument("--domain", type=int, default=93,
-                    help="ROS_DOMAIN_ID of the graphs (default 93: apart from a test suite running beside it)")
+                    help="first ROS_DOMAIN_ID of the graphs (default 93: apart from a test suite running beside it); "
+                         f"drive i runs on domain + i mod {DOMAINS}, so graphs running at once never share one")
+    ap.add_argument("--scheduler", type=scheduler, metavar="local[:N]|tcp://HOST:PORT",
+                    help="run the drives as tasks on Dask (yaw_retuner.parallel); the figures are the serial run's")
     args = ap.parse_args()
-    os.environ["ROS_DOMAIN_ID"] = str(args.domain)              # before any graph's rclpy context
-    import torch
-    torch.set_num_threads(1)
+    if not 0 <= args.domain <= 232 - DOMAINS:
+        ap.error(f"--domain must lie in [0, {232 - DOMAINS}]")
+    tuner = {} if args.merge_tolerance is None else {"merge_tolerance": args.merge_tolerance}
+    tuner.update({k: _setting(k, v) for k, v in (a.split("=", 1) for a in args.tuner)})
+    drives = [(s, bw, args.model, tuner, args.max_lateral_accel, args.scenario, args.actuator)
+              for bw in args.bandwidths for s in range(args.seeds)]
+    with Tasks(args.scheduler) as tasks:
+        done = tasks.map(one, [(*d, args.domain + i % DOMAINS) for i, d in enumerate(drives)], desc="drives",
+                         unit="drive")
     out = {}
     for bw in args.bandwidths:
-        tuner = {} if args.merge_tolerance is None else {"merge_tolerance": args.merge_tolerance}
-        tuner.update({k: _setting(k, v) for k, v in (a.split("=", 1) for a in args.tuner)})
-        runs = [one(s, bw, args.model, tuner, args.max_lateral_accel, args.scenario, args.actuator)
-                for s in range(args.seeds)]
+        runs = [r for d, r in zip(drives, done) if d[1] == bw]
         firsts = np.array([r["first_window_max_error_pct"] for r in runs], dtype=float)   # (seeds, changes)
         margins = np.array([r["first_window_phase_margin_deg"] for r in runs], dtype=float)
         names = ["friction drop", "load change", "speed change"][:firsts.shape[1]]

@@ -27,7 +27,15 @@ def add_arguments(ca) -> None:
 
 
 def run(args) -> int:
-    """Calibrate a twin model's 95 % intervals on windows with known plants (identification/intervals.py)."""
+    from ..parallel import SchedulerError
+    try:
+        return _run(args)
+    except SchedulerError as e:
+        raise CliError(str(e)) from None
+
+
+def _run(args) -> int:
+    """Calibrate a model's 95 % intervals on windows with known plants (identification/intervals.py)."""
     from ..learning.predictor import CheckpointError, Predictor
     out_path = check_output_file(args.out, {"--windows": args.windows, "--model": args.model}, force=args.force)
     if not 0.5 <= args.level < 1:

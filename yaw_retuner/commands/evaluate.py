@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 import time
 
-from ..cli_common import CliError, check_model, ensure_output_dir, nonneg_int, positive_int
+from ..cli_common import CliError, add_scheduler, check_model, ensure_output_dir, nonneg_int, positive_int
 from ..core import E1Spec, generate_e1
 from ..core.datasets import DatasetError, load_npz
 from ..files import prepare_output_dir
@@ -32,11 +32,13 @@ def add_arguments(ev) -> None:
     ev.add_argument("--bb-windows", type=positive_int, default=60,
                     help="e3: of those, how many the black-box workflow (~0.3 s each) identifies (default 60)")
     ev.add_argument("--groups", nargs="*", help="e3: only these plant groups (default: all)")
+    add_scheduler(ev, "the methods on chunks of windows (e3: and each group's windows)")
 
 
 def cmd_evaluate_e3(args) -> int:
     """The sim-to-real table on the plant groups of the real-car family (yaw_retuner.sim2real)."""
     from ..learning.checkpoint import CheckpointError
+    from ..parallel import SchedulerError
     from ..resources import shipped_model
     from ..sim2real import GROUPS, METHODS, run_sim2real, write_sim2real
     if args.test or args.wavenet_paper or args.limit:
@@ -72,8 +74,9 @@ def cmd_evaluate_e3(args) -> int:
     try:
         res = run_sim2real(args.windows, args.seed, models, methods, args.bb_windows, groups,
                            progress=lambda name: print(f"  {name}: done ({time.perf_counter() - t0:.0f} s)",
-                                                       file=sys.stderr, flush=True), tuners=tuners)
-    except CheckpointError as e:
+                                                       file=sys.stderr, flush=True), tuners=tuners,
+                           scheduler=args.scheduler)
+    except (CheckpointError, SchedulerError) as e:
         raise CliError(str(e)) from None
     files = write_sim2real(res, out)
     print((out / "table.md").read_text(), end="")
@@ -88,6 +91,7 @@ def run(args) -> int:
     from ..core.experiments import spec_from_dict
     from ..evaluation import evaluate, write_results
     from ..learning.checkpoint import CheckpointError
+    from ..parallel import SchedulerError
     if "gb-ext" in args.skip or "tuner" in args.skip or args.groups is not None:
         raise CliError("gb-ext, tuner and --groups belong to --experiment e3")
     models = {}
@@ -116,8 +120,8 @@ def run(args) -> int:
         test = {k: v[:args.limit] for k, v in test.items()}
     t0 = time.perf_counter()
     try:
-        res = evaluate(test, spec, models, baselines, seed)
-    except CheckpointError as e:
+        res = evaluate(test, spec, models, baselines, seed, args.scheduler)
+    except (CheckpointError, SchedulerError) as e:
         raise CliError(str(e)) from None
     files = write_results(res, out)
     print((out / "table.md").read_text(), end="")

@@ -3,45 +3,76 @@ from __future__ import annotations
 
 import json
 
-from ..cli_common import CliError, check_hop, check_model, ensure_output_dir, positive_int
-from ..core.scenario import NODE_DEFAULTS
+from ..cli_common import CliError, add_scheduler, check_hop, check_model, ensure_output_dir, positive_int
 from ..files import atomic_write_text
-from ..resources import shipped_model
 
 NAME = "replay"
-HELP = 're-run the tuner offline over a recorded bag and score it'
+HELP = 're-run the tuner offline over recorded bags and score it'
 DESCRIPTION = ("Feeds the recorded /steer and /yaw_rate into the tuner's window logic (the online model by default, or"
                ' --model) and reports per window the online gains, the replayed gains, R(Θ true) from /plant/theta and'
-               ' the relative errors. Writes OUT/replay.json and OUT/replay.png. Exit 0: done; 1: done, but the bag '
-               'had problems (listed); 2: nothing could be replayed.')
+               ' the relative errors. One bag: writes OUT/replay.json and OUT/replay.png. Several bags (or a directory'
+               ' of bags, or a glob): one replay per bag, on --scheduler if given, and a fleet report, OUT/fleet.csv,'
+               ' fleet.json, fleet.png and bags/*/replay.json; a bag that cannot be read is a row with its reason. '
+               'Exit 0: done; 1: done, but a bag had problems or could not be read (listed); 2: nothing could be '
+               'replayed.')
 
 
 def add_arguments(r) -> None:
-    r.add_argument("bag", help="bag directory (metadata.yaml + .mcap) or a .mcap file")
+    r.add_argument("bags", nargs="+", metavar="BAG",
+                   help="bag directory (metadata.yaml + .mcap), .mcap file, directory of bags or glob ('drives/*')")
     r.add_argument("--model", help="model file to score instead of the one used online")
-    r.add_argument("--out", help="output directory (default: BAG_replay next to the bag)")
+    r.add_argument("--out", help="output directory (default: BAG_replay next to one bag; fleet_replay for several)")
     r.add_argument("--hop", type=positive_int, help="samples between windows (default: the online tuner's)")
+    add_scheduler(r, "one replay per bag")
 
 
 def run(args) -> int:
     from pathlib import Path
-    from ..replay import ReplayError, replay_bag
-    bag = Path(args.bag)
-    if not bag.exists():
-        raise CliError(f"{bag} does not exist")
+    from ..fleet import FleetError, is_bag
     check_hop(args.hop)
     if args.model:
         check_model(args.model, ("e2", "e3"), "the replay of a closed-loop session")
-    out = ensure_output_dir(args.out or str(bag.with_name(bag.name.removesuffix(".mcap") + "_replay")))
-
-    def predictor(path):
-        from ..core.vehicle import NOMINAL
-        from ..learning.predictor import Predictor
-        # One thread, as the tuner node: identical arithmetic, identical gains.
-        return Predictor(path or shipped_model(NODE_DEFAULTS.tuner_model), ts_s=NOMINAL.ts_s, threads=1)
-
+    one = Path(args.bags[0])
+    if len(args.bags) == 1 and one.exists() and (one.is_file() or is_bag(one)):
+        return _replay_one(args, one)
     try:
-        result = replay_bag(bag, predictor, model=args.model, hop=args.hop)
+        from ..fleet import find_bags
+        bags = find_bags(args.bags)
+    except FleetError as e:
+        raise CliError(str(e)) from None
+    return _replay_fleet(args, bags)
+
+
+def _replay_fleet(args, bags) -> int:
+    import sys
+    from ..fleet import replay_task, write_fleet
+    from ..parallel import SchedulerError, Tasks
+    out = ensure_output_dir(args.out or "fleet_replay")
+    try:
+        with Tasks(args.scheduler) as tasks:
+            outcomes = tasks.map(replay_task, [(str(b), args.model, args.hop) for b in bags], desc="bags", unit="bag")
+    except SchedulerError as e:
+        raise CliError(str(e)) from None
+    rows, s, files = write_fleet(outcomes, out)
+    for r in rows:
+        if r["status"] != "ok":
+            print(f"yaw-retuner replay: warning: {r['bag']}: {r['status']}: {r['reason']}", file=sys.stderr)
+    err = (f"; rms error vs R(Θ true) over {s['scored_windows']} windows of constant Θ: kp {s['kp_rms_error_pct']:.2f} "
+           f"%, Ti {s['ti_rms_error_pct']:.2f} %" if s["scored_windows"] else "")
+    print(f"{s['replayed']} of {s['bags']} bags replayed ({s['with_problems']} with problems, {s['unreadable']} "
+          f"unreadable): {s['windows']} windows, {s['accepted']} accepted, {s['reverted']} reverted{err}")
+    print(f"wrote {out / 'fleet.csv'}, fleet.json, fleet.png and {len(files) - 3} replays under {out / 'bags'}")
+    if not s["replayed"]:
+        return 2
+    return 1 if s["with_problems"] or s["unreadable"] else 0
+
+
+def _replay_one(args, bag) -> int:
+    from ..fleet import replay_predictor
+    from ..replay import ReplayError, replay_bag
+    out = ensure_output_dir(args.out or str(bag.with_name(bag.name.removesuffix(".mcap") + "_replay")))
+    try:
+        result = replay_bag(bag, replay_predictor, model=args.model, hop=args.hop)
     except (ReplayError, ValueError, OSError) as e:
         raise CliError(str(e)) from None
     atomic_write_text(out / "replay.json", json.dumps(result, indent=1) + "\n", perm=0o666)

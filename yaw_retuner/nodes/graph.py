@@ -36,6 +36,7 @@ class GraphConfig:
     executor: str = "events"
     record: str | None = None                          # bag directory to record into (None: no recorder)
     log_level: str = "info"                            # of the nodes' loggers: debug, info, warn, error
+    domain_id: int | None = None                       # the graph's ROS_DOMAIN_ID (None: the environment's)
 
 
 def _overrides(values: dict, sim_time: bool) -> list[Parameter]:
@@ -53,6 +54,8 @@ class Graph:
             raise ValueError(f"log_level must be debug, info, warn, error or fatal, got {cfg.log_level!r}")
         if cfg.executor not in EXECUTORS:
             raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {cfg.executor!r}")
+        if cfg.domain_id is not None and not (isinstance(cfg.domain_id, int) and 0 <= cfg.domain_id <= 232):
+            raise ValueError(f"domain_id must be an integer in [0, 232], got {cfg.domain_id!r}")
         self.cfg = cfg
         self.nodes: dict = {}
         self.wall_s = 0.0
@@ -61,7 +64,7 @@ class Graph:
         cfg = self.cfg
         self.context = Context()
         rclpy.init(args=["--ros-args", "--log-level", cfg.log_level], context=self.context,
-                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+                   domain_id=cfg.domain_id, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         try:
             sim = cfg.mode == "lockstep"
             kw = {"context": self.context}
