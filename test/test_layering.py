@@ -56,10 +56,25 @@ def test_importing_core_and_cli_loads_neither_rclpy_nor_torch():
     assert out.stdout.strip() == ""
 
 
+def test_the_run_time_path_never_imports_dask():
+    # Dask serves the offline jobs (--scheduler); the nodes and the demo run without it, installed or not.
+    for f in [*sorted((PKG / "nodes").rglob("*.py")), PKG / "commands" / "demo.py", PKG / "retuner" / "tuner.py"]:
+        assert not _imports(f) & {"dask", "distributed"}, f"{f.relative_to(PKG)} imports Dask"
+    top = ast.parse((PKG / "parallel.py").read_text())
+    at_top = {(n.module or "") if isinstance(n, ast.ImportFrom) else a.name for n in top.body
+              if isinstance(n, (ast.Import, ast.ImportFrom)) for a in n.names}
+    assert not {m.split(".")[0] for m in at_top} & {"dask", "distributed"}     # only inside Tasks, when asked for
+    code = ("import sys, yaw_retuner.nodes.tuner, yaw_retuner.nodes.plant, yaw_retuner.nodes.graph, "
+            "yaw_retuner.commands.demo, yaw_retuner.commands.replay, yaw_retuner.sim2real, yaw_retuner.fleet; "
+            "print(','.join(m for m in ('dask', 'distributed') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == ""
+
+
 # The floors of the package, lowest first: a module imports only from its own floor's subpackage or from a
 # lower floor (docs/design.md §11). The top-level modules (replay, the CLI, commands/, …) sit above them all.
-FLOORS = {"files": 0, "resources": 0, "core": 1, "bags": 1, "identification": 2, "learning": 2, "retuner": 3,
-          "nodes": 4}
+FLOORS = {"files": 0, "resources": 0, "parallel": 0, "core": 1, "bags": 1, "identification": 2, "learning": 2,
+          "retuner": 3, "nodes": 4}
 TOP = 5
 
 

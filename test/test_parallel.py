@@ -108,7 +108,7 @@ def test_fleet_replay_on_two_workers_equals_the_serial_run(fleet, cluster, tmp_p
         assert f.read_text() == (dask / f.relative_to(serial)).read_text()
     assert (dask / "fleet.png").stat().st_size > 10_000
     head = (dask / "fleet.csv").read_text().splitlines()[0].split(",")
-    assert head[:3] == ["bag", "status", "reason"] and "kp_rms_error_pct" in head
+    assert head[:4] == ["name", "bag", "status", "reason"] and "kp_rms_error_pct" in head
     assert "unreadable" in capsys.readouterr().err
 
 

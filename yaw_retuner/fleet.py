@@ -11,6 +11,7 @@ import glob
 import io
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ from .files import atomic_write_text, prepare_output_dir
 __all__ = ["find_bags", "is_bag", "replay_predictor", "replay_task", "fleet_rows", "fleet_summary", "write_fleet",
            "FleetError"]
 
-ROW_KEYS = ("bag", "status", "reason", "windows", "accepted", "rejected", "reverted", "applied", "refused",
+ROW_KEYS = ("name", "bag", "status", "reason", "windows", "accepted", "rejected", "reverted", "applied", "refused",
             "windows_theta_constant", "kp_rms_error_pct", "ti_rms_error_pct", "online_kp_rms_error_pct",
             "online_ti_rms_error_pct", "identical_to_online", "mu_first", "mu_last", "mass_delta_last",
             "actuator_lag_last", "sensor_delay_last", "duration_s", "model")
@@ -98,10 +99,12 @@ def _estimates(rows: list[dict], key: str) -> list[float]:
 def fleet_rows(outcomes: list[dict]) -> list[dict]:
     """One row per bag of `replay_task` outcomes (ROW_KEYS; `refused`: {kind: windows})."""
     rows = []
+    common = os.path.commonpath([str(Path(o["bag"]).parent) for o in outcomes]) if outcomes else ""
     for o in outcomes:
+        name = os.path.relpath(o["bag"], common) if common else o["bag"]
         if "error" in o:
-            rows.append({**{k: None for k in ROW_KEYS}, "bag": o["bag"], "status": "unreadable", "reason": o["error"],
-                         "refused": {}})
+            rows.append({**{k: None for k in ROW_KEYS}, "name": name, "bag": o["bag"], "status": "unreadable",
+                         "reason": o["error"], "refused": {}})
             continue
         r, s = o["result"], o["result"]["summary"]
         w = r["windows"]
@@ -115,7 +118,8 @@ def fleet_rows(outcomes: list[dict]) -> list[dict]:
             v = _estimates(w, key)
             return v[-1] if v else None
         rows.append({
-            "bag": o["bag"], "status": "problems" if r["problems"] else "ok", "reason": "; ".join(r["problems"]),
+            "name": name, "bag": o["bag"], "status": "problems" if r["problems"] else "ok",
+            "reason": "; ".join(r["problems"]),
             "windows": s["windows"], "accepted": s["windows"] - s.get("rejected", 0), "rejected": s.get("rejected", 0),
             "reverted": s.get("reverted", 0), "applied": s.get("applied", 0), "refused": dict(sorted(refused.items())),
             "windows_theta_constant": s["windows_theta_constant"],
@@ -199,7 +203,7 @@ def _plot(rows: list[dict], outcomes: list[dict], summary: dict, path: Path) -> 
              and "mu" in x["plant_estimate"]]
         if w:
             ax[2].plot([x["stamp_s"] for x in w], [x["plant_estimate"]["mu"] for x in w], "o-", ms=3,
-                       label=f"{i}: {Path(o['bag']).parent.name or Path(o['bag']).name}")
+                       label=rows[i]["name"])
     ax[2].set_xlabel("time in the drive [s]")
     ax[2].set_ylabel("μ̂ of the accepted windows")
     ax[2].set_title("μ̂ over time, per drive")

@@ -97,12 +97,19 @@ class Tasks:
         self.close()
 
     def close(self) -> None:
-        if self.client is not None:
-            self.client.close()
-            self.client = None
-        if self._cluster is not None:
-            self._cluster.close()
-            self._cluster = None
+        import logging
+        log = logging.getLogger("distributed")
+        level = log.level
+        log.setLevel(logging.CRITICAL)     # a heartbeat cut by the shutdown is logged as an error: it is none
+        try:
+            if self.client is not None:
+                self.client.close()
+                self.client = None
+            if self._cluster is not None:
+                self._cluster.close()
+                self._cluster = None
+        finally:
+            log.setLevel(level)
 
     def map(self, fn: Callable, arguments: Sequence[tuple], desc: str = "tasks", unit: str = "task",
             done: Callable | None = None) -> list:
