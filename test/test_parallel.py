@@ -171,3 +171,30 @@ def test_a_worker_killed_mid_task_loses_no_bag(fleet, cluster, tmp_path):
     assert len({p.read_text() for p in markers.iterdir()}) >= 2     # in more than one worker process
     want = [replay_task(b, None, None) for b in bags]
     assert [json.dumps(g, sort_keys=True) for g in got] == [json.dumps(w, sort_keys=True) for w in want]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("experiment", ["e1", "e2"])
+def test_evaluate_on_two_workers_equals_the_serial_run(experiment, cluster, tmp_path):
+    common = ["evaluate", "--experiment", experiment, "--scenarios", "40", "--seed", "9"]
+    if experiment == "e1":
+        common += ["--wavenet", str(MODELS / "e1_wavenet.pt")]
+    assert cli([*common, "--out", str(tmp_path / "serial")]) == 0
+    assert cli([*common, "--out", str(tmp_path / "dask"), "--scheduler", cluster]) == 0
+    a, b = (json.loads((tmp_path / d / "results.json").read_text())["methods"] for d in ("serial", "dask"))
+    assert list(a) == list(b) == (["GB", "BB", "VRFT", "WN"] if experiment == "e1" else ["GB", "VRFT", "WN", "CNN"])
+    for m in a:
+        for k, v in a[m].items():
+            if "seconds" in k:
+                continue
+            if m == "BB" and isinstance(v, float):       # MINPACK rounds with its work arrays' addresses
+                assert b[m][k] == pytest.approx(v, rel=1e-6), (m, k)
+            else:
+                assert b[m][k] == v, (m, k)
+    for fig in ("fig5a_errors_kp.json", "fig5b_errors_ti.json", "fig6_phase_margin.json"):
+        va, vb = (json.loads((tmp_path / d / fig).read_text())["values"] for d in ("serial", "dask"))
+        for m in va:
+            if m == "BB":
+                np.testing.assert_allclose(np.array(vb[m], float), np.array(va[m], float), rtol=1e-6)
+            else:
+                assert va[m] == vb[m], (fig, m)

@@ -1,7 +1,9 @@
-"""The paper's comparison (Table II, Figs. 5-7) on an E1 test set: GB, BB, VRFT, CNN and WaveNet.
+"""The paper's comparison (Table II, Figs. 5-7) on an E1 test set: GB, BB, VRFT, CNN and WaveNet; the same on an
+E2 test set (closed-loop windows of the twin) for GB, VRFT and the E2 models.
 
 Every method sees the same test windows; the black-box workflow also gets a second, independent E1
-window of the same plant (other PRBS offset, fresh noise) as its validation data. Times are wall-clock
+window of the same plant (other PRBS offset, fresh noise) as its validation data. On E2 windows, which start
+mid-drive, the gray-box estimates the initial state too. Times are wall-clock
 per window, single thread, measured in this run; they include applying R where a method needs it.
 """
 from __future__ import annotations
@@ -54,7 +56,7 @@ def _bar(total: int, desc: str, show: bool = True):
 
 def run_baseline(name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec = E1Spec(), u_val: np.ndarray | None = None,
                  y_val: np.ndarray | None = None, progress: bool = True) -> MethodResult:
-    """GB, BB or VRFT over windows (M, N), one at a time, timed; the twin and the rule of `spec`."""
+    """GB, BB or VRFT over windows (M, N), one at a time, timed; the twin and the rule of `spec` (E1 or E2)."""
     from .identification.blackbox import blackbox_fit
     from .identification.graybox import graybox_fit
     from .identification.vrft import vrft_pi
@@ -62,11 +64,14 @@ def run_baseline(name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec = E1Spec(
     kp, ti, secs = np.full(m, np.nan), np.full(m, np.nan), np.empty(m)
     structures: dict[str, int] = {}
     params, rule, ts_s = spec.vehicle, spec.rule, spec.vehicle.ts_s
+    closed_loop = spec.experiment == "e2"
+    if name == "BB" and closed_loop:
+        raise ValueError("BB needs a validation experiment of the same plant, which E2 windows do not have")
     with _bar(m, name, progress) as bar:
         for i in range(m):
             t0 = time.perf_counter()
             if name == "GB":
-                f = graybox_fit(u[i], y[i], params=params)
+                f = graybox_fit(u[i], y[i], params=params, estimate_x0=closed_loop)
                 g = tune(f.mu, f.mass_delta, params, rule)
                 k, t = float(g.kp), float(g.ti)
             elif name == "BB":
@@ -86,10 +91,10 @@ def run_baseline(name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec = E1Spec(
     return MethodResult(name, kp, ti, secs, extra=extra)
 
 
-def run_model(name: str, path: str, u: np.ndarray, y: np.ndarray) -> MethodResult:
+def run_model(name: str, path: str, u: np.ndarray, y: np.ndarray, experiment: str = "e1") -> MethodResult:
     """A trained network: per-window latency (batch of one) and the batched throughput."""
     from .learning.predictor import Predictor
-    p = Predictor(path, experiment="e1", window=u.shape[1], threads=1)   # latency per window on one core
+    p = Predictor(path, experiment=experiment, window=u.shape[1], threads=1)   # latency per window on one core
     p.predict(u[:1], y[:1])                                        # warm-up outside the timing
     t0 = time.perf_counter()
     kp, ti = p.predict(u, y)                                      # batched: the estimates and their cost
@@ -113,7 +118,7 @@ def _task(kind: str, name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec, u_va
     from threadpoolctl import threadpool_limits
     with threadpool_limits(1):
         if kind.startswith("model:"):
-            return run_model(name, kind.removeprefix("model:"), u, y)
+            return run_model(name, kind.removeprefix("model:"), u, y, spec.experiment)
         return run_baseline(name, u, y, spec, u_val, y_val, progress=False)
 
 
@@ -144,7 +149,7 @@ def evaluate(test: dict, spec: E1Spec, models: dict[str, str], baselines: tuple[
             for name in ("GB", "BB", "VRFT") if name in baselines for sl in chunks(len(u), CHUNK)]
     plan += [(name, ("model:" + path, name, u, y, spec, None, None)) for name, path in models.items()]
     with Tasks(scheduler) as tasks:
-        done = tasks.map(_task, [args for _, args in plan], desc="Table II")
+        done = tasks.map(_task, [args for _, args in plan], desc=f"{spec.experiment} table")
     results = []
     for name in dict.fromkeys(name for name, _ in plan):
         parts = [r for (n, _), r in zip(plan, done) if n == name]
@@ -157,7 +162,7 @@ def evaluate(test: dict, spec: E1Spec, models: dict[str, str], baselines: tuple[
         pm = np.full(len(u), np.nan)
         if ok.any():
             pm[ok] = loop_margins(r.kp[ok], r.ti[ok], a[ok], b[ok], spec.vehicle.ts_s).phase_margin_deg
-        paper = PAPER_TABLE.get(r.name.split("-")[0])          # "WN-paper" is compared with the paper's WN
+        paper = PAPER_TABLE.get(r.name.split("-")[0]) if spec.experiment == "e1" else None   # WN-paper: with WN
         out["methods"][r.name] = {
             "kp_rms_pct": _rms_pct(ek), "ti_rms_pct": _rms_pct(et), "failed": int((~ok).sum()),
             "paper_kp_rms_pct": paper[0] if paper else None, "paper_ti_rms_pct": paper[1] if paper else None,
