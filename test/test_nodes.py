@@ -12,7 +12,8 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import Imu, JointState
 
-from yaw_retuner.core import discrete_matrices, simulate_closed_loop, tune
+from yaw_retuner.core import run_closed_loop, tune
+from yaw_retuner.core.car import Cars, Plants
 from yaw_retuner.core.driver import Driver, DriverProfile, nominal_yaw_gain
 from yaw_retuner.core.e2 import DEFAULT_NOISE_STD
 from yaw_retuner.core.plant_config import sensor_noise_rng
@@ -53,16 +54,15 @@ def test_lockstep_graph_reproduces_the_batch_closed_loop_sample_for_sample(dithe
     np.testing.assert_array_equal(a["reference"]["stamp_ns"][:n], np.arange(n) * TS_NS)
     np.testing.assert_allclose(a["reference"]["reference"][:n], ref, rtol=0, atol=1e-15)
     nominal = tune(1.0, 0.0)
-    am, bm = discrete_matrices(np.array([1.0]), np.array([0.0]))
     noise = DEFAULT_NOISE_STD * sensor_noise_rng(plant_seed).standard_normal(n)
     dither = prbs_windows([offset], n, math.radians(dither_deg)) if dither_deg else None
-    run = simulate_closed_loop(am, bm, ref[None], nominal.kp, nominal.ti, 0.02, noise=noise[None], dither=dither)
+    run = run_closed_loop(Cars(Plants.make(1.0, 0.0, model="paper")), ref[None], nominal.kp, nominal.ti, 0.02,
+                          noise=noise[None], dither=dither)
     np.testing.assert_allclose(a["yaw_rate"]["yaw_rate"], run.y[0], rtol=0, atol=1e-14)
     np.testing.assert_allclose(a["steer"]["steer"], run.u[0], rtol=0, atol=1e-14)
 
 
 def test_lockstep_graph_on_the_car_reproduces_the_batch_closed_loop_and_drives_plausibly():
-    from yaw_retuner.core.car import Cars, Plants
     from yaw_retuner.core.closed_loop import run_closed_loop
     from yaw_retuner.core.driver import plausible_request, plausible_steer_rms
     n, plant_seed, ref_seed, mu, vx = 400, 4, 6, 0.8, 28.0
@@ -345,6 +345,6 @@ def test_a_noise_free_plant_starts_and_measures_the_clean_yaw_rate():
         a = g.nodes["monitor"].arrays()
     n = len(a["yaw_rate"]["yaw_rate"])
     nominal = tune(1.0, 0.0)
-    am, bm = discrete_matrices(np.array([1.0]), np.array([0.0]))
-    run = simulate_closed_loop(am, bm, a["reference"]["reference"][None, :n], nominal.kp, nominal.ti, 0.02)
+    run = run_closed_loop(Cars(Plants.make(1.0, 0.0, model="paper")), a["reference"]["reference"][None, :n],
+                          nominal.kp, nominal.ti, 0.02)
     np.testing.assert_allclose(a["yaw_rate"]["yaw_rate"], run.y_clean[0], rtol=0, atol=1e-15)

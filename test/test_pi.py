@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from yaw_retuner.core import PIController, discrete_matrices, simulate_closed_loop, tune, Twin
+from yaw_retuner.core import PIController, run_closed_loop, tune, Twin
+from yaw_retuner.core.car import Cars, Plants
 from yaw_retuner.core.pi import pi_frequency_response
 
 from reference import control_pi
@@ -89,8 +90,7 @@ def test_closed_loop_batch_equals_per_step_nodes():
     n = 300
     ref = np.repeat(0.2 * np.sin(np.arange(n) * 0.02 * 2 * np.pi * 0.5)[None], 2, axis=0)
     noise = rng.normal(0, 0.0011, (2, n))
-    a, b = discrete_matrices(mu, dm)
-    run = simulate_closed_loop(a, b, ref, g.kp, g.ti, 0.02, noise=noise)
+    run = run_closed_loop(Cars(Plants.make(mu, dm, model="paper")), ref, g.kp, g.ti, 0.02, noise=noise)
     for i in range(2):
         twin, pi = Twin(mu[i], dm[i]), PIController(g.kp[i], g.ti[i])
         u, y = [], []
@@ -105,8 +105,7 @@ def test_closed_loop_batch_equals_per_step_nodes():
 def test_closed_loop_tracks_with_the_rule_gains():
     mu, dm = np.array([0.7]), np.array([150.0])
     g = tune(mu, dm)
-    a, b = discrete_matrices(mu, dm)
     ref = np.full((1, 200), 0.1)
-    run = simulate_closed_loop(a, b, ref, g.kp, g.ti, 0.02)
+    run = run_closed_loop(Cars(Plants.make(mu, dm, model="paper")), ref, g.kp, g.ti, 0.02)
     assert run.y_clean[0, -1] == pytest.approx(0.1, rel=1e-3)    # integral action: no steady-state error
     assert run.y_clean[0].max() < 0.1 * 1.05                       # 80 deg margin: almost no overshoot

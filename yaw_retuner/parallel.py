@@ -27,7 +27,7 @@ from typing import Callable, Sequence
 __all__ = ["Tasks", "check_scheduler", "chunks", "SchedulerError"]
 
 _LOCAL = re.compile(r"local(?::(\d+))?")
-_TCP = re.compile(r"(tcp|tls)://[^\s/:]+:\d{1,5}")
+_TCP = re.compile(r"tcp://[^\s/:]+:\d{1,5}")
 
 
 class SchedulerError(ValueError):
@@ -62,13 +62,6 @@ class Tasks:
         self.progress = progress
         self.client = None
         self._cluster = None
-
-    @property
-    def workers(self) -> int:
-        """Worker processes now connected (1: this process)."""
-        if self.client is None:
-            return 1
-        return len(self.client.scheduler_info(n_workers=-1)["workers"])
 
     def __enter__(self) -> "Tasks":
         if self.scheduler is None:

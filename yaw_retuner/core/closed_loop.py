@@ -13,9 +13,8 @@ from typing import Protocol
 import numpy as np
 
 from .pi import DEFAULT_STEER_LIMIT_RAD, pi_update, validate_gains
-from .vehicle import advance
 
-__all__ = ["ClosedLoopRun", "Plant", "simulate_closed_loop", "run_closed_loop"]
+__all__ = ["ClosedLoopRun", "Plant", "run_open_loop", "run_closed_loop"]
 
 
 @dataclass(frozen=True)
@@ -39,32 +38,17 @@ class Plant(Protocol):
     def yaw_rate(self) -> np.ndarray: ...
 
 
-class _EulerTwins:
-    """The paper's twin (a, b) as a `Plant`: `advance`, exactly as `Twin` steps it."""
-
-    def __init__(self, a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> None:
-        self.a, self.b, self.x = a, b, x0
-
-    def measured(self) -> np.ndarray:
-        return self.x[:, 1]
-
-    @property
-    def yaw_rate(self) -> np.ndarray:
-        return self.x[:, 1]
-
-    def step(self, u: np.ndarray) -> None:
-        self.x = advance(self.a, self.b, self.x, u)
-
-
-def simulate_closed_loop(a: np.ndarray, b: np.ndarray, reference: np.ndarray, kp, ti, ts_s: float,
-                         noise: np.ndarray | None = None, dither: np.ndarray | None = None,
-                         steer_limit_rad: float = DEFAULT_STEER_LIMIT_RAD,
-                         x0: np.ndarray | None = None) -> ClosedLoopRun:
-    """Simulate M loops of N samples; a (M, 2, 2), b (M, 2), reference/noise/dither (M, N), kp/ti (M) or scalar."""
-    m = a.shape[0]
-    x = np.zeros((m, 2)) if x0 is None else np.array(x0, dtype=float).reshape(m, 2)
-    return run_closed_loop(_EulerTwins(a, b, x), reference, kp, ti, ts_s, noise, dither, steer_limit_rad,
-                           record_yaw_rate=False)
+def run_open_loop(plant: Plant, u: np.ndarray) -> np.ndarray:
+    """The noise-free readings (M, N) of M plants under the steer u (M, N): y_k before u_k is applied."""
+    u = np.asarray(u, dtype=float)
+    m = plant.measured().shape[0]
+    if u.ndim != 2 or u.shape[0] != m:
+        raise ValueError(f"u must be (M, N) with M = {m}, got {u.shape}")
+    y = np.empty(u.shape)
+    for k in range(u.shape[1]):
+        y[:, k] = plant.measured()
+        plant.step(u[:, k])
+    return y
 
 
 def run_closed_loop(plant: Plant, reference: np.ndarray, kp, ti, ts_s: float, noise: np.ndarray | None = None,

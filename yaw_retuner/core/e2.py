@@ -16,14 +16,15 @@ from typing import Callable
 
 import numpy as np
 
-from .closed_loop import simulate_closed_loop
+from .car import Cars, Plants
+from .closed_loop import run_closed_loop
 from .driver import Driver, DriverProfile, nominal_yaw_gain
 from .pi import DEFAULT_STEER_LIMIT_RAD
 from .plant_config import DEFAULT_NOISE_STD
 from .rule import DEFAULT_SPEC, LoopShapingSpec, tune
 from .signals import PRBS_PERIOD, prbs_windows
 from .specs import dict_to_spec, spec_to_dict
-from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams, discrete_matrices
+from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams
 
 __all__ = ["E2Spec", "generate_e2", "DEFAULT_NOISE_STD"]
 
@@ -98,9 +99,9 @@ def generate_e2(scenarios: int, seed: int, spec: E2Spec = E2Spec(),
         dither = None
         if spec.dither_amplitude_rad > 0:
             dither = prbs_windows(crng.integers(0, PRBS_PERIOD, k), w + n, spec.dither_amplitude_rad)
-        a, b = discrete_matrices(mu[sl], mass_delta[sl], spec.vehicle)
-        run = simulate_closed_loop(a, b, reference, in_loop.kp[sl], in_loop.ti[sl], ts, noise=noise,
-                                   dither=dither, steer_limit_rad=spec.steer_limit_rad)
+        twins = Cars(Plants.make(mu[sl], mass_delta[sl], spec.vehicle.speed_mps, model="paper"), spec.vehicle)
+        run = run_closed_loop(twins, reference, in_loop.kp[sl], in_loop.ti[sl], ts, noise=noise, dither=dither,
+                              steer_limit_rad=spec.steer_limit_rad, record_yaw_rate=False)
         for key, arr in (("u", run.u), ("y", run.y), ("y_clean", run.y_clean), ("reference", reference)):
             out[key][sl] = arr[:, w:]
         if progress is not None:

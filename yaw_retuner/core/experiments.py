@@ -14,7 +14,9 @@ import numpy as np
 from .rule import DEFAULT_SPEC, LoopShapingSpec, tune
 from .signals import PRBS_BITS, PRBS_PERIOD, PRBS_TAPS, add_snr_noise, prbs_windows
 from .specs import dict_to_spec, spec_to_dict
-from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams, discrete_matrices, simulate_open_loop
+from .car import Cars, Plants
+from .closed_loop import run_open_loop
+from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams
 
 __all__ = ["E1Spec", "generate_e1", "e1_windows", "spec_from_dict", "generator_for"]
 
@@ -75,8 +77,8 @@ def _windows(mu, mass_delta, offset, rng, spec: E1Spec, chunk: int = 8192, progr
     y = np.empty((m, n))
     for start in range(0, m, chunk):
         sl = slice(start, min(start + chunk, m))
-        a, b = discrete_matrices(mu[sl], mass_delta[sl], spec.vehicle)
-        y_clean[sl] = simulate_open_loop(a, b, u[sl])
+        twins = Cars(Plants.make(mu[sl], mass_delta[sl], spec.vehicle.speed_mps, model="paper"), spec.vehicle)
+        y_clean[sl] = run_open_loop(twins, u[sl])
         y[sl] = add_snr_noise(y_clean[sl], spec.snr_db, rng.standard_normal((sl.stop - sl.start, n)))
         if progress is not None:
             progress(sl.stop - sl.start)

@@ -4,8 +4,10 @@ State x = [beta, r] (side-slip angle [rad], yaw rate [rad/s]), input u = front r
 output y = r. Forward-Euler discretisation A = I + Ts*Ac, B = Ts*Bc, as in the paper.
 
 Everything broadcasts over arrays of Θ = (mu, mass_delta): a scalar Θ gives matrices of shape (2, 2) and
-(2,), an array of shape S gives (*S, 2, 2) and (*S, 2). The per-step `Twin` (plant node) and the batch
-simulators (datasets) call the same `discrete_matrices` and `advance`, so offline and online cannot drift.
+(2,), an array of shape S gives (*S, 2, 2) and (*S, 2). This is the twin's definition: the family's stepper
+`car.Cars` steps plants of model "paper" with these matrices, bit for bit as `advance` (test_car), and that
+stepper runs the plant node and generates every data set (E1, E2, E3), so offline and online cannot drift.
+`Twin` and `simulate_open_loop` step the definition itself: the tests' reference for the stepper.
 """
 from __future__ import annotations
 
@@ -172,7 +174,8 @@ def steady_state_gain(mu, mass_delta, params: VehicleParams = NOMINAL, speed=Non
 
 
 class Twin:
-    """The digital twin stepped one sample at a time (the plant node's API).
+    """The digital twin stepped one sample at a time by its definition (the tests' reference; the plant node
+    and the data sets step `car.Cars`).
 
     y_k = C x_k is available before u_k is applied; `step(u_k)` moves to x_{k+1}. Changing Θ keeps the
     state, as a friction drop on a moving car does.
