@@ -62,6 +62,7 @@ class Tasks:
         self.progress = progress
         self.client = None
         self._cluster = None
+        self._config = None
 
     def __enter__(self) -> "Tasks":
         if self.scheduler is None:
@@ -71,6 +72,11 @@ class Tasks:
         except ImportError as e:                            # pragma: no cover - Dask is in requirements.txt
             raise SchedulerError(f"--scheduler needs dask.distributed ({e}); install requirements.txt") from None
         m = _LOCAL.fullmatch(self.scheduler)
+        import dask
+        # The workers' statistical profiler samples every thread every 10 ms: CPU the tasks need on a full machine
+        # (measured: 7 % more time inside the tasks with it on 2 busy cores). Passed to the workers a local
+        # cluster starts; a remote worker takes DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False (fleet.md).
+        self._config = dask.config.set({"distributed.worker.profile.enabled": False})
         try:
             if m:
                 n = int(m.group(1) or os.cpu_count() or 1)
@@ -103,11 +109,16 @@ class Tasks:
                 self._cluster = None
         finally:
             log.setLevel(level)
+            if self._config is not None:
+                self._config.__exit__(None, None, None)
+                self._config = None
 
     def map(self, fn: Callable, arguments: Sequence[tuple], desc: str = "tasks", unit: str = "task",
-            done: Callable | None = None) -> list:
+            done: Callable | None = None, cost: Sequence[float] | None = None) -> list:
         """[fn(*a) for a in arguments], in that order whatever ran them; a progress bar on stderr over the tasks;
-        `done(i, result)` is called as each task finishes (in completion order on a cluster)."""
+        `done(i, result)` is called as each task finishes (in completion order on a cluster). `cost`: each task's
+        expected work; a cluster starts the costliest first, so that no long task is left to run alone at the
+        end."""
         from tqdm import tqdm
         bar = tqdm(total=len(arguments), desc=desc, unit=unit, file=sys.stderr, leave=False, delay=1.0,
                    disable=not self.progress)
@@ -121,7 +132,12 @@ class Tasks:
                         done(i, out[-1])
                 return out
             from dask.distributed import as_completed
-            futures = [self.client.submit(fn, *a, pure=False, retries=self.retries) for a in arguments]
+            rank = [0] * len(arguments)
+            if cost is not None:
+                for r, i in enumerate(sorted(range(len(arguments)), key=lambda i: cost[i])):
+                    rank[i] = r                             # Dask runs higher priorities first
+            futures = [self.client.submit(fn, *a, pure=False, retries=self.retries, priority=p)
+                       for a, p in zip(arguments, rank)]
             index = {f.key: i for i, f in enumerate(futures)}
             try:
                 for f in as_completed(futures):

@@ -14,6 +14,7 @@ import json
 import math
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -120,9 +121,15 @@ def _poly_as_tf(model, ts: float):
     return TransferFunctions(num, den, np.zeros(1, np.int64), ts)
 
 
-def _network(path: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@lru_cache(maxsize=8)
+def _predictor(path: str, window: int):
+    """A model on one thread, loaded once per process (a worker runs many tasks of the same model)."""
     from .learning.predictor import Predictor
-    p = Predictor(path, window=d["u"].shape[1], threads=1)
+    return Predictor(path, window=window, threads=1)
+
+
+def _network(path: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    p = _predictor(path, d["u"].shape[1])
     v = d["speed"] if p.takes_speed else None
     p.predict(d["u"][:1], d["y"][:1], speed=None if v is None else v[:1])
     secs = np.empty(len(d["u"]))
@@ -137,11 +144,9 @@ def _network(path: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _tuner(path: str, known: bool, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The tuner of a model of the family on each window alone (`retuner.judge_windows`): the network refined
     on the window, R of the refined car; `known`: told the car's actuator lag and latency. Refused: NaN."""
-    from .learning.predictor import Predictor
     from .retuner import judge_windows
-    p = Predictor(path, window=d["u"].shape[1], threads=1)
-    r = judge_windows(p, d["u"], d["y"], d["speed"], d["actuator_lag"] if known else None,
-                      d["sensor_delay"] if known else None)
+    r = judge_windows(_predictor(path, d["u"].shape[1]), d["u"], d["y"], d["speed"],
+                      d["actuator_lag"] if known else None, d["sensor_delay"] if known else None)
     return r["kp"], r["ti"], r["seconds"]
 
 
@@ -175,6 +180,8 @@ def _figures(kp, ti, secs, plants: Plants, spec: E3Spec) -> dict:
 
 CHUNK = 30                 # windows per task of a per-window method (GB-ext: ~10 s of work on this machine)
 _SLICED = ("u", "y", "speed", "actuator_lag", "sensor_delay")
+# Seconds per window of each kind of method, roughly, on this machine: the order a cluster starts the tasks in.
+_COST = {"BB": 0.6, "GB-ext": 0.3, "tuner": 0.03, "GB": 0.01, "VRFT": 0.001, "network": 0.001}
 
 
 def _group_data(group: Group, windows: int, gseed: int, validation: bool) -> tuple[dict, dict | None]:
@@ -206,7 +213,8 @@ def _plan(d: dict, val, models: dict, tuners: dict, methods, windows: int, bb_wi
 
     def part(x: dict | None, sl: slice):
         return None if x is None else {k: x[k][sl] for k in _SLICED if k in x}
-    plan = [(name, slice(0, windows), ("network", name, path, d, spec, None, windows)) for name, path in models.items()]
+    plan = [(name, slice(0, windows), ("network", name, path, part(d, slice(0, windows)), spec, None, windows))
+            for name, path in models.items()]
     plan += [(name, sl, ("tuner", name, tn, part(d, sl), spec, None, 0)) for name, tn in tuners.items() for sl in cut]
     for name in methods:
         limit = bb_windows if name == "BB" else windows
@@ -236,7 +244,8 @@ def run_sim2real(windows: int, seed: int, models: dict[str, str], methods=METHOD
             left[plan[i][0]] -= 1
             if left[plan[i][0]] == 0 and progress is not None:
                 progress(groups[plan[i][0]].name)
-        results = tasks.map(_method, [p[3] for p in plan], desc="methods", done=done)
+        cost = [_COST.get(p[3][0] if p[3][0] != "baseline" else p[1], 0.0) * (p[2].stop - p[2].start) for p in plan]
+        results = tasks.map(_method, [p[3] for p in plan], desc="methods", done=done, cost=cost)
     for gi, (group, (d, _)) in enumerate(zip(groups, data)):
         plants = _true_plants(d, group.spec)
         res = {}
