@@ -39,6 +39,8 @@ def run(args) -> int:
         from ..fleet import find_bags
         bags = find_bags(args.bags)
     except FleetError as e:
+        if len(args.bags) == 1 and one.is_dir():     # a folder that holds no bag: the reader says what it lacks
+            return _replay_one(args, one)
         raise CliError(str(e)) from None
     return _replay_fleet(args, bags)
 
