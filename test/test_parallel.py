@@ -194,7 +194,7 @@ def test_evaluate_on_two_workers_equals_the_serial_run(experiment, cluster, tmp_
     for fig in ("fig5a_errors_kp.json", "fig5b_errors_ti.json", "fig6_phase_margin.json"):
         va, vb = (json.loads((tmp_path / d / fig).read_text())["values"] for d in ("serial", "dask"))
         for m in va:
-            if m == "BB":
-                np.testing.assert_allclose(np.array(vb[m], float), np.array(va[m], float), rtol=1e-6)
+            if m == "BB":             # per-window errors 1 - k/k̂ near 0: the gains' 1e-8 is an absolute 1e-8 here
+                np.testing.assert_allclose(np.array(vb[m], float), np.array(va[m], float), rtol=1e-6, atol=1e-7)
             else:
                 assert va[m] == vb[m], (fig, m)
