@@ -115,11 +115,9 @@ CHUNK = 50                 # windows per task of a baseline (BB: ~15 s of work o
 
 def _task(kind: str, name: str, u: np.ndarray, y: np.ndarray, spec: E1Spec, u_val, y_val) -> MethodResult:
     """Task: a baseline on a chunk of windows, or a model (`name`: its label, `kind` 'model:PATH') on all."""
-    from threadpoolctl import threadpool_limits
-    with threadpool_limits(1):
-        if kind.startswith("model:"):
-            return run_model(name, kind.removeprefix("model:"), u, y, spec.experiment)
-        return run_baseline(name, u, y, spec, u_val, y_val, progress=False)
+    if kind.startswith("model:"):
+        return run_model(name, kind.removeprefix("model:"), u, y, spec.experiment)
+    return run_baseline(name, u, y, spec, u_val, y_val, progress=False)
 
 
 def _joined(parts: list[MethodResult]) -> MethodResult:

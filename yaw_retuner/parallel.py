@@ -53,6 +53,13 @@ def chunks(n: int, size: int) -> list[slice]:
     return [slice(a, min(a + size, n)) for a in range(0, n, size)]
 
 
+def _one_thread(fn: Callable, *arguments):
+    """A task with BLAS on one thread, as the serial run computes and as a worker shares its machine."""
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(1):
+        return fn(*arguments)
+
+
 class Tasks:
     """Context manager running lists of independent tasks; `scheduler` None: in this process, in order."""
 
@@ -115,7 +122,8 @@ class Tasks:
 
     def map(self, fn: Callable, arguments: Sequence[tuple], desc: str = "tasks", unit: str = "task",
             done: Callable | None = None, cost: Sequence[float] | None = None) -> list:
-        """[fn(*a) for a in arguments], in that order whatever ran them; a progress bar on stderr over the tasks;
+        """[fn(*a) for a in arguments] (each with BLAS on one thread), in that order whatever ran them; a progress
+        bar on stderr over the tasks;
         `done(i, result)` is called as each task finishes (in completion order on a cluster). `cost`: each task's
         expected work; a cluster starts the costliest first, so that no long task is left to run alone at the
         end."""
@@ -126,7 +134,7 @@ class Tasks:
             if self.client is None:
                 out = []
                 for i, a in enumerate(arguments):
-                    out.append(fn(*a))
+                    out.append(_one_thread(fn, *a))
                     bar.update(1)
                     if done is not None:
                         done(i, out[-1])
@@ -136,7 +144,7 @@ class Tasks:
             if cost is not None:
                 for r, i in enumerate(sorted(range(len(arguments)), key=lambda i: cost[i])):
                     rank[i] = r                             # Dask runs higher priorities first
-            futures = [self.client.submit(fn, *a, pure=False, retries=self.retries, priority=p)
+            futures = [self.client.submit(_one_thread, fn, *a, pure=False, retries=self.retries, priority=p)
                        for a, p in zip(arguments, rank)]
             index = {f.key: i for i, f in enumerate(futures)}
             try:

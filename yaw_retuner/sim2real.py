@@ -14,7 +14,6 @@ import json
 import math
 import time
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -121,15 +120,9 @@ def _poly_as_tf(model, ts: float):
     return TransferFunctions(num, den, np.zeros(1, np.int64), ts)
 
 
-@lru_cache(maxsize=8)
-def _predictor(path: str, window: int):
-    """A model on one thread, loaded once per process (a worker runs many tasks of the same model)."""
-    from .learning.predictor import Predictor
-    return Predictor(path, window=window, threads=1)
-
-
 def _network(path: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    p = _predictor(path, d["u"].shape[1])
+    from .learning.predictor import cached_predictor
+    p = cached_predictor(path, window=d["u"].shape[1])
     v = d["speed"] if p.takes_speed else None
     p.predict(d["u"][:1], d["y"][:1], speed=None if v is None else v[:1])
     secs = np.empty(len(d["u"]))
@@ -144,8 +137,9 @@ def _network(path: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _tuner(path: str, known: bool, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The tuner of a model of the family on each window alone (`retuner.judge_windows`): the network refined
     on the window, R of the refined car; `known`: told the car's actuator lag and latency. Refused: NaN."""
+    from .learning.predictor import cached_predictor
     from .retuner import judge_windows
-    r = judge_windows(_predictor(path, d["u"].shape[1]), d["u"], d["y"], d["speed"],
+    r = judge_windows(cached_predictor(path, window=d["u"].shape[1]), d["u"], d["y"], d["speed"],
                       d["actuator_lag"] if known else None, d["sensor_delay"] if known else None)
     return r["kp"], r["ti"], r["seconds"]
 
@@ -186,11 +180,8 @@ _COST = {"BB": 0.6, "GB-ext": 0.3, "tuner": 0.03, "GB": 0.01, "VRFT": 0.001, "ne
 
 def _group_data(group: Group, windows: int, gseed: int, validation: bool) -> tuple[dict, dict | None]:
     """Task: a group's windows (and the black-box workflow's validation windows of the same plants)."""
-    from threadpoolctl import threadpool_limits
-    with threadpool_limits(1):
-        d = group_windows(group, windows, gseed)
-        val = generate_e3(windows, gseed, group.spec, signal_seed=gseed + VALIDATION_SEED_OFFSET) if validation \
-            else None
+    d = group_windows(group, windows, gseed)
+    val = generate_e3(windows, gseed, group.spec, signal_seed=gseed + VALIDATION_SEED_OFFSET) if validation else None
     return d, val
 
 
@@ -198,13 +189,11 @@ def _method(kind: str, name: str, what, d: dict, spec: E3Spec, val: dict | None,
             limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Task: kp, Ti, seconds per window of one method on windows `d` (a whole group for a network, a chunk of
     it otherwise); `what` the model file (network), (model, actuator known) (tuner), unused for a baseline."""
-    from threadpoolctl import threadpool_limits
-    with threadpool_limits(1):
-        if kind == "network":
-            return _network(what, d)
-        if kind == "tuner":
-            return _tuner(*what, d)
-        return _baseline(name, d, spec, val, limit)
+    if kind == "network":
+        return _network(what, d)
+    if kind == "tuner":
+        return _tuner(*what, d)
+    return _baseline(name, d, spec, val, limit)
 
 
 def _plan(d: dict, val, models: dict, tuners: dict, methods, windows: int, bb_windows: int, spec: E3Spec):

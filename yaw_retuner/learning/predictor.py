@@ -6,6 +6,7 @@ caller runs (the tuner node, `yaw-retuner predict`), and windows of the wrong sh
 from __future__ import annotations
 
 import os
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -23,6 +24,12 @@ __all__ = ["Predictor", "CheckpointError", "NormalisationError"]
 # has a fraction of PyTorch's per-call overhead, and batched it is still ~2x faster on this CPU
 # (measured: benchmarks/bench_learning.py). The CNN runs on the traced PyTorch model.
 NUMPY_CHUNK = 8
+
+
+@lru_cache(maxsize=8)
+def cached_predictor(path: str, experiment: str | None = None, window: int | None = None) -> "Predictor":
+    """A model on one thread, loaded once per process: the offline tasks a worker runs share it."""
+    return Predictor(path, experiment=experiment, window=window, threads=1)
 
 
 class Predictor:

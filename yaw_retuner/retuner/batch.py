@@ -9,8 +9,6 @@ cluster, with the same figures whatever ran the chunks.
 """
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 
 from .tuner import judge_windows, offline_tuner
@@ -20,16 +18,9 @@ __all__ = ["CHUNK", "judge_all", "consistency_all"]
 CHUNK = 40                 # windows per task (the E3 tuner: ~1-2 s of work on this machine)
 
 
-@lru_cache(maxsize=4)
-def _predictor(path: str, experiment: str | None):
-    from ..learning.predictor import Predictor
-    return Predictor(path, experiment=experiment, threads=1)
-
-
 def _judge_task(path: str, experiment: str | None, u, y, speed, actuator_lag, sensor_delay, pacejka) -> dict:
-    from threadpoolctl import threadpool_limits
-    with threadpool_limits(1):
-        return judge_windows(_predictor(path, experiment), u, y, speed, actuator_lag, sensor_delay, pacejka=pacejka)
+    from ..learning.predictor import cached_predictor
+    return judge_windows(cached_predictor(path, experiment), u, y, speed, actuator_lag, sensor_delay, pacejka=pacejka)
 
 
 def _cut(x, sl):
@@ -49,21 +40,19 @@ def judge_all(path: str, experiment: str | None, u: np.ndarray, y: np.ndarray, s
 
 
 def _consistency_task(path: str, experiment: str | None, u, y, kp, ti) -> dict:
-    from threadpoolctl import threadpool_limits
-
     from ..identification.consistency import check_consistency
-    tuner = offline_tuner(_predictor(path, experiment), path, "none")
+    from ..learning.predictor import cached_predictor
+    tuner = offline_tuner(cached_predictor(path, experiment), path, "none")
     inverse, limit, steps = tuner.family.inverse, tuner.settings.consistency_limit, tuner.settings.refine_steps
     sigma = float(tuner.predictor.spec["noise_std"])
     keys = ("keep", "mu", "mass_delta", "kp_scale", "ti_scale", "mu_scale", "mass_delta_scale")
     out = {k: np.empty(len(u), bool if k == "keep" else float) for k in keys}
-    with threadpool_limits(1):
-        for i in range(len(u)):
-            c = check_consistency(u[i], y[i], kp[i], ti[i], sigma, inverse, steps)
-            out["keep"][i] = c.ratio <= limit                      # the windows the tuner would accept
-            out["mu"][i], out["mass_delta"][i] = c.mu, c.mass_delta
-            out["kp_scale"][i], out["ti_scale"][i] = c.log_gain_std(inverse)
-            out["mu_scale"][i], out["mass_delta_scale"][i] = np.sqrt(np.maximum(np.diag(c.cov), 0.0))
+    for i in range(len(u)):
+        c = check_consistency(u[i], y[i], kp[i], ti[i], sigma, inverse, steps)
+        out["keep"][i] = c.ratio <= limit                          # the windows the tuner would accept
+        out["mu"][i], out["mass_delta"][i] = c.mu, c.mass_delta
+        out["kp_scale"][i], out["ti_scale"][i] = c.log_gain_std(inverse)
+        out["mu_scale"][i], out["mass_delta_scale"][i] = np.sqrt(np.maximum(np.diag(c.cov), 0.0))
     return out
 
 
