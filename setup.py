@@ -14,6 +14,7 @@ setup(
         ("share/" + package_name + "/models",
          sorted(glob("models/*.pt") + glob("models/*.json") + glob("models/*.md"))),
         ("share/" + package_name + "/config", sorted(glob("config/*.yaml"))),
+        ("share/" + package_name + "/config/vehicles", sorted(glob("config/vehicles/*.yaml"))),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

@@ -46,9 +46,14 @@ def lfsr9(n, state=0x1FF):
     return np.array(out, dtype=np.int8)
 
 
-def car_continuous(mu, dm, vx=20.0, tau=0.0):
+PAPER_CAR = (M0, LF, LR, JZ, CF, CR)
+
+
+def car_continuous(mu, dm, vx=20.0, tau=0.0, car=PAPER_CAR):
     """The continuous single-track car from the textbook equations, with a first-order actuator if tau > 0:
-    state [beta, r] (tau = 0) or [beta, r, delta]; input the steer command; output r."""
+    state [beta, r] (tau = 0) or [beta, r, delta]; input the steer command; output r. `car`: (m0, lf, lr, Jz,
+    Cf, Cr) of another car."""
+    M0, LF, LR, JZ, CF, CR = car
     cf, cr, m = mu * CF, mu * CR, M0 + dm
     a = np.array([[-(cf + cr) / (m * vx), (LR * cr - LF * cf) / (m * vx ** 2) - 1.0],
                   [(LR * cr - LF * cf) / JZ, -(LF ** 2 * cf + LR ** 2 * cr) / (JZ * vx)]])
@@ -60,22 +65,22 @@ def car_continuous(mu, dm, vx=20.0, tau=0.0):
     return a3, np.array([[0.0], [0.0], [1.0 / tau]]), np.array([[0.0, 1.0, 0.0]])
 
 
-def control_car(mu, dm, vx=20.0, tau=0.0, d=0):
+def control_car(mu, dm, vx=20.0, tau=0.0, d=0, car=PAPER_CAR):
     """The car sampled with a zero-order hold by python-control, times z^-d."""
     import control
-    a, b, c = car_continuous(mu, dm, vx, tau)
+    a, b, c = car_continuous(mu, dm, vx, tau, car)
     sys_ = control.c2d(control.ss(a, b, c, [[0.0]]), TS, method="zoh")
     if d:
         sys_ = control.tf(sys_) * control.tf([1.0], [1.0] + [0.0] * d, TS)
     return sys_
 
 
-def car_rule_via_control(mu, dm, vx=20.0, tau=0.0, d=0, fc=3.5, pm=80.0, fmin=0.5, lag_deg=5.0):
+def car_rule_via_control(mu, dm, vx=20.0, tau=0.0, d=0, fc=3.5, pm=80.0, fmin=0.5, lag_deg=5.0, car=PAPER_CAR):
     """The family's rule from python-control's frequency response: the closed form at fc if the controller
     phase is <= -lag_deg there, else the largest crossover in [fmin, fc] where it is (brentq on a grid)."""
     import control
     from scipy.optimize import brentq
-    sys_ = control_car(mu, dm, vx, tau, d)
+    sys_ = control_car(mu, dm, vx, tau, d, car)
 
     wc = 2 * np.pi * fc
     grid = np.linspace(1e-4, wc, 4000)              # the phase unwrapped from w -> 0 on a dense grid

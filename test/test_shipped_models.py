@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from yaw_retuner.core import generate_e1
+from yaw_retuner.core.vehicle import VehicleParams
 from yaw_retuner.core.e2 import generate_e2
 from yaw_retuner.learning.predictor import Predictor
 from yaw_retuner.learning.train import relative_rms_pct
@@ -101,6 +102,9 @@ def test_the_numpy_forward_pass_of_the_e3_wavenet_takes_the_speed_channel():
         np.testing.assert_allclose(a[k], b[k], rtol=2e-5, atol=1e-6, err_msg=k)
 
 
+LATER_VEHICLE_FIELDS = ("pacejka_shape", "steering_ratio")    # VehicleParams fields newer than the models
+
+
 def test_the_specs_in_the_shipped_model_files_read_back_as_stored():
     """The one spec reader (core.specs) takes the metadata of every shipped model and writes it back unchanged."""
     from yaw_retuner.core.experiments import spec_from_dict
@@ -109,7 +113,11 @@ def test_the_specs_in_the_shipped_model_files_read_back_as_stored():
     for f in files:
         stored = Predictor(f).spec
         spec = spec_from_dict(stored)
-        assert spec.experiment == stored["experiment"] and spec.to_dict() == stored, f.name
+        written = spec.to_dict()
+        for key in LATER_VEHICLE_FIELDS:           # fields added since a model was written: their defaults
+            if key not in stored["vehicle"]:
+                assert written["vehicle"].pop(key) == getattr(VehicleParams(), key), (f.name, key)
+        assert spec.experiment == stored["experiment"] and written == stored, f.name
 
 
 @pytest.mark.parametrize("known", [False, True])

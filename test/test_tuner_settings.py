@@ -15,7 +15,7 @@ def test_every_setting_has_a_text_a_type_and_a_default_inside_its_range():
         assert s.text and typ in (int, float, bool, str), name
         if typ in (int, float):
             assert s.lo <= default <= s.hi or default == s.unknown, name
-        if typ is str:
+        if typ is str and s.choices is not None:              # else free text: a file, a name
             assert default in s.choices
     TunerSettings()                                            # the defaults validate
 

@@ -112,7 +112,17 @@ def check_memory(need_bytes: float, what: str) -> None:
 
 
 PLANT_FLAGS = {"model": "--plant", "mu": "--mu", "mass_delta": "--mass-delta", "speed": "--speed",
-               "actuator_lag": "--actuator-lag", "sensor_delay": "--sensor-delay", "tyre": "--tyre"}
+               "actuator_lag": "--actuator-lag", "sensor_delay": "--sensor-delay", "tyre": "--tyre",
+               "vehicle": "--vehicle"}
+VEHICLE_HELP = ("the car: a vehicle file (YAML: mass, yaw inertia, lf, lr, cornering stiffnesses; docs/vehicles.md) "
+                "or a shipped car's name (bmw_320i, bmw_5_series, cadillac_srx, paper_sports_car); default the "
+                "paper's car")
+
+
+def add_vehicle(p, plant: bool = True) -> None:
+    """The --vehicle flag (`plant`: it needs --plant car)."""
+    p.add_argument("--vehicle", metavar="FILE|NAME", default=None,
+                   help=VEHICLE_HELP + ("; with --plant car" if plant else ""))
 
 
 def plant_config(args, **given):
@@ -127,7 +137,7 @@ def plant_config(args, **given):
         value = given[name] if name in given else getattr(args, name if name != "model" else "plant", None)
         if value is None:
             continue
-        if name not in ("model", "tyre"):
+        if name not in ("model", "tyre", "vehicle"):
             problem = range_problem(name, value)
             if problem:
                 raise CliError(f"{flag}: {problem}")

@@ -6,8 +6,8 @@ import sys
 import time
 
 from .. import __version__
-from ..cli_common import PROG, CliError, check_memory, check_output_file, finite_number, nonneg_int, plant_config, \
-    positive_int
+from ..cli_common import PROG, CliError, add_vehicle, check_memory, check_output_file, finite_number, nonneg_int, \
+    plant_config, positive_int
 from ..core import E1Spec, generate_e1
 from ..core.datasets import DatasetError, save_npz
 
@@ -28,6 +28,7 @@ def add_arguments(d) -> None:
                    help="e2, e3: amplitude of a PRBS dither added to the steer [deg] (default 0: none)")
     d.add_argument("--workers", type=positive_int, default=2,
                    help="e3: processes that simulate (default 2; the file is the same for any number)")
+    add_vehicle(d, plant=False)
     d.add_argument("--force", action="store_true", help="replace OUT if it exists")
 
 
@@ -47,7 +48,10 @@ def _progress(total: int, desc: str):
 def run(args) -> int:
     if args.experiment == "e3" and args.speed is not None:
         raise CliError("--speed: e3 draws each window's speed from the family's range (10-35 m/s)")
-    params = plant_config(args).params()            # the vehicle at the data set's speed and Ts
+    if args.vehicle is not None and args.experiment != "e3":
+        raise CliError("--vehicle: e1 and e2 are the paper's twin, the paper's car; another car needs --experiment e3")
+    cfg = plant_config(args, model="car" if args.experiment == "e3" else "paper")
+    params = cfg.params()                           # the vehicle at the data set's speed and Ts
     if not 0.0 <= args.dither_deg <= 5.0:
         raise CliError(f"--dither-deg must lie in [0, 5], got {args.dither_deg}")
     if args.dither_deg and args.experiment == "e1":
@@ -65,7 +69,10 @@ def run(args) -> int:
         from functools import partial
 
         from ..core.e3 import E3Spec, generate_e3
-        spec = E3Spec(dither_amplitude_rad=math.radians(args.dither_deg))
+        from ..core.plant_config import plant_vehicle
+        vehicle = plant_vehicle(cfg)
+        spec = E3Spec(dither_amplitude_rad=math.radians(args.dither_deg), speed_range=vehicle.speed_range,
+                      vehicle=vehicle.params)
         gen = partial(generate_e3, workers=args.workers)
     with _progress(args.scenarios, f"{args.experiment.upper()} {args.scenarios} scenarios") as bar:
         data = gen(args.scenarios, args.seed, spec, progress=bar.update)

@@ -5,7 +5,7 @@ import json
 import math
 import sys
 
-from ..cli_common import PROG, CliError, finite_number, nonneg_int, plant_config
+from ..cli_common import PROG, CliError, add_vehicle, finite_number, nonneg_int, plant_config
 from ..core import DEFAULT_SPEC, NOMINAL, LoopShapingSpec
 from ..core.analysis import loop_margins_tf
 from ..core.car import MODELS, SENSOR_DELAYS, TYRES, transfer_functions
@@ -38,6 +38,7 @@ def add_arguments(r) -> None:
                    help="target crossover [Hz]")
     r.add_argument("--phase-margin", type=finite_number, default=DEFAULT_SPEC.phase_margin_deg,
                    help="target phase margin [deg]")
+    add_vehicle(r)
     r.add_argument("--compact", action="store_true", help="one-line JSON")
 
 
@@ -75,6 +76,9 @@ def run(args) -> int:
     if args.plant == "paper":
         for key in ("actuator_lag", "sensor_delay", "tyre"):
             del out[key]
+    elif cfg.vehicle:
+        from ..core.plant_config import plant_vehicle
+        out["vehicle"] = plant_vehicle(cfg).name
     if feasible:
         m = loop_margins_tf(res.kp, res.ti, score_tf)
         out.update(phase_margin_deg=_none_if_nan(m.phase_margin_deg[0]), crossover_hz=_none_if_nan(m.crossover_hz[0]),

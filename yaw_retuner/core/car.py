@@ -33,7 +33,7 @@ ACTUATOR_LAG_RANGE = (0.0, 0.030)     # s
 SENSOR_DELAYS = (0, 1, 2)             # samples
 TYRES = ("linear", "pacejka")
 MODELS = ("paper", "car")             # the Euler twin of the paper; the sampled continuous car
-PACEJKA_SHAPE = 1.3                   # C_s
+PACEJKA_SHAPE = NOMINAL.pacejka_shape  # C_s of the paper's car (a vehicle file may give another)
 GRAVITY = 9.81                        # m/s²
 MAX_SENSOR_DELAY = 8                  # samples a simulator can hold (the family uses 0-2; off-family tests more)
 _MAX_LAG_S = 1.0
@@ -275,6 +275,8 @@ class TyreConstants:
     pr: np.ndarray
     qf: np.ndarray         # lf μ Fz,f / Jz: ṙ per unit normalised front force
     qr: np.ndarray
+    shape: float = PACEJKA_SHAPE    # C_s
+    steer: float = 1.0              # road-wheel steer per measured steer (1 / steering ratio)
 
 
 def tyre_constants(plants: Plants, params: VehicleParams) -> TyreConstants:
@@ -283,12 +285,14 @@ def tyre_constants(plants: Plants, params: VehicleParams) -> TyreConstants:
     fzf = m * GRAVITY * params.lr_m / wheelbase
     fzr = m * GRAVITY * params.lf_m / wheelbase
     v = plants.speed
-    return TyreConstants(bf=params.cf_n_per_rad / (PACEJKA_SHAPE * fzf),
-                         br=params.cr_n_per_rad / (PACEJKA_SHAPE * fzr),
+    shape = params.pacejka_shape
+    return TyreConstants(bf=params.cf_n_per_rad / (shape * fzf),
+                         br=params.cr_n_per_rad / (shape * fzr),
                          lf_v=params.lf_m / v, lr_v=params.lr_m / v,
                          pf=plants.mu * fzf / (m * v), pr=plants.mu * fzr / (m * v),
                          qf=params.lf_m * plants.mu * fzf / params.jz_kgm2,
-                         qr=params.lr_m * plants.mu * fzr / params.jz_kgm2)
+                         qr=params.lr_m * plants.mu * fzr / params.jz_kgm2,
+                         shape=shape, steer=1.0 / params.steering_ratio)
 
 
 def pacejka_forces(alpha_f, alpha_r, plants: Plants, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
@@ -298,8 +302,8 @@ def pacejka_forces(alpha_f, alpha_r, plants: Plants, params: VehicleParams = NOM
     fzf = m * GRAVITY * params.lr_m / wheelbase
     fzr = m * GRAVITY * params.lf_m / wheelbase
     c = tyre_constants(plants, params)
-    return (plants.mu * fzf * np.sin(PACEJKA_SHAPE * np.arctan(c.bf * alpha_f)),
-            plants.mu * fzr * np.sin(PACEJKA_SHAPE * np.arctan(c.br * alpha_r)))
+    return (plants.mu * fzf * np.sin(c.shape * np.arctan(c.bf * alpha_f)),
+            plants.mu * fzr * np.sin(c.shape * np.arctan(c.br * alpha_r)))
 
 
 def pacejka_rates(plants: Plants, beta, r, delta, params: VehicleParams = NOMINAL) -> tuple[np.ndarray, np.ndarray]:
@@ -308,14 +312,15 @@ def pacejka_rates(plants: Plants, beta, r, delta, params: VehicleParams = NOMINA
 
 
 def slip_angles(c: TyreConstants, beta, r, delta):
-    """(α_f, α_r) [rad] of the front and rear axle at side slip β, yaw rate r and road-wheel steer δ."""
-    return delta - beta - c.lf_v * r, c.lr_v * r - beta
+    """(α_f, α_r) [rad] of the front and rear axle at side slip β, yaw rate r and steer δ (as measured: the
+    road wheel turns δ / steering ratio)."""
+    return c.steer * delta - beta - c.lf_v * r, c.lr_v * r - beta
 
 
 def _pacejka_rates(c: TyreConstants, beta, r, delta):
     alpha_f, alpha_r = slip_angles(c, beta, r, delta)
-    sf = np.sin(PACEJKA_SHAPE * np.arctan(c.bf * alpha_f))
-    sr = np.sin(PACEJKA_SHAPE * np.arctan(c.br * alpha_r))
+    sf = np.sin(c.shape * np.arctan(c.bf * alpha_f))
+    sr = np.sin(c.shape * np.arctan(c.br * alpha_r))
     return c.pf * sf + c.pr * sr - r, c.qf * sf - c.qr * sr
 
 

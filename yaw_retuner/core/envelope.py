@@ -28,7 +28,7 @@ from .analysis import loop_margins_tf
 from .car import ACTUATOR_LAG_RANGE, SENSOR_DELAYS, SPEED_RANGE, Plants, transfer_functions
 from .control_loop import KP_RANGE, TI_RANGE
 from .rule import tune_plants
-from .vehicle import MASS_DELTA_RANGE, MU_RANGE
+from .vehicle import MASS_DELTA_RANGE, MU_RANGE, NOMINAL, VehicleParams
 
 __all__ = ["ENVELOPE_FILE", "ENVELOPE_SPEEDS", "GainEnvelope", "compute_envelope", "limit_step", "PairCheck",
            "PAIR_MIN_MARGIN_DEG", "StepBudget"]
@@ -127,13 +127,15 @@ class GainEnvelope:
             raise ValueError(f"{path}: {e}") from None
 
 
-def compute_envelope(speeds=ENVELOPE_SPEEDS, points: int = 9) -> GainEnvelope:
-    """R over the family's grid (`points` values of μ, about half as many of ΔM) at each speed."""
+def compute_envelope(speeds=ENVELOPE_SPEEDS, points: int = 9, params: VehicleParams = NOMINAL) -> GainEnvelope:
+    """R over the family's grid (`points` values of μ, about half as many of ΔM) at each speed; of the paper's
+    twin and the car family on the paper's car, of the car family alone on another car (`params`)."""
     rows = []
+    models = ("paper", "car") if params == NOMINAL else ("car",)
     for v in speeds:
         kp, ti = [], []
-        for model in ("paper", "car"):
-            g = tune_plants(_grid(model, float(v), points))
+        for model in models:
+            g = tune_plants(_grid(model, float(v), points), params)
             ok = g.feasible & np.isfinite(g.kp) & np.isfinite(g.ti)
             kp.append(g.kp[ok])
             ti.append(g.ti[ok])

@@ -10,6 +10,7 @@ rms of E1 windows, and becomes σ where it is read.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -21,7 +22,7 @@ from .vehicle import NOMINAL, NOMINAL_MASS_DELTA, NOMINAL_MU, VehicleParams, dis
 __all__ = ["SENSOR_NOISE_STREAM", "sensor_noise_rng",
            "NOISE_RMS_REF", "DEFAULT_NOISE_STD", "PLANT_RANGES", "range_problem", "EVENT_NAMES",
            "TRUTH_NAMES", "PlantConfig", "PlantEvent", "PlantChanges", "parse_events", "snr_to_std", "std_to_snr",
-           "theta_problem", "truth_vector", "PlantHistory"]
+           "theta_problem", "truth_vector", "PlantHistory", "plant_vehicle"]
 
 NOISE_RMS_REF = 0.0345          # rad/s
 DEFAULT_NOISE_STD = 0.0011      # rad/s: median σ of E1 windows, a realistic yaw-rate sensor
@@ -59,6 +60,18 @@ def snr_to_std(snr_db: float) -> float:
 
 def std_to_snr(std: float) -> float:
     return math.inf if std <= 0 else -20.0 * math.log10(std / NOISE_RMS_REF)
+
+
+@functools.lru_cache(maxsize=16)
+def _vehicle(spec: str):
+    """The vehicle a plant names, read once per name (a file is read at start-up, not on every change)."""
+    from .vehicle_file import vehicle_of
+    return vehicle_of(spec)
+
+
+def plant_vehicle(config: "PlantConfig"):
+    """The `Vehicle` (core.vehicle_file) a plant configuration names."""
+    return _vehicle(config.vehicle)
 
 
 @dataclass(frozen=True)
@@ -117,6 +130,7 @@ class PlantConfig:
     tyre: str = "linear"
     noise_std: float = DEFAULT_NOISE_STD
     ts_s: float = NOMINAL.ts_s
+    vehicle: str = ""             # a vehicle file or a shipped car's name (core.vehicle_file); "": the paper's car
 
     CHANGEABLE = ("mu", "mass_delta", "speed", "actuator_lag", "sensor_delay", "tyre", "noise_std")
 
@@ -134,7 +148,16 @@ class PlantConfig:
             problem = range_problem(name, getattr(self, name))
             if problem:
                 return problem
+        if not isinstance(self.vehicle, str):
+            return f"vehicle must be a vehicle file or a shipped car's name, got {self.vehicle!r}"
+        try:
+            described = not _vehicle(self.vehicle).is_default
+        except ValueError as e:                          # VehicleFileError: the file's own message
+            return str(e)
         if self.model == "paper":
+            if described:
+                return ("the paper's twin is the paper's car: another vehicle needs the car model (plant:=car, "
+                        "--plant car)")
             if self.actuator_lag or self.sensor_delay or self.tyre != "linear":
                 return ("actuator_lag, sensor_delay and tyre describe the real car: use the car model "
                         "(plant:=car, --plant car)")
@@ -161,8 +184,8 @@ class PlantConfig:
         return dataclasses.replace(self, **values).checked()
 
     def params(self) -> VehicleParams:
-        """The vehicle's constants at this speed and sample time."""
-        return dataclasses.replace(NOMINAL, speed_mps=float(self.speed), ts_s=float(self.ts_s))
+        """The vehicle's constants (the paper's car, or the vehicle file's) at this speed and sample time."""
+        return dataclasses.replace(_vehicle(self.vehicle).params, speed_mps=float(self.speed), ts_s=float(self.ts_s))
 
     def plants(self) -> Plants:
         """This plant as a one-plant `Plants` for the simulator and the rule."""

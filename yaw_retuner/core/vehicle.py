@@ -29,7 +29,12 @@ NOMINAL_MASS_DELTA = 0.0
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Physical constants of the two-seat sports car of the paper (SI units)."""
+    """Physical constants of a car (SI units); the defaults are the two-seat sports car of the paper.
+
+    `cf_n_per_rad`, `cr_n_per_rad`: each axle's cornering stiffness at μ = 1 (both tyres). `pacejka_shape`: the
+    Pacejka tyres' C_s (their B follows from the stiffness, `car.tyre_constants`). `steering_ratio`: measured
+    steer per road-wheel steer (1: the steer is measured at the road wheel, as in the paper); the model's input is
+    the measured steer, so the rule's kp is in its units. Other cars: a vehicle file (`core.vehicle_file`)."""
 
     mass_kg: float = 1729.0
     lf_m: float = 1.49
@@ -39,13 +44,18 @@ class VehicleParams:
     cr_n_per_rad: float = 2.93e5
     speed_mps: float = 20.0
     ts_s: float = 0.02
+    pacejka_shape: float = 1.3
+    steering_ratio: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("mass_kg", "lf_m", "lr_m", "jz_kgm2", "cf_n_per_rad", "cr_n_per_rad", "speed_mps",
-                     "ts_s"):
+                     "ts_s", "pacejka_shape", "steering_ratio"):
             value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
+            if not (isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if not self.pacejka_shape < 2.0:
+            raise ValueError(f"pacejka_shape (C_s) must lie in (0, 2), got {self.pacejka_shape!r}: at 2 and above "
+                             "sin(C_s atan(B alpha)) turns negative at large slip")
 
     def with_speed(self, speed_mps: float) -> "VehicleParams":
         from dataclasses import replace
@@ -93,9 +103,10 @@ def continuous_matrices(mu, mass_delta, params: VehicleParams = NOMINAL, speed=N
     ac[..., 0, 1] = (p.lr_m * cr - p.lf_m * cf) / (m * v * v) - 1.0
     ac[..., 1, 0] = (p.lr_m * cr - p.lf_m * cf) / p.jz_kgm2
     ac[..., 1, 1] = -(p.lf_m ** 2 * cf + p.lr_m ** 2 * cr) / (p.jz_kgm2 * v)
+    steer = 1.0 / p.steering_ratio                 # road-wheel steer per measured steer
     bc = np.empty(mu.shape + (2,))
-    bc[..., 0] = cf / (m * v)
-    bc[..., 1] = cf * p.lf_m / p.jz_kgm2
+    bc[..., 0] = cf / (m * v) * steer
+    bc[..., 1] = cf * p.lf_m / p.jz_kgm2 * steer
     return ac, bc
 
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import lfilter
 
-from ..core.car import PACEJKA_SHAPE, Plants, charpoly3, sampled_matrices, slip_angles, tyre_constants
+from ..core.car import Plants, charpoly3, sampled_matrices, slip_angles, tyre_constants
 from ..core.vehicle import NOMINAL, VehicleParams, continuous_matrices
 
 __all__ = ["PACEJKA_PASSES", "pacejka_residual", "hold_inputs"]
@@ -70,7 +70,7 @@ def _tyre_gaps(c, beta, r, delta) -> np.ndarray:
     out = []
     for alpha, b in zip(slip_angles(c, beta, r, delta), (c.bf[0], c.br[0])):
         x = b * alpha
-        out.append(np.sin(PACEJKA_SHAPE * np.arctan(x)) - PACEJKA_SHAPE * x)
+        out.append(np.sin(c.shape * np.arctan(x)) - c.shape * x)
     return np.stack(out)
 
 

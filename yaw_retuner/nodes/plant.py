@@ -51,6 +51,8 @@ class Plant(Node):
         model = string_param(self, "plant", d.model, "car: the sampled continuous car with actuator, "
                              "latency and tyres; paper: the paper's Euler twin", MODELS, read_only=True)
         ts_s = float_param(self, "ts_s", d.ts_s, 1e-4, 0.1, "sample time [s]", read_only=True)
+        vehicle = string_param(self, "vehicle", d.vehicle, "car: a vehicle file or a shipped car's name ('': the "
+                               "paper's car)", read_only=True)
         R = PLANT_RANGES
         float_param(self, "mu", d.mu, *R["mu"], "tyre-road friction coefficient")
         float_param(self, "mass_delta", d.mass_delta, *R["mass_delta"], "extra mass [kg]")
@@ -78,8 +80,8 @@ class Plant(Node):
         self.declare_parameter("events", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
             description="plant changes 'TIME_S NAME VALUE' (NAME: " + ", ".join(EVENT_NAMES) + ")"))
         try:
-            self.config = PlantConfig(model=model, ts_s=ts_s, **{n: self.get_parameter(n).value
-                                                                 for n in PlantConfig.CHANGEABLE}).checked()
+            changeable = {n: self.get_parameter(n).value for n in PlantConfig.CHANGEABLE}
+            self.config = PlantConfig(model=model, ts_s=ts_s, vehicle=vehicle, **changeable).checked()
             self.changes = PlantChanges(parse_events(param_or(self, "events", [])))
         except ValueError as e:
             raise StartupError(str(e)) from e

@@ -12,22 +12,30 @@ with its intervals, and the kind and reason to refuse, if any). Chosen once from
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..core.analysis import twin_loop_margin
 from ..core.car import GRAVITY, SENSOR_DELAYS
+from ..core.envelope import compute_envelope
 from ..core.experiments import spec_from_dict
 from ..core.rule import DEFAULT_SPEC, tune
 from ..core.window import check_estimate
 from ..identification.consistency import check_consistency, twin_inverse
-from ..identification.graybox import car_refine
+from ..core.vehicle_file import Vehicle
+from ..identification.graybox import CAR_BOUNDS, car_refine, car_residuals
 from ..identification.information import rule_with_gradient
 from .settings import TunerSettings
 
 __all__ = ["Judged", "Actuator", "family_for", "BareFamily", "TwinFamily", "CarFamily", "rule_targets",
            "family_calibrations", "interval_reason", "actuator_setting"]
+
+
+# A described car: the friction values the refinement's start is chosen among (with the network's own), and the
+# grid of the rule's bounds for its refined gains.
+START_MUS = np.linspace(0.3, 1.1, 9)
+DESCRIBED_GRID_POINTS = 7
 
 
 @dataclass(frozen=True)
@@ -89,14 +97,19 @@ def rule_targets(predictor) -> tuple[float, float]:
             float((rule or {}).get("crossover_hz", DEFAULT_SPEC.crossover_hz)))
 
 
-def family_for(predictor, intervals=None):
-    """The family of a model (its experiment), with the interval calibrations it may use."""
+def family_for(predictor, intervals=None, vehicle: Vehicle | None = None):
+    """The family of a model (its experiment), with the interval calibrations it may use; `vehicle` the car it
+    tunes (None: the model's own). Only the real-car family's refinement takes another car: ValueError for a
+    model of the paper's twin or of one plant told to tune another car."""
     experiment = getattr(predictor, "experiment", None)
     cals = family_calibrations(intervals)
+    if experiment == "e3" and getattr(predictor, "takes_speed", False):
+        return CarFamily(predictor, cals, vehicle)
+    if vehicle is not None and not vehicle.is_default:
+        raise ValueError(f"vehicle {vehicle.name}: only a model of the real-car family (E3) tunes another car than "
+                         f"the paper's; this model is of experiment {experiment or 'unknown'}")
     if experiment == "e2":
         return TwinFamily(predictor, cals)
-    if experiment == "e3" and getattr(predictor, "takes_speed", False):
-        return CarFamily(predictor, cals)
     return BareFamily(predictor, cals)
 
 
@@ -185,9 +198,41 @@ class TwinFamily(BareFamily):
 
 
 class CarFamily(BareFamily):
-    def __init__(self, predictor, calibrations: dict) -> None:
+    def __init__(self, predictor, calibrations: dict, vehicle: Vehicle | None = None) -> None:
         super().__init__(predictor, calibrations)
         self.spec = spec_from_dict(predictor.spec)
+        self.model_vehicle = self.spec.vehicle            # the car the network was trained on
+        self.described = False
+        self.label_bounds = predictor.label_bounds
+        if vehicle is not None:
+            self.use_vehicle(vehicle)
+
+    def use_vehicle(self, vehicle: Vehicle) -> None:
+        """Refine and tune on `vehicle` (the network still gives the start). Another car than the model's gets
+        its own bounds for the refined gains: R over its family at its speeds (`compute_envelope`, 0.3 s)."""
+        own = self.model_vehicle
+        params = replace(vehicle.params, speed_mps=own.speed_mps, ts_s=own.ts_s)
+        self.spec = replace(self.spec, vehicle=params)
+        self.described = params != own
+        self.label_bounds = self.predictor.label_bounds
+        if self.described:
+            lo, hi = vehicle.speed_range
+            env = compute_envelope(np.linspace(lo, hi, 6), DESCRIBED_GRID_POINTS, params)
+            self.label_bounds = {"kp": [float(env.kp_lo.min()), float(env.kp_hi.max())],
+                                 "ti": [float(env.ti_lo.min()), float(env.ti_hi.max())]}
+
+    def start(self, u, y, speed: float, delay: int, plant: dict, lag: float) -> tuple[float, float, float]:
+        """Where the refinement starts: the network's (μ, ΔM, τ); on a described car (not the network's own) the
+        best-fitting of START_MUS and the network's μ at its ΔM and τ: the network's μ is the μ of its own car,
+        which another car's window may put far from the window's own (measured: docs/vehicles.md)."""
+        lo, hi = CAR_BOUNDS
+        dm = float(np.clip(plant["mass_delta"], lo[1], hi[1]))
+        if not self.described:
+            return plant["mu"], plant["mass_delta"], lag
+        mus = np.append(START_MUS, np.clip(plant["mu"], lo[0], hi[0]))
+        pts = np.column_stack([mus, np.full(len(mus), dm), np.full(len(mus), lag)])
+        cost = np.sum(car_residuals(u, y, speed, delay, pts, self.spec.vehicle) ** 2, axis=1)
+        return float(mus[int(np.argmin(cost))]), dm, lag
 
     def judge(self, u, y, speed, kp, ti, plant, settings: TunerSettings, actuator: Actuator) -> Judged:
         if settings.car_refine_steps > 0 and plant and "actuator_lag" in plant:
@@ -210,7 +255,8 @@ class CarFamily(BareFamily):
         lag, start, prior = actuator.lag, plant["actuator_lag"], None
         if lag is not None and actuator.lag_std:           # a learned lag: fitted with it as the prior
             lag, start, prior = None, lag, (lag, actuator.lag_std, sigma)
-        f = car_refine(u, y, speed, delay, (plant["mu"], plant["mass_delta"], start), lag=lag,
+        theta0 = self.start(u, y, speed, delay, plant, start if lag is None else lag)
+        f = car_refine(u, y, speed, delay, theta0, lag=lag,
                        iterations=settings.car_refine_steps, params=spec.vehicle, lag_prior=prior,
                        tyres=settings.tyres_to_fit(actuator.tyres))
         g_kp, g_ti, feasible, grad = rule_with_gradient(f.mu, f.mass_delta, speed, f.actuator_lag, delay,
@@ -236,7 +282,7 @@ class CarFamily(BareFamily):
             return Judged(kp, ti, plant, "bounds", f"the rule has no gains for the refined car (mu {f.mu:.3g}, lag "
                           f"{f.actuator_lag:.3g} s)")
         kp, ti = float(g_kp[0]), float(g_ti[0])
-        reason = check_estimate(kp, ti, self.predictor.label_bounds, settings.bound_tolerance)
+        reason = check_estimate(kp, ti, self.label_bounds, settings.bound_tolerance)
         if reason is not None:
             return Judged(kp, ti, plant, "bounds", reason)
         cal = self.calibrations.get(actuator.mode)

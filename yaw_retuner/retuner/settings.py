@@ -110,6 +110,9 @@ class TunerSettings:
     learned_delay_probability: float = setting(0.99, "and the most probable latency has at least this "
                                                "probability", 0.5, 1.0)
     learn_min_windows: int = setting(3, "and at least this many windows were pooled", 1, 1000, "windows")
+    vehicle: str = setting("", "the car tuned: a vehicle file or a shipped car's name; the refinement and the rule "
+                           "take its physics, the network gives the start ('': the model's own car; models of the "
+                           "real-car family only)", read_only=True)
     trust_told: bool = setting(False, "keep told actuator values the windows contradict (false: warn once and use "
                                "what the windows say)")
     # The window checks (core.window.WindowChecks), in the node's units.

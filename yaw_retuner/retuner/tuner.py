@@ -19,11 +19,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..core.vehicle_file import vehicle_of
 from ..core.window import check_estimate, check_speed, check_window, relative_change, should_apply
 from .actuator import ActuatorLearner
 from .families import Actuator, CarFamily, actuator_setting, family_for, rule_targets
 from .probation import ForeignChanges, Probation
-from .settings import TunerSettings
+from .settings import SETTINGS_TABLE, TunerSettings
 from .stream import SampleStream
 
 __all__ = ["WindowResult", "WindowTuner", "Verdict", "oscillation_share", "judge_windows", "PLANT_KEYS",
@@ -115,7 +116,9 @@ class WindowTuner:
         self.predictor = predictor
         self.settings = settings or TunerSettings()
         self.checks = self.settings.checks(predictor.window, predictor.ts_s)
-        self.family = family_for(predictor, intervals)        # intervals: a calibration, several, or None
+        self.vehicle = vehicle_of(self.settings.vehicle)      # VehicleFileError (a ValueError) if unusable
+        self.family = family_for(predictor, intervals,        # intervals: a calibration, several, or None
+                                 None if self.settings.vehicle == "" else self.vehicle)
         self.rule_margin_deg, self.rule_crossover_hz = rule_targets(predictor)
         self.stream, self.probation = SampleStream(predictor.window), Probation()
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
@@ -127,6 +130,10 @@ class WindowTuner:
 
     def update(self, **changed) -> None:
         """New values of some settings (validated as a whole: ValueError leaves the old ones)."""
+        fixed = [k for k, v in changed.items() if k in SETTINGS_TABLE and SETTINGS_TABLE[k][2].read_only
+                 and v != getattr(self.settings, k)]
+        if fixed:
+            raise ValueError(f"{', '.join(fixed)}: fixed at start-up")
         settings = replace(self.settings, **changed)
         self.settings, self.checks = settings, settings.checks(self.predictor.window, self.predictor.ts_s)
 
