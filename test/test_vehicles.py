@@ -219,3 +219,22 @@ def test_other_cars_mean_other_gains():
     assert gains["paper_sports_car"] == pytest.approx(0.35341, abs=5e-6)        # design §13's table
     assert len({round(v, 4) for v in gains.values()}) == len(gains)
     assert isinstance(VehicleParams().steering_ratio, float)
+
+
+def test_another_cars_envelope_and_pair_check_take_its_gains():
+    """The controller's guards on a described car (its `vehicle` parameter): R of that car passes them, where the
+    paper car's envelope may refuse it."""
+    from yaw_retuner.core.envelope import GainEnvelope, PairCheck, compute_envelope
+    from yaw_retuner.resources import shipped_model
+    params = vehicle_of("cadillac_srx").params
+    plants = Plants.make([0.3, 0.6, 1.1], [300.0, 0.0, 100.0], [33.0, 20.0, 11.0], [0.03, 0.0, 0.01], [2, 0, 1])
+    g = tune_plants(plants, params)
+    own = compute_envelope(params=params, points=5)
+    paper = GainEnvelope.load(shipped_model("gain_envelope.json"))
+    check = PairCheck(params=params)
+    refused_by_paper = 0
+    for i in range(len(plants)):
+        assert own.problem(g.kp[i], g.ti[i], plants.speed[i], 0.25) is None, i
+        assert check.problem(g.kp[i], g.ti[i], plants.speed[i]) is None, i
+        refused_by_paper += paper.problem(g.kp[i], g.ti[i], plants.speed[i], 0.25) is not None
+    assert refused_by_paper >= 1            # why the controller needs the car too

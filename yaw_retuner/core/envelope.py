@@ -171,8 +171,9 @@ class PairCheck:
     are kept per speed (to 0.1 m/s)."""
 
     def __init__(self, min_margin_deg: float = PAIR_MIN_MARGIN_DEG, points: int = 5,
-                 grid_points: int = 400) -> None:
+                 grid_points: int = 400, params: VehicleParams = NOMINAL) -> None:
         self.min_margin_deg, self.points, self.grid_points = float(min_margin_deg), int(points), int(grid_points)
+        self.params = params                  # another car than the paper's: its car family's grid alone
         self._tf: dict[float, object] = {}
 
     def _plants(self, speed: float):
@@ -180,8 +181,9 @@ class PairCheck:
         if key not in self._tf:
             if len(self._tf) > 64:
                 self._tf.clear()
-            self._tf[key] = (transfer_functions(_grid("car", key, self.points, lags=3)),
-                             transfer_functions(_grid("paper", key, self.points)))
+            car = transfer_functions(_grid("car", key, self.points, lags=3), self.params)
+            self._tf[key] = (car, transfer_functions(_grid("paper", key, self.points))) \
+                if self.params == NOMINAL else (car,)
         return self._tf[key]
 
     def best_margin(self, kp: float, ti: float, speed: float) -> float:

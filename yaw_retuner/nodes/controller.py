@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from geometry_msgs.msg import TwistStamped
@@ -27,17 +28,22 @@ from sensor_msgs.msg import Imu, JointState
 
 from ..core.control_loop import (KP_RANGE, MAX_REQUESTS, MAX_SCHEDULED, TI_RANGE, Dither, GainSchedule,
                                  LockstepPairs, Swap, apply_time_problem, gains_problem)
-from ..core.envelope import ENVELOPE_FILE, PAIR_MIN_MARGIN_DEG, GainEnvelope, PairCheck, StepBudget
+from ..core.envelope import ENVELOPE_FILE, PAIR_MIN_MARGIN_DEG, GainEnvelope, PairCheck, StepBudget, \
+    compute_envelope
 from ..core.loop_state import GainStore, Timeline, default_state_dir, stamp_problem
 from ..core.pi import DEFAULT_STEER_LIMIT_RAD, PIController
 from ..core.plant_config import PlantConfig
 from ..core.scenario import NODE_DEFAULTS
 from ..core.signals import PRBS_PERIOD
+from ..core.vehicle import NOMINAL
+from ..core.vehicle_file import vehicle_of
 from ..resources import shipped_model
 from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, \
     int_param, named_vector, ns_to_time, read_named, reject, string_param
 from .fastcdr import imu_yaw_rate, twist_yaw_rate
 from .runner import StartupError, run_node
+
+DESCRIBED_ENVELOPE_POINTS = 5      # another car's envelope: R over 5 μ × 3 ΔM × 4 τ × 3 d per speed
 
 __all__ = ["Controller", "KP_RANGE", "TI_RANGE", "MAX_SCHEDULED", "MAX_REQUESTS", "gains_problem", "main"]
 
@@ -126,9 +132,22 @@ class Controller(Node):
         margin = float_param(self, "pair_min_margin_deg", PAIR_MIN_MARGIN_DEG, 0.0, 89.0, "tuner gains are taken "
                              "only if, at the measured speed, some plant of the family has a stable loop with at "
                              "least this phase margin under them (0: off)", read_only=True)
-        self.pair_check = PairCheck(margin) if margin > 0 else None
+        vehicle = string_param(self, "vehicle", "", "the car the gains are for: a vehicle file or a shipped car's "
+                               "name; the envelope ('' gain_envelope) and the pair check are R over its family "
+                               "('': the paper's car)", read_only=True)
         try:
-            self.envelope = None if envelope == "none" else GainEnvelope.load(envelope or shipped_model(ENVELOPE_FILE))
+            car = vehicle_of(vehicle)
+        except ValueError as e:
+            raise StartupError(f"vehicle: {e}") from e
+        params = replace(car.params, speed_mps=NOMINAL.speed_mps, ts_s=NOMINAL.ts_s)
+        self.pair_check = PairCheck(margin, params=params) if margin > 0 else None
+        try:
+            if envelope == "none":
+                self.envelope = None
+            elif envelope or car.is_default:
+                self.envelope = GainEnvelope.load(envelope or shipped_model(ENVELOPE_FILE))
+            else:                               # another car: its own envelope, computed once (about 2 s)
+                self.envelope = compute_envelope(params=params, points=DESCRIBED_ENVELOPE_POINTS)
         except (ValueError, FileNotFoundError) as e:
             raise StartupError(f"gain_envelope: {e}") from e
 
