@@ -1,6 +1,7 @@
 """Benchmark: the tuner learns an unmeasured car's actuator. Not a test: a measurement.
 
-    .venv/bin/python benchmarks/actuator_learning.py [--cars 40] [--windows 24] [--seed 7] [--json FILE]
+    .venv/bin/python benchmarks/actuator_learning.py [--cars 40] [--windows 24] [--seed 7] [--vehicle CAR]
+                                                     [--json FILE]
 
 Each car: a lag τ drawn from {0, 10, 20, 30} ms and a latency d from {0, 1, 2}, linear or Pacejka tyres (every
 other car), its windows fresh closed-loop E3 windows of that car on mixed roads, loads and speeds. Each car's
@@ -29,6 +30,7 @@ import numpy as np
 from yaw_retuner.core.car import Plants
 from yaw_retuner.core.e3 import E3Spec, generate_e3
 from yaw_retuner.core.scoring import score_gains
+from yaw_retuner.core.vehicle import NOMINAL
 from yaw_retuner.identification.intervals import calibrations_for
 from yaw_retuner.learning.predictor import Predictor
 from yaw_retuner.resources import shipped_model
@@ -49,15 +51,15 @@ def _run(tuner: WindowTuner, w: dict) -> list:
     return out
 
 
-def _score(results: list, w: dict, first: int) -> dict:
-    """Figures of the windows from `first` on."""
+def _score(results: list, w: dict, first: int, params=NOMINAL) -> dict:
+    """Figures of the windows from `first` on (scored on the car `params`)."""
     sel = np.arange(len(results)) >= first
     ok = np.array([r.reason is None for r in results]) & sel
     kp = np.array([r.kp for r in results])
     ti = np.array([r.ti for r in results])
     plants = Plants.make(w["mu"], w["mass_delta"], w["speed"], w["actuator_lag"], w["sensor_delay"],
                          np.where(w["pacejka"], "pacejka", "linear"))
-    s = score_gains(np.where(ok, kp, 1.0), np.where(ok, ti, 1.0), plants)
+    s = score_gains(np.where(ok, kp, 1.0), np.where(ok, ti, 1.0), plants, params)
     cover = {}
     for name, truth in (("kp", w["kp"]), ("ti", w["ti"]), ("mu", w["mu"])):
         lo = np.array([(r.plant or {}).get(f"{name}_low", np.nan) for r in results])
@@ -94,8 +96,11 @@ def main() -> int:
     ap.add_argument("--cars", type=int, default=40)
     ap.add_argument("--windows", type=int, default=24)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--vehicle", default="", help="the cars' vehicle file or shipped name (default the paper's car)")
     ap.add_argument("--json", help="also write the result to this file")
     a = ap.parse_args()
+    from yaw_retuner.core.vehicle_file import vehicle_of
+    veh = vehicle_of(a.vehicle)
     import torch
     torch.set_num_threads(1)
     model = str(shipped_model("e3_wavenet.pt"))
@@ -109,10 +114,11 @@ def main() -> int:
         tyre = "pacejka" if car % 2 else "linear"
         lag, delay = float(rng.choice(LAGS)), int(rng.choice(DELAYS))
         w = generate_e3(a.windows, seed=a.seed * 1000 + car, spec=E3Spec(
-            actuator_lag_range=(lag, lag), sensor_delays=(delay,), pacejka_fraction=float(tyre == "pacejka")))
+            actuator_lag_range=(lag, lag), sensor_delays=(delay,), pacejka_fraction=float(tyre == "pacejka"),
+            vehicle=veh.params, speed_range=veh.speed_range))
         g = per[tyre]
         g["cars"] += 1
-        tuner = WindowTuner(p, TunerSettings(apply_mode="log_only"), cals)
+        tuner = WindowTuner(p, TunerSettings(vehicle=a.vehicle, apply_mode="log_only"), cals)
         res = _run(tuner, w)
         learned = tuner.learner.learned
         # known after this many windows: the later ones are judged with the learned actuator
@@ -127,24 +133,26 @@ def main() -> int:
         g["tyres_named_after"].append(named_at)
         g["tyres_right"] += int(named == tyre)
         if known_at is not None:
-            g["learned"].append(_score(res, w, known_at))
-        told = WindowTuner(p, TunerSettings(apply_mode="log_only", actuator_lag=lag, sensor_delay=delay), cals)
-        g["told"].append(_score(_run(told, w), w, 0))
+            g["learned"].append(_score(res, w, known_at, veh.params))
+        told = WindowTuner(p, TunerSettings(vehicle=a.vehicle, apply_mode="log_only", actuator_lag=lag,
+                                            sensor_delay=delay), cals)
+        g["told"].append(_score(_run(told, w), w, 0, veh.params))
         if (lag, delay) in ((0.0, 0), (0.02, 1)):
             wrong = (0.02, 1) if (lag, delay) == (0.0, 0) else (0.0, 0)
-            mt = WindowTuner(p, TunerSettings(apply_mode="log_only", actuator_lag=wrong[0], sensor_delay=wrong[1]),
-                             cals)
+            mt = WindowTuner(p, TunerSettings(vehicle=a.vehicle, apply_mode="log_only", actuator_lag=wrong[0],
+                                              sensor_delay=wrong[1]), cals)
             said = []
             mt.learner.warn = said.append
             rs = _run(mt, w)
             warn_at = next((i + 1 for i, r in enumerate(rs) if (r.plant or {}).get("actuator_state") == 1.0), None)
             g["mistold"].append({"lag": lag, "delay": delay, "warned": any("disagrees" in s for s in said),
                                  "warn_window": warn_at,
-                                 **({} if warn_at is None else _merge([_score(rs, w, warn_at)]))})
+                                 **({} if warn_at is None else _merge([_score(rs, w, warn_at, veh.params)]))})
         print(f"car {car:2d} {tyre:7s} lag {1e3 * lag:4.0f} ms d {delay}: known after {known_at} windows, "
               f"learned {'%.1f' % (1e3 * learned.lag) if learned else '-'} ms / {learned.delay if learned else '-'}"
               f" {'ok' if ok8 else 'MISSED'}; tyres {named or '-'} after {named_at} windows", flush=True)
-    out = {"cars": a.cars, "windows_per_car": a.windows, "seed": a.seed, "seconds": time.perf_counter() - t0}
+    out = {"cars": a.cars, "windows_per_car": a.windows, "seed": a.seed, "vehicle": veh.name,
+           "seconds": time.perf_counter() - t0}
     for tyre, g in per.items():
         out[tyre] = {"cars": g["cars"], "found_within_8_share": g["found8"] / max(g["cars"], 1),
                      "known_after_windows": g["known_after"], "learned": _merge(g["learned"]),

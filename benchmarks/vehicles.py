@@ -1,6 +1,7 @@
 """Benchmark: the tuner on cars other than the one its network was trained on. Not a test: a measurement.
 
-    .venv/bin/python benchmarks/vehicles.py [--windows 200] [--seed 4242] [--sweep] [--json FILE]
+    .venv/bin/python benchmarks/vehicles.py [--windows 200] [--seed 4242] [--sweep] [--model M] [--cars NAME…]
+                                           [--json FILE]
 
 For each shipped vehicle file (config/vehicles): fresh closed-loop E3 windows of that car from the project's own
 simulator (mixed μ, ΔM, speeds, actuators, linear and Pacejka tyres; the driver adapts to the car), judged one by
@@ -33,7 +34,8 @@ from yaw_retuner.core.vehicle_file import Vehicle, load_vehicle, shipped_vehicle
 from yaw_retuner.identification.intervals import calibrations_for
 from yaw_retuner.learning.predictor import Predictor
 from yaw_retuner.resources import shipped_model
-from yaw_retuner.retuner import TunerSettings, WindowTuner, families
+from yaw_retuner.identification import graybox
+from yaw_retuner.retuner import TunerSettings, WindowTuner
 
 TS_NS = 20_000_000
 
@@ -99,23 +101,28 @@ def main() -> int:
     ap.add_argument("--windows", type=int, default=200)
     ap.add_argument("--seed", type=int, default=4242)
     ap.add_argument("--sweep", action="store_true", help="also the cars between the paper's and far from it")
+    ap.add_argument("--model", default="", help="the model (default the shipped E3 WaveNet); its own calibrations")
+    ap.add_argument("--cars", nargs="+", metavar="NAME", help="only these shipped cars (default all)")
     ap.add_argument("--json", help="also write the result to this file")
     a = ap.parse_args()
     import torch
     torch.set_num_threads(1)
-    model = str(shipped_model("e3_wavenet.pt"))
+    model = a.model or str(shipped_model("e3_wavenet.pt"))
     p = Predictor(model, experiment="e3", threads=1)
     cals, _ = calibrations_for(model, "", ("known", "estimated"))
-    out = {"windows": a.windows, "seed": a.seed, "date": time.strftime("%Y-%m-%d"), "cars": {}, "sweep": {}}
+    out = {"windows": a.windows, "seed": a.seed, "date": time.strftime("%Y-%m-%d"), "model": model, "cars": {},
+           "sweep": {}}
     t0 = time.perf_counter()
     tmp = tempfile.mkdtemp(prefix="vehicles-")
-    scan = families.START_MUS
+    scan = graybox.START_MUS
     for name, path in shipped_vehicles().items():
+        if a.cars and name not in a.cars:
+            continue
         vehicle = load_vehicle(path)
         r = judge_car(p, cals, vehicle, a.windows, a.seed, tmp)
-        families.START_MUS = np.empty(0)               # the network's μ alone: what the start scan adds
+        graybox.START_MUS = np.empty(0)                # the network's μ alone: what the start scan adds
         r["without_start_scan"] = judge_car(p, cals, vehicle, a.windows, a.seed, tmp)
-        families.START_MUS = scan
+        graybox.START_MUS = scan
         out["cars"][name] = {"vehicle": vehicle.summary(), **r}
         print(line(name, r), flush=True)
         print(line("  without start scan", r["without_start_scan"]), flush=True)

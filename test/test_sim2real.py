@@ -77,3 +77,17 @@ def test_refinement_reaches_a_car_at_the_corner_of_the_family(seed):
     best = car_graybox_fit(u, y, 20.0, delays=(0,))                        # the bounded optimum (scipy's trf)
     assert f.rms_residual <= 1.001 * best.rms_residual
     assert f.mu == pytest.approx(best.mu, abs=2e-3)
+
+
+def test_a_shipped_cars_group():
+    """A group per shipped car: its windows are that car's, the gray-box and the tuner (told the car) are scored
+    against R of that car, and the network of the paper's car alone is not."""
+    from yaw_retuner.resources import shipped_model
+    groups = tuple(g for g in GROUPS if g.name == "car bmw_320i")
+    assert len(groups) == 1 and groups[0].spec.vehicle.mass_kg == 1093.0
+    e3 = str(shipped_model("e3_wavenet.pt"))
+    res = run_sim2real(6, 3, {"WN-E3": e3}, ("GB-ext",), groups=groups, tuners={"tuner": (e3, True)})
+    m = res["groups"]["car bmw_320i"]["methods"]
+    assert m["GB-ext"]["kp_rms_pct"] < 1.5 and m["GB-ext"]["within_3deg_share"] == 1.0
+    assert m["tuner"]["windows"] >= 5 and m["tuner"]["kp_rms_pct"] < 1.5 and m["tuner"]["within_3deg_share"] == 1.0
+    assert m["WN-E3"]["kp_rms_pct"] > 3 * m["tuner"]["kp_rms_pct"]

@@ -1,4 +1,5 @@
 """Vehicle descriptions: the files, their checks, the physics that takes them, and the tuner on another car."""
+import json
 import math
 import subprocess
 import sys
@@ -238,3 +239,98 @@ def test_another_cars_envelope_and_pair_check_take_its_gains():
         assert check.problem(g.kp[i], g.ti[i], plants.speed[i]) is None, i
         refused_by_paper += paper.problem(g.kp[i], g.ti[i], plants.speed[i], 0.25) is not None
     assert refused_by_paper >= 1            # why the controller needs the car too
+
+
+def _car_windows(vehicle, m, seed, lag, delay):
+    spec = E3Spec(vehicle=vehicle.params, actuator_lag_range=(lag, lag), sensor_delays=(delay,), pacejka_fraction=0.0)
+    return generate_e3(m, seed=seed, spec=spec)
+
+
+@pytest.mark.slow
+def test_identify_learns_another_cars_actuator(tmp_path, capfd):
+    """`identify --vehicle`: the actuator of a described car's windows, pooled on that car's physics."""
+    from yaw_retuner.cli import main as cli
+    from yaw_retuner.core.datasets import save_npz
+    w = _car_windows(vehicle_of("cadillac_srx"), 8, 17, 0.02, 1)
+    save_npz(tmp_path / "w.npz", {k: w[k] for k in ("u", "y", "speed")}, {"seed": 17})
+    assert cli(["identify", str(tmp_path / "w.npz"), "--vehicle", "cadillac_srx"]) == 0
+    out = json.loads(capfd.readouterr().out)
+    assert out["vehicle"] == "cadillac_srx" and out["sensor_delay"] == 1 and out["known"]
+    assert abs(out["actuator_lag_s"] - 0.02) < 0.002 and out["ros_args"].endswith("-p vehicle:=cadillac_srx")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({**GOOD, "lf_m": 0.0, "lr_m": 0.0}))
+    assert cli(["identify", str(tmp_path / "w.npz"), "--vehicle", str(bad)]) == 2
+    assert "lf_m: must be > 0 m" in capfd.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_demo_on_another_car_is_scored_against_that_car(tmp_path):
+    """`demo --vehicle`: the plant, the controller and the tuner take the car; every window is scored against R
+    of that car, and the tuner's gains after the friction drop are within 2 % of it."""
+    p = subprocess.run(CLI + ["demo", "--vehicle", "bmw_5_series", "--actuator", "known", "--duration", "40",
+                              "--no-record", "--event", "15 mu 0.5", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["config"]["vehicle"] == "bmw_5_series"
+    c = s["config"]
+    params = vehicle_of("bmw_5_series").params
+    wet = tune_plants(Plants.make(0.5, 0.0, 20.0, c["actuator_lag"], c["sensor_delay"], c["tyre"]), params)
+    last = s["windows"][-1]
+    assert last["kp_rule"] == pytest.approx(float(wet.kp[0]), rel=1e-9)
+    assert abs(last["kp_error_pct"]) < 2 and abs(last["ti_error_pct"]) < 2
+    assert s["controller_rejected_gains"] == 0
+
+
+@pytest.mark.slow
+def test_adapt_goes_from_a_vehicle_file_to_a_working_tuner(tmp_path):
+    """`yaw-retuner adapt` on a car the test describes (between the shipped ones): data, fine-tuning, both
+    calibrations; the model it writes is of that car, and its tuner (no vehicle setting: the model's own car)
+    refines on windows of that car to R of it. Small sizes here; docs/vehicles.md times the defaults."""
+    import torch
+    from yaw_retuner.identification.intervals import calibrations_for
+    from yaw_retuner.learning.predictor import Predictor
+    from yaw_retuner.retuner import TunerSettings, WindowTuner
+    car = tmp_path / "my_car.yaml"
+    car.write_text(yaml.safe_dump(GOOD))
+    out = tmp_path / "adapted"
+    p = subprocess.run(CLI + ["adapt", "--vehicle", str(car), "--out", str(out), "--scenarios", "300", "--epochs", "1",
+                              "--calibration-windows", "150"], capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr
+    summary = json.loads((out / "adapt.json").read_text())
+    model = out / "e3_wavenet_test_car.pt"
+    assert summary["model"] == str(model) and model.is_file()
+    assert (out / "e3_wavenet_test_car.intervals.json").is_file()
+    assert (out / "e3_wavenet_test_car.estimated.intervals.json").is_file()
+    assert load_vehicle(out / "vehicle.yaml").params == parse_vehicle(GOOD).params
+    assert set(summary["seconds"]) == {"training windows", "calibration windows", "fine-tuning",
+                                       "calibration (known)", "calibration (estimated)"}
+    torch.set_num_threads(1)
+    pred = Predictor(str(model), experiment="e3", threads=1)
+    assert pred.spec["vehicle"]["mass_kg"] == GOOD["mass_kg"]
+    cals, _ = calibrations_for(str(model), "", ("known", "estimated"))
+    tuner = WindowTuner(pred, TunerSettings(apply_mode="log_only", learn_actuator=False, probation=False), cals)
+    assert not tuner.family.described and tuner.family.spec.vehicle.mass_kg == GOOD["mass_kg"]
+    w = _car_windows(parse_vehicle(GOOD), 10, 77, 0.01, 0)
+    n, ok, err = w["u"].shape[1], 0, []
+    tuner.update(actuator_lag=0.01, sensor_delay=0)
+    for i in range(10):
+        stamps = (np.arange(n, dtype=np.int64) + i * (n + 50)) * 20_000_000
+        for s in stamps:
+            tuner.stream.speeds.add(int(s), float(w["speed"][i]))
+        r = tuner.evaluate(stamps, w["u"][i], w["y"][i])
+        if r.reason is None:
+            ok += 1
+            err.append(r.kp / w["kp"][i] - 1)
+    assert ok >= 8 and np.max(np.abs(err)) < 0.03
+    # a second run resumes: the data are kept, the training continues from its checkpoint
+    p = subprocess.run(CLI + ["adapt", "--vehicle", str(car), "--out", str(out), "--scenarios", "300", "--epochs", "1",
+                              "--calibration-windows", "150"], capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr
+    assert "training windows" not in json.loads((out / "adapt.json").read_text())["seconds"]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({**GOOD, "mass_kg": 1.45}))
+    p = subprocess.run(CLI + ["adapt", "--vehicle", str(bad), "--out", str(tmp_path / "x")], capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "in t is 1000 times" in p.stderr
+    assert not (tmp_path / "x").exists()

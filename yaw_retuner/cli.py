@@ -12,11 +12,11 @@ import sys
 
 from . import __version__
 from .cli_common import PROG, CliError
-from .commands import (calibrate, dataset, demo, envelope, evaluate, identify, inspect, play, predict, replay, rule,
-                       train)
+from .commands import (adapt, calibrate, dataset, demo, envelope, evaluate, identify, inspect, play, predict, replay,
+                       rule, train)
 
 # In the order `--help` lists them.
-COMMANDS = (rule, envelope, dataset, train, predict, calibrate, evaluate, demo, replay, play, identify, inspect)
+COMMANDS = (rule, envelope, dataset, train, predict, calibrate, adapt, evaluate, demo, replay, play, identify, inspect)
 
 
 class _Parser(argparse.ArgumentParser):

@@ -14,6 +14,7 @@ import numpy as np
 from .core.car import GRAVITY, TYRES
 from .core.plant_config import PlantHistory
 from .core.scoring import score_gains
+from .core.vehicle import NOMINAL, VehicleParams
 
 __all__ = ["score_windows", "window_table", "summarise", "human_summary", "plot_run", "plot_replay"]
 
@@ -22,13 +23,14 @@ def _pct(x):
     return None if x is None else x * 100.0
 
 
-def score_windows(truth: PlantHistory, start_ns, end_ns, kp, ti) -> list[dict]:
-    """Per window: the true plant at its end, whether it stayed constant, R on it, errors [%] and margins."""
+def score_windows(truth: PlantHistory, start_ns, end_ns, kp, ti, params: VehicleParams = NOMINAL) -> list[dict]:
+    """Per window: the true plant at its end, whether it stayed constant, R on it, errors [%] and margins
+    (`params`: the car, when not the paper's)."""
     end_ns = np.asarray(end_ns, dtype=np.int64)
     if end_ns.size == 0:
         return []
     plants = truth.at(end_ns)
-    score = score_gains(kp, ti, plants)
+    score = score_gains(kp, ti, plants, params)
     constant = truth.constant(start_ns, end_ns)
     rows = []
     for i in range(end_ns.size):
@@ -45,7 +47,7 @@ def score_windows(truth: PlantHistory, start_ns, end_ns, kp, ti) -> list[dict]:
     return rows
 
 
-def window_table(arrays: dict) -> list[dict]:
+def window_table(arrays: dict, params: VehicleParams = NOMINAL) -> list[dict]:
     """One row per published estimate: stamps, gains, applied, the true plant, R on it, errors [%], margins
     achieved there, tracking, and the window's peak lateral acceleration vx·|r| / (μ g) (measured r)."""
     g = arrays["gains"]
@@ -53,7 +55,7 @@ def window_table(arrays: dict) -> list[dict]:
         return []
     start_ns = np.round(g["window_start_s"] * 1e9).astype(np.int64)
     truth = PlantHistory(arrays["theta"])
-    scored = score_windows(truth, start_ns, g["stamp_ns"], g["kp"], g["ti"])
+    scored = score_windows(truth, start_ns, g["stamp_ns"], g["kp"], g["ti"], params)
     y, r = arrays["yaw_rate"], arrays["reference"]
     ok = y["stamp_ns"] >= truth.stamp_ns[0]
     lateral = np.full(len(y["stamp_ns"]), np.nan)           # vx·|r| / (μ g) with the plant of each sample
@@ -75,9 +77,11 @@ def window_table(arrays: dict) -> list[dict]:
     return rows
 
 
-def summarise(arrays: dict, tuner_counts: dict | None = None, tolerance_pct: float = 2.0, **extra) -> dict:
-    """summary.json: the windows, each Θ change with the first window fully after it, and counts."""
-    windows = window_table(arrays)
+def summarise(arrays: dict, tuner_counts: dict | None = None, tolerance_pct: float = 2.0,
+              params: VehicleParams = NOMINAL, **extra) -> dict:
+    """summary.json: the windows, each Θ change with the first window fully after it, and counts (`params`: the
+    car, when not the paper's: R of it is the truth)."""
+    windows = window_table(arrays, params)
     th = arrays["theta"]
     changes = []
     for j in range(1, len(th["stamp_ns"])):
@@ -168,7 +172,7 @@ def human_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_run(arrays: dict, summary: dict, path) -> None:
+def plot_run(arrays: dict, summary: dict, path, params: VehicleParams = NOMINAL) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -185,7 +189,7 @@ def plot_run(arrays: dict, summary: dict, path) -> None:
     th = arrays["theta"]
     t_th = np.append(th["stamp_ns"] * 1e-9, t_end)
     truth = PlantHistory(th)
-    rule = score_gains(1.0, 1.0, truth.plants(np.arange(len(th["stamp_ns"]))))
+    rule = score_gains(1.0, 1.0, truth.plants(np.arange(len(th["stamp_ns"]))), params)
     for a, key, label in ((ax[2], "kp", "kp"), (ax[3], "ti", "Ti [s]")):
         a.step(np.append(ga["stamp_ns"] * 1e-9, t_end), np.append(ga[key], ga[key][-1:]), where="post",
                label="in the controller")

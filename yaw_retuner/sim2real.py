@@ -22,11 +22,13 @@ from .core.car import Plants
 from .core.e3 import E3Spec, generate_e3
 from .core.rule import tune_transfer_functions
 from .core.scoring import score_gains
+from .core.vehicle_file import vehicle_of
 from .parallel import Tasks, chunks
 
 __all__ = ["GROUPS", "Group", "group_windows", "run_sim2real", "write_sim2real"]
 
 VALIDATION_SEED_OFFSET = 1_000_003
+OTHER_CARS = ("bmw_320i", "bmw_5_series", "cadillac_srx")    # shipped vehicle files: a group each, the family mixed
 SPEC_PM_DEG = 80.0
 
 
@@ -35,6 +37,7 @@ class Group:
     name: str
     spec: E3Spec
     in_family: bool = True
+    vehicle: str = ""          # a shipped car's name: the tuner is told it (spec.vehicle is its physics)
 
 
 def _fixed(**kw) -> E3Spec:
@@ -59,7 +62,9 @@ GROUPS = (
     Group("family", E3Spec()),
     Group("Pacejka 1.3 μg", _fixed(pacejka_fraction=1.0, request_fraction_range=(1.3, 1.3),
                                    max_lateral_fraction=10.0), in_family=False),
-)
+) + tuple(Group(f"car {name}", dataclasses.replace(E3Spec(), vehicle=vehicle_of(name).params,
+                                                   speed_range=vehicle_of(name).speed_range), vehicle=name)
+          for name in OTHER_CARS)
 METHODS = ("GB", "GB-ext", "BB", "VRFT")
 
 
@@ -134,13 +139,14 @@ def _network(path: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return kp, ti, secs
 
 
-def _tuner(path: str, known: bool, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _tuner(path: str, known: bool, vehicle: str, d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The tuner of a model of the family on each window alone (`retuner.judge_windows`): the network refined
-    on the window, R of the refined car; `known`: told the car's actuator lag and latency. Refused: NaN."""
+    on the window, R of the refined car; `known`: told the car's actuator lag and latency; `vehicle` the car's
+    file or name ('': the model's). Refused: NaN."""
     from .learning.predictor import cached_predictor
     from .retuner import judge_windows
     r = judge_windows(cached_predictor(path, window=d["u"].shape[1]), d["u"], d["y"], d["speed"],
-                      d["actuator_lag"] if known else None, d["sensor_delay"] if known else None)
+                      d["actuator_lag"] if known else None, d["sensor_delay"] if known else None, vehicle=vehicle)
     return r["kp"], r["ti"], r["seconds"]
 
 
@@ -196,7 +202,8 @@ def _method(kind: str, name: str, what, d: dict, spec: E3Spec, val: dict | None,
     return _baseline(name, d, spec, val, limit)
 
 
-def _plan(d: dict, val, models: dict, tuners: dict, methods, windows: int, bb_windows: int, spec: E3Spec):
+def _plan(d: dict, val, models: dict, tuners: dict, methods, windows: int, bb_windows: int, spec: E3Spec,
+          vehicle: str = ""):
     """The method tasks of one group: (method name, slice of its windows, task arguments)."""
     cut = chunks(windows, CHUNK)
 
@@ -204,7 +211,8 @@ def _plan(d: dict, val, models: dict, tuners: dict, methods, windows: int, bb_wi
         return None if x is None else {k: x[k][sl] for k in _SLICED if k in x}
     plan = [(name, slice(0, windows), ("network", name, path, part(d, slice(0, windows)), spec, None, windows))
             for name, path in models.items()]
-    plan += [(name, sl, ("tuner", name, tn, part(d, sl), spec, None, 0)) for name, tn in tuners.items() for sl in cut]
+    plan += [(name, sl, ("tuner", name, (*tn, vehicle), part(d, sl), spec, None, 0)) for name, tn in tuners.items()
+             for sl in cut]
     for name in methods:
         limit = bb_windows if name == "BB" else windows
         plan += [(name, sl, ("baseline", name, None, part(d, sl), spec, part(val, sl), limit - sl.start))
@@ -226,7 +234,8 @@ def run_sim2real(windows: int, seed: int, models: dict[str, str], methods=METHOD
         data = tasks.map(_group_data, [(g, windows, s, "BB" in methods) for g, s in zip(groups, seeds)],
                          desc="groups' windows", unit="group")
         plan = [(gi, name, sl, args) for gi, (g, (d, val)) in enumerate(zip(groups, data))
-                for name, sl, args in _plan(d, val, models, tuners, methods, windows, bb_windows, g.spec)]
+                for name, sl, args in _plan(d, val, models, tuners, methods, windows, bb_windows, g.spec,
+                                            g.vehicle)]
         left = [sum(1 for p in plan if p[0] == gi) for gi in range(len(groups))]
 
         def done(i, _):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 
-from ..cli_common import CliError, check_hop, ensure_output_dir, finite_number, nonneg_int, plant_config, \
+from ..cli_common import CliError, add_vehicle, check_hop, ensure_output_dir, finite_number, nonneg_int, plant_config, \
     positive_int
 from ..core.scenario import ACTUATOR_SETTINGS, SCENARIOS, controller_start, tuner_actuator
 from ..files import atomic_write_text
@@ -48,6 +48,7 @@ def add_arguments(d) -> None:
     d.add_argument("--sensor-delay", type=nonneg_int, default=None, metavar="SAMPLES",
                    help="car: yaw-rate latency [samples] (the scenario's)")
     d.add_argument("--tyre", choices=("linear", "pacejka"), default=None, help="car: tyre model (the scenario's)")
+    add_vehicle(d)
     d.add_argument("--actuator", choices=ACTUATOR_SETTINGS, default="learned",
                    help="car: the tuner starts knowing nothing of the car's actuator lag and latency and learns them "
                    "over its windows (learned, default), is told them as measured on the bench (known), or "
@@ -123,6 +124,7 @@ def run(args) -> int:
     from ..nodes.graph import Graph, GraphConfig
     from ..nodes.runner import StartupError
 
+    car = {"vehicle": plant.vehicle} if plant.vehicle else {}     # the same car for the controller and the tuner
     bag = None
     if not args.no_record:
         from ..nodes.recorder import default_bag_name
@@ -132,9 +134,9 @@ def run(args) -> int:
                       plant={"events": events, "seed": args.seed, **plant.node_parameters()},
                       reference={"profile": "random", "seed": args.seed, "amplitude_deg": args.steer_deg,
                                  "frequency_hz": args.bandwidth_hz, "max_lateral_accel": args.max_lateral_accel},
-                      controller=controller,
+                      controller={**controller, **car},
                       tuner={"model": args.model, "apply_mode": args.apply_mode, "hop": args.hop,
-                             "experiment": experiment, **tuner_actuator(plant, args.actuator)})
+                             "experiment": experiment, **tuner_actuator(plant, args.actuator), **car})
     try:
         with Graph(cfg) as g:
             wall = g.run(wall_timeout_s=max(120.0, 10 * args.duration))
@@ -162,12 +164,12 @@ def run(args) -> int:
         print(f"yaw-retuner demo: interrupted: no summary written{where}", file=sys.stderr)
         return 130
     try:
-        summary = summarise(arrays, counts, **extra)
+        summary = summarise(arrays, counts, params=plant.params(), **extra)
     except ValueError as e:
         raise CliError(f"the run cannot be scored: {e} (another graph on this ROS_DOMAIN_ID? give each its own)") \
             from None
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1, allow_nan=True) + "\n", perm=0o666)
-    plot_run(arrays, summary, out / "demo.png")
+    plot_run(arrays, summary, out / "demo.png", plant.params())
     print(human_summary(summary))
     print(f"{steps} samples ({args.duration:g} s sim time) in {wall:.2f} s wall; wrote {out / 'summary.json'} "
           f"and {out / 'demo.png'}" + (f"; recorded {bag}" if bag is not None else ""))

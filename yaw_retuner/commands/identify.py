@@ -5,7 +5,7 @@ import json
 import sys
 from pathlib import Path
 
-from ..cli_common import CliError
+from ..cli_common import CliError, add_vehicle
 
 NAME = "identify"
 HELP = "the car's actuator lag and latency from a bag or a windows file of one car"
@@ -20,6 +20,7 @@ def add_arguments(p) -> None:
     p.add_argument("--model", default="", help="model of the real-car family (default: the shipped E3 WaveNet)")
     p.add_argument("--intervals", default="", metavar="FILE",
                    help="interval calibration(s) (default: the model's own; 'none': none)")
+    add_vehicle(p, plant=False)
     p.add_argument("--json", metavar="FILE", help="also write the result to FILE")
 
 
@@ -65,14 +66,22 @@ def run(args) -> int:
         cals, _ = calibrations_for(model, args.intervals, ("known", "estimated"))
     except IntervalError as e:
         raise CliError(f"--intervals: {e}") from None
+    if args.vehicle:                             # a bad file is refused before the windows are read
+        from ..core.vehicle_file import vehicle_of
+        try:
+            vehicle_of(args.vehicle)
+        except ValueError as e:
+            raise CliError(f"--vehicle: {e}") from None
     windows = _windows_of(args.source, predictor)
     if not windows:
         raise CliError(f"{args.source}: no complete window of {predictor.window} samples")
+    from ..retuner import TunerSettings
     try:
-        out = identify_actuator(predictor, windows, cals)
-    except ValueError as e:
+        settings = TunerSettings(vehicle=args.vehicle or "")
+        out = identify_actuator(predictor, windows, cals, settings)
+    except ValueError as e:                      # a bad vehicle file (VehicleFileError) among them
         raise CliError(str(e)) from None
-    out = {"source": str(args.source), "model": model, **out}
+    out = {"source": str(args.source), "model": model, **({"vehicle": args.vehicle} if args.vehicle else {}), **out}
     text = json.dumps(out, indent=1)
     if args.json:
         from ..files import atomic_write_text

@@ -202,7 +202,8 @@ class PlantConfig:
 
     def node_parameters(self) -> dict:
         """The plant node's parameters for this plant (`plant` is the model's name there)."""
-        return {"plant": self.model, "ts_s": float(self.ts_s), **{k: getattr(self, k) for k in self.CHANGEABLE}}
+        return {"plant": self.model, "ts_s": float(self.ts_s), **{k: getattr(self, k) for k in self.CHANGEABLE},
+                **({"vehicle": self.vehicle} if self.vehicle else {})}
 
     def truth(self) -> tuple[tuple[str, ...], tuple[float, ...]]:
         """Names and values of /plant/theta."""

@@ -136,6 +136,23 @@ CAR_THETA0 = (0.7, 150.0, 0.015)
 CAR_BOUNDS = (np.array([0.02, 0.0, 0.0]), np.array([5.0, 5000.0, 0.1]))     # μ, ΔM [kg], τ [s]
 
 
+START_MUS = np.linspace(0.3, 1.1, 9)       # the friction values `friction_start` chooses among (with its own)
+
+
+def friction_start(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0,
+                   params: VehicleParams = NOMINAL, mus=None) -> tuple[float, float, float]:
+    """The start of a fit on a car the estimate Θ0 = (μ, ΔM, τ) was not made for (a network of another car):
+    the one of START_MUS and Θ0's own μ, at Θ0's ΔM and τ, whose linear car leaves the window the least
+    residual, in one batched call. A network's μ is the μ of its own car, which another car's window may put
+    too far for a few Levenberg-Marquardt steps (measured: docs/vehicles.md)."""
+    lo, hi = CAR_BOUNDS
+    mu0, dm, lag = float(np.clip(theta0[0], lo[0], hi[0])), float(np.clip(theta0[1], lo[1], hi[1])), float(theta0[2])
+    mus = np.append(START_MUS if mus is None else np.asarray(mus, float), mu0)
+    pts = np.column_stack([mus, np.full(len(mus), dm), np.full(len(mus), lag)])
+    cost = np.sum(car_residuals(u, y, speed, sensor_delay, pts, params) ** 2, axis=1)
+    return float(mus[int(np.argmin(cost))]), dm, lag
+
+
 def car_residuals(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, thetas,
                   params: VehicleParams = NOMINAL) -> np.ndarray:
     """(K, N): y minus the sampled linear car's response to u at each Θ = (μ, ΔM, τ) of `thetas` (K, 3), at

@@ -185,7 +185,7 @@ def _resume_state(ckpt_path: Path, data: str, spec: dict, model_cfg,
         state = load_checkpoint(ckpt_path, required=("last_model", "optimizer", "epoch", "train"))
     except CheckpointError as e:
         raise TrainingError(f"--resume: {e}") from e
-    if state["experiment"] != spec:
+    if not _same_spec(state["experiment"], spec, other_car=False):
         raise TrainingError(f"--resume: {ckpt_path} was trained on another experiment spec than {data}")
     asked, held = config_to_dict(model_cfg)["arch"], state["config"].get("arch")
     if asked != held:
@@ -214,15 +214,39 @@ def _settle_precision(cfg: TrainConfig, log: Callable[[str], None]) -> TrainConf
     return cfg
 
 
+# The spec fields in which a model of the real-car family may be continued on another car's data (a fine-tuning
+# for a described car, `yaw-retuner adapt`): its physics and the speeds it is driven at.
+CAR_FIELDS = ("vehicle", "speed_range")
+
+
 def _init_model(path: str, data: str, spec: dict) -> tuple[dict, object]:
-    """The model file `--init` continues from, and its architecture: it must have been trained on this data's spec."""
+    """The model file `--init` continues from, and its architecture: it must have been trained on this data's spec
+    (an E3 model: or the same spec on another car, CAR_FIELDS)."""
     try:
         init = load_checkpoint(path)
     except CheckpointError as e:
         raise TrainingError(f"--init: {e}") from e
-    if init["experiment"] != spec:
+    if not _same_spec(init["experiment"], spec):
         raise TrainingError(f"--init: {path} was trained on another experiment spec than {data}")
     return init, config_from_dict(init["config"])
+
+
+def _same_spec(was: dict, spec: dict, other_car: bool = True) -> bool:
+    """Whether a model trained on spec `was` may continue on data of `spec`: the same spec as read (fields added
+    since the model was written take their defaults), or (`other_car`) an E3 spec on another car (CAR_FIELDS)."""
+    if was == spec:
+        return True
+    from dataclasses import replace as replaced
+
+    from ..core.experiments import spec_from_dict
+    try:
+        a, b = spec_from_dict(was), spec_from_dict(spec)
+    except (ValueError, TypeError, KeyError):
+        return False
+    if a == b:
+        return True
+    return other_car and spec.get("experiment") == "e3" and type(a) is type(b) and \
+        replaced(a, **{k: getattr(b, k) for k in CAR_FIELDS}) == b
 
 
 class _Continuation:

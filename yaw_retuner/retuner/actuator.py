@@ -14,9 +14,12 @@ import math
 import os
 from pathlib import Path
 
+import numpy as np
+
 from ..core.datasets import atomic_write_text
 from ..files import read_side_file
 from ..identification.actuator import Z95, PooledActuator, PooledEstimate, lag_profiles
+from ..identification.graybox import friction_start
 from .families import Actuator
 from .settings import TunerSettings
 
@@ -59,8 +62,9 @@ class TyreEvidence:
 
 
 class ActuatorLearner:
-    def __init__(self, vehicle, noise_std: float, warn=None) -> None:
+    def __init__(self, vehicle, noise_std: float, warn=None, described: bool = False) -> None:
         self.vehicle, self.noise_std = vehicle, float(noise_std)
+        self.described = described          # not the network's car: each profile starts at the friction scan
         self.pool = PooledActuator(noise_std=self.noise_std)
         self.learned: PooledEstimate | None = None        # the estimate in use once learned
         self.verdict: str | None = None                   # on told values: "agrees" or "disagrees"
@@ -159,8 +163,11 @@ class ActuatorLearner:
         """The window's profiles in τ per latency, started at the network's own estimate (which does not depend on
         the actuator the tuner judged the window with)."""
         start = {k: plant.get(f"{k}_network", plant[k]) for k in ("mu", "mass_delta", "actuator_lag", "sensor_delay")}
-        return lag_profiles(u, y, speed, (start["mu"], start["mass_delta"], start["actuator_lag"]),
-                            float(start["sensor_delay"]), params=self.vehicle)
+        theta0 = (start["mu"], start["mass_delta"], start["actuator_lag"])
+        if self.described:
+            delay = int(np.clip(round(start["sensor_delay"]), 0, 2))
+            theta0 = friction_start(u, y, speed, delay, theta0, self.vehicle)
+        return lag_profiles(u, y, speed, theta0, float(start["sensor_delay"]), params=self.vehicle)
 
     def _explained(self, profiles: list, settings: TunerSettings) -> bool:
         """Some car of the family (the best latency's fit) explains the window within the consistency limit."""

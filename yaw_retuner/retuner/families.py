@@ -24,7 +24,7 @@ from ..core.rule import DEFAULT_SPEC, tune
 from ..core.window import check_estimate
 from ..identification.consistency import check_consistency, twin_inverse
 from ..core.vehicle_file import Vehicle
-from ..identification.graybox import CAR_BOUNDS, car_refine, car_residuals
+from ..identification.graybox import car_refine, friction_start
 from ..identification.information import rule_with_gradient
 from .settings import TunerSettings
 
@@ -32,9 +32,7 @@ __all__ = ["Judged", "Actuator", "family_for", "BareFamily", "TwinFamily", "CarF
            "family_calibrations", "interval_reason", "actuator_setting"]
 
 
-# A described car: the friction values the refinement's start is chosen among (with the network's own), and the
-# grid of the rule's bounds for its refined gains.
-START_MUS = np.linspace(0.3, 1.1, 9)
+# A described car: the grid of the rule's bounds for its refined gains.
 DESCRIBED_GRID_POINTS = 7
 
 
@@ -223,16 +221,9 @@ class CarFamily(BareFamily):
 
     def start(self, u, y, speed: float, delay: int, plant: dict, lag: float) -> tuple[float, float, float]:
         """Where the refinement starts: the network's (μ, ΔM, τ); on a described car (not the network's own) the
-        best-fitting of START_MUS and the network's μ at its ΔM and τ: the network's μ is the μ of its own car,
-        which another car's window may put far from the window's own (measured: docs/vehicles.md)."""
-        lo, hi = CAR_BOUNDS
-        dm = float(np.clip(plant["mass_delta"], lo[1], hi[1]))
-        if not self.described:
-            return plant["mu"], plant["mass_delta"], lag
-        mus = np.append(START_MUS, np.clip(plant["mu"], lo[0], hi[0]))
-        pts = np.column_stack([mus, np.full(len(mus), dm), np.full(len(mus), lag)])
-        cost = np.sum(car_residuals(u, y, speed, delay, pts, self.spec.vehicle) ** 2, axis=1)
-        return float(mus[int(np.argmin(cost))]), dm, lag
+        friction scan's (`graybox.friction_start`)."""
+        theta0 = (plant["mu"], plant["mass_delta"], lag)
+        return friction_start(u, y, speed, delay, theta0, self.spec.vehicle) if self.described else theta0
 
     def judge(self, u, y, speed, kp, ti, plant, settings: TunerSettings, actuator: Actuator) -> Judged:
         if settings.car_refine_steps > 0 and plant and "actuator_lag" in plant:

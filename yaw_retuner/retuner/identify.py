@@ -47,5 +47,6 @@ def identify_actuator(predictor, windows, intervals=None, settings: TunerSetting
            "known": bool(est.windows and learner.known(est, settings)), "known_after_windows": known_after,
            "state": learner.to_dict()}
     if est.windows:
-        out["ros_args"] = f"-p actuator_lag:={np.round(est.lag, 4):g} -p sensor_delay:={est.delay}"
+        out["ros_args"] = f"-p actuator_lag:={np.round(est.lag, 4):g} -p sensor_delay:={est.delay}" + \
+            (f" -p vehicle:={settings.vehicle}" if settings.vehicle else "")
     return out

@@ -123,8 +123,8 @@ class WindowTuner:
         self.stream, self.probation = SampleStream(predictor.window), Probation()
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
         f = self.family                                       # the car's actuator, learned over windows
-        self.learner = ActuatorLearner(f.spec.vehicle, self.settings.noise_std or f.spec.noise_std) \
-            if isinstance(f, CarFamily) else None
+        self.learner = ActuatorLearner(f.spec.vehicle, self.settings.noise_std or f.spec.noise_std,
+                                       described=f.described) if isinstance(f, CarFamily) else None
         self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0, "reverted": 0}
         self.foreign = ForeignChanges()
 
@@ -283,17 +283,18 @@ def offline_tuner(predictor, model: str, intervals: str | None,
 
 def judge_windows(predictor, u: np.ndarray, y: np.ndarray, speed: np.ndarray, actuator_lag=None, sensor_delay=None,
                   car_refine_steps: int = TunerSettings.car_refine_steps, intervals=None,
-                  pacejka=None) -> dict[str, np.ndarray]:
+                  pacejka=None, vehicle: str = "") -> dict[str, np.ndarray]:
     """The tuner's gains for windows (M, N) of a model of the real-car family, each judged alone by `judge`
     with the signal checks off (every window is estimated; the trust checks stay on), at each window's speed
     (M,); `actuator_lag`, `sensor_delay` (M,) tell it each car's actuator (None: estimated), `pacejka` (M,)
     bool its tyre model (None: the settings' choice, each window fitting both); `intervals` an
-    IntervalCalibration. Returns kp, ti (NaN where refused), kind (str, '' where accepted), the seconds per
-    window (network included) and the plant estimate's PLANT_KEYS (NaN where not computed)."""
+    IntervalCalibration; `vehicle` the car's file or name. Returns kp, ti (NaN where refused), kind (str, ''
+    where accepted), the seconds per window (network included) and the plant estimate's PLANT_KEYS (NaN where
+    not computed)."""
     m, n = np.shape(u)
     ts = float(predictor.spec["vehicle"]["ts_s"])
     settings = TunerSettings(min_steer_rms_deg=0.0, min_steer_frequency_hz=0.0, max_saturated_fraction=1.0,
-                             oscillation_limit=0.0, car_refine_steps=car_refine_steps)
+                             oscillation_limit=0.0, car_refine_steps=car_refine_steps, vehicle=vehicle)
     tuner = WindowTuner(predictor, settings, intervals)
     stamps = np.arange(n, dtype=np.int64) * round(ts * 1e9)
     out = {"kp": np.full(m, np.nan), "ti": np.full(m, np.nan), "kind": np.full(m, "", dtype=object),
