@@ -6,10 +6,12 @@
 For each shipped vehicle file (config/vehicles): fresh closed-loop E3 windows of that car from the project's own
 simulator (mixed μ, ΔM, speeds, actuators, linear and Pacejka tyres; the driver adapts to the car), judged one by
 one by the shipped E3 WaveNet's tuner (`WindowTuner.evaluate`, log only) told the car's file and each window's
-actuator (lag and latency). Reported per car, over the windows the signal checks pass: the accepted share, kp and
-ki rms against R of the true car (the window's label, design §13 on that car), the share of accepted gains
-within 80 ± 3° at the crossover (scored on the true car), the refusals by kind, and the same without the
-refinement's start scan (the network's μ alone), which shows what the scan does.
+actuator (lag and latency), fitting both tyre models on each window (`tyres: either`: the windows are of
+different cars, so no evidence is pooled). Reported per car, over the windows the signal checks pass: the
+accepted share, kp and ki rms against R of the true car (the window's label, design §13 on that car), the share
+of accepted gains within 80 ± 3° at the crossover (scored on the true car), the refusals by kind, the coverage
+of the 95 % intervals of kp, Ti and μ, and the same without the refinement's start scan (the network's μ
+alone), which shows what the scan does.
 
 `--sweep`: how far from the network's car the start still converges: the paper's car with its cornering
 stiffnesses, its mass and inertia, or its weight distribution scaled, each judged as above on fewer windows.
@@ -44,8 +46,10 @@ def judge_car(p, cals, vehicle: Vehicle, windows: int, seed: int, folder: str) -
     """Fresh windows of `vehicle`, each judged with its actuator told (the tuner reads the car from a file)."""
     path = vehicle.path or write_vehicle(vehicle, Path(folder) / f"{vehicle.name}.yaml")
     w = generate_e3(windows, seed=seed, spec=E3Spec(vehicle=vehicle.params, speed_range=vehicle.speed_range))
+    # each window is another car of the family: its actuator told, both tyre models fitted (`either`), nothing
+    # pooled across windows
     tuner = WindowTuner(p, TunerSettings(apply_mode="log_only", learn_actuator=False, probation=False,
-                                         vehicle=str(path)), cals)
+                                         tyres="either", vehicle=str(path)), cals)
     n = w["u"].shape[1]
     res = []
     t0 = time.perf_counter()
@@ -66,12 +70,19 @@ def judge_car(p, cals, vehicle: Vehicle, windows: int, seed: int, folder: str) -
     kp_err = kp / w["kp"] - 1
     ki_err = (kp / ti) / (w["kp"] / w["ti"]) - 1
     kinds = [r.kind for r in res if r.reason is not None and r.kind != "window"]
+    cover = {}
+    for name, truth in (("kp", w["kp"]), ("ti", w["ti"]), ("mu", w["mu"])):
+        lo = np.array([(r.plant or {}).get(f"{name}_low", np.nan) for r in res])
+        hi = np.array([(r.plant or {}).get(f"{name}_high", np.nan) for r in res])
+        has = ok & np.isfinite(lo)
+        cover[name] = float(np.mean((truth[has] >= lo[has]) & (truth[has] <= hi[has]))) if has.any() else None
     return {"windows": windows, "signal_ok": int(signal.sum()), "accepted": int(ok.sum()),
             "accepted_share": float(ok.sum() / max(signal.sum(), 1)),
             "kp_rms_pct": float(100 * np.sqrt(np.mean(kp_err[ok] ** 2))) if ok.any() else None,
             "ki_rms_pct": float(100 * np.sqrt(np.mean(ki_err[ok] ** 2))) if ok.any() else None,
             "in_spec_share": float(np.mean(s.meets_spec[ok])) if ok.any() else None,
-            "refused": {k: kinds.count(k) for k in sorted(set(kinds))}, "ms_per_window": 1e3 * seconds / windows}
+            "refused": {k: kinds.count(k) for k in sorted(set(kinds))}, "ms_per_window": 1e3 * seconds / windows,
+            "coverage": cover}
 
 
 def line(name: str, r: dict) -> str:
@@ -79,7 +90,9 @@ def line(name: str, r: dict) -> str:
     return (f"{name:22s} accepted {r['accepted']:3d}/{r['signal_ok']:3d} ({100 * r['accepted_share']:5.1f} %), kp "
             f"{f(r['kp_rms_pct'])} %, ki {f(r['ki_rms_pct'])} % rms, in spec "
             f"{'-' if r['in_spec_share'] is None else '%.1f' % (100 * r['in_spec_share'])} %, "
-            f"refused {r['refused']}, {r['ms_per_window']:.1f} ms/window")
+            f"refused {r['refused']}, coverage kp/Ti/mu "
+            f"{'/'.join('-' if v is None else '%.0f' % (100 * v) for v in r['coverage'].values())} %, "
+            f"{r['ms_per_window']:.1f} ms/window")
 
 
 def sweep_cars() -> list[tuple[str, Vehicle]]:

@@ -31,6 +31,11 @@ from ..core.vehicle import NOMINAL, VehicleParams, continuous_matrices
 __all__ = ["PACEJKA_PASSES", "pacejka_residual", "hold_inputs"]
 
 PACEJKA_PASSES = 2
+# The prior on the window's initial state [β (rad), r (rad/s), δ (rad)] where the tyres' trajectory starts, in
+# units of a reading's noise: a few times what plausible driving reaches, so that it only bounds a state the
+# window does not observe.
+INITIAL_STATE_STD = (0.05, 0.5, 0.1)
+PRIOR_NOISE = 1e-3                    # rad/s: the family's yaw-rate noise, the scale of the prior's rows
 
 
 def _state_responses(ad: np.ndarray, bd: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -110,10 +115,18 @@ def pacejka_residual(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: i
         e[j] = 1.0
         columns.append(e)
     basis = np.stack(columns, axis=1)                      # (N, 3 + d)
+    # The initial state the tyres' trajectory starts from: fitted with a weak prior on its size. On a car near
+    # neutral steer (lr Cr = lf Cf) the yaw rate hardly depends on β, so β0 is all but unobservable; unbounded,
+    # its least-squares value fits the noise with a β of radians and slip angles to match (measured: the BMW
+    # 320i's Pacejka windows 6.4 σ of residual at the true plant, against 1.0 σ with the prior).
+    prior = np.zeros((3 + d, 3 + d))
+    prior[np.arange(3), np.arange(3)] = PRIOR_NOISE / np.asarray(INITIAL_STATE_STD)
+    regularised = np.vstack([basis, prior])
     target = y - seen(forced[1])
     delta_x = np.zeros((2, n + 1))
     for _ in range(passes):
-        coef = np.linalg.lstsq(basis, target - seen(delta_x[1]), rcond=None)[0]
+        rhs = np.concatenate([target - seen(delta_x[1]), np.zeros(3 + d)])
+        coef = np.linalg.lstsq(regularised, rhs, rcond=None)[0]
         x = forced + np.einsum("jik,i->jk", free, coef[:3])
         beta, yaw = x[0] + delta_x[0], x[1] + delta_x[1]
         # δ at the start and the end of each sample: a state, continuous in time; without lag u_k over sample k
