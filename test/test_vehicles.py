@@ -268,7 +268,7 @@ def test_the_demo_on_another_car_is_scored_against_that_car(tmp_path):
     """`demo --vehicle`: the plant, the controller and the tuner take the car; every window is scored against R
     of that car, and the tuner's gains after the friction drop are within 2 % of it."""
     p = subprocess.run(CLI + ["demo", "--vehicle", "bmw_5_series", "--actuator", "known", "--duration", "40",
-                              "--no-record", "--event", "15 mu 0.5", "--out", str(tmp_path)],
+                              "--event", "15 mu 0.5", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr
     s = json.loads((tmp_path / "summary.json").read_text())
@@ -280,6 +280,12 @@ def test_the_demo_on_another_car_is_scored_against_that_car(tmp_path):
     assert last["kp_rule"] == pytest.approx(float(wet.kp[0]), rel=1e-9)
     assert abs(last["kp_error_pct"]) < 2 and abs(last["ti_error_pct"]) < 2
     assert s["controller_rejected_gains"] == 0
+    # the replay of its bag scores against the same car (the tuner's recorded vehicle setting)
+    from yaw_retuner.learning.predictor import Predictor
+    from yaw_retuner.replay import replay_bag
+    r = replay_bag(s["bag"], lambda path: Predictor(path, threads=1))
+    scored = [w for w in r["windows"] if w.get("kp_rule") is not None]
+    assert scored and scored[-1]["kp_rule"] == pytest.approx(last["kp_rule"], rel=1e-12)
 
 
 @pytest.mark.slow

@@ -154,7 +154,7 @@ def replay_bag(path, predictor_factory, model: str | None = None, hop: int | Non
         if res is not None:
             rows.append(_row(res, online.get(res.end_ns)))
     if truth is not None:
-        _score(rows, truth)
+        _score(rows, truth, tuner.car)                   # R of the car the tuner tunes
     if not rows:
         raise ReplayError(f"{path}: no complete window of {predictor.window} samples in the bag")
     for r in rows:
@@ -173,20 +173,23 @@ def _row(res, online) -> dict:
     return row
 
 
-def _score(rows: list[dict], truth: PlantHistory) -> None:
-    """Scores each row (replayed and online gains) on the plant that ran, with the demo's helper."""
+def _score(rows: list[dict], truth: PlantHistory, params=None) -> None:
+    """Scores each row (replayed and online gains) on the plant that ran, with the demo's helper; `params` the
+    car (default the paper's)."""
+    kw = {} if params is None else {"params": params}
     inside = [r for r in rows if r["_span"][1] >= truth.stamp_ns[0]]
     if not inside:
         return
     start, end = np.array([r["_span"] for r in inside]).T
     kp = np.array([r["kp"] for r in inside], float)
     ti = np.array([r["ti"] for r in inside], float)
-    for row, sc in zip(inside, score_windows(truth, start, end, kp, ti)):
+    for row, sc in zip(inside, score_windows(truth, start, end, kp, ti, **kw)):
         row.update(sc)
     online = [r for r in inside if r["online_kp"] is not None]
     if online:
         start, end = np.array([r["_span"] for r in online]).T
-        scored = score_windows(truth, start, end, [r["online_kp"] for r in online], [r["online_ti"] for r in online])
+        scored = score_windows(truth, start, end, [r["online_kp"] for r in online], [r["online_ti"] for r in online],
+                               **kw)
         for row, sc in zip(online, scored):
             for key in ("kp", "ti", "ki"):
                 row[f"online_{key}_error_pct"] = sc[f"{key}_error_pct"]

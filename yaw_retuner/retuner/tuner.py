@@ -128,6 +128,12 @@ class WindowTuner:
         self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0, "reverted": 0}
         self.foreign = ForeignChanges()
 
+    @property
+    def car(self):
+        """The car the tuner tunes (`VehicleParams`): the family's (its vehicle, or its model's own), else the
+        vehicle setting's."""
+        return self.family.spec.vehicle if isinstance(self.family, CarFamily) else self.vehicle.params
+
     def update(self, **changed) -> None:
         """New values of some settings (validated as a whole: ValueError leaves the old ones)."""
         fixed = [k for k, v in changed.items() if k in SETTINGS_TABLE and SETTINGS_TABLE[k][2].read_only
