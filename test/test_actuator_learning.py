@@ -330,3 +330,28 @@ def test_a_learned_lag_is_the_refinements_prior_unless_switched_off(predictor, c
     last = res[-1]
     assert last.plant["actuator_lag"] == off.learner.learned.lag          # held at the learned value
     assert TunerSettings.from_status({}).learned_lag_prior is False      # a session recorded before the setting
+
+
+def test_a_learned_lag_near_zero_carries_its_one_sided_spread(monkeypatch):
+    """A lag is never negative: the refinement's covariance with a learned lag's prior takes the variance of the
+    posterior truncated at 0 (scipy's truncated normal as the independent check), 1 − 2/π of the two-sided one
+    at the bound and the whole of it far from it; the lag's covariances scale with its deviation."""
+    from scipy.stats import truncnorm
+    from yaw_retuner.identification import graybox
+    for mean, std in ((0.0, 1e-3), (2e-4, 2.5e-4), (1e-3, 2.5e-4), (0.01, 2.5e-4), (-1e-4, 5e-4)):
+        want = truncnorm((0.0 - mean) / std, np.inf, loc=mean, scale=std).var() / std ** 2
+        assert graybox._truncated_variance_ratio(mean, std) == pytest.approx(want, rel=1e-9, abs=1e-12)
+    assert graybox._truncated_variance_ratio(0.0, 1.0) == pytest.approx(1 - 2 / math.pi, rel=1e-12)
+    for lag in (0.0001, 0.01):
+        w = _car(1, 44, lag, 0)
+        args = (w["u"][0], w["y"][0], float(w["speed"][0]), 0, (w["mu"][0], w["mass_delta"][0], lag))
+        kept = graybox.car_refine(*args, lag_prior=(lag, 2.5e-4, 1.1e-3))
+        with monkeypatch.context() as m:
+            m.setattr(graybox, "_truncated_variance_ratio", lambda mean, std: 1.0)
+            two_sided = graybox.car_refine(*args, lag_prior=(lag, 2.5e-4, 1.1e-3))
+        assert kept.actuator_lag == two_sided.actuator_lag and kept.cov[2, 2] > 0
+        r = graybox._truncated_variance_ratio(two_sided.actuator_lag, math.sqrt(two_sided.cov[2, 2]))
+        assert kept.cov[2, 2] == pytest.approx(r * two_sided.cov[2, 2], rel=1e-12)
+        assert kept.cov[0, 2] == pytest.approx(math.sqrt(r) * two_sided.cov[0, 2], rel=1e-12)
+        assert kept.cov[0, 0] == two_sided.cov[0, 0]
+        assert (r < 0.95) == (lag < 0.001)               # near the bound only

@@ -360,11 +360,27 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
     cov = np.zeros((3, 3))
     cov[np.ix_(keep, keep)] = sigma2 * np.linalg.pinv((jac.T @ jac)[np.ix_(moving, moving)]) * \
         np.outer(scale[moving], scale[moving])
+    if lag_prior is not None and cov[2, 2] > 0:        # a learned lag: its posterior is never negative
+        shrink = math.sqrt(_truncated_variance_ratio(float(theta[2]), math.sqrt(cov[2, 2])))
+        cov[2, :] *= shrink
+        cov[:, 2] *= shrink
     # converged: the last accepted step moved no parameter by more than 1e-3 of its typical size
     return CarGrayBoxFit(mu=float(theta[0]), mass_delta=float(theta[1]), actuator_lag=float(theta[2]),
                          sensor_delay=int(sensor_delay), rms_residual=float(np.sqrt(sigma2)),
                          evaluations=evaluations, converged=moved < 1e-3, cov=cov, tyre=tyre,
                          tyre_log_ratio=log_ratio)
+
+
+def _truncated_variance_ratio(mean: float, std: float) -> float:
+    """Var / std² of a normal N(mean, std²) truncated to [0, ∞): 1 far from the bound, 1 − 2/π at it. A lag
+    fitted with a learned lag's prior near 0 (a quarter of the family has none) has a posterior that stops at
+    0; its one-sided spread is what the gains' intervals should carry, not the two-sided one."""
+    alpha = -mean / std
+    tail = 0.5 * math.erfc(alpha / math.sqrt(2.0))             # P(x > 0)
+    if tail < 1e-300:
+        return 1.0
+    lam = math.exp(-0.5 * alpha * alpha) / math.sqrt(2.0 * math.pi) / tail
+    return float(min(max(1.0 + alpha * lam - lam * lam, 0.0), 1.0))
 
 
 def car_graybox_fit(u: np.ndarray, y: np.ndarray, speed: float, delays=(0, 1, 2), theta0=CAR_THETA0,

@@ -21,9 +21,9 @@ from ..core.car import GRAVITY, SENSOR_DELAYS
 from ..core.envelope import compute_envelope
 from ..core.experiments import spec_from_dict
 from ..core.rule import DEFAULT_SPEC, tune
+from ..core.vehicle_file import Vehicle
 from ..core.window import check_estimate
 from ..identification.consistency import check_consistency, twin_inverse
-from ..core.vehicle_file import Vehicle
 from ..identification.graybox import car_refine, friction_start
 from ..identification.information import rule_with_gradient
 from .settings import TunerSettings
