@@ -154,6 +154,16 @@ def test_the_rule_on_a_shipped_car_agrees_with_python_control(name):
         assert g.crossover_hz[i] == pytest.approx(fc, rel=1e-6), row
 
 
+def _judge_told(tuner, w, i):
+    """Window i of `w` through `tuner` as a drive feeds it: the car's actuator told, its speed measured."""
+    tuner.update(actuator_lag=float(w["actuator_lag"][i]), sensor_delay=int(w["sensor_delay"][i]))
+    n = w["u"].shape[1]
+    stamps = (np.arange(n, dtype=np.int64) + i * (n + 50)) * 20_000_000
+    for s in stamps:
+        tuner.stream.speeds.add(int(s), float(w["speed"][i]))
+    return tuner.evaluate(stamps, w["u"][i], w["y"][i])
+
+
 def test_the_tuner_refines_on_a_described_car(tmp_path):
     """Told the car's file and its actuator, the shipped E3 tuner gives R of that car within the issue's 1.5 %."""
     import torch
@@ -171,14 +181,9 @@ def test_the_tuner_refines_on_a_described_car(tmp_path):
                                          vehicle=str(vehicle.path)), cals)
     with pytest.raises(ValueError, match="vehicle: fixed at start-up"):
         tuner.update(vehicle="cadillac_srx")
-    n = w["u"].shape[1]
     kp, ti, ok = [], [], []
     for i in range(len(w["u"])):
-        tuner.update(actuator_lag=float(w["actuator_lag"][i]), sensor_delay=int(w["sensor_delay"][i]))
-        stamps = (np.arange(n, dtype=np.int64) + i * (n + 50)) * 20_000_000
-        for s in stamps:
-            tuner.stream.speeds.add(int(s), float(w["speed"][i]))
-        r = tuner.evaluate(stamps, w["u"][i], w["y"][i])
+        r = _judge_told(tuner, w, i)
         kp.append(r.kp)
         ti.append(r.ti)
         ok.append(r.reason is None)
@@ -194,11 +199,7 @@ def test_the_tuner_refines_on_a_described_car(tmp_path):
     plain = WindowTuner(p, TunerSettings(apply_mode="log_only", learn_actuator=False, probation=False), cals)
     wrong = 0
     for i in range(len(w["u"])):
-        plain.update(actuator_lag=float(w["actuator_lag"][i]), sensor_delay=int(w["sensor_delay"][i]))
-        stamps = (np.arange(n, dtype=np.int64) + i * (n + 50)) * 20_000_000
-        for s in stamps:
-            plain.stream.speeds.add(int(s), float(w["speed"][i]))
-        r = plain.evaluate(stamps, w["u"][i], w["y"][i])
+        r = _judge_told(plain, w, i)
         wrong += r.reason is None and abs(r.kp / w["kp"][i] - 1) > 0.03
     assert wrong == 0        # never a wrong gain accepted: refused, or (on a window that says little) close
 
@@ -318,13 +319,9 @@ def test_adapt_goes_from_a_vehicle_file_to_a_working_tuner(tmp_path):
     tuner = WindowTuner(pred, TunerSettings(apply_mode="log_only", learn_actuator=False, probation=False), cals)
     assert not tuner.family.described and tuner.family.spec.vehicle.mass_kg == GOOD["mass_kg"]
     w = _car_windows(parse_vehicle(GOOD), 10, 77, 0.01, 0)
-    n, ok, err = w["u"].shape[1], 0, []
-    tuner.update(actuator_lag=0.01, sensor_delay=0)
+    ok, err = 0, []
     for i in range(10):
-        stamps = (np.arange(n, dtype=np.int64) + i * (n + 50)) * 20_000_000
-        for s in stamps:
-            tuner.stream.speeds.add(int(s), float(w["speed"][i]))
-        r = tuner.evaluate(stamps, w["u"][i], w["y"][i])
+        r = _judge_told(tuner, w, i)
         if r.reason is None:
             ok += 1
             err.append(r.kp / w["kp"][i] - 1)
