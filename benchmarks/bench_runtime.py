@@ -70,6 +70,8 @@ def main() -> None:
     os.environ["ROS_DOMAIN_ID"] = str(args.domain)              # before any graph's rclpy context
     import torch
     torch.set_num_threads(1)
+    from yaw_retuner.core.blas import one_blas_thread
+    one_blas_thread()                      # as every process of the project does
     out = {"lockstep_steps_per_s": {}}
     for executor in ("events", "single"):
         for label, tuner in (("with tuner", {}), ("without tuner", None)):

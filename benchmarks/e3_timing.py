@@ -45,6 +45,8 @@ def main() -> None:
     if args.windows < 10:
         raise SystemExit("--windows must be at least 10")
     torch.set_num_threads(1)
+    from yaw_retuner.core.blas import one_blas_thread
+    one_blas_thread()                      # as every process of the project does
     p = Predictor(args.model, experiment="e3", threads=1)
     d = generate_e3(args.windows, args.seed)
     u, y, v = d["u"], d["y"], d["speed"]

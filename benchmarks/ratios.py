@@ -126,6 +126,8 @@ def main() -> int:
     os.environ["ROS_DOMAIN_ID"] = str(a.domain)
     import torch
     torch.set_num_threads(1)
+    from yaw_retuner.core.blas import one_blas_thread
+    one_blas_thread()                      # as every process of the project does
     from yaw_retuner.core.e3 import E3Spec, generate_e3
     from yaw_retuner.core.scenario import CAR, PAPER_TWIN
     from yaw_retuner.identification.graybox import car_graybox_fit

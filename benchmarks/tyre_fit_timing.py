@@ -25,6 +25,8 @@ def main() -> int:
     a = ap.parse_args()
     import torch
     torch.set_num_threads(1)
+    from yaw_retuner.core.blas import one_blas_thread
+    one_blas_thread()                      # as every process of the project does
     from yaw_retuner.core.e3 import generate_e3
     from yaw_retuner.identification.intervals import calibrations_for
     from yaw_retuner.learning.predictor import Predictor

@@ -101,12 +101,14 @@ def test_the_hostile_gains_message_is_refused_with_its_reason_and_the_steer_stay
 
 
 def test_a_large_tuner_step_is_applied_in_part_and_logged(capfd):
-    cfg = GraphConfig(duration_s=2.0, tuner=None, log_level="warn", controller={"max_gain_ratio": 2.0})
+    cfg = GraphConfig(duration_s=30.0, tuner=None, log_level="warn", controller={"max_gain_ratio": 2.0})
     with Graph(cfg) as g:
         pub = hostile_publisher(g, TOPICS["gains"], type(named_vector(0, (), ())), QOS_COMMAND)
         c = g.nodes["controller"]
         kp0, ti0 = c.pi.gains
-        pub.publish(named_vector(0, GAIN_NAMES, (0.8, 0.3, 1.0, 0.0, 0.5)))
+        # the loop runs while the publisher is matched (seconds of sim time on a fast machine): apply ahead of it
+        apply_at = 1e-9 * (c.timeline.last or 0) + 0.5
+        pub.publish(named_vector(0, GAIN_NAMES, (0.8, 0.3, 1.0, 0.0, apply_at)))
         g.run(wall_timeout_s=60)
     assert c.limited == 1 and c.pi.gains == pytest.approx((2 * kp0, 2 * ti0), rel=1e-12)
     assert "limited to" in capfd.readouterr().err

@@ -198,3 +198,28 @@ def test_evaluate_on_two_workers_equals_the_serial_run(experiment, cluster, tmp_
                 np.testing.assert_allclose(np.array(vb[m], float), np.array(va[m], float), rtol=1e-6, atol=1e-6)
             else:
                 assert va[m] == vb[m], (fig, m)
+
+
+BLAS_THREADS = ("from threadpoolctl import threadpool_info; "
+                "print(sorted({i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'}))")
+
+
+@pytest.mark.parametrize("start, expected", [
+    ("import numpy", None),                                            # OpenBLAS's own default: the cores
+    ("from yaw_retuner.cli import main; main(['rule', '--mu', '0.5', '--mass-delta', '0'])", [1]),
+    ("from yaw_retuner.nodes.runner import run_node\n"                  # a node that refuses its arguments
+     "assert run_node(None, ['x', '--ros-args', '-p']) == 2", [1]),
+])
+def test_the_command_line_and_the_nodes_run_blas_on_one_thread(start, expected, tmp_path):
+    # The refinement's 4x4 matrices gain nothing from a second BLAS thread and lose much on a loaded machine
+    # (yaw_retuner/core/blas.py): every process the project starts limits BLAS to one thread, torch untouched.
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "", "OMP_NUM_THREADS": ""}
+    env = {k: v for k, v in env.items() if v}
+    code = f"{start}\n{BLAS_THREADS}"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env,
+                         cwd=tmp_path)
+    last = out.stdout.strip().splitlines()[-1]
+    if expected is None:
+        assert last == f"[{os.cpu_count()}]" or os.cpu_count() == 1, out.stdout   # the test can tell them apart
+    else:
+        assert last == str(expected), (out.stdout, out.stderr)

@@ -12,6 +12,7 @@ import sys
 
 from . import __version__
 from .cli_common import PROG, CliError
+from .core.blas import one_blas_thread
 from .commands import (adapt, calibrate, dataset, demo, envelope, evaluate, identify, inspect, play, predict, replay,
                        rule, train)
 
@@ -45,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     signal.signal(signal.SIGTERM, _terminate)
+    one_blas_thread()
     try:
         return args.func(args)
     except CliError as e:

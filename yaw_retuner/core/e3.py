@@ -28,6 +28,7 @@ from typing import Callable
 
 import numpy as np
 
+from .blas import one_blas_thread
 from .car import ACTUATOR_LAG_RANGE, GRAVITY, SENSOR_DELAYS, SPEED_RANGE, Cars, Plants, transfer_functions
 from .analysis import closed_loop_poles_tf
 from .closed_loop import run_closed_loop
@@ -162,11 +163,6 @@ def _chunk_job(args):
     return _chunk(*args)
 
 
-def _single_blas_thread() -> None:
-    from threadpoolctl import threadpool_limits
-    threadpool_limits(1)
-
-
 def generate_e3(scenarios: int, seed: int, spec: E3Spec = E3Spec(), progress: Callable[[int], None] | None = None,
                 workers: int = 1, signal_seed: int | None = None) -> dict[str, np.ndarray]:
     """Arrays u, y, y_clean, reference (M, N); kp, ti (labels), crossover_hz, crossover_reduced, kp_loop,
@@ -197,7 +193,7 @@ def generate_e3(scenarios: int, seed: int, spec: E3Spec = E3Spec(), progress: Ca
         # Workers with single-threaded BLAS: with its default threads each would fight the other over the
         # cores (measured: two workers slower than one process).
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("fork"),
-                                 initializer=_single_blas_thread) as pool:
+                                 initializer=one_blas_thread) as pool:
             for part, job in zip(pool.map(_chunk_job, jobs), jobs):
                 parts.append(part)
                 if progress is not None:

@@ -28,6 +28,8 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from ..core.blas import one_blas_thread
+
 __all__ = ["run_node", "StartupError", "STOP_POLL_S"]
 
 STOP_POLL_S = 0.2        # longest wait of the executor: a stop request is seen within this
@@ -101,6 +103,7 @@ class _stderr_held:
 
 def run_node(factory: Callable[..., Node], args=None) -> int:
     _stop.clear()
+    one_blas_thread()
     signal.signal(signal.SIGINT, _request_stop)
     signal.signal(signal.SIGTERM, _request_stop)
     name = getattr(factory, "__name__", "node").lower()
