@@ -9,9 +9,10 @@ thread, graphs on their own ROS_DOMAIN_ID (--domain):
   middleware's own limit, the reference of the lock-step loops;
 - lock-step steps/s of the paper's twin and of the demo's car (core.scenario), each with and without the
   tuner, against the ping-pong, and the car's wall time against the twin's;
-- the networks, one window at a time, p50: the E1 WaveNet's NumPy fast path (the reference), the E3
-  WaveNet's fast path and its PyTorch path, and the matrix-product floor of the E3 WaveNet's layers (its
-  matmuls alone, same shapes);
+- the networks, one window at a time, p50: the E1 WaveNet's NumPy fast path (the reference); the E3 WaveNet
+  as the tuner calls it (one pass: its estimate only starts the refinement) on its fast path and on its
+  PyTorch path; the E3 network alone as `predict` runs it (the window and its mirror image, a batch of two);
+  the matrix-product floor of each (the E3 WaveNet's matmuls alone, same shapes, batch of one and of two);
 - the E3 tuner's whole decision (`WindowTuner.judge`, the actuator told, the tyres learned), p50, against
   the extended gray-box (`car_graybox_fit`, every latency) on the same windows, p50.
 Targets (the issue of the fast tuner): decision >= 100x faster than the gray-box; E3 fast path <= 1.5x the E1
@@ -97,17 +98,19 @@ def lockstep(scenario, seconds: float, tuner: bool) -> tuple[float, float]:
         return g.nodes["plant"].k / wall, wall
 
 
-def matmul_floor_ms(net, repeat: int) -> float:
-    """The matrix products of one window through a NumPy WaveNet's layers, nothing else."""
+def matmul_floor_ms(net, repeat: int, batch: int = 1) -> float:
+    """The matrix products of `batch` windows through a NumPy WaveNet's layers, nothing else."""
     nets = net.nets
     work = []
     for n in nets:
         t = n.length
         for i, (_, _, _, w) in enumerate(n.convs):
-            work.append((w, np.ones((1, w.shape[1], t), np.float32), np.empty((1, w.shape[0], t), np.float32)))
+            work.append((w, np.ones((batch, w.shape[1], t), np.float32),
+                         np.empty((batch, w.shape[0], t), np.float32)))
             if i:
                 r = n.rs[i - 1]
-                work.append((r, np.ones((1, r.shape[1], t), np.float32), np.empty((1, r.shape[0], t), np.float32)))
+                work.append((r, np.ones((batch, r.shape[1], t), np.float32),
+                             np.empty((batch, r.shape[0], t), np.float32)))
 
     def run():
         for w, x, out in work:
@@ -135,6 +138,7 @@ def main() -> int:
     from yaw_retuner.learning.predictor import Predictor
     from yaw_retuner.resources import shipped_model
     from yaw_retuner.retuner import TunerSettings, WindowTuner
+    from yaw_retuner.retuner.tuner import network_estimate
 
     t_start = time.perf_counter()
     out = {"date": datetime.date.today().isoformat(), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
@@ -162,13 +166,18 @@ def main() -> int:
         turn = iter(range(10 ** 9))
         return lambda: (lambda i: predict(u[i], y[i], i))(next(turn) % a.windows)
 
+    def tuner_call(p):                                          # as the tuner's judge calls it (network_estimate)
+        return windows_in_turn(lambda u_, y_, i: network_estimate(p, u_, y_, float(v[i]), start_only=True))
+
     net = {"e1_fast_ms": p50_ms(windows_in_turn(lambda u_, y_, i: e1.predict(u_, y_)), 200),
-           "e3_fast_ms": p50_ms(windows_in_turn(lambda u_, y_, i: e3.predict(u_, y_, speed=v[i])), 200),
-           "e3_torch_ms": p50_ms(windows_in_turn(lambda u_, y_, i: e3_torch.predict(u_, y_, speed=v[i])), 200),
-           "e3_matmul_floor_ms": matmul_floor_ms(e3._numpy, 200)}
+           "e3_fast_ms": p50_ms(tuner_call(e3), 200), "e3_torch_ms": p50_ms(tuner_call(e3_torch), 200),
+           "e3_matmul_floor_ms": matmul_floor_ms(e3._numpy, 200),
+           "e3_alone_mirror_fast_ms": p50_ms(windows_in_turn(lambda u_, y_, i: e3.predict(u_, y_, speed=v[i])), 200),
+           "e3_alone_mirror_floor_ms": matmul_floor_ms(e3._numpy, 200, batch=2)}
     net["e3_fast_over_e1_fast"] = net["e3_fast_ms"] / net["e1_fast_ms"]
     net["e3_fast_over_floor"] = net["e3_fast_ms"] / net["e3_matmul_floor_ms"]
     net["e3_torch_over_fast"] = net["e3_torch_ms"] / net["e3_fast_ms"]
+    net["e3_alone_mirror_over_its_floor"] = net["e3_alone_mirror_fast_ms"] / net["e3_alone_mirror_floor_ms"]
     out["network"] = net
 
     cals, _ = calibrations_for(str(shipped_model("e3_wavenet.pt")), "", ("known", "estimated"))
@@ -189,7 +198,8 @@ def main() -> int:
     print(f"network, one window p50: E1 fast {net['e1_fast_ms']:.3f} ms (reference); E3 fast {net['e3_fast_ms']:.3f} "
           f"ms = {net['e3_fast_over_e1_fast']:.2f}x E1, {net['e3_fast_over_floor']:.2f}x its matmul floor "
           f"({net['e3_matmul_floor_ms']:.3f} ms); E3 PyTorch {net['e3_torch_ms']:.3f} ms = "
-          f"{net['e3_torch_over_fast']:.2f}x its fast path")
+          f"{net['e3_torch_over_fast']:.2f}x its fast path; E3 alone with its mirror image "
+          f"{net['e3_alone_mirror_fast_ms']:.3f} ms = {net['e3_alone_mirror_over_its_floor']:.2f}x its floor")
     d = out["decision"]
     print(f"E3 decision p50 {d['judge_ms_p50']:.1f} ms; extended gray-box p50 {d['graybox_ms_p50']:.0f} ms = "
           f"{d['graybox_over_judge']:.0f}x the decision")

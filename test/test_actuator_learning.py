@@ -325,10 +325,11 @@ def test_a_learned_lag_is_the_refinements_prior_unless_switched_off(predictor, c
     _feed(on, w)
     assert on.learner.state(on.settings) == "learned" and on.actuator.lag_std > 0
     off = WindowTuner(predictor, TunerSettings(apply_mode="log_only", learned_lag_prior=False), calibrations)
-    res = _feed(off, w)
+    _feed(off, {k: v[:-1] for k, v in w.items()})
     assert off.learner.state(off.settings) == "learned" and off.actuator.lag_std is None
-    last = res[-1]
-    assert last.plant["actuator_lag"] == off.learner.learned.lag          # held at the learned value
+    held = off.learner.learned.lag                                       # the pool before the last window
+    last = _feed(off, {k: v[-1:] for k, v in w.items()}, first=len(w["u"]) - 1)[-1]
+    assert last.plant["actuator_lag"] == held                            # held at the learned value
     assert TunerSettings.from_status({}).learned_lag_prior is False      # a session recorded before the setting
 
 

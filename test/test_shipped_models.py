@@ -68,8 +68,8 @@ def test_small_batches_of_a_shipped_wavenet_match_the_pytorch_model(name):
     d = _fresh(name.split("_")[0])
     for i in range(0, 40, 4):
         a, b = fast.predict(d["u"][i], d["y"][i]), eager.predict(d["u"][i], d["y"][i])
-        np.testing.assert_allclose(a[0], b[0], rtol=2e-6)
-        np.testing.assert_allclose(a[1], b[1], rtol=2e-6)
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-6)
+        np.testing.assert_allclose(a[1], b[1], rtol=1e-6)
 
 
 def test_shipped_e3_wavenet_meets_its_recorded_metric_on_fresh_family_windows():
@@ -91,15 +91,45 @@ def test_the_numpy_forward_pass_of_the_e3_wavenet_takes_the_speed_channel():
     fast, eager = Predictor(MODELS / "e3_wavenet.pt"), Predictor(MODELS / "e3_wavenet.pt", optimise=False)
     assert fast._numpy is not None and fast.takes_speed
     d = generate_e3(24, seed=424_244)
-    for i in range(0, 24, 3):
-        a = fast.predict_plant(d["u"][i], d["y"][i], speed=d["speed"][i])
-        b = eager.predict_plant(d["u"][i], d["y"][i], speed=d["speed"][i])
-        for k in a:
-            np.testing.assert_allclose(a[k], b[k], rtol=2e-5, atol=1e-6, err_msg=k)
+    # 1e-6 relative (float32 sums in another order); the lag [s] and latency [samples] may lie near 0: plus an
+    # absolute 1e-8 s and 1e-6 samples
+    atol = {"actuator_lag": 1e-8, "sensor_delay": 1e-6}
+    for mirror in (True, False):                     # the network alone, and the tuner's start (one pass)
+        for i in range(0, 24, 3):
+            a = fast.predict_plant(d["u"][i], d["y"][i], speed=d["speed"][i], mirror=mirror)
+            b = eager.predict_plant(d["u"][i], d["y"][i], speed=d["speed"][i], mirror=mirror)
+            for k in a:
+                np.testing.assert_allclose(a[k], b[k], rtol=1e-6, atol=atol.get(k, 0.0), err_msg=k)
     a = fast.predict_plant(d["u"], d["y"], speed=d["speed"])            # batched, chunked
     b = eager.predict_plant(d["u"], d["y"], speed=d["speed"])
     for k in a:
-        np.testing.assert_allclose(a[k], b[k], rtol=2e-5, atol=1e-6, err_msg=k)
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-6, atol=atol.get(k, 0.0), err_msg=k)
+
+
+def test_the_e3_start_of_a_refinement_is_one_pass_and_the_network_alone_the_mirror_average():
+    """E3 windows are as likely as their mirror images: the network alone averages both; where its estimate
+    only starts the refinement (car_refine_steps > 0) the tuner runs one pass, on either path."""
+    from yaw_retuner.core.e3 import generate_e3
+    from yaw_retuner.retuner import TunerSettings, WindowTuner
+    d = generate_e3(4, seed=424_246)
+    for p in (Predictor(MODELS / "e3_wavenet.pt"), Predictor(MODELS / "e3_wavenet.pt", optimise=False)):
+        assert p.sign_average
+        one = p.outputs(d["u"], d["y"], speed=d["speed"], mirror=False)
+        other = p.outputs(-d["u"], -d["y"], speed=d["speed"], mirror=False)
+        np.testing.assert_allclose(p.outputs(d["u"], d["y"], speed=d["speed"]), 0.5 * (one + other), rtol=1e-6,
+                                   atol=1e-7)
+        assert np.max(np.abs(one - other)) > 1e-3                     # the two passes differ: the test can tell
+    p = Predictor(MODELS / "e3_wavenet.pt")
+    n = d["u"].shape[1]
+    stamps = np.arange(n, dtype=np.int64) * 20_000_000
+    for steps, mirror in ((2, False), (0, True)):
+        tuner = WindowTuner(p, TunerSettings(apply_mode="log_only", car_refine_steps=steps, actuator_lag=0.02,
+                                             sensor_delay=1))
+        v = tuner.judge(stamps, d["u"][0], d["y"][0], np.full(n, d["speed"][0]))
+        assert v.plant is not None, v.reason
+        est = p.predict_plant(d["u"][0], d["y"][0], speed=d["speed"][0], mirror=mirror)
+        mu = v.plant.get("mu_network", v.plant["mu"])
+        assert mu == pytest.approx(float(est["mu"][0]), rel=1e-12), (steps, mirror)
 
 
 LATER_VEHICLE_FIELDS = ("pacejka_shape", "steering_ratio")    # VehicleParams fields newer than the models

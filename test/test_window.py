@@ -191,7 +191,7 @@ class _SpeedModel:
     def __init__(self):
         self.speeds = []
 
-    def predict_plant(self, u, y, speed=None):
+    def predict_plant(self, u, y, speed=None, mirror=True):
         self.speeds.append(speed)
         return {"kp": np.array([0.3]), "ti": np.array([0.2]), "mu": np.array([0.5])}
 

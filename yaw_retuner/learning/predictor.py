@@ -99,41 +99,45 @@ class Predictor:
         """
         return self.normaliser.gains(self.outputs(u, y, batch, speed))
 
-    def predict_plant(self, u: np.ndarray, y: np.ndarray, speed=None, batch: int = 4096) -> dict[str, np.ndarray]:
-        """kp, ti and the model's plant estimates (mu, mass_delta, actuator_lag, sensor_delay where it has them)."""
-        z = self.outputs(u, y, batch, speed)
+    def predict_plant(self, u: np.ndarray, y: np.ndarray, speed=None, batch: int = 4096,
+                      mirror: bool = True) -> dict[str, np.ndarray]:
+        """kp, ti and the model's plant estimates (mu, mass_delta, actuator_lag, sensor_delay where it has them);
+        `mirror` False: one pass, without the mirror image's average of a sign-symmetric experiment."""
+        z = self.outputs(u, y, batch, speed, mirror)
         kp, ti = self.normaliser.gains(z)
         return {"kp": kp, "ti": ti, **self.normaliser.plant(z)}
 
-    def outputs(self, u: np.ndarray, y: np.ndarray, batch: int = 4096, speed=None) -> np.ndarray:
-        """The network's standardised outputs (M, outputs)."""
+    def outputs(self, u: np.ndarray, y: np.ndarray, batch: int = 4096, speed=None, mirror: bool = True) -> np.ndarray:
+        """The network's standardised outputs (M, outputs); `mirror` as in `predict_plant`."""
         xn = self.normaliser.inputs(u, y, self.window)
+        average = self.sign_average and mirror
         if self.takes_speed and speed is None:
             raise NormalisationError(f"{self.path} was trained over speeds: it needs each window's speed")
         if not self.takes_speed and speed is not None:
             raise NormalisationError(f"{self.path} was trained at one speed: it takes no speed")
         if self._numpy is not None:
-            step = NUMPY_CHUNK // 2 if self.sign_average else NUMPY_CHUNK
+            step = NUMPY_CHUNK // 2 if average else NUMPY_CHUNK
             if not self.takes_speed:
-                return np.concatenate([self._z(xn[i:i + step], self._numpy, np.concatenate)
+                return np.concatenate([self._z(xn[i:i + step], self._numpy, np.concatenate, average)
                                        for i in range(0, len(xn), step)])
             vs = np.broadcast_to(np.asarray(self.normaliser.speed(speed), np.float32), (len(xn),))
             return np.concatenate([self._z(xn[i:i + step], lambda xs, vi=vs[i:i + step]: self._numpy(
-                xs, np.tile(vi, len(xs) // len(vi))), np.concatenate) for i in range(0, len(xn), step)])
+                xs, np.tile(vi, len(xs) // len(vi))), np.concatenate, average) for i in range(0, len(xn), step)])
         x = torch.from_numpy(xn)
         v = None
         if self.takes_speed:
             v = torch.from_numpy(np.broadcast_to(self.normaliser.speed(speed), (len(xn),)).copy())
         with torch.inference_mode():
             if v is None:
-                return torch.cat([self._z(x[i:i + batch], self._forward, torch.cat)
+                return torch.cat([self._z(x[i:i + batch], self._forward, torch.cat, average)
                                   for i in range(0, len(x), batch)]).numpy()
             return torch.cat([self._z(x[i:i + batch], lambda xs, vs=v[i:i + batch]: self._forward(
-                xs, vs.repeat(len(xs) // len(vs))), torch.cat) for i in range(0, len(x), batch)]).numpy()
+                xs, vs.repeat(len(xs) // len(vs))), torch.cat, average) for i in range(0, len(x), batch)]).numpy()
 
-    def _z(self, x, forward, cat):
-        """forward(x), or for a sign-symmetric experiment the mean of forward over x and −x."""
-        if not self.sign_average:
+    @staticmethod
+    def _z(x, forward, cat, average: bool):
+        """forward(x), or with `average` (a sign-symmetric experiment) the mean of forward over x and −x."""
+        if not average:
             return forward(x)
         both = forward(cat([x, -x]))
         return 0.5 * (both[:len(x)] + both[len(x):])

@@ -148,6 +148,10 @@ class BareFamily:
     def judge(self, u, y, speed, kp, ti, plant, settings: TunerSettings, actuator: Actuator) -> Judged:
         return friction(y, speed, kp, ti, plant, settings)
 
+    def refines(self, settings: TunerSettings) -> bool:
+        """Whether the network's estimate only starts a refinement whose gains replace it."""
+        return False
+
 
 class TwinFamily(BareFamily):
     def __init__(self, predictor, calibrations: dict) -> None:
@@ -224,6 +228,9 @@ class CarFamily(BareFamily):
         friction scan's (`graybox.friction_start`)."""
         theta0 = (plant["mu"], plant["mass_delta"], lag)
         return friction_start(u, y, speed, delay, theta0, self.spec.vehicle) if self.described else theta0
+
+    def refines(self, settings: TunerSettings) -> bool:
+        return settings.car_refine_steps > 0
 
     def judge(self, u, y, speed, kp, ti, plant, settings: TunerSettings, actuator: Actuator) -> Judged:
         if settings.car_refine_steps > 0 and plant and "actuator_lag" in plant:

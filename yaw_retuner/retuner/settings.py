@@ -104,7 +104,7 @@ class TunerSettings:
                                            "+- this", 0.0001, 0.05, "s")
     learned_lag_prior: bool = setting(True, "a learned lag enters the refinement as a prior (the lag fitted too, its "
                                       "uncertainty in the intervals); false: held at the learned value", off=False)
-    learned_lag_settle: float = setting(0.0005, "once known, the pool goes on taking windows until the lag's 95 % "
+    learned_lag_settle: float = setting(0.0002, "once known, the pool goes on taking windows until the lag's 95 % "
                                         "interval is narrower than +- this (0: it stops when known)", 0.0, 0.05,
                                         "s", off=0.0)
     learned_delay_probability: float = setting(0.99, "and the most probable latency has at least this "

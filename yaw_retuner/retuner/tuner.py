@@ -84,13 +84,15 @@ def window_speed(predictor, measured: np.ndarray, checks, tolerance: float) -> t
     return None, None
 
 
-def network_estimate(predictor, u: np.ndarray, y: np.ndarray,
-                     speed: float | None) -> tuple[float, float, dict | None, float]:
-    """The network's gains of one window, its plant estimate (models over speeds) and the seconds it took."""
+def network_estimate(predictor, u: np.ndarray, y: np.ndarray, speed: float | None,
+                     start_only: bool = False) -> tuple[float, float, dict | None, float]:
+    """The network's gains of one window, its plant estimate (models over speeds) and the seconds it took.
+    `start_only`: the estimate only starts the refinement, one pass suffices (no mirror image's average: the
+    refined gains moved by < 0.01 % rms on 600 windows, the network's own kp from 4.7 to 4.9 %)."""
     t0 = time.perf_counter()
     plant = None
     if getattr(predictor, "takes_speed", False):
-        est = predictor.predict_plant(u, y, speed=speed)
+        est = predictor.predict_plant(u, y, speed=speed, mirror=not start_only)
         kp_a, ti_a = est.pop("kp"), est.pop("ti")
         plant = {k: float(v[0]) for k, v in est.items()} or None
     else:
@@ -226,7 +228,7 @@ class WindowTuner:
         speed, reason = window_speed(self.predictor, measured, checks, s.bound_tolerance)
         if reason is not None:
             return _refused(reason, "speed")
-        kp, ti, plant, network_s = network_estimate(self.predictor, u, y, speed)
+        kp, ti, plant, network_s = network_estimate(self.predictor, u, y, speed, self.family.refines(s))
         reason = check_estimate(kp, ti, self.predictor.label_bounds, s.bound_tolerance)
         if reason is not None:
             return _refused(reason, "bounds", kp, ti, plant, network_s, speed)
