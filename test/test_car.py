@@ -188,9 +188,31 @@ def test_batch_and_per_step_simulations_agree_sample_for_sample():
         batch.step(u[:, k])
     for i in range(8):
         one = Cars(plants.subset([i]))
+        y1 = np.empty(120)
         for k in range(120):
-            assert one.measured()[0] == ys[i, k]
+            y1[k] = one.measured()[0]
             one.step(u[i, k])
+        if plants.pacejka[i]:      # one Pacejka plant runs on floats and math's sin/atan: NumPy's differ in a last bit
+            assert_allclose(y1, ys[i], rtol=1e-12, atol=1e-15 * np.max(np.abs(ys[i])))
+        else:
+            assert np.array_equal(y1, ys[i])
+
+
+@pytest.mark.parametrize("lag", [0.0, 0.001, 0.02])         # no actuator, one whose first substep is split, the demo's
+def test_one_pacejka_plant_on_floats_follows_the_batch_over_a_long_drive(lag):
+    # The plant node's one car runs RK4 on Python floats (5-10x faster than arrays of one); the batch path of the
+    # data sets is the reference: the same stages, the same order, within rounding over 3,000 samples.
+    one = Cars(Plants.make([0.6], [50.0], [20.0], [lag], [1], ["pacejka"]))
+    two = Cars(Plants.make([0.6, 0.6], [50.0, 50.0], [20.0, 20.0], [lag, lag], [1, 1], ["pacejka", "pacejka"]))
+    u = np.radians(1.5) * np.random.default_rng(4).standard_normal(3000)
+    y1, y2 = np.empty(3000), np.empty(3000)
+    for k in range(3000):
+        y1[k], y2[k] = one.measured()[0], two.measured()[0]
+        one.step(u[k])
+        two.step(u[k])
+    assert_allclose(y1, y2, rtol=0, atol=1e-13 * np.max(np.abs(y2)))
+    assert_allclose(one.x[0], two.x[0], rtol=1e-12)
+    assert np.max(np.abs(y2)) > 0.05                             # a drive that turns
 
 
 def test_latency_delays_the_reading_by_whole_samples():

@@ -16,6 +16,7 @@ so one simulator (`Cars`) steps M plants of either model at once — the plant n
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -317,11 +318,16 @@ def slip_angles(c: TyreConstants, beta, r, delta):
     return c.steer * delta - beta - c.lf_v * r, c.lr_v * r - beta
 
 
-def _pacejka_rates(c: TyreConstants, beta, r, delta):
+def _pacejka_rates(c: TyreConstants, beta, r, delta, sin=np.sin, atan=np.arctan):
+    """(β̇, ṙ): arrays with NumPy's functions, or one plant's floats with `math`'s."""
     alpha_f, alpha_r = slip_angles(c, beta, r, delta)
-    sf = np.sin(c.shape * np.arctan(c.bf * alpha_f))
-    sr = np.sin(c.shape * np.arctan(c.br * alpha_r))
+    sf = sin(c.shape * atan(c.bf * alpha_f))
+    sr = sin(c.shape * atan(c.br * alpha_r))
     return c.pf * sf + c.pr * sr - r, c.qf * sf - c.qr * sr
+
+
+def _one_plant_rates(c: TyreConstants, beta: float, r: float, delta: float) -> tuple[float, float]:
+    return _pacejka_rates(c, beta, r, delta, math.sin, math.atan)
 
 
 class _RK4Group:
@@ -330,6 +336,9 @@ class _RK4Group:
     Substep boundaries are per plant: `substeps` equal ones, the first split at 1.5 τ and 5 τ for a fast
     actuator (`split`), so that the stages see its transient (measured: without the split, windows with
     τ < 3 ms changed by up to 4e-3 when the substeps were doubled).
+
+    A group of one plant (the plant node's) runs the same stages on Python floats with `math`'s functions:
+    NumPy's per-call cost on arrays of one made the demo car's step 180 µs, 40 % of its lock-step graph.
     """
 
     def __init__(self, plants: Plants, params: VehicleParams, substeps: int, split: bool) -> None:
@@ -345,22 +354,39 @@ class _RK4Group:
         tau = plants.actuator_lag[None, :, None]
         with np.errstate(divide="ignore", over="ignore"):
             decay = np.where(tau > 0, np.exp(-stage_t / np.where(tau > 0, tau, 1.0)), 0.0)   # (3, M, S')
-        self.decay = decay.transpose(0, 2, 1).copy()                 # (3, S', M): substep start, middle, end
+        decay = decay.transpose(0, 2, 1)                             # (3, S', M): substep start, middle, end
+        self.one = m == 1
+        if self.one:                                                 # floats: (h, decays) per substep
+            self.tyres = TyreConstants(**{f.name: _first(getattr(self.tyres, f.name)) for f in fields(TyreConstants)})
+            self.stages = [(float(self.h[j, 0]), *(float(decay[i, j, 0]) for i in range(3)))
+                           for j in range(self.h.shape[0])]
+        else:
+            self.stages = [(self.h[j], decay[0, j].copy(), decay[1, j].copy(), decay[2, j].copy())
+                           for j in range(self.h.shape[0])]
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        c, e = self.tyres, self.decay
-        beta, r = x[:, 0], x[:, 1]
-        gap = x[:, 2] - u                                  # δ(t) = u + (δ_k − u) e^{−t/τ}
-        for j in range(self.h.shape[0]):
-            h = self.h[j]
-            d0, dm, d1 = u + gap * e[0, j], u + gap * e[1, j], u + gap * e[2, j]
-            k1b, k1r = _pacejka_rates(c, beta, r, d0)
-            k2b, k2r = _pacejka_rates(c, beta + 0.5 * h * k1b, r + 0.5 * h * k1r, dm)
-            k3b, k3r = _pacejka_rates(c, beta + 0.5 * h * k2b, r + 0.5 * h * k2r, dm)
-            k4b, k4r = _pacejka_rates(c, beta + h * k3b, r + h * k3r, d1)
+        c = self.tyres
+        if self.one:
+            rates, u = _one_plant_rates, float(u[0])
+            beta, r, delta = (float(v) for v in x[0])
+        else:
+            rates, beta, r, delta = _pacejka_rates, x[:, 0], x[:, 1], x[:, 2]
+        gap = delta - u                                    # δ(t) = u + (δ_k − u) e^{−t/τ}
+        for h, e0, em, e1 in self.stages:
+            d0, dm, d1 = u + gap * e0, u + gap * em, u + gap * e1
+            k1b, k1r = rates(c, beta, r, d0)
+            k2b, k2r = rates(c, beta + 0.5 * h * k1b, r + 0.5 * h * k1r, dm)
+            k3b, k3r = rates(c, beta + 0.5 * h * k2b, r + 0.5 * h * k2r, dm)
+            k4b, k4r = rates(c, beta + h * k3b, r + h * k3r, d1)
             beta = beta + (h / 6.0) * (k1b + 2.0 * k2b + 2.0 * k3b + k4b)
             r = r + (h / 6.0) * (k1r + 2.0 * k2r + 2.0 * k3r + k4r)
-        return np.stack([beta, r, u + gap * e[2, -1]], axis=-1)
+        delta = u + gap * self.stages[-1][3]
+        return np.array([[beta, r, delta]]) if self.one else np.stack([beta, r, delta], axis=-1)
+
+
+def _first(value):
+    """A per-plant array's only value as a float; constants as they are."""
+    return float(value[0]) if isinstance(value, np.ndarray) else value
 
 
 class Cars:
