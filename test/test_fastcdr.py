@@ -8,7 +8,7 @@ from sensor_msgs.msg import Imu, JointState
 
 from geometry_msgs.msg import TwistStamped
 
-from yaw_retuner.nodes.fastcdr import imu_yaw_rate, named_vector_raw, twist_yaw_rate
+from yaw_retuner.nodes.fastcdr import imu_yaw_rate, named_vector_raw, twist_speed, twist_yaw_rate
 
 
 @pytest.mark.parametrize("frame_id", ["", "a", "ab", "abc", "base_link", "x" * 17])
@@ -56,3 +56,5 @@ def test_twist_yaw_rate_matches_deserialisation(frame_id):
         m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = 4, 20_000_000, frame_id
         m.twist.linear.x, m.twist.angular.y, m.twist.angular.z = 20.0, 3.0, z
         assert twist_yaw_rate(serialize_message(m)) == (4_020_000_000, z)
+        m.twist.linear.x = -z                                   # the speed: linear.x, the same reader
+        assert twist_speed(serialize_message(m)) == (4_020_000_000, -z)

@@ -138,11 +138,13 @@ def test_a_restarted_plant_is_followed_by_the_controller_the_reference_and_the_t
         assert g.nodes["reference"].next_k >= 300
 
 
-def _speed(v: float):
+def _speed(v: float) -> bytes:
+    """A measured-speed message as the controller's raw subscription receives it."""
     from geometry_msgs.msg import TwistStamped
+    from rclpy.serialization import serialize_message
     m = TwistStamped()
     m.twist.linear.x = v
-    return m
+    return serialize_message(m)
 
 
 # -- point 5: the lateness warning is about when the gains arrived, not about the next sample's stamp -----------

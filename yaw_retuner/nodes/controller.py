@@ -40,7 +40,7 @@ from ..core.vehicle_file import vehicle_of
 from ..resources import shipped_model
 from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, \
     int_param, named_vector, ns_to_time, read_named, reject, string_param
-from .fastcdr import imu_yaw_rate, twist_yaw_rate
+from .fastcdr import imu_yaw_rate, twist_speed, twist_yaw_rate
 from .runner import StartupError, run_node
 
 DESCRIBED_ENVELOPE_POINTS = 5      # another car's envelope: R over 5 μ × 3 ΔM × 4 τ × 3 d per speed
@@ -109,7 +109,7 @@ class Controller(Node):
         self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, deep(QOS_SENSOR, 50), raw=True)
         self.create_subscription(TwistStamped, TOPICS["reference"], self._on_reference, QOS_COMMAND, raw=True)
         self.create_subscription(JointState, TOPICS["gains"], self._on_gains, QOS_COMMAND)
-        self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, QOS_SENSOR)
+        self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, QOS_SENSOR, raw=True)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
         if source != "initial":
@@ -262,8 +262,8 @@ class Controller(Node):
         finally:
             self._mirroring = False
 
-    def _on_speed(self, msg: TwistStamped) -> None:
-        v = msg.twist.linear.x
+    def _on_speed(self, raw: bytes) -> None:
+        v = twist_speed(raw)[1]
         self._speed = float(v) if math.isfinite(v) and v > 0 else None
 
     # -- control --------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Reading the two per-sample messages straight from their CDR bytes (raw subscriptions).
+"""Reading the per-sample messages straight from their CDR bytes (raw subscriptions).
 
 At 5,000 steps/s the conversion of each received message into a Python object (Imu: header, quaternion,
 three vectors, three covariance arrays) costs more than everything the nodes do with it; the hot
@@ -15,7 +15,7 @@ from rclpy.serialization import deserialize_message
 from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import Imu, JointState
 
-__all__ = ["imu_yaw_rate", "twist_yaw_rate", "named_vector_raw"]
+__all__ = ["imu_yaw_rate", "twist_yaw_rate", "twist_speed", "named_vector_raw"]
 
 _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<iI")
@@ -47,17 +47,30 @@ def imu_yaw_rate(raw: bytes) -> tuple[int, float]:
     return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, m.angular_velocity.z
 
 
-def twist_yaw_rate(raw: bytes) -> tuple[int, float]:
-    """(header.stamp [ns], twist.angular.z) of a serialized geometry_msgs/TwistStamped."""
+_TWIST = ("linear.x", "linear.y", "linear.z", "angular.x", "angular.y", "angular.z")
+
+
+def _twist_value(raw: bytes, field: str) -> tuple[int, float]:
+    """(header.stamp [ns], twist.<field>) of a serialized geometry_msgs/TwistStamped."""
     if raw[1] == 1:
         try:
             stamp, pos = _header(raw)
-            pos = _align(pos, 8) + 8 * 5                   # linear x, y, z, angular x, y
-            return stamp, _F64.unpack_from(raw, pos)[0]
+            return stamp, _F64.unpack_from(raw, _align(pos, 8) + 8 * _TWIST.index(field))[0]
         except struct.error:
             pass
     m = deserialize_message(raw, TwistStamped)
-    return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, m.twist.angular.z
+    part, axis = field.split(".")
+    return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, getattr(getattr(m.twist, part), axis)
+
+
+def twist_yaw_rate(raw: bytes) -> tuple[int, float]:
+    """(header.stamp [ns], twist.angular.z) of a serialized geometry_msgs/TwistStamped (the reference)."""
+    return _twist_value(raw, "angular.z")
+
+
+def twist_speed(raw: bytes) -> tuple[int, float]:
+    """(header.stamp [ns], twist.linear.x) of a serialized geometry_msgs/TwistStamped (the measured speed)."""
+    return _twist_value(raw, "linear.x")
 
 
 def named_vector_raw(raw: bytes) -> tuple[int, dict[str, float]]:

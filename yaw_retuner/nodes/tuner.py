@@ -35,7 +35,7 @@ from ..retuner import SETTINGS_TABLE, TunerSettings, WindowTuner
 from ..retuner.actuator import ActuatorStore
 from .common import QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, int_param, \
     named_vector, read_named, reject, string_param
-from .fastcdr import imu_yaw_rate, named_vector_raw
+from .fastcdr import imu_yaw_rate, named_vector_raw, twist_speed
 from .runner import StartupError, run_node
 
 GAIN_NAMES = ("kp", "ti", "applied", "window_start_s", "apply_at_s")     # what the controller reads
@@ -121,7 +121,7 @@ class Tuner(Node):
         self.create_subscription(JointState, TOPICS["gains_applied"], self._on_applied, QOS_LATCHED)
         # The measured speed, never the ground truth: a model of the family takes it as an input, a model of one
         # speed refuses windows driven at another.
-        self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, deep(QOS_SENSOR))
+        self.create_subscription(TwistStamped, TOPICS["speed"], self._on_speed, deep(QOS_SENSOR), raw=True)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._param_set)
         self.get_logger().info(f"model {self.predictor.path} ({self.predictor.experiment}, "
@@ -210,8 +210,9 @@ class Tuner(Node):
         if res is not None:                   # a window under these gains, judged before this message came
             self._emit(res)
 
-    def _on_speed(self, msg: TwistStamped) -> None:
-        self.core.add(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, "v", msg.twist.linear.x)
+    def _on_speed(self, raw: bytes) -> None:
+        stamp, v = twist_speed(raw)
+        self.core.add(stamp, "v", v)
 
     def _on_yaw_rate(self, raw: bytes) -> None:
         self._add(*imu_yaw_rate(raw), name="y")
