@@ -356,3 +356,29 @@ def test_a_learned_lag_near_zero_carries_its_one_sided_spread(monkeypatch):
         assert kept.cov[0, 2] == pytest.approx(math.sqrt(r) * two_sided.cov[0, 2], rel=1e-12)
         assert kept.cov[0, 0] == two_sided.cov[0, 0]
         assert (r < 0.95) == (lag < 0.001)               # near the bound only
+
+
+def test_the_interval_check_judges_the_window_with_a_learned_lag_held(predictor, calibrations):
+    """The published interval keeps a learned lag's spread; the `interval` check judges the window's own, the lag
+    held (its covariance conditioned on τ): a window of a car whose R moves fast with the lag (d = 0, τ 10 ms,
+    μ 0.83) has Ti ±6 % published but ±2 % with the lag held, and is accepted; told the lag, its interval is the
+    held one. The conditioning is the Gaussian one: the inverse of the precision's (μ, ΔM) block."""
+    from yaw_retuner.retuner.families import Actuator, lag_held
+    w = generate_e3(12, seed=11, spec=E3Spec(actuator_lag_range=(0.01, 0.01), sensor_delays=(0,),
+                                             mu_range=(0.8, 1.0), bandwidth_hz_range=(0.8, 1.5)))
+    tuner = WindowTuner(predictor, TunerSettings(apply_mode="log_only"), calibrations)
+    n = w["u"].shape[1]
+    stamps, args = np.arange(n, dtype=np.int64) * TS_NS, (w["u"][7], w["y"][7], np.full(n, w["speed"][7]))
+    learned = tuner.judge(stamps, *args, actuator=Actuator(0.01, 0, "linear", 5e-4))
+    p = learned.plant
+    assert learned.reason is None and p["ti_halfwidth"] > 0.05 >= 2 * p["ti_halfwidth_own"]
+    assert p["ti_high"] / learned.ti == pytest.approx(math.exp(p["ti_halfwidth"]), rel=1e-12)   # published: full
+    told = tuner.judge(stamps, *args, actuator=Actuator(0.01, 0, "linear"))
+    assert told.plant["ti_halfwidth"] == pytest.approx(p["ti_halfwidth_own"], rel=0.15)
+    assert "ti_halfwidth_own" not in told.plant
+    a = np.random.default_rng(3).standard_normal((3, 3))
+    cov = a @ a.T + 0.1 * np.eye(3)
+    held = lag_held(cov)
+    np.testing.assert_allclose(held[:2, :2], np.linalg.inv(np.linalg.inv(cov)[:2, :2]), rtol=1e-12)
+    assert np.all(held[2] == 0) and np.all(held[:, 2] == 0)
+    assert lag_held(cov[:2, :2]).shape == (2, 2)                   # the lag told: nothing to condition on

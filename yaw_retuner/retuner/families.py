@@ -111,9 +111,25 @@ def family_for(predictor, intervals=None, vehicle: Vehicle | None = None):
     return BareFamily(predictor, cals)
 
 
+def lag_held(cov: np.ndarray) -> np.ndarray:
+    """The refinement's covariance of (μ, ΔM, τ) given τ: what the window alone leaves uncertain when the lag is
+    the car's, whatever its value (μ and ΔM conditioned on τ, τ's row and column zero)."""
+    c = np.array(cov, float)
+    if c.shape != (3, 3) or not c[2, 2] > 0:
+        return c
+    c[:2, :2] -= np.outer(c[:2, 2], c[2, :2]) / c[2, 2]
+    c[2, :] = c[:, 2] = 0.0
+    return c
+
+
 def interval_reason(cal, settings: TunerSettings, plant: dict, kp: float, ti: float, s_kp: float, s_ti: float,
-                    s_mu: float, s_dm: float) -> str | None:
-    """The calibrated 95 % intervals of the gains and the plant, into `plant`; why to refuse, if too wide."""
+                    s_mu: float, s_dm: float, own=None) -> str | None:
+    """The calibrated 95 % intervals of the gains and the plant, into `plant`; why to refuse, if too wide.
+
+    `own`: the gains' deviations (log kp, log Ti) with a learned lag held, which the check judges instead. A
+    learned lag's remaining spread is the car's, the same for every window and for any gains the tuner could
+    keep instead; refusing a window for it keeps older gains as uncertain and the plant's change unanswered.
+    The published interval keeps it (its coverage)."""
     kp_lo, kp_hi, w_kp = cal.gain_interval("kp", kp, s_kp)
     ti_lo, ti_hi, w_ti = cal.gain_interval("ti", ti, s_ti)
     mu_lo, mu_hi = cal.plant_interval("mu", plant["mu"], s_mu)
@@ -121,8 +137,12 @@ def interval_reason(cal, settings: TunerSettings, plant: dict, kp: float, ti: fl
     plant.update(kp_low=kp_lo, kp_high=kp_hi, ti_low=ti_lo, ti_high=ti_hi, kp_halfwidth=w_kp,
                  ti_halfwidth=w_ti, mu_low=max(mu_lo, 0.0), mu_high=mu_hi,
                  mass_delta_low=max(dm_lo, 0.0), mass_delta_high=dm_hi)     # neither is ever < 0
+    if own is not None:
+        w_kp, w_ti = cal.gain_halfwidth("kp", own[0]), cal.gain_halfwidth("ti", own[1])
+        plant.update(kp_halfwidth_own=w_kp, ti_halfwidth_own=w_ti)
     if settings.max_interval > 0 and max(w_kp, w_ti) > settings.max_interval:
-        return (f"the 95 % interval is +-{100 * w_kp:.1f} % on kp, +-{100 * w_ti:.1f} % on Ti (limit "
+        held = " with the learned lag held" if own is not None else ""
+        return (f"the 95 % interval{held} is +-{100 * w_kp:.1f} % on kp, +-{100 * w_ti:.1f} % on Ti (limit "
                 f"{100 * settings.max_interval:g} %): the window says too little")
     return None
 
@@ -262,6 +282,7 @@ class CarFamily(BareFamily):
         # the refined estimate's deviations: Θ's covariance through the rule's gradient (log Ti = log kp − log ki)
         g = np.vstack([grad[0, 0], grad[0, 0] - grad[0, 1]])
         s_kp, s_ti = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, f.cov, g), 0.0))
+        own = None if prior is None else np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, lag_held(f.cov), g), 0.0))
         network = {f"{k}_network": plant[k] for k in ("mu", "mass_delta", "actuator_lag", "sensor_delay")}
         plant = {**plant, **network, "mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
                  "sensor_delay": float(delay), "pacejka": float(f.tyre == "pacejka"),
@@ -286,7 +307,7 @@ class CarFamily(BareFamily):
         cal = self.calibrations.get(actuator.mode)
         if cal is not None:                             # the calibration of windows whose fit had this tyre model
             reason = interval_reason(cal.for_tyre(f.tyre), settings, plant, kp, ti, s_kp, s_ti, plant["mu_std"],
-                                     plant["mass_delta_std"])
+                                     plant["mass_delta_std"], own)
             if reason is not None:
                 return Judged(kp, ti, plant, "interval", reason)
         return Judged(kp, ti, plant)

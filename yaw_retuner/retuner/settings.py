@@ -72,7 +72,8 @@ class TunerSettings:
     refined_gains: bool = setting(False, "models of the twin: publish the rule's gains of the refined estimate, "
                                   "not the network's", off=False)
     max_interval: float = setting(0.05, "refuse a window whose 95 % interval on kp or Ti is wider than this "
-                                  "(relative half-width; 0: off)", 0.0, 1.0, off=0.0)
+                                  "(relative half-width; 0: off; with a learned lag: the lag held at its value)",
+                                  0.0, 1.0, off=0.0)
     friction_limit: float = setting(0.0, "refuse a window whose vx|r| exceeds this share of the estimated mu g "
                                     "(0: off)", 0.0, 10.0, off=0.0)
     margin_tolerance_deg: float = setting(3.0, "before apply: phase margin on the identified plant within the "
