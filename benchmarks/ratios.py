@@ -14,7 +14,9 @@ thread, graphs on their own ROS_DOMAIN_ID (--domain):
   PyTorch path; the E3 network alone as `predict` runs it (the window and its mirror image, a batch of two);
   the matrix-product floor of each (the E3 WaveNet's matmuls alone, same shapes, batch of one and of two);
 - the E3 tuner's whole decision (`WindowTuner.judge`, the actuator told, the tyres learned), p50, against
-  the extended gray-box (`car_graybox_fit`, every latency) on the same windows, p50.
+  the extended gray-box (`car_graybox_fit`, every latency) on the same windows, p50; the decision's parts
+  (network, refinement on the linear car and on both tyre models, the rule with its gradient) and its unit,
+  one simulation of the car over a window: both, counted in that unit.
 Targets (the issue of the fast tuner): decision >= 100x faster than the gray-box; E3 fast path <= 1.5x the E1
 fast path and <= 4x its floor; lock-step with the tuner on the car >= 0.6x the ping-pong; the car's graph
 <= 1.2x the twin's wall time.
@@ -118,6 +120,29 @@ def matmul_floor_ms(net, repeat: int, batch: int = 1) -> float:
     return p50_ms(run, repeat)
 
 
+def decision_parts(e3, u, y, v, windows: int) -> dict:
+    """The decision's parts, p50 over the windows (actuator told: 20 ms, d = 1), and its unit: one simulation
+    of the sampled car over a window with the initial state projected out (`car_residual`, what every
+    refinement step and every gray-box evaluation computes once per car)."""
+    from yaw_retuner.identification.graybox import car_refine, car_residual
+    from yaw_retuner.identification.information import rule_with_gradient
+    from yaw_retuner.retuner.tuner import network_estimate
+    parts: dict[str, list] = {k: [] for k in ("network_ms", "refine_linear_ms", "refine_both_tyres_ms",
+                                              "rule_with_gradient_ms", "one_simulation_ms")}
+    for i in range(windows):
+        sp = float(v[i])
+        theta = network_estimate(e3, u[i], y[i], sp, start_only=True)[2]
+        start = (theta["mu"], theta["mass_delta"], 0.02)
+        parts["network_ms"].append(p50_ms(lambda: network_estimate(e3, u[i], y[i], sp, start_only=True), 3))
+        parts["refine_linear_ms"].append(p50_ms(lambda: car_refine(u[i], y[i], sp, 1, start, lag=0.02,
+                                                                   iterations=2), 3))
+        parts["refine_both_tyres_ms"].append(p50_ms(lambda: car_refine(u[i], y[i], sp, 1, start, lag=0.02,
+                                                                       iterations=2, tyres="either"), 3))
+        parts["rule_with_gradient_ms"].append(p50_ms(lambda: rule_with_gradient(start[0], start[1], sp, 0.02, 1), 3))
+        parts["one_simulation_ms"].append(p50_ms(lambda: car_residual(u[i], y[i], sp, 1, start), 3))
+    return {k: float(np.median(t)) for k, t in parts.items()}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=8.0, help="ping-pong seconds; lock-step runs 4x this of sim time")
@@ -187,7 +212,8 @@ def main() -> int:
     decide = [p50_ms(lambda i=i: tuner.judge(stamps, u[i], y[i], np.full(n, v[i])), 3) for i in range(a.windows)]
     fits = [p50_ms(lambda i=i: car_graybox_fit(u[i], y[i], float(v[i])), 1) for i in range(a.graybox_windows)]
     out["decision"] = {"judge_ms_p50": float(np.median(decide)), "graybox_ms_p50": float(np.median(fits)),
-                       "graybox_over_judge": float(np.median(fits) / np.median(decide))}
+                       "graybox_over_judge": float(np.median(fits) / np.median(decide)),
+                       "parts": decision_parts(e3, u, y, v, a.windows)}
     out["seconds"] = time.perf_counter() - t_start
 
     print(f"{out['date']}, {out['machine']}; one run, {out['seconds']:.0f} s")
@@ -203,6 +229,11 @@ def main() -> int:
     d = out["decision"]
     print(f"E3 decision p50 {d['judge_ms_p50']:.1f} ms; extended gray-box p50 {d['graybox_ms_p50']:.0f} ms = "
           f"{d['graybox_over_judge']:.0f}x the decision")
+    sim = d["parts"]["one_simulation_ms"]
+    names = ", ".join(f"{k[:-3].replace('_', ' ')} {t:.2f} ms" for k, t in d["parts"].items())
+    print(f"the decision's parts, p50: {names}"
+          f"; in simulations of the car over a window: the decision {d['judge_ms_p50'] / sim:.0f}, the gray-box "
+          f"{d['graybox_ms_p50'] / sim:.0f}")
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1)
