@@ -1,7 +1,7 @@
 """Benchmark: the tuner learns an unmeasured car's actuator. Not a test: a measurement.
 
     .venv/bin/python benchmarks/actuator_learning.py [--cars 40] [--windows 24] [--seed 7] [--vehicle CAR]
-                                                     [--json FILE]
+                                                     [--model FILE] [--json FILE]
 
 Each car: a lag τ drawn from {0, 10, 20, 30} ms and a latency d from {0, 1, 2}, linear or Pacejka tyres (every
 other car), its windows fresh closed-loop E3 windows of that car on mixed roads, loads and speeds. Each car's
@@ -97,13 +97,15 @@ def main() -> int:
     ap.add_argument("--windows", type=int, default=24)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--vehicle", default="", help="the cars' vehicle file or shipped name (default the paper's car)")
+    ap.add_argument("--model", default="", help="an E3 model with both calibrations beside it (default the shipped "
+                    "E3 WaveNet)")
     ap.add_argument("--json", help="also write the result to this file")
     a = ap.parse_args()
     from yaw_retuner.core.vehicle_file import vehicle_of
     veh = vehicle_of(a.vehicle)
     import torch
     torch.set_num_threads(1)
-    model = str(shipped_model("e3_wavenet.pt"))
+    model = a.model or str(shipped_model("e3_wavenet.pt"))
     p = Predictor(model, experiment="e3", threads=1)
     cals, _ = calibrations_for(model, "", ("known", "estimated"))
     rng = np.random.default_rng(a.seed)
@@ -151,7 +153,7 @@ def main() -> int:
         print(f"car {car:2d} {tyre:7s} lag {1e3 * lag:4.0f} ms d {delay}: known after {known_at} windows, "
               f"learned {'%.1f' % (1e3 * learned.lag) if learned else '-'} ms / {learned.delay if learned else '-'}"
               f" {'ok' if ok8 else 'MISSED'}; tyres {named or '-'} after {named_at} windows", flush=True)
-    out = {"cars": a.cars, "windows_per_car": a.windows, "seed": a.seed, "vehicle": veh.name,
+    out = {"cars": a.cars, "windows_per_car": a.windows, "seed": a.seed, "vehicle": veh.name, "model": model,
            "seconds": time.perf_counter() - t0}
     for tyre, g in per.items():
         out[tyre] = {"cars": g["cars"], "found_within_8_share": g["found8"] / max(g["cars"], 1),
