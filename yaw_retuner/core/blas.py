@@ -3,8 +3,8 @@
 The refinement and the rule work on stacks of 3×3 and 4×4 matrices (`scipy.linalg.expm`, `lstsq`), where a
 second OpenBLAS thread only costs its hand-over. On a loaded machine it costs much more: with the other core
 of a 2-core machine busy, the E3 tuner's decision took 8-15 ms p50 against 6.6 ms on one thread, and the
-extended gray-box 103-107 ms against 48 ms (2026-12-24; two tuner processes beside each other, both with
-two BLAS threads, 115 ms against 17 ms). Every process the project starts (the nodes, the command line)
+extended gray-box 103-107 ms against 48 ms (2026-12-24; profiled beside a benchmark of the tuner that had
+two BLAS threads too: 115 ms against 17 ms). Every process the project starts (the nodes, the command line)
 calls `one_blas_thread` before its work. Only BLAS is limited: PyTorch's own threads (`train --threads`)
 are not BLAS's.
 """
