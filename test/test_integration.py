@@ -211,3 +211,14 @@ def test_the_nodes_defaults_are_the_real_cars_loop_with_the_family_model():
     assert len(s["windows"]) >= 3 and tuner.counts["rejected"] == 0
     for w in s["windows"]:
         assert abs(w["kp_error_pct"]) <= 2 and abs(w["ti_error_pct"]) <= 2, w
+
+
+def test_the_loop_starts_once_its_latched_values_are_delivered():
+    # Matched is not delivered: the plant joins the executor only once the driver has the road and the tuner
+    # the controller's gains (a fast machine ran 250 lock-step samples before they came; the drive then differed
+    # from its repeat in whether the first window's gains were applied).
+    with Graph(_config(duration=1.0)) as g:
+        assert g.nodes["plant"].k == 0 and g.nodes["tuner"].core.probation.current is not None
+        assert g.nodes["reference"].theta_messages >= 1
+        g.run(wall_timeout_s=60)
+        assert g.nodes["plant"].k == 50

@@ -89,17 +89,32 @@ class Graph:
                 self.executor = EventsExecutor(context=self.context)
             else:
                 self.executor = SingleThreadedExecutor(context=self.context)
-            for n in self.nodes.values():
-                self.executor.add_node(n)
+            for name, n in self.nodes.items():
+                if name != "plant":
+                    self.executor.add_node(n)
             # Latched topics: a listener matched late would see only the newest value, so wait (without
             # spinning, so the plant cannot start yet) until each has matched its listeners.
             quiet = (cfg.record is not None) + cfg.monitor
             self._wait_matched([(self.nodes["controller"].pub_gains, quiet + (cfg.tuner is not None)),
                                 (self.nodes["plant"].pub_theta, quiet + 1)])     # + the reference (the driver)
+            self._deliver_latched()
+            self.executor.add_node(self.nodes["plant"])
         except BaseException:
             self.__exit__(None, None, None)
             raise
         return self
+
+    def _deliver_latched(self, timeout_s: float = 10.0) -> None:
+        """Spin the nodes but the plant (it cannot start) until the latched values have arrived where the loop
+        reads them: the driver's road and speed, the controller's gains at the tuner. Matched is not delivered:
+        on a fast machine a lock-step loop ran 250 samples before the tuner heard the controller's gains, and its
+        first window was then applied where hysteresis keeps the gains (a drive differed from its repeat)."""
+        reference, tuner = self.nodes["reference"], self.nodes.get("tuner")
+        t0 = time.perf_counter()
+        while reference.theta_messages == 0 or (tuner is not None and tuner.core.probation.current is None):
+            self.executor.spin_once(timeout_sec=0.01)
+            if time.perf_counter() - t0 > timeout_s:
+                raise TimeoutError(f"the graph's latched values were not delivered within {timeout_s:g} s")
 
     @staticmethod
     def _wait_matched(pairs, timeout_s: float = 10.0) -> None:

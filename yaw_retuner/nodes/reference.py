@@ -56,6 +56,7 @@ class Reference(Node):
                     "plausible driving: the request peaks near this share of mu g and never passes it (0: off)")
         self.ts_ns = round(self.ts_s * 1e9)
         self.mu, self.speed = NOMINAL_MU, NOMINAL.speed_mps          # what the driver feels, until /plant/theta
+        self.theta_messages = 0
         self.gain = nominal_yaw_gain(NOMINAL)
         self._plausible({})
         self.driver = Driver(self._profile({}), self.ts_s, np.random.default_rng(self.seed))
@@ -95,6 +96,7 @@ class Reference(Node):
             self.driver.k = k
 
     def _on_theta(self, msg: JointState) -> None:
+        self.theta_messages += 1
         table = dict(zip(msg.name, msg.position))
         mu, speed = table.get("mu", self.mu), table.get("speed", self.speed)
         if math.isfinite(mu) and mu > 0 and math.isfinite(speed) and speed > 0:
