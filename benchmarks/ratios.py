@@ -13,7 +13,8 @@ thread, graphs on their own ROS_DOMAIN_ID (--domain):
   as the tuner calls it (one pass: its estimate only starts the refinement) on its fast path and on its
   PyTorch path; the E3 network alone as `predict` runs it (the window and its mirror image, a batch of two);
   the matrix-product floor of each (the E3 WaveNet's matmuls alone, same shapes, batch of one and of two);
-- the E3 tuner's whole decision (`WindowTuner.judge`, the actuator told, the tyres learned), p50, against
+- the E3 tuner's whole decision (`WindowTuner.judge`, the actuator told; the tyres named, each window's own,
+  and before they are named, both fitted), p50, against
   the extended gray-box (`car_graybox_fit`, every latency) on the same windows, p50; the decision's parts
   (network, refinement on the linear car and on both tyre models, the rule with its gradient) and its unit,
   one simulation of the car over a window: both, counted in that unit.
@@ -206,13 +207,22 @@ def main() -> int:
     out["network"] = net
 
     cals, _ = calibrations_for(str(shipped_model("e3_wavenet.pt")), "", ("known", "estimated"))
-    tuner = WindowTuner(e3, TunerSettings(apply_mode="log_only", actuator_lag=0.02, sensor_delay=1), cals)
+
+    def told(**kw):
+        return WindowTuner(e3, TunerSettings(apply_mode="log_only", actuator_lag=0.02, sensor_delay=1, **kw), cals)
+
+    tuner = told()                               # a fresh tuner: its tyres not yet named, both models fitted
+    named = {t: told(tyres=t) for t in ("linear", "pacejka")}   # once named: each window's own tyre model
     n = u.shape[1]
     stamps = np.arange(n, dtype=np.int64) * 20_000_000
-    decide = [p50_ms(lambda i=i: tuner.judge(stamps, u[i], y[i], np.full(n, v[i])), 3) for i in range(a.windows)]
+    unnamed = [p50_ms(lambda i=i: tuner.judge(stamps, u[i], y[i], np.full(n, v[i])), 3) for i in range(a.windows)]
+    decide = [p50_ms(lambda i=i: named["pacejka" if w["pacejka"][i] else "linear"].judge(
+        stamps, u[i], y[i], np.full(n, v[i])), 3) for i in range(a.windows)]
     fits = [p50_ms(lambda i=i: car_graybox_fit(u[i], y[i], float(v[i])), 1) for i in range(a.graybox_windows)]
     out["decision"] = {"judge_ms_p50": float(np.median(decide)), "graybox_ms_p50": float(np.median(fits)),
                        "graybox_over_judge": float(np.median(fits) / np.median(decide)),
+                       "judge_tyres_unnamed_ms_p50": float(np.median(unnamed)),
+                       "graybox_over_judge_tyres_unnamed": float(np.median(fits) / np.median(unnamed)),
                        "parts": decision_parts(e3, u, y, v, a.windows)}
     out["seconds"] = time.perf_counter() - t_start
 
@@ -227,8 +237,9 @@ def main() -> int:
           f"{net['e3_torch_over_fast']:.2f}x its fast path; E3 alone with its mirror image "
           f"{net['e3_alone_mirror_fast_ms']:.3f} ms = {net['e3_alone_mirror_over_its_floor']:.2f}x its floor")
     d = out["decision"]
-    print(f"E3 decision p50 {d['judge_ms_p50']:.1f} ms; extended gray-box p50 {d['graybox_ms_p50']:.0f} ms = "
-          f"{d['graybox_over_judge']:.0f}x the decision")
+    print(f"E3 decision p50 {d['judge_ms_p50']:.1f} ms (the tyres named; {d['judge_tyres_unnamed_ms_p50']:.1f} ms "
+          f"before: both fitted); extended gray-box p50 {d['graybox_ms_p50']:.0f} ms = {d['graybox_over_judge']:.0f}x "
+          f"the decision ({d['graybox_over_judge_tyres_unnamed']:.0f}x before the tyres are named)")
     sim = d["parts"]["one_simulation_ms"]
     names = ", ".join(f"{k[:-3].replace('_', ' ')} {t:.2f} ms" for k, t in d["parts"].items())
     print(f"the decision's parts, p50: {names}"
