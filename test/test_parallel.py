@@ -145,11 +145,16 @@ def test_calibration_on_two_workers_equals_the_serial_run(cluster, tmp_path, cap
     assert json.loads((tmp_path / "serial.json").read_text())["windows"] >= 60
 
 
+def _bag_key(bag: str) -> str:
+    """A bag's name with its folder's: two demos finished within one second name their bags alike."""
+    return f"{Path(bag).parent.name}_{Path(bag).name}"
+
+
 def _replay_dying_once(marker_dir: str, bag: str, model, hop):
     """A replay whose worker process dies (os._exit, as a kill or the OOM killer would end it) the first time
     it is given this bag."""
     from yaw_retuner.fleet import replay_task
-    marker = Path(marker_dir) / Path(bag).name
+    marker = Path(marker_dir) / _bag_key(bag)
     if not marker.exists():
         marker.write_text(str(os.getpid()))
         os._exit(1)
@@ -167,7 +172,7 @@ def test_a_worker_killed_mid_task_loses_no_bag(fleet, cluster, tmp_path):
     markers.mkdir()
     with Tasks(cluster) as tasks:
         got = tasks.map(_replay_dying_once, [(str(markers), b, None, None) for b in bags])
-    assert sorted(p.name for p in markers.iterdir()) == sorted(Path(b).name for b in bags)   # each died once
+    assert sorted(p.name for p in markers.iterdir()) == sorted(_bag_key(b) for b in bags)   # each died once
     assert len({p.read_text() for p in markers.iterdir()}) >= 2     # in more than one worker process
     want = [replay_task(b, None, None) for b in bags]
     assert [json.dumps(g, sort_keys=True) for g in got] == [json.dumps(w, sort_keys=True) for w in want]
