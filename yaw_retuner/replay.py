@@ -15,6 +15,7 @@ import numpy as np
 
 from .bags import BagError, read_bag, require_topics
 from .core.plant_config import PlantHistory
+from .core.vehicle import VehicleParams
 from .identification.intervals import IntervalError, calibrations_for
 from .demo_report import score_windows
 from .retuner import TunerSettings, WindowTuner
@@ -173,23 +174,21 @@ def _row(res, online) -> dict:
     return row
 
 
-def _score(rows: list[dict], truth: PlantHistory, params=None) -> None:
-    """Scores each row (replayed and online gains) on the plant that ran, with the demo's helper; `params` the
-    car (default the paper's)."""
-    kw = {} if params is None else {"params": params}
+def _score(rows: list[dict], truth: PlantHistory, params: VehicleParams) -> None:
+    """Scores each row (replayed and online gains) on the plant that ran, car `params`, with the demo's helper."""
     inside = [r for r in rows if r["_span"][1] >= truth.stamp_ns[0]]
     if not inside:
         return
     start, end = np.array([r["_span"] for r in inside]).T
     kp = np.array([r["kp"] for r in inside], float)
     ti = np.array([r["ti"] for r in inside], float)
-    for row, sc in zip(inside, score_windows(truth, start, end, kp, ti, **kw)):
+    for row, sc in zip(inside, score_windows(truth, start, end, kp, ti, params)):
         row.update(sc)
     online = [r for r in inside if r["online_kp"] is not None]
     if online:
         start, end = np.array([r["_span"] for r in online]).T
         scored = score_windows(truth, start, end, [r["online_kp"] for r in online], [r["online_ti"] for r in online],
-                               **kw)
+                               params)
         for row, sc in zip(online, scored):
             for key in ("kp", "ti", "ki"):
                 row[f"online_{key}_error_pct"] = sc[f"{key}_error_pct"]

@@ -349,7 +349,7 @@ class _RK4Group:
             tau = plants.actuator_lag[:, None]
             inner = np.minimum(np.hstack([1.5 * tau, 5.0 * tau]), h * np.array([1 / 3, 2 / 3]))
             bounds = np.hstack([bounds[:, :1], inner, bounds[:, 1:]])
-        self.h = np.diff(bounds, axis=1).T.copy()                                      # (S', M)
+        h = np.diff(bounds, axis=1).T                                                  # (S', M)
         stage_t = np.stack([bounds[:, :-1], 0.5 * (bounds[:, :-1] + bounds[:, 1:]), bounds[:, 1:]])
         tau = plants.actuator_lag[None, :, None]
         with np.errstate(divide="ignore", over="ignore"):
@@ -358,11 +358,10 @@ class _RK4Group:
         self.one = m == 1
         if self.one:                                                 # floats: (h, decays) per substep
             self.tyres = TyreConstants(**{f.name: _first(getattr(self.tyres, f.name)) for f in fields(TyreConstants)})
-            self.stages = [(float(self.h[j, 0]), *(float(decay[i, j, 0]) for i in range(3)))
-                           for j in range(self.h.shape[0])]
+            self.stages = [(float(h[j, 0]), *(float(decay[i, j, 0]) for i in range(3))) for j in range(h.shape[0])]
         else:
-            self.stages = [(self.h[j], decay[0, j].copy(), decay[1, j].copy(), decay[2, j].copy())
-                           for j in range(self.h.shape[0])]
+            self.stages = [(h[j].copy(), decay[0, j].copy(), decay[1, j].copy(), decay[2, j].copy())
+                           for j in range(h.shape[0])]
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         c = self.tyres

@@ -47,30 +47,31 @@ def imu_yaw_rate(raw: bytes) -> tuple[int, float]:
     return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, m.angular_velocity.z
 
 
-_TWIST = ("linear.x", "linear.y", "linear.z", "angular.x", "angular.y", "angular.z")
+_LINEAR_X, _ANGULAR_Z = 0, 5       # twist's doubles: linear x, y, z, then angular x, y, z
 
 
-def _twist_value(raw: bytes, field: str) -> tuple[int, float]:
-    """(header.stamp [ns], twist.<field>) of a serialized geometry_msgs/TwistStamped."""
+def _twist_value(raw: bytes, index: int) -> tuple[int, float]:
+    """(header.stamp [ns], the twist's `index`-th double) of a serialized geometry_msgs/TwistStamped."""
     if raw[1] == 1:
         try:
             stamp, pos = _header(raw)
-            return stamp, _F64.unpack_from(raw, _align(pos, 8) + 8 * _TWIST.index(field))[0]
+            return stamp, _F64.unpack_from(raw, _align(pos, 8) + 8 * index)[0]
         except struct.error:
             pass
     m = deserialize_message(raw, TwistStamped)
-    part, axis = field.split(".")
-    return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, getattr(getattr(m.twist, part), axis)
+    t = m.twist
+    value = (t.linear.x, t.linear.y, t.linear.z, t.angular.x, t.angular.y, t.angular.z)[index]
+    return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, value
 
 
 def twist_yaw_rate(raw: bytes) -> tuple[int, float]:
     """(header.stamp [ns], twist.angular.z) of a serialized geometry_msgs/TwistStamped (the reference)."""
-    return _twist_value(raw, "angular.z")
+    return _twist_value(raw, _ANGULAR_Z)
 
 
 def twist_speed(raw: bytes) -> tuple[int, float]:
     """(header.stamp [ns], twist.linear.x) of a serialized geometry_msgs/TwistStamped (the measured speed)."""
-    return _twist_value(raw, "linear.x")
+    return _twist_value(raw, _LINEAR_X)
 
 
 def named_vector_raw(raw: bytes) -> tuple[int, dict[str, float]]:

@@ -111,6 +111,11 @@ def family_for(predictor, intervals=None, vehicle: Vehicle | None = None):
     return BareFamily(predictor, cals)
 
 
+def _log_gain_stds(g: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """The deviations of (log kp, log Ti) that a covariance of (μ, ΔM, τ) gives through their gradient `g`."""
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, cov, g), 0.0))
+
+
 def lag_held(cov: np.ndarray) -> np.ndarray:
     """The refinement's covariance of (μ, ΔM, τ) given τ: what the window alone leaves uncertain when the lag is
     the car's, whatever its value (μ and ΔM conditioned on τ, τ's row and column zero)."""
@@ -281,8 +286,8 @@ class CarFamily(BareFamily):
                                                         spec.vehicle, spec.rule)
         # the refined estimate's deviations: Θ's covariance through the rule's gradient (log Ti = log kp − log ki)
         g = np.vstack([grad[0, 0], grad[0, 0] - grad[0, 1]])
-        s_kp, s_ti = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, f.cov, g), 0.0))
-        own = None if prior is None else np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", g, lag_held(f.cov), g), 0.0))
+        s_kp, s_ti = _log_gain_stds(g, f.cov)
+        own = None if prior is None else _log_gain_stds(g, lag_held(f.cov))
         network = {f"{k}_network": plant[k] for k in ("mu", "mass_delta", "actuator_lag", "sensor_delay")}
         plant = {**plant, **network, "mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
                  "sensor_delay": float(delay), "pacejka": float(f.tyre == "pacejka"),
