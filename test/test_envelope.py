@@ -142,6 +142,13 @@ def test_the_pair_check_refuses_pairs_r_never_gives_and_admits_every_pair_it_giv
         g = tune_plants(plants)
         for i in range(m):
             assert check.problem(float(g.kp[i]), float(g.ti[i]), float(plants.speed[i])) is None, i
+    # the plant remembered from the last pair decides as the whole grid does: pairs R gives and pairs moved off
+    # them, some refused, judged in turn by one check and each by a fresh one
+    kp, ti = g.kp[:12], g.ti[:12]
+    moved = [(k * f, t * h) for k, t in zip(kp, ti) for f, h in ((1.0, 1.0), (1.6, 0.4), (0.7, 3.0), (2.5, 0.2))]
+    verdicts = [check.problem(float(k), float(t), 20.0) for k, t in moved]
+    assert verdicts == [PairCheck().problem(float(k), float(t), 20.0) for k, t in moved]
+    assert 0 < sum(v is not None for v in verdicts) < len(verdicts)
     # the step limit holds over a window of time, however many swaps come in it
     budget = StepBudget(4.0, 5_000_000_000)
     first = budget.limit(0, (0.2, 0.1), (1.0, 0.01))

@@ -58,3 +58,70 @@ def test_twist_yaw_rate_matches_deserialisation(frame_id):
         assert twist_yaw_rate(serialize_message(m)) == (4_020_000_000, z)
         m.twist.linear.x = -z                                   # the speed: linear.x, the same reader
         assert twist_speed(serialize_message(m)) == (4_020_000_000, -z)
+
+
+def _imu(frame_id: str) -> Imu:
+    m = Imu()
+    m.header.frame_id = frame_id
+    m.orientation_covariance[0] = -1.0
+    m.linear_acceleration_covariance[0] = -1.0
+    return m
+
+
+def _twist(frame_id: str) -> TwistStamped:
+    m = TwistStamped()
+    m.header.frame_id = frame_id
+    return m
+
+
+def _steer(frame_id: str) -> JointState:
+    m = JointState()
+    m.header.frame_id = frame_id
+    m.name, m.position = ["steer"], [0.0]
+    return m
+
+
+WRITERS = [  # (message, its stamp, the fields written per sample)
+    (_imu, "header.stamp", ("angular_velocity.z", "angular_velocity_covariance[8]")),
+    (_twist, "header.stamp", ("twist.linear.x",)),
+    (_twist, "header.stamp", ("twist.angular.z",)),
+    (_steer, "header.stamp", ("position[0]",)),
+]
+
+
+@pytest.mark.parametrize("make, stamp, fields", WRITERS)
+@pytest.mark.parametrize("frame_id", ["", "a", "abc", "base_link", "x" * 17])
+def test_cdr_writer_matches_serialisation(make, stamp, fields, frame_id):
+    """The writer's bytes are serialize_message's of the message filled the usual way, value for value; the
+    message it was made from is left as it was."""
+    from yaw_retuner.nodes.fastcdr import CdrWriter, _assign
+    rng = np.random.default_rng(len(frame_id) + len(fields))
+    template = make(frame_id)
+    before = serialize_message(template)
+    write = CdrWriter(template, stamp, fields)
+    assert serialize_message(template) == before
+    for _ in range(50):
+        ns = int(rng.integers(0, 2**31 - 1)) * 10**9 + int(rng.integers(0, 10**9))
+        values = [float(v) for v in rng.normal(size=len(fields)) * 10.0 ** rng.integers(-6, 6)]
+        m = make(frame_id)
+        _assign(m, stamp + ".sec", ns // 10**9)
+        _assign(m, stamp + ".nanosec", ns % 10**9)
+        for f, v in zip(fields, values):
+            _assign(m, f, v)
+        assert write(ns, *values) == serialize_message(m)
+    raw = write(5_020_000_000, *([math.nan] * len(fields)))
+    back = deserialize_message(raw, type(template))
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == (5, 20_000_000)
+
+
+def test_cdr_writer_clock_and_fields_it_cannot_place():
+    from rosgraph_msgs.msg import Clock
+    from yaw_retuner.nodes.fastcdr import CdrWriter
+    write = CdrWriter(Clock(), "clock")
+    m = Clock()
+    m.clock.sec, m.clock.nanosec = 3, 999_999_999
+    assert write(3_999_999_999) == serialize_message(m)
+    with pytest.raises(ValueError, match="no field"):      # an empty position: no double to place
+        CdrWriter(JointState(), "header.stamp", ("position[0]",))
+    with pytest.raises(ValueError, match="no field"):
+        CdrWriter(TwistStamped(), "header.stamp", ("twist.linear.q",))

@@ -175,6 +175,7 @@ class PairCheck:
         self.min_margin_deg, self.points, self.grid_points = float(min_margin_deg), int(points), int(grid_points)
         self.params = params                  # another car than the paper's: its car family's grid alone
         self._tf: dict[float, object] = {}
+        self._last: tuple[float, int, int] | None = None     # (speed key, grid, row) of the last best margin
 
     def _plants(self, speed: float):
         key = round(speed, 1)
@@ -186,19 +187,33 @@ class PairCheck:
                 if self.params == NOMINAL else (car,)
         return self._tf[key]
 
+    def _margins(self, kp: float, ti: float, tf) -> np.ndarray:
+        """The pair's phase margin [deg] on each plant of `tf`, −inf where the loop is unstable or has none."""
+        lm = loop_margins_tf(kp, ti, tf, grid_points=self.grid_points)
+        ok = np.asarray(lm.stable) & np.isfinite(lm.phase_margin_deg)
+        return np.where(ok, np.asarray(lm.phase_margin_deg, float), -math.inf)
+
     def best_margin(self, kp: float, ti: float, speed: float) -> float:
         """The largest phase margin [deg] the pair gives a plant of the grid at `speed` with a stable loop."""
         best = -math.inf
-        for tf in self._plants(speed):
-            lm = loop_margins_tf(kp, ti, tf, grid_points=self.grid_points)
-            ok = np.asarray(lm.stable) & np.isfinite(lm.phase_margin_deg)
-            if ok.any():
-                best = max(best, float(np.max(np.asarray(lm.phase_margin_deg)[ok])))
+        for i, tf in enumerate(self._plants(speed)):
+            margins = self._margins(kp, ti, tf)
+            row = int(np.argmax(margins))
+            if margins[row] > best:
+                best, self._last = float(margins[row]), (round(speed, 1), i, row)
         return best
 
     def problem(self, kp: float, ti: float, speed: float | None) -> str | None:
+        """None where the pair is admitted, else why not. The plant of the grid that gave the last judged pair its
+        best margin is tried first: a tuner's next pair is admitted on it nearly always (one plant instead of the
+        grid's 150, 8 ms a pair otherwise); only a pair it does not admit is judged on the whole grid."""
         if speed is None or not math.isfinite(speed) or speed <= 0:
             return "no measured speed to judge the gains at: the gains in force are held"
+        last = self._last
+        if last is not None and last[0] == round(speed, 1):
+            tf = self._plants(speed)[last[1]]
+            if self._margins(kp, ti, tf.subset([last[2]]))[0] >= self.min_margin_deg:
+                return None
         best = self.best_margin(kp, ti, speed)
         if best < self.min_margin_deg:
             what = "no plant of the family gives a stable loop" if best == -math.inf else \

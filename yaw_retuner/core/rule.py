@@ -11,6 +11,7 @@ crossover and gives up margin; we keep the margin.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -85,7 +86,56 @@ def _closed_form(tf: TransferFunctions, omega: np.ndarray, phi_c: np.ndarray) ->
     return np.cos(phi_c) / np.abs(tf.response(omega)), 1.0 / (w_prime * np.tan(-phi_c))
 
 
-SPLIT, ROUNDS = 64, 10      # the reduced crossover's search: 64 parts per round, 10 rounds (64^10 = 2^60)
+NEWTON_STEPS = 40           # the reduced crossover's safeguarded Newton steps at most (5-7 are taken)
+
+
+def _reduced_crossover(tf: TransferFunctions, lo: np.ndarray, hi: np.ndarray, phase_lo: np.ndarray,
+                       phase_hi: np.ndarray, goal: float) -> np.ndarray:
+    """The ω in [lo, hi] (R,) where the continuous phase of z^−d N/D falls through `goal` (≥ goal at lo, below at
+    hi; phase_lo, phase_hi the curve's values there, which fix its branch): Newton on the phase with its exact
+    slope T·Re(z (N'/N − D'/D)) − T d, a step leaving the bracket replaced by its midpoint, to 1e-13 relative."""
+    ts, d = tf.ts_s, tf.delay
+    w = lo + (hi - lo) * np.clip((phase_lo - goal) / (phase_lo - phase_hi), 0.0, 1.0)     # the chord's root
+    for _ in range(NEWTON_STEPS):
+        z = np.exp(1j * ts * w)
+        n, dn = _polyval_and_slope(tf.num, z)
+        den, dden = _polyval_and_slope(tf.den, z)
+        p = np.angle(n / den) - w * ts * d
+        ref = phase_lo + (phase_hi - phase_lo) * (w - lo) / (hi - lo)
+        f = p + 2 * np.pi * np.round((ref - p) / (2 * np.pi)) - goal
+        slope = ts * np.real(z * (dn / n - dden / den)) - ts * d
+        good = f >= 0
+        lo, hi = np.where(good, w, lo), np.where(good, hi, w)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nxt = w - f / slope
+        nxt = np.where(np.isfinite(nxt) & (nxt > lo) & (nxt < hi), nxt, 0.5 * (lo + hi))
+        done = np.abs(nxt - w) <= 1e-13 * w
+        w = nxt
+        if done.all():
+            break
+    return w
+
+
+def _polyval_and_slope(coef: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p(z), p'(z)) of the polynomials coef (R, n) in descending powers, at z (R,), by Horner."""
+    p = np.zeros(z.shape, complex)
+    dp = np.zeros(z.shape, complex)
+    for i in range(coef.shape[-1]):
+        dp = dp * z + p
+        p = p * z + coef[:, i]
+    return p, dp
+
+
+@functools.lru_cache(maxsize=16)
+def _grids(w_min: float, omega_c: float, grid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rule's frequency grids (read-only): from ≈0 up to w_min (the phase's origin), then `grid` + 1 points
+    on a log scale from w_min to ωc (ascending, the last ωc), and both in one."""
+    ws = np.geomspace(w_min, omega_c, grid + 1)
+    below = np.linspace(1e-3 * w_min, w_min, 17)[:-1]
+    both = np.concatenate([below, ws])
+    for a in (below, ws, both):
+        a.flags.writeable = False
+    return below, ws, both
 
 
 def tune_transfer_functions(tf: TransferFunctions, spec: LoopShapingSpec = DEFAULT_SPEC, reduce: bool = True,
@@ -99,37 +149,23 @@ def tune_transfer_functions(tf: TransferFunctions, spec: LoopShapingSpec = DEFAU
     target = math.radians(-180.0 + spec.phase_margin_deg)
     limit = -math.radians(MIN_CONTROLLER_LAG_DEG)
     m = len(tf)
-    w_min = 2.0 * math.pi * min(min_crossover_hz, spec.crossover_hz)
-    ws = np.geomspace(w_min, spec.omega_c, grid + 1)                         # ascending, ws[-1] = ωc
-    below = np.linspace(1e-3 * w_min, w_min, 17)[:-1]                        # from ≈0: the phase's origin
-    curve = tf.phase_curve(np.concatenate([below, ws]))
+    below, ws, both = _grids(2.0 * math.pi * min(min_crossover_hz, spec.crossover_hz), spec.omega_c, grid)
+    curve = tf.phase_curve(both)
     omega = np.full(m, spec.omega_c)
     phi = target - curve.at(omega)
     closed = (phi > -np.pi / 2) & ((phi <= limit) if reduce else (phi < 0))
     rows = np.flatnonzero(phi > limit) if reduce else np.zeros(0, np.int64)
     found = np.zeros(m, bool)
     if rows.size:
-        # The largest ω in [w_min, ωc] with φC(ω) ≤ −5°: scan the grid down from ωc, then bisect.
+        # The largest ω in [w_min, ωc] with φC(ω) ≤ −5°: scan the grid down from ωc, then Newton in its cell.
         on_grid = curve.curve[rows][:, below.size:] - ws * tf.ts_s * tf.delay[rows, None]
         ok = target - on_grid <= limit
         has = ok.any(axis=1)
         j = ws.size - 1 - np.argmax(ok[:, ::-1], axis=1)                      # last grid point that is ok
         rows, j = rows[has], j[has]
-        lo, hi = np.log(ws[j]), np.log(ws[np.minimum(j + 1, ws.size - 1)])
-        # The bracket cut into SPLIT parts per round, all of them evaluated in one call: ROUNDS rounds narrow it
-        # as far as 60 halvings did (SPLIT^ROUNDS = 2^60), in a sixth of the calls.
-        cut = np.arange(SPLIT + 1) / SPLIT
-        grid_rows = np.broadcast_to(rows[:, None], (rows.size, SPLIT - 1))
-        k = np.arange(rows.size)
-        good = np.ones((rows.size, SPLIT + 1), bool)              # lo is good and hi is not, as in a bisection
-        good[:, -1] = False
-        for _ in range(ROUNDS):
-            t = lo[:, None] + (hi - lo)[:, None] * cut                         # the bracket's points, ascending
-            t[:, 0], t[:, -1] = lo, hi
-            good[:, 1:-1] = target - curve.at(np.exp(t[:, 1:-1]), grid_rows) <= limit
-            last = SPLIT - 1 - np.argmax(good[:, -2::-1], axis=1)             # the last good point
-            lo, hi = t[k, last], t[k, last + 1]
-        omega[rows] = np.exp(lo)
+        omega[rows] = _reduced_crossover(tf.subset(rows), ws[j], ws[np.minimum(j + 1, ws.size - 1)],
+                                         on_grid[has, j], on_grid[has, np.minimum(j + 1, ws.size - 1)],
+                                         target - limit)
         phi[rows] = target - curve.at(omega[rows], rows)
         found[rows] = True
     feasible = closed | found

@@ -39,8 +39,8 @@ from ..core.vehicle import NOMINAL
 from ..core.vehicle_file import vehicle_of
 from ..resources import shipped_model
 from .common import MODES, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, bool_param, deep, float_param, \
-    int_param, named_vector, ns_to_time, read_named, reject, string_param
-from .fastcdr import imu_yaw_rate, twist_speed, twist_yaw_rate
+    int_param, named_vector, read_named, reject, string_param
+from .fastcdr import CdrWriter, imu_yaw_rate, twist_speed, twist_yaw_rate
 from .runner import StartupError, run_node
 
 DESCRIBED_ENVELOPE_POINTS = 5      # another car's envelope: R over 5 μ × 3 ΔM × 4 τ × 3 d per speed
@@ -103,7 +103,8 @@ class Controller(Node):
         self._latest_r, self._answered = 0.0, None         # (stamp, u) of the last sample answered
         self._mirroring = False
         self.pub_steer = self.create_publisher(JointState, TOPICS["steer"], QOS_COMMAND)
-        self._steer_msg = named_vector(0, ("steer",), (0.0,), "base_link")
+        self._steer_bytes = CdrWriter(named_vector(0, ("steer",), (0.0,), "base_link"), "header.stamp",
+                                      ("position[0]",))
         self.pub_gains = self.create_publisher(JointState, TOPICS["gains_applied"], QOS_LATCHED)
         # A second of samples queued: a callback held up (a parameter call, a swap) must not lose any.
         self.create_subscription(Imu, TOPICS["yaw_rate"], self._on_yaw_rate, deep(QOS_SENSOR, 50), raw=True)
@@ -334,10 +335,7 @@ class Controller(Node):
         self._publish(stamp, u)
 
     def _publish(self, stamp: int, u: float) -> None:
-        msg = self._steer_msg                              # one message object, refilled (publish copies it)
-        ns_to_time(stamp, msg.header.stamp)
-        msg.position = [u]
-        self.pub_steer.publish(msg)
+        self.pub_steer.publish(self._steer_bytes(stamp, u))
 
 
 def main(args=None) -> int:

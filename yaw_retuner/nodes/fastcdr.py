@@ -1,4 +1,4 @@
-"""Reading the per-sample messages straight from their CDR bytes (raw subscriptions).
+"""Reading and writing the per-sample messages straight as their CDR bytes (raw subscriptions and publishes).
 
 At 5,000 steps/s the conversion of each received message into a Python object (Imu: header, quaternion,
 three vectors, three covariance arrays) costs more than everything the nodes do with it; the hot
@@ -6,16 +6,22 @@ subscriptions therefore take the serialized bytes and read only the fields they 
 Fast DDS sends it): a 4-byte encapsulation header, then fields at their natural alignment counted from
 the end of that header. Big-endian or unexpected data falls back to the full deserialisation; a test
 checks both paths against rclpy's `deserialize_message` for many messages.
+
+The publishers of the loop's messages (the yaw rate, the speed, the reference, the steer, /clock) send bytes
+too: `CdrWriter` serializes the message once and then only overwrites its stamp and the few doubles that
+change per sample (the conversion of a Python message into its C form cost 9-12 µs a publish, raw bytes 4 µs,
+measured 2026-12-24). Where each field lies is found by serializing sentinel values, not by a hand-written
+layout, and a test checks the bytes against `serialize_message` of the same message for many values.
 """
 from __future__ import annotations
 
 import struct
 
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import Imu, JointState
 
-__all__ = ["imu_yaw_rate", "twist_yaw_rate", "twist_speed", "named_vector_raw"]
+__all__ = ["imu_yaw_rate", "twist_yaw_rate", "twist_speed", "named_vector_raw", "CdrWriter"]
 
 _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<iI")
@@ -97,3 +103,72 @@ def named_vector_raw(raw: bytes) -> tuple[int, dict[str, float]]:
             pass
     msg = deserialize_message(raw, JointState)
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, dict(zip(msg.name, msg.position))
+
+
+def _resolve(msg, path: str):
+    """(the object holding the field `path` names — "a.b", "a[3]" — and the last name or index)."""
+    parts = path.replace("[", ".[").split(".")
+    obj = msg
+    for part in parts[:-1]:
+        obj = obj[int(part[1:-1])] if part.startswith("[") else getattr(obj, part)
+    last = parts[-1]
+    return (obj, int(last[1:-1])) if last.startswith("[") else (obj, last)
+
+
+def _assign(msg, path: str, value) -> None:
+    obj, key = _resolve(msg, path)
+    if isinstance(key, int):
+        obj[key] = value
+    else:
+        setattr(obj, key, value)
+
+
+def _read(msg, path: str):
+    obj, key = _resolve(msg, path)
+    return obj[key] if isinstance(key, int) else getattr(obj, key)
+
+
+class CdrWriter:
+    """The serialized bytes of `msg` with its stamp (the builtin_interfaces/Time at `stamp`, e.g.
+    "header.stamp") and the float64 fields `fields` (e.g. "angular_velocity.z", "position[0]") filled per call:
+    `writer(stamp_ns, *values)` gives what `serialize_message` gives for the message so filled. Every other
+    field keeps the value it had in `msg`. A field that does not serialize where its sentinel says raises
+    ValueError at construction."""
+
+    def __init__(self, msg, stamp: str, fields: tuple[str, ...] = ()) -> None:
+        try:
+            time_msg = _read(msg, stamp)
+            kept = (time_msg.sec, time_msg.nanosec, [_read(msg, f) for f in fields])
+        except (AttributeError, IndexError, ValueError) as e:
+            raise ValueError(f"{type(msg).__name__} has no field among {stamp!r}, {', '.join(fields)}: {e}") from e
+        time_msg.sec, time_msg.nanosec = 0x1234_5678, 0x2345_6789
+        sentinels = [1.0e-300 * (1.0 + 0.123456789 * (i + 1)) for i in range(len(fields))]
+        for f, v in zip(fields, sentinels):
+            _assign(msg, f, v)
+        try:
+            raw = serialize_message(msg)
+            order = "<" if raw[1] == 1 else ">"
+            self._stamp = struct.Struct(order + "iI")
+            self._value = struct.Struct(order + "d")
+            self._stamp_at = self._find(raw, self._stamp.pack(0x1234_5678, 0x2345_6789), stamp)
+            self._fields_at = tuple(self._find(raw, self._value.pack(v), f) for f, v in zip(fields, sentinels))
+            self._buffer = bytearray(raw)
+        finally:
+            time_msg.sec, time_msg.nanosec = kept[0], kept[1]
+            for f, v in zip(fields, kept[2]):
+                _assign(msg, f, v)
+        self.fields = tuple(fields)
+
+    @staticmethod
+    def _find(raw: bytes, pattern: bytes, name: str) -> int:
+        at = raw.find(pattern)
+        if at < 0 or raw.find(pattern, at + 1) >= 0:
+            raise ValueError(f"cannot place the field {name!r} in the serialized message")
+        return at
+
+    def __call__(self, stamp_ns: int, *values: float) -> bytes:
+        buf = self._buffer
+        self._stamp.pack_into(buf, self._stamp_at, *divmod(int(stamp_ns), 1_000_000_000))
+        for at, v in zip(self._fields_at, values):
+            self._value.pack_into(buf, at, v)
+        return bytes(buf)

@@ -35,8 +35,8 @@ from ..core.plant_config import (EVENT_NAMES, NOISE_RMS_REF, PLANT_RANGES, TRUTH
                                  PlantChanges, PlantConfig, PlantEvent, parse_events,
                                  sensor_noise_rng)
 from .common import (MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, QOS_SENSOR, TOPICS, accept, float_param,
-                     int_param, named_vector, ns_to_time, param_or, reject, string_param)
-from .fastcdr import named_vector_raw
+                     int_param, named_vector, param_or, reject, string_param)
+from .fastcdr import CdrWriter, named_vector_raw
 from .runner import StartupError, run_node
 
 THETA_NAMES = TRUTH_NAMES
@@ -101,13 +101,15 @@ class Plant(Node):
         self.late_steers_total = 0
         self.pub_timing = self.create_publisher(JointState, TOPICS["timing"], QOS_COMMAND)
         self.pub_y = self.create_publisher(Imu, TOPICS["yaw_rate"], QOS_SENSOR)
-        self._imu = Imu()
-        self._imu.header.frame_id = "base_link"
-        self._imu.orientation_covariance[0] = -1.0         # orientation and acceleration not provided
-        self._imu.linear_acceleration_covariance[0] = -1.0
+        imu = Imu()
+        imu.header.frame_id = "base_link"
+        imu.orientation_covariance[0] = -1.0               # orientation and acceleration not provided
+        imu.linear_acceleration_covariance[0] = -1.0
+        self._imu_bytes = CdrWriter(imu, "header.stamp", ("angular_velocity.z", "angular_velocity_covariance[8]"))
         self.pub_speed = self.create_publisher(TwistStamped, TOPICS["speed"], QOS_SENSOR)
-        self._speed_msg = TwistStamped()
-        self._speed_msg.header.frame_id = "base_link"
+        speed = TwistStamped()
+        speed.header.frame_id = "base_link"
+        self._speed_bytes = CdrWriter(speed, "header.stamp", ("twist.linear.x",))
         self.pub_theta = self.create_publisher(JointState, TOPICS["theta"], QOS_LATCHED)
         self.create_subscription(JointState, TOPICS["steer"], self._on_steer, QOS_COMMAND, raw=True)
         self.add_on_set_parameters_callback(self._validate)
@@ -115,6 +117,7 @@ class Plant(Node):
         self._publish_theta()
         if self.mode == "lockstep":
             self.pub_clock = self.create_publisher(ClockMsg, TOPICS["clock"], QOS_CLOCK)
+            self._clock_bytes = CdrWriter(ClockMsg(), "clock")
             self._progress = -1
             steady = Clock(clock_type=ClockType.STEADY_TIME)
             self.create_timer(watchdog, self._watchdog, clock=steady)
@@ -189,18 +192,9 @@ class Plant(Node):
             self._y_meas = float(self.cars.measured()[0]) + self.noise_std * self.rng.standard_normal()
             self._stamp = stamp
         if self.mode == "lockstep" and (repeat or self.k % self.clock_every == 0):
-            c = ClockMsg()
-            ns_to_time(self._stamp, c.clock)
-            self.pub_clock.publish(c)
-        msg = self._imu                                    # one message object, refilled (publish copies it)
-        ns_to_time(self._stamp, msg.header.stamp)
-        msg.angular_velocity.z = self._y_meas
-        msg.angular_velocity_covariance[8] = self.noise_std ** 2
-        self.pub_y.publish(msg)
-        speed = self._speed_msg
-        speed.header.stamp = msg.header.stamp
-        speed.twist.linear.x = float(self.plant.speed[0])
-        self.pub_speed.publish(speed)
+            self.pub_clock.publish(self._clock_bytes(self._stamp))
+        self.pub_y.publish(self._imu_bytes(self._stamp, self._y_meas, self.noise_std ** 2))
+        self.pub_speed.publish(self._speed_bytes(self._stamp, float(self.plant.speed[0])))
 
     def _on_steer(self, raw: bytes) -> None:
         stamp, values = named_vector_raw(raw)

@@ -32,7 +32,8 @@ from ..core.loop_state import RESTART_NS
 from ..core.plant_config import PlantConfig
 from ..core.vehicle import NOMINAL, NOMINAL_MU
 from .common import MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, TOPICS, accept, float_param, int_param, \
-    ns_to_time, reject, stamp_ns, string_param
+    reject, stamp_ns, string_param
+from .fastcdr import CdrWriter
 from .runner import run_node
 
 _PROFILE_PARAMS = ("profile", "amplitude_deg", "frequency_hz", "period_s")
@@ -64,8 +65,9 @@ class Reference(Node):
         self.sent: dict[int, float] = {}                # recent requests by sample, for re-sending
         self.pub = self.create_publisher(TwistStamped, TOPICS["reference"], QOS_COMMAND)
         self.create_subscription(JointState, TOPICS["theta"], self._on_theta, QOS_LATCHED)
-        self._msg = TwistStamped()
-        self._msg.header.frame_id = "base_link"
+        request = TwistStamped()
+        request.header.frame_id = "base_link"
+        self._request_bytes = CdrWriter(request, "header.stamp", ("twist.angular.z",))
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._applied)
         if self.mode == "lockstep":
@@ -123,10 +125,7 @@ class Reference(Node):
         return float(plausible_request(self.gain * steer * self._scale, self.mu, self.speed, self._fraction))
 
     def _request(self, stamp: int, value: float) -> None:
-        msg = self._msg                                    # one message object, refilled (publish copies it)
-        ns_to_time(stamp, msg.header.stamp)
-        msg.twist.angular.z = value
-        self.pub.publish(msg)
+        self.pub.publish(self._request_bytes(stamp, value))
 
     def _on_clock(self, msg: ClockMsg) -> None:
         t = stamp_ns(msg.clock)
