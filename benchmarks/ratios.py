@@ -5,8 +5,9 @@
 
 Machines differ about 4x from day to day; only figures taken in one run compare. In one run, one torch
 thread, graphs on their own ROS_DOMAIN_ID (--domain):
-- the bare rclpy ping-pong: two nodes in one EventsExecutor, a message and its answer (round trips/s): the
-  middleware's own limit, the reference of the lock-step loops;
+- the bare rclpy ping-pong: two nodes in one EventsExecutor spinning in its own loop (as `Graph.run` spins the
+  lock-step graphs), a message and its answer (round trips/s): the middleware's own limit, the reference of the
+  lock-step loops;
 - lock-step steps/s of the paper's twin and of the demo's car (core.scenario), each with and without the
   tuner, against the ping-pong, and the car's wall time against the twin's;
 - the networks, one window at a time, p50: the E1 WaveNet's NumPy fast path (the reference); the E3 WaveNet
@@ -49,8 +50,10 @@ def p50_ms(f, repeat: int) -> float:
 def ping_pong(seconds: float) -> float:
     """Round trips/s of two nodes answering each other in one EventsExecutor."""
     import rclpy
+    from rclpy.clock import Clock, ClockType
     from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
+    from rclpy.task import Future
     from std_msgs.msg import Int64
     ctx = Context()
     rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
@@ -78,8 +81,11 @@ def ping_pong(seconds: float) -> float:
                 raise TimeoutError("the ping-pong nodes did not see each other")
         ping.publish(Int64(data=0))
         t0, n0 = time.perf_counter(), count[0]
-        while time.perf_counter() - t0 < seconds:
-            ex.spin_once(timeout_sec=0.1)
+        stop = Future()                          # the executor's own loop, ended by a steady timer, as Graph.run
+        timer = a.create_timer(seconds, lambda: None if stop.done() else stop.set_result(True),
+                               clock=Clock(clock_type=ClockType.STEADY_TIME))
+        ex.spin_until_future_complete(stop, timeout_sec=seconds)
+        a.destroy_timer(timer)
         rate = (count[0] - n0) / (time.perf_counter() - t0)
         ex.shutdown()
         a.destroy_node()

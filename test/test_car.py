@@ -187,11 +187,14 @@ def test_batch_and_per_step_simulations_agree_sample_for_sample():
         ys[:, k] = batch.measured()
         batch.step(u[:, k])
     for i in range(8):
-        one = Cars(plants.subset([i]))
+        one, arrays = Cars(plants.subset([i])), Cars(plants.subset([i]))   # a float steer: the float path
         y1 = np.empty(120)
         for k in range(120):
             y1[k] = one.measured()[0]
-            one.step(u[i, k])
+            assert arrays.measured()[0] == y1[k]
+            one.step(float(u[i, k]))
+            arrays.step(u[i, k:k + 1])
+            assert np.array_equal(one.x, arrays.x) and np.array_equal(one.history, arrays.history)
         if plants.pacejka[i]:      # one Pacejka plant runs on floats and math's sin/atan: NumPy's differ in a last bit
             assert_allclose(y1, ys[i], rtol=1e-12, atol=1e-15 * np.max(np.abs(ys[i])))
         else:

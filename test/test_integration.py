@@ -222,3 +222,14 @@ def test_the_loop_starts_once_its_latched_values_are_delivered():
         assert g.nodes["reference"].theta_messages >= 1
         g.run(wall_timeout_s=60)
         assert g.nodes["plant"].k == 50
+
+
+def test_a_loop_past_its_wall_timeout_stops_promptly_and_says_where():
+    # Graph.run spins in the executor's own loop; a busy loop must still stop at its wall timeout (the
+    # executor's own timeout is honoured only while idle), and an idle one must still run its timers (the start).
+    import time
+    with Graph(_config(duration=3600.0)) as g:
+        t0 = time.perf_counter()
+        with pytest.raises(TimeoutError, match=r"within 0.5 s of wall time \(at sample \d+\)"):
+            g.run(wall_timeout_s=0.5)
+        assert time.perf_counter() - t0 < 5.0 and g.nodes["plant"].k > 10

@@ -109,3 +109,23 @@ def test_closed_loop_tracks_with_the_rule_gains():
     run = run_closed_loop(Cars(Plants.make(mu, dm, model="paper")), ref, g.kp, g.ti, 0.02)
     assert run.y_clean[0, -1] == pytest.approx(0.1, rel=1e-3)    # integral action: no steady-state error
     assert run.y_clean[0].max() < 0.1 * 1.05                       # 80 deg margin: almost no overshoot
+
+
+def test_pi_update_on_floats_equals_the_array_path_bit_for_bit():
+    """The controller node's PI steps floats, the batch simulations arrays: the same numbers, saturated or not,
+    integrating or held, NaN passed on."""
+    from yaw_retuner.core.pi import pi_update
+    rng = np.random.default_rng(5)
+    n = 4000
+    args = [rng.normal(0, 0.2, n), rng.normal(0, 0.3, n), rng.normal(0, 0.3, n), rng.uniform(0.05, 3.0, n),
+            rng.uniform(0.01, 1.0, n)]
+    args[0][:5] = [0.3, -0.3, math.nan, 0.0, 0.17]                   # saturating both ways, NaN, the limit itself
+    u_arr, i_arr = pi_update(*args, 0.02, 0.175)
+    held = 0
+    for k in range(n):
+        u, i = pi_update(*(float(a[k]) for a in args), 0.02, 0.175)
+        assert isinstance(u, float) and isinstance(i, float)
+        assert (u == u_arr[k] or (math.isnan(u) and math.isnan(u_arr[k]))), k
+        assert (i == i_arr[k] or (math.isnan(i) and math.isnan(i_arr[k]))), k
+        held += i == float(args[0][k])
+    assert np.sum(np.abs(u_arr) >= 0.175) > 100 and held > 50          # both branches taken often

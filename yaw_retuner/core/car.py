@@ -364,12 +364,16 @@ class _RK4Group:
                            for j in range(h.shape[0])]
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        c = self.tyres
         if self.one:
-            rates, u = _one_plant_rates, float(u[0])
-            beta, r, delta = (float(v) for v in x[0])
-        else:
-            rates, beta, r, delta = _pacejka_rates, x[:, 0], x[:, 1], x[:, 2]
+            return np.array([self.step_one(*(float(v) for v in x[0]), float(u[0]))])
+        return np.stack(self._stages(_pacejka_rates, x[:, 0], x[:, 1], x[:, 2], u), axis=-1)
+
+    def step_one(self, beta: float, r: float, delta: float, u: float) -> tuple[float, float, float]:
+        """The group of one plant stepped on floats: (β, r, δ) at the sample's end."""
+        return self._stages(_one_plant_rates, beta, r, delta, u)
+
+    def _stages(self, rates, beta, r, delta, u):
+        c = self.tyres
         gap = delta - u                                    # δ(t) = u + (δ_k − u) e^{−t/τ}
         for h, e0, em, e1 in self.stages:
             d0, dm, d1 = u + gap * e0, u + gap * em, u + gap * e1
@@ -379,8 +383,7 @@ class _RK4Group:
             k4b, k4r = rates(c, beta + h * k3b, r + h * k3r, d1)
             beta = beta + (h / 6.0) * (k1b + 2.0 * k2b + 2.0 * k3b + k4b)
             r = r + (h / 6.0) * (k1r + 2.0 * k2r + 2.0 * k3r + k4r)
-        delta = u + gap * self.stages[-1][3]
-        return np.array([[beta, r, delta]]) if self.one else np.stack([beta, r, delta], axis=-1)
+        return beta, r, u + gap * self.stages[-1][3]
 
 
 def _first(value):
@@ -418,6 +421,9 @@ class Cars:
             self._coef = np.ascontiguousarray(np.concatenate([self._ad[self._lin], self._bd[self._lin][:, :, None]],
                                                              axis=2).transpose(1, 2, 0))
         self._groups = []
+        self._one = None if len(plants) != 1 else ("pacejka" if pac[0] else "linear")
+        if self._one == "linear":
+            self._coef_one = [[float(v) for v in self._coef[i, :, 0]] for i in range(3)]
         if self._pac is not None:
             rows = np.arange(len(plants))[self._pac]
             sub = plants.subset(rows)
@@ -441,6 +447,8 @@ class Cars:
 
     def step(self, u) -> None:
         """Hold the steer u_k [rad] (M,) or scalar over the sample; advance every plant to t_{k+1}."""
+        if self._one is not None and isinstance(u, float):
+            return self._step_one(u)
         u = np.broadcast_to(np.asarray(u, float), (self.x.shape[0],))
         self.history[:, 1:] = self.history[:, :-1]
         self.history[:, 1] = self.x[:, 1]
@@ -453,6 +461,24 @@ class Cars:
         for idx, group in self._groups:
             x_new[idx] = group.step(self.x[idx], u[idx])
         self.x = x_new
+
+    def _step_one(self, u: float) -> None:
+        """`step` of a simulator of one plant (the plant node's) on floats: the same operations in the same order,
+        the same numbers (test_car), without NumPy's per-call cost on arrays of one."""
+        h = self.history[0]
+        h[1:] = h[:-1]
+        x0, x1, x2 = self._one_state()
+        h[1] = x1
+        if self._one == "linear":
+            c = self._coef_one
+            new = tuple(c[i][0] * x0 + c[i][1] * x1 + c[i][2] * x2 + c[i][3] * u for i in range(3))
+        else:
+            new = self._groups[0][1].step_one(x0, x1, x2, u)
+        self.x = np.array([new])
+
+    def _one_state(self) -> tuple[float, float, float]:
+        x = self.x[0]
+        return float(x[0]), float(x[1]), float(x[2])
 
     def reset(self) -> None:
         self.x[:] = 0.0

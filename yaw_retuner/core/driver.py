@@ -74,6 +74,10 @@ def plausible_steer_rms(mu, speed_mps, fraction, params: VehicleParams = NOMINAL
 
 def plausible_request(request, mu, speed_mps, fraction):
     """The yaw-rate request [rad/s] held within ± the lateral limit: the driver's hands stop at the grip."""
+    if all(isinstance(v, float) for v in (request, mu, speed_mps, fraction)):    # one driver (the node): floats
+        from .car import GRAVITY
+        limit = fraction * mu * GRAVITY / speed_mps
+        return max(min(request, limit), -limit)
     limit = lateral_yaw_rate_limit(mu, speed_mps, fraction)
     return np.clip(request, -limit, limit)
 

@@ -38,6 +38,10 @@ def pi_update(integrator, e_prev, e, kp, ti, ts_s: float, limit: float):
     """
     increment = kp * ts_s / (2.0 * ti) * (e + e_prev)
     v = kp * e + integrator + increment
+    if isinstance(v, float):           # one loop (the controller node): the same arithmetic without NumPy's calls
+        u = max(min(v, limit), -limit)
+        hold = u != v and increment * v > 0
+        return u, (integrator if hold else integrator + increment)
     u = np.clip(v, -limit, limit)
     hold = (u != v) & (increment * v > 0)
     return u, np.where(hold, integrator, integrator + increment)

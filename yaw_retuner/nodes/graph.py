@@ -9,9 +9,11 @@ import time
 from dataclasses import dataclass, field
 
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from rclpy.task import Future
 
 from .controller import Controller
 from .monitor import Monitor
@@ -22,6 +24,9 @@ from .tuner import Tuner
 __all__ = ["GraphConfig", "Graph"]
 
 EXECUTORS = ("events", "single")
+
+
+SPIN_CHUNK_S = 0.05        # Graph.run's stretches in the executor's own loop, between its timeout checks
 
 
 @dataclass
@@ -126,14 +131,31 @@ class Graph:
             time.sleep(0.002)
 
     def run(self, wall_timeout_s: float | None = None) -> float:
-        """Spin until the plant has run `duration_s` of (sim) time; returns the wall time taken."""
+        """Spin until the plant has run `duration_s` of (sim) time; returns the wall time taken.
+
+        The executor runs in its own loop in stretches of SPIN_CHUNK_S, between which the wall timeout is checked: a
+        Python-level spin_once per callback made the ping-pong 1.2-1.6x slower (2026-12-24). The EventsExecutor
+        (rclpy 7) ends such a stretch at its timeout only while idle, and without a timeout runs no timers while
+        idle: a steady-clock timer ends a busy stretch, the timeout an idle one, the plant's finish either."""
         plant = self.nodes["plant"]
+        chunk: list[Future] = [Future()]
+
+        def end_chunk(*_) -> None:
+            if not chunk[0].done():
+                chunk[0].set_result(None)
+
+        timer = plant.create_timer(SPIN_CHUNK_S, end_chunk, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        plant.done.add_done_callback(end_chunk)
         t0 = time.perf_counter()
-        while not plant.finished:
-            self.executor.spin_once(timeout_sec=0.05)
-            if wall_timeout_s is not None and time.perf_counter() - t0 > wall_timeout_s:
-                raise TimeoutError(f"the loop did not reach {self.cfg.duration_s} s within {wall_timeout_s} s "
-                                   f"of wall time (at sample {plant.k})")
+        try:
+            while not plant.finished:
+                chunk[0] = Future()
+                self.executor.spin_until_future_complete(chunk[0], timeout_sec=SPIN_CHUNK_S)
+                if wall_timeout_s is not None and time.perf_counter() - t0 > wall_timeout_s:
+                    raise TimeoutError(f"the loop did not reach {self.cfg.duration_s} s within {wall_timeout_s} s "
+                                       f"of wall time (at sample {plant.k})")
+        finally:
+            plant.destroy_timer(timer)
         self.wall_s = time.perf_counter() - t0
         self.spin_for(0.1)                   # deliver what is in flight (the last steer, gains, status)
         return self.wall_s

@@ -24,6 +24,7 @@ import sys
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.task import Future
 from geometry_msgs.msg import TwistStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -89,6 +90,7 @@ class Plant(Node):
         self.cars = Cars(self.config.plants(), self.config.params())
         self.rng = sensor_noise_rng(seed)            # not the driver's stream of the same seed
         self.k, self.finished, self.resends, self.resyncs = 0, False, 0, 0
+        self.done = Future()                                # completed with k when the plant has finished
         self._t0: int | None = None                         # real time: wall-clock stamp of sample 0
         self._events_given: list[PlantEvent] | None = None  # parsed by _validate, scheduled by _applied
         self._last_u, self._y_meas = 0.0, None
@@ -218,9 +220,14 @@ class Plant(Node):
         self.cars.step(u)
         self.k += 1
         if self.duration_s > 0 and self.k * self.ts_ns >= round(self.duration_s * 1e9):
-            self.finished = True
+            self._finish()
             return
         self._publish_sample()
+
+    def _finish(self) -> None:
+        self.finished = True
+        if not self.done.done():
+            self.done.set_result(self.k)
 
     def _try_start(self) -> None:
         # Every node that must see sample 0 is matched first: windows then start at sample 0, deterministically.
@@ -245,7 +252,7 @@ class Plant(Node):
             self.k += 1
         self._publish_sample_realtime()
         if self.duration_s > 0 and self.k * self.ts_ns >= round(self.duration_s * 1e9):
-            self.finished = True
+            self._finish()
 
     def _count_late(self) -> None:
         """At the tick that steps sample k: was the steer answering k in? If not, the older one is held over k."""

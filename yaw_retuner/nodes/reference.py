@@ -122,7 +122,8 @@ class Reference(Node):
         """The yaw-rate request [rad/s] for the profile's steer, plausible for the road and speed felt."""
         if self._fraction <= 0:
             return self.gain * steer
-        return float(plausible_request(self.gain * steer * self._scale, self.mu, self.speed, self._fraction))
+        return float(plausible_request(float(self.gain * steer * self._scale), self.mu, self.speed,
+                                       float(self._fraction)))
 
     def _request(self, stamp: int, value: float) -> None:
         self.pub.publish(self._request_bytes(stamp, value))
