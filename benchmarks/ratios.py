@@ -10,6 +10,9 @@ thread, graphs on their own ROS_DOMAIN_ID (--domain):
   lock-step loops;
 - lock-step steps/s of the paper's twin and of the demo's car (core.scenario), each with and without the
   tuner, against the ping-pong, and the car's wall time against the twin's;
+- the car's graph's messages alone (`message_pattern`: its topics, types, QoS and raw subscriptions, each sample's
+  messages as the graph sends them, no computation), with and without the tuner listening: the loop's own
+  ceiling on this middleware, and the share of it the graph reaches;
 - the networks, one window at a time, p50: the E1 WaveNet's NumPy fast path (the reference); the E3 WaveNet
   as the tuner calls it (one pass: its estimate only starts the refinement) on its fast path and on its
   PyTorch path; the E3 network alone as `predict` runs it (the window and its mirror image, a batch of two);
@@ -30,6 +33,7 @@ import datetime
 import json
 import os
 import platform
+import struct
 import time
 
 import numpy as np
@@ -90,6 +94,124 @@ def ping_pong(seconds: float) -> float:
         ex.shutdown()
         a.destroy_node()
         b.destroy_node()
+        return rate
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def message_pattern(samples: int, tuner: bool = True) -> float:
+    """Steps/s of the lock-step graph's messages alone: the plant's, the reference's, the controller's and the
+    tuner's topics, types, QoS and raw subscriptions, each sample's messages as the car's graph sends them (the
+    yaw rate and the speed, /clock every 5 samples, the reference 10 samples ahead of /clock, the steer once the
+    sample and its request are in; the tuner listening to the yaw rate, the speed and the steer), and nothing
+    else: no model, no PI, no tuner, no driver. The loop's own ceiling on this middleware."""
+    import rclpy
+    from geometry_msgs.msg import TwistStamped
+    from rclpy.clock import Clock, ClockType
+    from rclpy.context import Context
+    from rclpy.experimental import EventsExecutor
+    from rclpy.task import Future
+    from rosgraph_msgs.msg import Clock as ClockMsg
+    from sensor_msgs.msg import Imu, JointState
+    from yaw_retuner.nodes.common import QOS_CLOCK, QOS_COMMAND, QOS_SENSOR, TOPICS, deep, named_vector
+    from yaw_retuner.nodes.fastcdr import CdrWriter
+    stamp_of = struct.Struct("<iI").unpack_from
+    ts_ns, every, ahead = 20_000_000, 5, 10
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        names = ("plant", "reference", "controller") + (("tuner",) if tuner else ())
+        nodes = {n: rclpy.create_node(f"pattern_{n}", context=ctx) for n in names}
+        plant, ref, ctl = nodes["plant"], nodes["reference"], nodes["controller"]
+        pub_y = plant.create_publisher(Imu, TOPICS["yaw_rate"], QOS_SENSOR)
+        pub_v = plant.create_publisher(TwistStamped, TOPICS["speed"], QOS_SENSOR)
+        pub_c = plant.create_publisher(ClockMsg, TOPICS["clock"], QOS_CLOCK)
+        pub_r = ref.create_publisher(TwistStamped, TOPICS["reference"], QOS_COMMAND)
+        pub_u = ctl.create_publisher(JointState, TOPICS["steer"], QOS_COMMAND)
+        imu, twist = Imu(), TwistStamped()
+        y_bytes = CdrWriter(imu, "header.stamp", ("angular_velocity.z", "angular_velocity_covariance[8]"))
+        v_bytes = CdrWriter(twist, "header.stamp", ("twist.linear.x",))
+        r_bytes = CdrWriter(twist, "header.stamp", ("twist.angular.z",))
+        u_bytes = CdrWriter(named_vector(0, ("steer",), (0.0,)), "header.stamp", ("position[0]",))
+        c_bytes = CdrWriter(ClockMsg(), "clock")
+        state = {"k": 0, "sent": 0, "requests": set(), "done": Future()}
+
+        def sample():
+            k = state["k"]
+            if k % every == 0:
+                pub_c.publish(c_bytes(k * ts_ns))
+            pub_y.publish(y_bytes(k * ts_ns, 0.0, 1e-6))
+            pub_v.publish(v_bytes(k * ts_ns, 20.0))
+
+        def on_steer(raw):
+            sec, nsec = stamp_of(raw, 4)
+            if sec * 1_000_000_000 + nsec == state["k"] * ts_ns:
+                state["k"] += 1
+                if state["k"] >= samples:
+                    state["done"].set_result(True)
+                else:
+                    sample()
+
+        def on_clock(raw):
+            sec, nsec = stamp_of(raw, 4)
+            k = (sec * 1_000_000_000 + nsec) // ts_ns
+            while state["sent"] <= k + ahead:
+                pub_r.publish(r_bytes(state["sent"] * ts_ns, 0.01))
+                state["sent"] += 1
+
+        def on_request(raw):
+            sec, nsec = stamp_of(raw, 4)
+            state["requests"].add(sec * 1_000_000_000 + nsec)
+
+        def on_yaw(raw):
+            sec, nsec = stamp_of(raw, 4)
+            stamp = sec * 1_000_000_000 + nsec
+            if stamp in state["requests"]:
+                state["requests"].discard(stamp)
+                pub_u.publish(u_bytes(stamp, 0.0))
+
+        def heard(raw):
+            stamp_of(raw, 4)
+
+        plant.create_subscription(JointState, TOPICS["steer"], on_steer, QOS_COMMAND, raw=True)
+        ref.create_subscription(ClockMsg, TOPICS["clock"], on_clock, QOS_CLOCK, raw=True)
+        ctl.create_subscription(TwistStamped, TOPICS["reference"], on_request, QOS_COMMAND, raw=True)
+        ctl.create_subscription(Imu, TOPICS["yaw_rate"], on_yaw, deep(QOS_SENSOR, 50), raw=True)
+        ctl.create_subscription(TwistStamped, TOPICS["speed"], heard, QOS_SENSOR, raw=True)
+        if tuner:
+            tun = nodes["tuner"]
+            for t, topic, qos in ((Imu, "yaw_rate", QOS_SENSOR), (JointState, "steer", QOS_COMMAND),
+                                  (TwistStamped, "speed", QOS_SENSOR)):
+                tun.create_subscription(t, TOPICS[topic], heard, deep(qos), raw=True)
+        ex = EventsExecutor(context=ctx)
+        for n in nodes.values():
+            ex.add_node(n)
+        listeners = 2 if tuner else 1
+        t0 = time.perf_counter()
+        while (pub_y.get_subscription_count() < listeners or pub_u.get_subscription_count() < listeners
+               or pub_r.get_subscription_count() < 1 or pub_c.get_subscription_count() < 1):
+            ex.spin_once(timeout_sec=0.01)
+            if time.perf_counter() - t0 > 10:
+                raise TimeoutError("the pattern's nodes did not see each other")
+        pub_c.publish(c_bytes(0))                       # the first requests, then the loop
+        for _ in range(20):
+            ex.spin_once(timeout_sec=0.01)
+        chunk = [Future()]
+        timer = plant.create_timer(0.05, lambda: None if chunk[0].done() else chunk[0].set_result(None),
+                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
+        state["done"].add_done_callback(lambda _: None if chunk[0].done() else chunk[0].set_result(None))
+        t0 = time.perf_counter()
+        sample()
+        while not state["done"].done():
+            chunk[0] = Future()
+            ex.spin_until_future_complete(chunk[0], timeout_sec=0.05)
+            if time.perf_counter() - t0 > 120:
+                raise TimeoutError(f"the pattern stalled at sample {state['k']}")
+        rate = samples / (time.perf_counter() - t0)
+        plant.destroy_timer(timer)
+        ex.shutdown()
+        for n in nodes.values():
+            n.destroy_node()
         return rate
     finally:
         rclpy.try_shutdown(context=ctx)
@@ -184,6 +306,14 @@ def main() -> int:
             name = f"{sc.name}, {'with' if tuner else 'without'} tuner"
             loops[name] = {"steps_per_s": steps, "wall_s": wall, "ratio_to_ping_pong": steps / rate}
     out["lockstep"] = loops
+    samples = int(sim / 0.02)
+    pattern = {}
+    for tuner in (False, True):
+        steps = message_pattern(samples, tuner)
+        name = f"car, {'with' if tuner else 'without'} tuner"
+        pattern[name] = {"steps_per_s": steps, "ratio_to_ping_pong": steps / rate,
+                         "graph_over_pattern": loops[name]["steps_per_s"] / steps}
+    out["message_pattern"] = pattern
     out["car_wall_over_twin_wall_with_tuner"] = loops["car, with tuner"]["wall_s"] / loops["paper, with tuner"][
         "wall_s"]
 
@@ -236,6 +366,9 @@ def main() -> int:
     print(f"ping-pong: {rate:,.0f} round trips/s (reference of the loops)")
     for name, r in loops.items():
         print(f"lock-step {name}: {r['steps_per_s']:,.0f} steps/s = {r['ratio_to_ping_pong']:.2f}x the ping-pong")
+    for name, r in pattern.items():
+        print(f"its messages alone, {name}: {r['steps_per_s']:,.0f} steps/s = {r['ratio_to_ping_pong']:.2f}x the "
+              f"ping-pong; the graph reaches {r['graph_over_pattern']:.2f} of it")
     print(f"the car's graph with the tuner: {out['car_wall_over_twin_wall_with_tuner']:.2f}x the twin's wall time")
     print(f"network, one window p50: E1 fast {net['e1_fast_ms']:.3f} ms (reference); E3 fast {net['e3_fast_ms']:.3f} "
           f"ms = {net['e3_fast_over_e1_fast']:.2f}x E1, {net['e3_fast_over_floor']:.2f}x its matmul floor "

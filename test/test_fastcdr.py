@@ -92,14 +92,15 @@ WRITERS = [  # (message, its stamp, the fields written per sample)
 @pytest.mark.parametrize("make, stamp, fields", WRITERS)
 @pytest.mark.parametrize("frame_id", ["", "a", "abc", "base_link", "x" * 17])
 def test_cdr_writer_matches_serialisation(make, stamp, fields, frame_id):
-    """The writer's bytes are serialize_message's of the message filled the usual way, value for value; the
-    message it was made from is left as it was."""
+    """The writer's bytes deserialize to the message filled the usual way, value for value, and the raw readers
+    read them (the bytes themselves may differ from serialize_message's in padding, which that serializer leaves
+    as the memory was); the message it was made from is left as it was."""
     from yaw_retuner.nodes.fastcdr import CdrWriter, _assign
     rng = np.random.default_rng(len(frame_id) + len(fields))
     template = make(frame_id)
-    before = serialize_message(template)
+    before = deserialize_message(serialize_message(template), type(template))
     write = CdrWriter(template, stamp, fields)
-    assert serialize_message(template) == before
+    assert template == before
     for _ in range(50):
         ns = int(rng.integers(0, 2**31 - 1)) * 10**9 + int(rng.integers(0, 10**9))
         values = [float(v) for v in rng.normal(size=len(fields)) * 10.0 ** rng.integers(-6, 6)]
@@ -108,7 +109,14 @@ def test_cdr_writer_matches_serialisation(make, stamp, fields, frame_id):
         _assign(m, stamp + ".nanosec", ns % 10**9)
         for f, v in zip(fields, values):
             _assign(m, f, v)
-        assert write(ns, *values) == serialize_message(m)
+        raw = write(ns, *values)
+        assert deserialize_message(raw, type(m)) == m
+        reader = {"angular_velocity.z": imu_yaw_rate, "twist.linear.x": twist_speed,
+                  "twist.angular.z": twist_yaw_rate}.get(fields[0])
+        if reader is not None:
+            assert reader(raw) == (ns, values[0])
+        else:
+            assert named_vector_raw(raw) == (ns, {"steer": values[0]})
     raw = write(5_020_000_000, *([math.nan] * len(fields)))
     back = deserialize_message(raw, type(template))
     assert (back.header.stamp.sec, back.header.stamp.nanosec) == (5, 20_000_000)
@@ -120,7 +128,10 @@ def test_cdr_writer_clock_and_fields_it_cannot_place():
     write = CdrWriter(Clock(), "clock")
     m = Clock()
     m.clock.sec, m.clock.nanosec = 3, 999_999_999
-    assert write(3_999_999_999) == serialize_message(m)
+    assert deserialize_message(write(3_999_999_999), Clock) == m
+    for _ in range(20):                      # stale sentinels in the serializer's memory do not mislead the next
+        assert deserialize_message(CdrWriter(_steer(""), "header.stamp", ("position[0]",))(7, 0.5),
+                                   JointState).position[0] == 0.5
     with pytest.raises(ValueError, match="no field"):      # an empty position: no double to place
         CdrWriter(JointState(), "header.stamp", ("position[0]",))
     with pytest.raises(ValueError, match="no field"):

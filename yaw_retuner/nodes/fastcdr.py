@@ -10,11 +10,12 @@ checks both paths against rclpy's `deserialize_message` for many messages.
 The publishers of the loop's messages (the yaw rate, the speed, the reference, the steer, /clock) send bytes
 too: `CdrWriter` serializes the message once and then only overwrites its stamp and the few doubles that
 change per sample (the conversion of a Python message into its C form cost 9-12 µs a publish, raw bytes 4 µs,
-measured 2026-12-24). Where each field lies is found by serializing sentinel values, not by a hand-written
-layout, and a test checks the bytes against `serialize_message` of the same message for many values.
+measured 2026-12-24). Where each field lies is found by serializing random sentinel values twice, not by a
+hand-written layout, and a test checks that the bytes deserialize to the same message for many values.
 """
 from __future__ import annotations
 
+import random
 import struct
 
 from rclpy.serialization import deserialize_message, serialize_message
@@ -131,9 +132,9 @@ def _read(msg, path: str):
 class CdrWriter:
     """The serialized bytes of `msg` with its stamp (the builtin_interfaces/Time at `stamp`, e.g.
     "header.stamp") and the float64 fields `fields` (e.g. "angular_velocity.z", "position[0]") filled per call:
-    `writer(stamp_ns, *values)` gives what `serialize_message` gives for the message so filled. Every other
-    field keeps the value it had in `msg`. A field that does not serialize where its sentinel says raises
-    ValueError at construction."""
+    `writer(stamp_ns, *values)` gives the bytes of the message so filled (what `serialize_message` gives, but for
+    padding bytes, which that serializer leaves as they were in memory). Every other field keeps the value it had
+    in `msg`. A field that cannot be placed in the serialized bytes raises ValueError at construction."""
 
     def __init__(self, msg, stamp: str, fields: tuple[str, ...] = ()) -> None:
         try:
@@ -141,30 +142,42 @@ class CdrWriter:
             kept = (time_msg.sec, time_msg.nanosec, [_read(msg, f) for f in fields])
         except (AttributeError, IndexError, ValueError) as e:
             raise ValueError(f"{type(msg).__name__} has no field among {stamp!r}, {', '.join(fields)}: {e}") from e
-        time_msg.sec, time_msg.nanosec = 0x1234_5678, 0x2345_6789
-        sentinels = [1.0e-300 * (1.0 + 0.123456789 * (i + 1)) for i in range(len(fields))]
-        for f, v in zip(fields, sentinels):
-            _assign(msg, f, v)
         try:
-            raw = serialize_message(msg)
-            order = "<" if raw[1] == 1 else ">"
-            self._stamp = struct.Struct(order + "iI")
-            self._value = struct.Struct(order + "d")
-            self._stamp_at = self._find(raw, self._stamp.pack(0x1234_5678, 0x2345_6789), stamp)
-            self._fields_at = tuple(self._find(raw, self._value.pack(v), f) for f, v in zip(fields, sentinels))
-            self._buffer = bytearray(raw)
+            probes = [self._probe(msg, time_msg, fields, rng) for rng in (random.Random(), random.Random())]
         finally:
             time_msg.sec, time_msg.nanosec = kept[0], kept[1]
             for f, v in zip(fields, kept[2]):
                 _assign(msg, f, v)
+        (raw, stamp_pattern, patterns), (other, other_stamp, others) = probes
+        order = "<" if raw[1] == 1 else ">"
+        self._stamp = struct.Struct(order + "iI")
+        self._value = struct.Struct(order + "d")
+        self._stamp_at = self._find(raw, other, stamp_pattern, other_stamp, stamp)
+        self._fields_at = tuple(self._find(raw, other, a, b, f) for f, a, b in zip(fields, patterns, others))
+        self._buffer = bytearray(raw)
         self.fields = tuple(fields)
 
     @staticmethod
-    def _find(raw: bytes, pattern: bytes, name: str) -> int:
-        at = raw.find(pattern)
-        if at < 0 or raw.find(pattern, at + 1) >= 0:
+    def _probe(msg, time_msg, fields, rng: random.Random) -> tuple[bytes, bytes, list[bytes]]:
+        """The message serialized with random sentinels in its stamp and fields, and their bytes."""
+        sec, nsec = rng.randrange(1, 2**31), rng.randrange(1, 10**9)
+        values = [1.0 + rng.random() for _ in fields]
+        time_msg.sec, time_msg.nanosec = sec, nsec
+        for f, v in zip(fields, values):
+            _assign(msg, f, v)
+        raw = serialize_message(msg)
+        order = "<" if raw[1] == 1 else ">"
+        return raw, struct.pack(order + "iI", sec, nsec), [struct.pack(order + "d", v) for v in values]
+
+    @staticmethod
+    def _find(raw: bytes, other: bytes, pattern: bytes, other_pattern: bytes, name: str) -> int:
+        """The one offset where both serializations hold their sentinel (the serializer leaves its padding bytes
+        as the memory was: a sentinel seen once may be a stale copy; two random ones at one offset are not)."""
+        found = [i for i in range(len(raw) - len(pattern) + 1)
+                 if raw[i:i + len(pattern)] == pattern and other[i:i + len(pattern)] == other_pattern]
+        if len(found) != 1:
             raise ValueError(f"cannot place the field {name!r} in the serialized message")
-        return at
+        return found[0]
 
     def __call__(self, stamp_ns: int, *values: float) -> bytes:
         buf = self._buffer
