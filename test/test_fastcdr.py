@@ -136,3 +136,13 @@ def test_cdr_writer_clock_and_fields_it_cannot_place():
         CdrWriter(JointState(), "header.stamp", ("position[0]",))
     with pytest.raises(ValueError, match="no field"):
         CdrWriter(TwistStamped(), "header.stamp", ("twist.linear.q",))
+
+
+def test_clock_stamp_matches_deserialisation():
+    from rosgraph_msgs.msg import Clock
+    from yaw_retuner.nodes.fastcdr import clock_stamp
+    rng = np.random.default_rng(9)
+    for _ in range(50):
+        m = Clock()
+        m.clock.sec, m.clock.nanosec = int(rng.integers(0, 2**31 - 1)), int(rng.integers(0, 10**9))
+        assert clock_stamp(serialize_message(m)) == m.clock.sec * 10**9 + m.clock.nanosec

@@ -20,9 +20,10 @@ import struct
 
 from rclpy.serialization import deserialize_message, serialize_message
 from geometry_msgs.msg import TwistStamped
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, JointState
 
-__all__ = ["imu_yaw_rate", "twist_yaw_rate", "twist_speed", "named_vector_raw", "CdrWriter"]
+__all__ = ["imu_yaw_rate", "twist_yaw_rate", "twist_speed", "named_vector_raw", "clock_stamp", "CdrWriter"]
 
 _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<iI")
@@ -104,6 +105,18 @@ def named_vector_raw(raw: bytes) -> tuple[int, dict[str, float]]:
             pass
     msg = deserialize_message(raw, JointState)
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, dict(zip(msg.name, msg.position))
+
+
+def clock_stamp(raw: bytes) -> int:
+    """clock [ns] of a serialized rosgraph_msgs/Clock."""
+    if raw[1] == 1:
+        try:
+            sec, nsec = _STAMP.unpack_from(raw, 4)
+            return sec * 1_000_000_000 + nsec
+        except struct.error:
+            pass
+    m = deserialize_message(raw, Clock)
+    return m.clock.sec * 1_000_000_000 + m.clock.nanosec
 
 
 def _resolve(msg, path: str):

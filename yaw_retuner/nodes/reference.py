@@ -32,8 +32,8 @@ from ..core.loop_state import RESTART_NS
 from ..core.plant_config import PlantConfig
 from ..core.vehicle import NOMINAL, NOMINAL_MU
 from .common import MODES, QOS_CLOCK, QOS_COMMAND, QOS_LATCHED, TOPICS, accept, float_param, int_param, \
-    reject, stamp_ns, string_param
-from .fastcdr import CdrWriter
+    reject, string_param
+from .fastcdr import CdrWriter, clock_stamp
 from .runner import run_node
 
 _PROFILE_PARAMS = ("profile", "amplitude_deg", "frequency_hz", "period_s")
@@ -71,7 +71,7 @@ class Reference(Node):
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._applied)
         if self.mode == "lockstep":
-            self.create_subscription(ClockMsg, TOPICS["clock"], self._on_clock, QOS_CLOCK)
+            self.create_subscription(ClockMsg, TOPICS["clock"], self._on_clock, QOS_CLOCK, raw=True)
         else:
             self.create_timer(self.ts_s, self._tick)
 
@@ -128,8 +128,8 @@ class Reference(Node):
     def _request(self, stamp: int, value: float) -> None:
         self.pub.publish(self._request_bytes(stamp, value))
 
-    def _on_clock(self, msg: ClockMsg) -> None:
-        t = stamp_ns(msg.clock)
+    def _on_clock(self, raw: bytes) -> None:
+        t = clock_stamp(raw)
         k = t // self.ts_ns
         if self.last_clock is None:                     # started (or restarted) while the loop runs: from k on
             self.next_k = max(self.next_k, k)
