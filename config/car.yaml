@@ -8,8 +8,8 @@ plant:
     events: ['15 mu 0.4', '30 mass_delta 200', '45 speed 28']
 controller:
   ros__parameters:
-    kp: 0.2457606027719412
-    ti: 0.6909715042678887
+    kp: 0.24576060277194145
+    ti: 0.6909715042679004
 tuner:
   ros__parameters:
     model: 'e3_wavenet.pt'
