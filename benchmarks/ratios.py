@@ -1,10 +1,10 @@
 """Benchmark: the project's speed figures as ratios to references measured in the same run. Not a test.
 
-    .venv/bin/python benchmarks/ratios.py [--seconds 8] [--windows 60] [--graybox-windows 20]
-                                          [--json results/benchmarks/ratios.json]
+    .venv/bin/python benchmarks/ratios.py [--seconds 2] [--sim-seconds 32] [--rounds 3] [--windows 60]
+                                          [--graybox-windows 20] [--json results/benchmarks/ratios.json]
 
-Machines differ about 4x from day to day; only figures taken in one run compare. In one run, one torch
-thread, graphs on their own ROS_DOMAIN_ID (--domain):
+Machines differ about 4x from day to day, and this one drifted 2x within minutes: only figures taken side by
+side compare. In one run, one torch thread, graphs on their own ROS_DOMAIN_ID (--domain):
 - the bare rclpy ping-pong: two nodes in one EventsExecutor spinning in its own loop (as `Graph.run` spins the
   lock-step graphs), a message and its answer (round trips/s): the middleware's own limit, the reference of the
   lock-step loops;
@@ -13,6 +13,7 @@ thread, graphs on their own ROS_DOMAIN_ID (--domain):
 - the car's graph's messages alone (`message_pattern`: its topics, types, QoS and raw subscriptions, each sample's
   messages as the graph sends them, no computation), with and without the tuner listening: the loop's own
   ceiling on this middleware, and the share of it the graph reaches;
+  each loop beside its own ping-pong (`--seconds`), in `--rounds` rounds: the median of the pairs' ratios;
 - the networks, one window at a time, p50: the E1 WaveNet's NumPy fast path (the reference); the E3 WaveNet
   as the tuner calls it (one pass: its estimate only starts the refinement) on its fast path and on its
   PyTorch path; the E3 network alone as `predict` runs it (the window and its mirror image, a batch of two);
@@ -31,6 +32,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import os
 import platform
 import struct
@@ -49,6 +51,20 @@ def p50_ms(f, repeat: int) -> float:
         f()
         t.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(t))
+
+
+def interleaved_p50_ms(calls: dict, repeat: int) -> dict:
+    """p50 [ms] of each call, the calls taken in turn `repeat` times: each figure and its reference see the same
+    moments of the machine (whose speed drifted 2x within minutes on 2026-12-24)."""
+    for f in calls.values():
+        f()                                                     # warm (plans, caches)
+    t: dict[str, list] = {k: [] for k in calls}
+    for _ in range(repeat):
+        for k, f in calls.items():
+            t0 = time.perf_counter()
+            f()
+            t[k].append(time.perf_counter() - t0)
+    return {k: 1e3 * float(np.median(v)) for k, v in t.items()}
 
 
 def ping_pong(seconds: float) -> float:
@@ -229,8 +245,8 @@ def lockstep(scenario, seconds: float, tuner: bool) -> tuple[float, float]:
         return g.nodes["plant"].k / wall, wall
 
 
-def matmul_floor_ms(net, repeat: int, batch: int = 1) -> float:
-    """The matrix products of `batch` windows through a NumPy WaveNet's layers, nothing else."""
+def matmul_floor(net, batch: int = 1):
+    """A call doing the matrix products of `batch` windows through a NumPy WaveNet's layers, nothing else."""
     nets = net.nets
     work = []
     for n in nets:
@@ -246,7 +262,7 @@ def matmul_floor_ms(net, repeat: int, batch: int = 1) -> float:
     def run():
         for w, x, out in work:
             np.matmul(w, x, out=out)
-    return p50_ms(run, repeat)
+    return run
 
 
 def decision_parts(e3, u, y, v, windows: int) -> dict:
@@ -274,7 +290,9 @@ def decision_parts(e3, u, y, v, windows: int) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seconds", type=float, default=8.0, help="ping-pong seconds; lock-step runs 4x this of sim time")
+    ap.add_argument("--seconds", type=float, default=2.0, help="seconds of each ping-pong (one beside each loop)")
+    ap.add_argument("--sim-seconds", type=float, default=32.0, help="sim time of each lock-step run")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the loops, each beside its own ping-pong")
     ap.add_argument("--windows", type=int, default=60, help="windows for the network and the decision")
     ap.add_argument("--graybox-windows", type=int, default=20, help="of those, how many the gray-box fits")
     ap.add_argument("--domain", type=int, default=96, help="ROS_DOMAIN_ID of the graphs (default 96)")
@@ -297,25 +315,37 @@ def main() -> int:
     t_start = time.perf_counter()
     out = {"date": datetime.date.today().isoformat(), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
            "python": platform.python_version()}
-    out["ping_pong_round_trips_per_s"] = rate = ping_pong(a.seconds)
-    sim = 4 * a.seconds
-    loops = {}
-    for sc in (PAPER_TWIN, CAR):
-        for tuner in (False, True):
-            steps, wall = lockstep(sc, sim, tuner)
-            name = f"{sc.name}, {'with' if tuner else 'without'} tuner"
-            loops[name] = {"steps_per_s": steps, "wall_s": wall, "ratio_to_ping_pong": steps / rate}
+    # Each loop beside its own ping-pong, in rounds: the ratio of each pair, then the median over the rounds.
+    sim, samples = a.sim_seconds, int(a.sim_seconds / 0.02)
+    configs = [(f"{sc.name}, {'with' if t else 'without'} tuner", lambda sc=sc, t=t: lockstep(sc, sim, t))
+               for sc in (PAPER_TWIN, CAR) for t in (False, True)]
+    configs += [(f"car's messages alone, {'with' if t else 'without'} tuner",
+                 lambda t=t: (message_pattern(samples, t), math.nan)) for t in (False, True)]
+    rounds = []
+    for _ in range(a.rounds):
+        row = {}
+        for name, run in configs:
+            rate = ping_pong(a.seconds)
+            steps, wall = run()
+            row[name] = {"ping_pong": rate, "steps_per_s": steps, "wall_s": wall, "ratio_to_ping_pong": steps / rate}
+        rounds.append(row)
+
+    def median_of(name, key):
+        return float(np.median([r[name][key] for r in rounds]))
+
+    loops = {name: {k: median_of(name, k) for k in ("ping_pong", "steps_per_s", "wall_s", "ratio_to_ping_pong")}
+             | {"ratio_range": [min(r[name]["ratio_to_ping_pong"] for r in rounds),
+                                max(r[name]["ratio_to_ping_pong"] for r in rounds)]}
+             for name, _ in configs}
+    for t in ("without", "with"):
+        loops[f"car, {t} tuner"]["graph_over_messages_alone"] = float(np.median(
+            [r[f"car, {t} tuner"]["steps_per_s"] / r[f"car's messages alone, {t} tuner"]["steps_per_s"]
+             for r in rounds]))
+    out["ping_pong_round_trips_per_s"] = rate = float(np.median([r[n]["ping_pong"] for r in rounds for n in r]))
     out["lockstep"] = loops
-    samples = int(sim / 0.02)
-    pattern = {}
-    for tuner in (False, True):
-        steps = message_pattern(samples, tuner)
-        name = f"car, {'with' if tuner else 'without'} tuner"
-        pattern[name] = {"steps_per_s": steps, "ratio_to_ping_pong": steps / rate,
-                         "graph_over_pattern": loops[name]["steps_per_s"] / steps}
-    out["message_pattern"] = pattern
-    out["car_wall_over_twin_wall_with_tuner"] = loops["car, with tuner"]["wall_s"] / loops["paper, with tuner"][
-        "wall_s"]
+    out["car_wall_over_twin_wall_with_tuner"] = float(np.median(
+        [r["car, with tuner"]["wall_s"] / r["paper, with tuner"]["wall_s"] for r in rounds]))
+    out["rounds"] = rounds
 
     w = generate_e3(a.windows, seed=17, spec=E3Spec(actuator_lag_range=(0.02, 0.02), sensor_delays=(1,)))
     u, y, v = w["u"], w["y"], w["speed"]
@@ -331,11 +361,11 @@ def main() -> int:
     def tuner_call(p):                                          # as the tuner's judge calls it (network_estimate)
         return windows_in_turn(lambda u_, y_, i: network_estimate(p, u_, y_, float(v[i]), start_only=True))
 
-    net = {"e1_fast_ms": p50_ms(windows_in_turn(lambda u_, y_, i: e1.predict(u_, y_)), 200),
-           "e3_fast_ms": p50_ms(tuner_call(e3), 200), "e3_torch_ms": p50_ms(tuner_call(e3_torch), 200),
-           "e3_matmul_floor_ms": matmul_floor_ms(e3._numpy, 200),
-           "e3_alone_mirror_fast_ms": p50_ms(windows_in_turn(lambda u_, y_, i: e3.predict(u_, y_, speed=v[i])), 200),
-           "e3_alone_mirror_floor_ms": matmul_floor_ms(e3._numpy, 200, batch=2)}
+    net = interleaved_p50_ms({
+        "e1_fast_ms": windows_in_turn(lambda u_, y_, i: e1.predict(u_, y_)), "e3_fast_ms": tuner_call(e3),
+        "e3_torch_ms": tuner_call(e3_torch), "e3_matmul_floor_ms": matmul_floor(e3._numpy),
+        "e3_alone_mirror_fast_ms": windows_in_turn(lambda u_, y_, i: e3.predict(u_, y_, speed=v[i])),
+        "e3_alone_mirror_floor_ms": matmul_floor(e3._numpy, batch=2)}, 200)
     net["e3_fast_over_e1_fast"] = net["e3_fast_ms"] / net["e1_fast_ms"]
     net["e3_fast_over_floor"] = net["e3_fast_ms"] / net["e3_matmul_floor_ms"]
     net["e3_torch_over_fast"] = net["e3_torch_ms"] / net["e3_fast_ms"]
@@ -351,24 +381,35 @@ def main() -> int:
     named = {t: told(tyres=t) for t in ("linear", "pacejka")}   # once named: each window's own tyre model
     n = u.shape[1]
     stamps = np.arange(n, dtype=np.int64) * 20_000_000
-    unnamed = [p50_ms(lambda i=i: tuner.judge(stamps, u[i], y[i], np.full(n, v[i])), 3) for i in range(a.windows)]
-    decide = [p50_ms(lambda i=i: named["pacejka" if w["pacejka"][i] else "linear"].judge(
-        stamps, u[i], y[i], np.full(n, v[i])), 3) for i in range(a.windows)]
-    fits = [p50_ms(lambda i=i: car_graybox_fit(u[i], y[i], float(v[i])), 1) for i in range(a.graybox_windows)]
-    out["decision"] = {"judge_ms_p50": float(np.median(decide)), "graybox_ms_p50": float(np.median(fits)),
-                       "graybox_over_judge": float(np.median(fits) / np.median(decide)),
-                       "judge_tyres_unnamed_ms_p50": float(np.median(unnamed)),
-                       "graybox_over_judge_tyres_unnamed": float(np.median(fits) / np.median(unnamed)),
-                       "parts": decision_parts(e3, u, y, v, a.windows)}
+    decide, unnamed, fits = [], [], []
+    for i in range(a.windows):                   # window by window, the gray-box beside the decision
+        judge = named["pacejka" if w["pacejka"][i] else "linear"].judge
+        calls = {"named": lambda: judge(stamps, u[i], y[i], np.full(n, v[i])),
+                 "unnamed": lambda: tuner.judge(stamps, u[i], y[i], np.full(n, v[i]))}
+        if i < a.graybox_windows:
+            calls["graybox"] = lambda: car_graybox_fit(u[i], y[i], float(v[i]))
+        t = interleaved_p50_ms(calls, 3 if i < a.graybox_windows else 5)
+        decide.append(t["named"])
+        unnamed.append(t["unnamed"])
+        if "graybox" in t:
+            fits.append(t["graybox"])
+    same = slice(0, len(fits))                    # the gray-box's windows
+    out["decision"] = {"judge_ms_p50": float(np.median(decide[same])), "graybox_ms_p50": float(np.median(fits)),
+                       "graybox_over_judge": float(np.median(fits) / np.median(decide[same])),
+                       "judge_tyres_unnamed_ms_p50": float(np.median(unnamed[same])),
+                       "graybox_over_judge_tyres_unnamed": float(np.median(fits) / np.median(unnamed[same])),
+                       "judge_ms_p50_all_windows": float(np.median(decide)), "windows": a.windows,
+                       "graybox_windows": len(fits), "parts": decision_parts(e3, u, y, v, a.windows)}
     out["seconds"] = time.perf_counter() - t_start
 
     print(f"{out['date']}, {out['machine']}; one run, {out['seconds']:.0f} s")
-    print(f"ping-pong: {rate:,.0f} round trips/s (reference of the loops)")
+    print(f"ping-pong: {rate:,.0f} round trips/s, median of the {a.rounds} x {len(configs)} beside the loops")
     for name, r in loops.items():
-        print(f"lock-step {name}: {r['steps_per_s']:,.0f} steps/s = {r['ratio_to_ping_pong']:.2f}x the ping-pong")
-    for name, r in pattern.items():
-        print(f"its messages alone, {name}: {r['steps_per_s']:,.0f} steps/s = {r['ratio_to_ping_pong']:.2f}x the "
-              f"ping-pong; the graph reaches {r['graph_over_pattern']:.2f} of it")
+        lo, hi = r["ratio_range"]
+        close = f"; the graph {r['graph_over_messages_alone']:.2f} of its messages alone" \
+            if "graph_over_messages_alone" in r else ""
+        print(f"lock-step {name}: {r['steps_per_s']:,.0f} steps/s = {r['ratio_to_ping_pong']:.2f}x the ping-pong "
+              f"beside it ({lo:.2f}-{hi:.2f} over {a.rounds} rounds){close}")
     print(f"the car's graph with the tuner: {out['car_wall_over_twin_wall_with_tuner']:.2f}x the twin's wall time")
     print(f"network, one window p50: E1 fast {net['e1_fast_ms']:.3f} ms (reference); E3 fast {net['e3_fast_ms']:.3f} "
           f"ms = {net['e3_fast_over_e1_fast']:.2f}x E1, {net['e3_fast_over_floor']:.2f}x its matmul floor "
@@ -378,7 +419,9 @@ def main() -> int:
     d = out["decision"]
     print(f"E3 decision p50 {d['judge_ms_p50']:.1f} ms (the tyres named; {d['judge_tyres_unnamed_ms_p50']:.1f} ms "
           f"before: both fitted); extended gray-box p50 {d['graybox_ms_p50']:.0f} ms = {d['graybox_over_judge']:.0f}x "
-          f"the decision ({d['graybox_over_judge_tyres_unnamed']:.0f}x before the tyres are named)")
+          f"the decision ({d['graybox_over_judge_tyres_unnamed']:.0f}x before the tyres are named), on the same "
+          f"{d['graybox_windows']} windows, taken in turn (the decision on all {d['windows']}: "
+          f"{d['judge_ms_p50_all_windows']:.1f} ms)")
     sim = d["parts"]["one_simulation_ms"]
     names = ", ".join(f"{k[:-3].replace('_', ' ')} {t:.2f} ms" for k, t in d["parts"].items())
     print(f"the decision's parts, p50: {names}"

@@ -318,16 +318,27 @@ def slip_angles(c: TyreConstants, beta, r, delta):
     return c.steer * delta - beta - c.lf_v * r, c.lr_v * r - beta
 
 
-def _pacejka_rates(c: TyreConstants, beta, r, delta, sin=np.sin, atan=np.arctan):
-    """(β̇, ṙ): arrays with NumPy's functions, or one plant's floats with `math`'s."""
+def _pacejka_rates(c: TyreConstants, beta, r, delta):
+    """(β̇, ṙ) of plants' arrays (one plant's floats: `_one_plant_rates`, the same expressions)."""
     alpha_f, alpha_r = slip_angles(c, beta, r, delta)
-    sf = sin(c.shape * atan(c.bf * alpha_f))
-    sr = sin(c.shape * atan(c.br * alpha_r))
+    sf = np.sin(c.shape * np.arctan(c.bf * alpha_f))
+    sr = np.sin(c.shape * np.arctan(c.br * alpha_r))
     return c.pf * sf + c.pr * sr - r, c.qf * sf - c.qr * sr
 
 
-def _one_plant_rates(c: TyreConstants, beta: float, r: float, delta: float) -> tuple[float, float]:
-    return _pacejka_rates(c, beta, r, delta, math.sin, math.atan)
+def _one_plant_rates(c: TyreConstants):
+    """`_pacejka_rates` of one plant (c's fields floats) as a function of (β, r, δ) on floats: the same expressions
+    in the same order, with math's sin and atan and the constants bound once (the plant node's car evaluates it
+    16 times a sample; the batch path is the reference, test_car)."""
+    steer, lf_v, lr_v, shape = c.steer, c.lf_v, c.lr_v, c.shape
+    bf, br, pf, pr, qf, qr = c.bf, c.br, c.pf, c.pr, c.qf, c.qr
+    sin, atan = math.sin, math.atan
+
+    def rates(beta: float, r: float, delta: float) -> tuple[float, float]:
+        sf = sin(shape * atan(bf * (steer * delta - beta - lf_v * r)))
+        sr = sin(shape * atan(br * (lr_v * r - beta)))
+        return pf * sf + pr * sr - r, qf * sf - qr * sr
+    return rates
 
 
 class _RK4Group:
@@ -359,6 +370,7 @@ class _RK4Group:
         if self.one:                                                 # floats: (h, decays) per substep
             self.tyres = TyreConstants(**{f.name: _first(getattr(self.tyres, f.name)) for f in fields(TyreConstants)})
             self.stages = [(float(h[j, 0]), *(float(decay[i, j, 0]) for i in range(3))) for j in range(h.shape[0])]
+            self._rates_one = _one_plant_rates(self.tyres)
         else:
             self.stages = [(h[j].copy(), decay[0, j].copy(), decay[1, j].copy(), decay[2, j].copy())
                            for j in range(h.shape[0])]
@@ -366,21 +378,22 @@ class _RK4Group:
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         if self.one:
             return np.array([self.step_one(*(float(v) for v in x[0]), float(u[0]))])
-        return np.stack(self._stages(_pacejka_rates, x[:, 0], x[:, 1], x[:, 2], u), axis=-1)
+        c = self.tyres
+        return np.stack(self._stages(lambda b, r, d: _pacejka_rates(c, b, r, d), x[:, 0], x[:, 1], x[:, 2], u),
+                        axis=-1)
 
     def step_one(self, beta: float, r: float, delta: float, u: float) -> tuple[float, float, float]:
         """The group of one plant stepped on floats: (β, r, δ) at the sample's end."""
-        return self._stages(_one_plant_rates, beta, r, delta, u)
+        return self._stages(self._rates_one, beta, r, delta, u)
 
     def _stages(self, rates, beta, r, delta, u):
-        c = self.tyres
         gap = delta - u                                    # δ(t) = u + (δ_k − u) e^{−t/τ}
         for h, e0, em, e1 in self.stages:
             d0, dm, d1 = u + gap * e0, u + gap * em, u + gap * e1
-            k1b, k1r = rates(c, beta, r, d0)
-            k2b, k2r = rates(c, beta + 0.5 * h * k1b, r + 0.5 * h * k1r, dm)
-            k3b, k3r = rates(c, beta + 0.5 * h * k2b, r + 0.5 * h * k2r, dm)
-            k4b, k4r = rates(c, beta + h * k3b, r + h * k3r, d1)
+            k1b, k1r = rates(beta, r, d0)
+            k2b, k2r = rates(beta + 0.5 * h * k1b, r + 0.5 * h * k1r, dm)
+            k3b, k3r = rates(beta + 0.5 * h * k2b, r + 0.5 * h * k2r, dm)
+            k4b, k4r = rates(beta + h * k3b, r + h * k3r, d1)
             beta = beta + (h / 6.0) * (k1b + 2.0 * k2b + 2.0 * k3b + k4b)
             r = r + (h / 6.0) * (k1r + 2.0 * k2r + 2.0 * k3r + k4r)
         return beta, r, u + gap * self.stages[-1][3]
