@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import math
 import os
 import platform
 import struct
@@ -320,7 +319,8 @@ def main() -> int:
     configs = [(f"{sc.name}, {'with' if t else 'without'} tuner", lambda sc=sc, t=t: lockstep(sc, sim, t))
                for sc in (PAPER_TWIN, CAR) for t in (False, True)]
     configs += [(f"car's messages alone, {'with' if t else 'without'} tuner",
-                 lambda t=t: (message_pattern(samples, t), math.nan)) for t in (False, True)]
+                 lambda t=t: (lambda steps: (steps, samples / steps))(message_pattern(samples, t)))
+                for t in (False, True)]
     rounds = []
     for _ in range(a.rounds):
         row = {}
