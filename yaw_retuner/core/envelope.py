@@ -206,7 +206,7 @@ class PairCheck:
     def problem(self, kp: float, ti: float, speed: float | None) -> str | None:
         """None where the pair is admitted, else why not. The plant of the grid that gave the last judged pair its
         best margin is tried first: a tuner's next pair is admitted on it nearly always (one plant instead of the
-        grid's 150, 8 ms a pair otherwise); only a pair it does not admit is judged on the whole grid."""
+        grid's 150); only a pair it does not admit is judged on the whole grid, so the verdict is the grid's."""
         if speed is None or not math.isfinite(speed) or speed <= 0:
             return "no measured speed to judge the gains at: the gains in force are held"
         last = self._last

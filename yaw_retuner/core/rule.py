@@ -95,13 +95,14 @@ def _reduced_crossover(tf: TransferFunctions, lo: np.ndarray, hi: np.ndarray, ph
     hi; phase_lo, phase_hi the curve's values there, which fix its branch): Newton on the phase with its exact
     slope T·Re(z (N'/N − D'/D)) − T d, a step leaving the bracket replaced by its midpoint, to 1e-13 relative."""
     ts, d = tf.ts_s, tf.delay
+    cell_lo, cell_width = lo, hi - lo                         # the curve's cell, for the branch (the bracket shrinks)
     w = lo + (hi - lo) * np.clip((phase_lo - goal) / (phase_lo - phase_hi), 0.0, 1.0)     # the chord's root
     for _ in range(NEWTON_STEPS):
         z = np.exp(1j * ts * w)
         n, dn = _polyval_and_slope(tf.num, z)
         den, dden = _polyval_and_slope(tf.den, z)
         p = np.angle(n / den) - w * ts * d
-        ref = phase_lo + (phase_hi - phase_lo) * (w - lo) / (hi - lo)
+        ref = phase_lo + (phase_hi - phase_lo) * (w - cell_lo) / cell_width
         f = p + 2 * np.pi * np.round((ref - p) / (2 * np.pi)) - goal
         slope = ts * np.real(z * (dn / n - dden / den)) - ts * d
         good = f >= 0
