@@ -120,6 +120,10 @@ def test_cdr_writer_matches_serialisation(make, stamp, fields, frame_id):
     raw = write(5_020_000_000, *([math.nan] * len(fields)))
     back = deserialize_message(raw, type(template))
     assert (back.header.stamp.sec, back.header.stamp.nanosec) == (5, 20_000_000)
+    fresh = CdrWriter(make(frame_id), stamp, fields)            # no values given: the message's own
+    own = make(frame_id)
+    _assign(own, stamp + ".sec", 5)
+    assert deserialize_message(fresh(5_000_000_000), type(own)) == own
 
 
 def test_cdr_writer_clock_and_fields_it_cannot_place():

@@ -146,8 +146,9 @@ class CdrWriter:
     """The serialized bytes of `msg` with its stamp (the builtin_interfaces/Time at `stamp`, e.g.
     "header.stamp") and the float64 fields `fields` (e.g. "angular_velocity.z", "position[0]") filled per call:
     `writer(stamp_ns, *values)` gives the bytes of the message so filled (what `serialize_message` gives, but for
-    padding bytes, which that serializer leaves as they were in memory). Every other field keeps the value it had
-    in `msg`. A field that cannot be placed in the serialized bytes raises ValueError at construction."""
+    padding bytes, which that serializer leaves as they were in memory); fields without a value, and every other
+    field, keep the value they had in `msg`. A field that cannot be placed in the serialized bytes raises
+    ValueError at construction."""
 
     def __init__(self, msg, stamp: str, fields: tuple[str, ...] = ()) -> None:
         try:
@@ -168,6 +169,8 @@ class CdrWriter:
         self._stamp_at = self._find(raw, other, stamp_pattern, other_stamp, stamp)
         self._fields_at = tuple(self._find(raw, other, a, b, f) for f, a, b in zip(fields, patterns, others))
         self._buffer = bytearray(raw)
+        for at, v in zip(self._fields_at, kept[2]):          # the message's own values where none are given
+            self._value.pack_into(self._buffer, at, float(v))
         self.fields = tuple(fields)
 
     @staticmethod
