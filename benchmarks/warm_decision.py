@@ -7,7 +7,7 @@ windows. For each window after the first:
 - the full path, as the tuner refines today: the E3 network's start, two Levenberg-Marquardt steps of the car's
   output error (`car_refine`), R with its gradient on the refined car;
 - the warm path: one Gauss-Newton step from the previous window's car (one evaluation: the car and its two
-  forward-difference neighbours, `car_residuals`), the gains moved from the previous window's by R's gradient
+  forward-difference neighbours, `car_lm` with no iteration), the gains moved from the previous window's by R's gradient
   there (first order), no network and no rule.
 Printed: both paths' kp and Ti rms against R of the true car, the first-order gains against R exactly at the warm
 car, the warm gains against the full path's, and the p50 time of each (the checks of `judge` are in neither).
@@ -33,7 +33,7 @@ def main() -> int:
     from yaw_retuner.core.car import Plants
     from yaw_retuner.core.e3 import E3Spec, generate_e3
     from yaw_retuner.core.rule import tune_plants
-    from yaw_retuner.identification.graybox import CAR_BOUNDS, CAR_STEPS, car_refine, car_residuals
+    from yaw_retuner.identification.graybox import CAR_BOUNDS, car_lm, car_refine
     from yaw_retuner.identification.information import rule_with_gradient
     from yaw_retuner.learning.predictor import Predictor
     from yaw_retuner.resources import shipped_model
@@ -60,12 +60,8 @@ def main() -> int:
                 continue
             t0 = time.perf_counter()
             theta = prev[0]
-            pts = np.repeat(theta[None], 3, axis=0)
-            pts[1, 0] += CAR_STEPS[0]
-            pts[2, 1] += CAR_STEPS[1]
-            res = car_residuals(u, y, v, 1, pts)
-            jac = (res[1:] - res[0]).T / CAR_STEPS[:2]
-            step = np.linalg.solve(jac.T @ jac, -jac.T @ res[0])
+            _, r0, jac, _, _, _, _, scale = car_lm(u, y, v, 1, theta, lag=0.02, iterations=0)   # one evaluation
+            step = np.linalg.solve(jac.T @ jac, -jac.T @ r0) * scale
             new = theta.copy()
             new[:2] = np.clip(theta[:2] + step, lo, hi)
             dl = prev[3][:, :2] @ (new[:2] - theta[:2])          # d(log kp, log ki) to first order

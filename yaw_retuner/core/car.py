@@ -480,7 +480,7 @@ class Cars:
         the same numbers (test_car), without NumPy's per-call cost on arrays of one."""
         h = self.history[0]
         h[1:] = h[:-1]
-        x0, x1, x2 = self._one_state()
+        x0, x1, x2 = (float(v) for v in self.x[0])
         h[1] = x1
         if self._one == "linear":
             c = self._coef_one
@@ -488,10 +488,6 @@ class Cars:
         else:
             new = self._groups[0][1].step_one(x0, x1, x2, u)
         self.x = np.array([new])
-
-    def _one_state(self) -> tuple[float, float, float]:
-        x = self.x[0]
-        return float(x[0]), float(x[1]), float(x[2])
 
     def reset(self) -> None:
         self.x[:] = 0.0
