@@ -18,7 +18,8 @@ from .pacejka import pacejka_residual
 
 __all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "output_errors", "graybox_fit",
            "CarGrayBoxFit", "CAR_THETA0", "CAR_BOUNDS", "CAR_STEPS", "car_residuals", "car_residual", "car_refine",
-           "CAR_TYRES", "PACEJKA_STEPS", "fixed_jacobian_steps", "choose_tyres", "car_graybox_fit"]
+           "CarPoint", "car_point", "car_step", "CAR_TYRES", "PACEJKA_STEPS", "fixed_jacobian_steps", "choose_tyres",
+           "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
 _SCALE = np.array([0.1, 100.0])          # typical sizes of mu and mass_delta, for the optimiser
@@ -159,18 +160,25 @@ def car_residuals(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int,
     the known speed and latency d, with the window's initial state projected out (variable projection: each
     initial state of the filter z^−d N/D is a linear term, fitted by least squares). The K cars are sampled in
     one call. Zero for the noise-free reading of a linear car in the family."""
+    th = np.atleast_2d(np.asarray(thetas, dtype=float))
+    return _residuals_of(u, y, _sampled_cars(th, speed, int(sensor_delay), params), int(sensor_delay))
+
+
+def _sampled_cars(th: np.ndarray, speed: float, d: int, params: VehicleParams):
     from ..core.car import Plants, transfer_functions
+    return transfer_functions(Plants.make(th[:, 0], th[:, 1], speed, th[:, 2], d), params)
+
+
+def _residuals_of(u, y, tf, d: int) -> np.ndarray:
+    """`car_residuals` of sampled cars `tf` (their transfer functions) with latency d."""
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
-    th = np.atleast_2d(np.asarray(thetas, dtype=float))
-    d = int(sensor_delay)
     n, order = len(y), 3 + d
-    tf = transfer_functions(Plants.make(th[:, 0], th[:, 1], speed, th[:, 2], d), params)
     stacked = np.zeros((order + 1, n))
     stacked[0] = u
     zi = np.vstack([np.zeros(order), np.eye(order)])
-    out = np.empty((len(th), n))
-    for k in range(len(th)):
+    out = np.empty((len(tf.num), n))
+    for k in range(len(tf.num)):
         b = np.concatenate([np.zeros(d), tf.num[k]])
         a = np.concatenate([tf.den[k], np.zeros(d)])
         resp = lfilter(b, a, stacked, axis=1, zi=zi)[0]            # forced response, then the free ones
@@ -179,6 +187,47 @@ def car_residuals(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int,
         coef, *_ = np.linalg.lstsq(free, r, rcond=None)
         out[k] = r - free @ coef
     return out
+
+
+@dataclass(frozen=True)
+class CarPoint:
+    """The sampled linear car at Θ and at its forward-difference neighbours in the free parameters (τ free
+    unless `lag` held it), at one speed and latency: what an evaluation of the output error and its Jacobian
+    on a window filters with. Made once (`car_point`), it serves every window of that car and speed."""
+
+    theta: np.ndarray
+    speed: float
+    sensor_delay: int
+    free: list
+    scale: np.ndarray
+    cars: object                  # the transfer functions of Θ and its neighbours (core.car.TransferFunctions)
+
+
+def car_point(theta, speed: float, sensor_delay: int, lag: float | None = None,
+              params: VehicleParams = NOMINAL) -> CarPoint:
+    """The `CarPoint` of Θ (clipped to CAR_BOUNDS; `lag` in place of its τ, held)."""
+    lo, hi = CAR_BOUNDS
+    theta = np.clip(np.asarray(theta, dtype=float), lo, hi)
+    if lag is not None:
+        if not (np.isfinite(lag) and lo[2] <= lag <= hi[2]):
+            raise ValueError(f"lag must be in [{lo[2]:g}, {hi[2]:g}] s, got {lag!r}")
+        theta[2] = lag
+    free = [0, 1] if lag is not None else [0, 1, 2]
+    pts = np.repeat(theta[None], len(free) + 1, axis=0)
+    for k, j in enumerate(free):
+        pts[k + 1, j] += CAR_STEPS[j]
+    return CarPoint(theta, float(speed), int(sensor_delay), free, _CAR_SCALE[free],
+                    _sampled_cars(pts, speed, int(sensor_delay), params))
+
+
+def _evaluate(u, y, point: CarPoint, lag_prior) -> tuple[np.ndarray, np.ndarray]:
+    """(r, Jacobian of r in the scaled free parameters) at the point's Θ on the window, the prior's row last."""
+    pts = np.repeat(point.theta[None], len(point.free) + 1, axis=0)
+    for k, j in enumerate(point.free):
+        pts[k + 1, j] += CAR_STEPS[j]
+    res = np.hstack([_residuals_of(u, y, point.cars, point.sensor_delay), _lag_prior_row(pts, lag_prior)])
+    jac = (res[1:] - res[0]).T / CAR_STEPS[point.free] * point.scale      # (N, free), scaled parameters
+    return res[0], jac
 
 
 def car_residual(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta,
@@ -231,27 +280,17 @@ def car_lm(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0
     if not (isinstance(iterations, int) and iterations >= 0):
         raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
     lo, hi = CAR_BOUNDS
-    theta = np.clip(np.asarray(theta0, dtype=float), lo, hi)
-    if lag is not None:
-        if not (np.isfinite(lag) and lo[2] <= lag <= hi[2]):
-            raise ValueError(f"lag must be in [{lo[2]:g}, {hi[2]:g}] s, got {lag!r}")
-        theta[2] = lag
     if lag is not None and lag_prior is not None:
         raise ValueError("lag fixes τ and lag_prior frees it: give one")
     if lag_prior is not None and not (np.isfinite(lag_prior).all() and lag_prior[1] > 0 and lag_prior[2] > 0):
         raise ValueError(f"lag_prior must be (mean, std > 0, noise std > 0), got {lag_prior!r}")
-    free = [0, 1] if lag is not None else [0, 1, 2]
-    scale = _CAR_SCALE[free]
+    point = car_point(theta0, speed, sensor_delay, lag, params)
+    theta, free, scale = point.theta, point.free, point.scale
 
     def evaluate(th):
-        pts = np.repeat(th[None], len(free) + 1, axis=0)
-        for k, j in enumerate(free):
-            pts[k + 1, j] += CAR_STEPS[j]
-        res = np.hstack([car_residuals(u, y, speed, sensor_delay, pts, params), _lag_prior_row(pts, lag_prior)])
-        jac = (res[1:] - res[0]).T / CAR_STEPS[free] * scale      # (N, free), scaled parameters
-        return res[0], jac
+        return _evaluate(u, y, car_point(th, speed, sensor_delay, lag, params), lag_prior)
 
-    r, jac = evaluate(theta)
+    r, jac = _evaluate(u, y, point, lag_prior)
     cost, lam, evaluations, moved = float(r @ r), 1e-3, len(free) + 1, np.inf
     for _ in range(iterations):
         step = _bounded_step(jac.T @ jac, jac.T @ r, lam, theta[free], lo[free], hi[free]) * scale
@@ -348,6 +387,39 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
     theta, r, cost, tyre, log_ratio, used = choose_tyres(u, y, speed, sensor_delay, theta, r, cost, jac, free,
                                                          scale, tyres, pacejka_iterations, params, lag_prior)
     evaluations += used
+    return _car_fit(theta, r, jac, free, scale, n, int(sensor_delay), evaluations, moved, tyre, log_ratio, lag_prior)
+
+
+def car_step(u: np.ndarray, y: np.ndarray, point: CarPoint, tyre: str = "linear", lag_prior=None,
+             params: VehicleParams = NOMINAL) -> CarGrayBoxFit:
+    """One Gauss-Newton step of `car_refine`'s output error from the point's Θ (a car refined on an earlier
+    window of the same car, at this window's speed): one evaluation of the point's cars on the window, no line
+    search, no tyre choice. Near the window's own fit one step reaches what `car_refine`'s steps from a
+    network's start do (docs/results.md, the warm decision). The residual and the covariance are those at Θ,
+    the car evaluated: what that car leaves of this window, which the step lowers by the linearised model.
+    `tyre` "pacejka": the residual is the Pacejka car's at Θ, the Jacobian the linear car's (as
+    `fixed_jacobian_steps`). `lag_prior` as `car_refine`'s (for a point whose τ is free)."""
+    if tyre not in ("linear", "pacejka"):
+        raise ValueError(f"tyre must be linear or pacejka, got {tyre!r}")
+    theta, free, scale, d = point.theta, point.free, point.scale, point.sensor_delay
+    r, jac = _evaluate(u, y, point, lag_prior)
+    evaluations = len(free) + 1
+    if tyre == "pacejka":
+        r = np.concatenate([pacejka_residual(u, y, point.speed, d, theta, params),
+                            _lag_prior_row(theta[None], lag_prior)[0]])
+        evaluations += 1
+    lo, hi = CAR_BOUNDS
+    step = _bounded_step(jac.T @ jac, jac.T @ r, 0.0, theta[free], lo[free], hi[free]) * scale
+    new = theta.copy()
+    new[free] = np.clip(theta[free] + step, lo[free], hi[free])
+    moved = float(np.max(np.abs(new[free] - theta[free]) / scale))
+    return _car_fit(new, r, jac, free, scale, len(y), d, evaluations, moved, tyre, None, lag_prior)
+
+
+def _car_fit(theta, r, jac, free, scale, n: int, sensor_delay: int, evaluations: int, moved: float, tyre: str,
+             log_ratio, lag_prior) -> CarGrayBoxFit:
+    """The fit at Θ from its residual r and Jacobian (scaled free parameters): σ̂ the window's own rms residual,
+    the covariance σ̂² (JᵀJ)⁻¹ of the parameters the fit moves."""
     sigma2 = float(r[:n] @ r[:n]) / n                  # the window's own residual (without the prior's row)
     # The covariance of the parameters the fit moves. A lag the fit holds at τ = 0 (the gradient pushing it
     # below) is taken as known there, as a told one is: a lag is never negative, and a car without one (a
@@ -366,7 +438,7 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
         cov[:, 2] *= shrink
     # converged: the last accepted step moved no parameter by more than 1e-3 of its typical size
     return CarGrayBoxFit(mu=float(theta[0]), mass_delta=float(theta[1]), actuator_lag=float(theta[2]),
-                         sensor_delay=int(sensor_delay), rms_residual=float(np.sqrt(sigma2)),
+                         sensor_delay=sensor_delay, rms_residual=float(np.sqrt(sigma2)),
                          evaluations=evaluations, converged=moved < 1e-3, cov=cov, tyre=tyre,
                          tyre_log_ratio=log_ratio)
 

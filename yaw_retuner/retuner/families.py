@@ -20,15 +20,16 @@ from ..core.analysis import twin_loop_margin
 from ..core.car import GRAVITY, SENSOR_DELAYS
 from ..core.envelope import compute_envelope
 from ..core.experiments import spec_from_dict
-from ..core.rule import DEFAULT_SPEC, tune
+from ..core.car import Plants
+from ..core.rule import DEFAULT_SPEC, tune, tune_plants
 from ..core.vehicle_file import Vehicle
 from ..core.window import check_estimate
 from ..identification.consistency import check_consistency, twin_inverse
-from ..identification.graybox import car_refine, friction_start
+from ..identification.graybox import car_point, car_refine, car_step, friction_start
 from ..identification.information import rule_with_gradient
 from .settings import TunerSettings
 
-__all__ = ["Judged", "Actuator", "family_for", "BareFamily", "TwinFamily", "CarFamily", "rule_targets",
+__all__ = ["Judged", "Actuator", "WarmStart", "family_for", "BareFamily", "TwinFamily", "CarFamily", "rule_targets",
            "family_calibrations", "interval_reason", "actuator_setting"]
 
 
@@ -69,12 +70,29 @@ def actuator_setting(experiment: str | None, actuator_lag: float, sensor_delay: 
 
 
 @dataclass(frozen=True)
+class WarmStart:
+    """What an accepted window of the real-car family leaves the next windows of the same car, for a warm
+    decision (`CarFamily.judge_warm`): the car of the last full decision (the base), sampled with its
+    neighbours at the window's speed (`graybox.CarPoint`), R's gains there and R's gradient, all made with one
+    actuator and tyre model (`key`)."""
+
+    point: object                # graybox.CarPoint of the base car at the last window's speed
+    base_speed: float            # the full decision's speed [m/s], where R was computed
+    log_gains: np.ndarray        # (log kp, log ki) of R at the base
+    grad: np.ndarray             # (2, 3): ∂(log kp, log ki)/∂(μ, ΔM, τ) at the base
+    key: tuple                   # (latency, lag held or None, lag prior or None, tyre model) of the refinement
+    windows: int = 0             # windows decided warm since the base
+    speed_grad: np.ndarray | None = None   # (2,): ∂(log kp, log ki)/∂v at the base, once a window needed it
+
+
+@dataclass(frozen=True)
 class Judged:
     kp: float
     ti: float
     plant: dict | None
     kind: str | None = None
     reason: str | None = None
+    warm: WarmStart | None = None    # accepted on the real-car family: what the next window may start from
 
 
 def family_calibrations(intervals) -> dict:
@@ -177,6 +195,10 @@ class BareFamily:
         """Whether the network's estimate only starts a refinement whose gains replace it."""
         return False
 
+    def judge_warm(self, u, y, speed, warm, settings: TunerSettings, actuator: Actuator) -> Judged | None:
+        """A decision from the previous window's (`CarFamily`'s); None: decide this window in full."""
+        return None
+
 
 class TwinFamily(BareFamily):
     def __init__(self, predictor, calibrations: dict) -> None:
@@ -262,8 +284,76 @@ class CarFamily(BareFamily):
             j = self.refine(u, y, speed, kp, ti, plant, settings, actuator)
             if j.reason is not None:
                 return j
-            kp, ti, plant = j.kp, j.ti, j.plant
+            f = friction(y, speed, j.kp, j.ti, j.plant, settings)
+            return f if f.reason is not None else replace(f, warm=j.warm)
         return friction(y, speed, kp, ti, plant, settings)
+
+    def _fitted(self, settings: TunerSettings, actuator: Actuator, delay: int) -> tuple:
+        """(σ, lag held or None, lag prior or None, tyre model to fit) of a refinement with `actuator`."""
+        sigma = settings.noise_std or float(self.spec.noise_std)
+        lag, prior = actuator.lag, None
+        if lag is not None and actuator.lag_std:           # a learned lag: fitted with it as the prior
+            lag, prior = None, (lag, actuator.lag_std, sigma)
+        return sigma, lag, prior, settings.tyres_to_fit(actuator.tyres)
+
+    def judge_warm(self, u, y, speed, warm: WarmStart | None, settings: TunerSettings,
+                   actuator: Actuator) -> Judged | None:
+        """The warm decision of a window in steady driving: one Gauss-Newton step from the last full decision's
+        refined car (`graybox.car_step`, its sampled cars kept while the speed is the same), and the gains of R
+        moved from that decision's by R's gradient there (first order in the car and the speed), with the full
+        decision's checks: the residual (of the base car, which the step only lowers), the rule's bounds, the
+        calibrated intervals and the tyre range. None, for a full decision, where the actuator or tyre model is
+        not the one `warm` was made with, the latency is not known, `warm_windows` are used up, the gains moved
+        more than `warm_step`, or any check would refuse: the warm path never refuses a window, the full
+        decision does."""
+        if warm is None or speed is None or actuator.delay is None or warm.windows >= settings.warm_windows:
+            return None
+        sigma, lag, prior, tyre = self._fitted(settings, actuator, actuator.delay)
+        if (actuator.delay, lag, prior, tyre) != warm.key or tyre == "either":
+            return None
+        point = warm.point
+        if speed != point.speed:                       # the same car sampled at this window's speed
+            point = car_point(point.theta, speed, actuator.delay, lag, self.spec.vehicle)
+        f = car_step(u, y, point, tyre, prior, self.spec.vehicle)
+        ratio = f.rms_residual / sigma
+        if settings.consistency_limit > 0 and ratio > settings.consistency_limit:
+            return None
+        theta = np.array([f.mu, f.mass_delta, f.actuator_lag])
+        speed_grad, moved = warm.speed_grad, warm.grad @ (theta - point.theta)
+        if speed != warm.base_speed:
+            speed_grad = self._speed_gradient(warm) if speed_grad is None else speed_grad
+            moved = moved + speed_grad * (speed - warm.base_speed)
+        if not float(np.max(np.abs(moved))) <= settings.warm_step:
+            return None
+        log_kp, log_ki = warm.log_gains + moved
+        kp, ti = math.exp(log_kp), math.exp(log_kp - log_ki)
+        g = np.vstack([warm.grad[0], warm.grad[0] - warm.grad[1]])
+        s_kp, s_ti = _log_gain_stds(g, f.cov)
+        plant = {"mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
+                 "sensor_delay": float(actuator.delay), "pacejka": float(tyre == "pacejka"), "residual_ratio": ratio,
+                 "log_kp_std": float(s_kp), "log_ti_std": float(s_ti), "mu_std": math.sqrt(max(f.cov[0, 0], 0.0)),
+                 "mass_delta_std": math.sqrt(max(f.cov[1, 1], 0.0)), "warm": float(warm.windows + 1)}
+        if check_estimate(kp, ti, self.label_bounds, settings.bound_tolerance) is not None:
+            return None
+        cal = self.calibrations.get(actuator.mode)
+        if cal is not None:
+            own = None if prior is None else _log_gain_stds(g, lag_held(f.cov))
+            if interval_reason(cal.for_tyre(tyre), settings, plant, kp, ti, s_kp, s_ti, plant["mu_std"],
+                               plant["mass_delta_std"], own) is not None:
+                return None
+        j = friction(y, speed, kp, ti, plant, settings)
+        if j.reason is not None:
+            return None
+        return replace(j, warm=replace(warm, point=point, windows=warm.windows + 1, speed_grad=speed_grad))
+
+    def _speed_gradient(self, warm: WarmStart) -> np.ndarray:
+        """∂(log kp, log ki)/∂v of R at the base car, by a forward difference of 0.1 % of the speed."""
+        h = 1e-3 * warm.base_speed
+        mu, dm, lag = warm.point.theta
+        r = tune_plants(Plants.make(mu, dm, warm.base_speed + h, lag, warm.key[0]), self.spec.vehicle,
+                        self.spec.rule or DEFAULT_SPEC)
+        kp = float(r.kp[0])
+        return (np.array([math.log(kp), math.log(kp / float(r.ti[0]))]) - warm.log_gains) / h
 
     def refine(self, u, y, speed, kp, ti, plant, settings: TunerSettings, actuator: Actuator) -> Judged:
         """The network's plant estimate refined on the window (the extended gray-box's output error, the car's
@@ -271,17 +361,14 @@ class CarFamily(BareFamily):
         residual is the family's consistency check. The gains' and the plant's intervals come from the
         refinement's covariance and a calibration made for the same actuator setting."""
         spec = self.spec
-        sigma = settings.noise_std or float(spec.noise_std)
         delay = actuator.delay
         if delay is None:
             delay = int(np.clip(round(plant["sensor_delay"]), 0, max(SENSOR_DELAYS)))
-        lag, start, prior = actuator.lag, plant["actuator_lag"], None
-        if lag is not None and actuator.lag_std:           # a learned lag: fitted with it as the prior
-            lag, start, prior = None, lag, (lag, actuator.lag_std, sigma)
+        sigma, lag, prior, tyres = self._fitted(settings, actuator, delay)
+        start = plant["actuator_lag"] if prior is None else prior[0]
         theta0 = self.start(u, y, speed, delay, plant, start if lag is None else lag)
         f = car_refine(u, y, speed, delay, theta0, lag=lag,
-                       iterations=settings.car_refine_steps, params=spec.vehicle, lag_prior=prior,
-                       tyres=settings.tyres_to_fit(actuator.tyres))
+                       iterations=settings.car_refine_steps, params=spec.vehicle, lag_prior=prior, tyres=tyres)
         g_kp, g_ti, feasible, grad = rule_with_gradient(f.mu, f.mass_delta, speed, f.actuator_lag, delay,
                                                         spec.vehicle, spec.rule)
         # the refined estimate's deviations: Θ's covariance through the rule's gradient (log Ti = log kp − log ki)
@@ -315,4 +402,8 @@ class CarFamily(BareFamily):
                                      plant["mass_delta_std"], own)
             if reason is not None:
                 return Judged(kp, ti, plant, "interval", reason)
-        return Judged(kp, ti, plant)
+        if settings.warm_windows == 0 or tyres == "either":
+            return Judged(kp, ti, plant)
+        warm = WarmStart(car_point((f.mu, f.mass_delta, f.actuator_lag), speed, delay, lag, spec.vehicle),
+                         float(speed), np.log([kp, kp / ti]), np.asarray(grad[0], float), (delay, lag, prior, tyres))
+        return Judged(kp, ti, plant, warm=warm)

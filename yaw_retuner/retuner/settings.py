@@ -89,6 +89,13 @@ class TunerSettings:
     car_refine_steps: int = setting(2, "models of the real-car family: Levenberg-Marquardt steps of the car's "
                                     "output error from the network's plant estimate, gains of the refined car "
                                     "(0: the network's gains)", 0, 10, "steps", off=0)
+    warm_windows: int = setting(10, "models of the real-car family: consecutive windows decided warm (one "
+                                "Gauss-Newton step from the previous window's refined car, R's gains to first order "
+                                "from the last full decision's) before a full decision; a warm window that any check "
+                                "would refuse, or whose gains moved too far, is decided in full (0: every window in "
+                                "full)", 0, 1000, "windows", off=0)
+    warm_step: float = setting(0.02, "a warm decision stands only while its gains are within this of the last full "
+                               "decision's (largest change of log kp or log ki)", 0.0, 0.2)
     tyres: str = setting("learn", "models of the real-car family: the tyre model the refinement fits: linear, "
                          "pacejka, either (both, the smaller residual kept), or learn (either, until the accepted "
                          "windows' pooled evidence names the car's)", choices=CAR_TYRES + ("learn",), off="linear")

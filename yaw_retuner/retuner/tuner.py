@@ -59,6 +59,7 @@ class Verdict:
     plant: dict | None
     network_s: float
     speed: float | None = None   # the window's mean measured speed (models over speeds, once checked)
+    warm: object = None          # accepted on the real-car family: the `WarmStart` the next window may decide from
 
 
 def oscillation_share(u: np.ndarray, crossover_hz: float, ts_s: float) -> float:
@@ -124,10 +125,11 @@ class WindowTuner:
         self.rule_margin_deg, self.rule_crossover_hz = rule_targets(predictor)
         self.stream, self.probation = SampleStream(predictor.window), Probation()
         self._last: tuple[float, float] | None = None         # the previous window's own estimate
+        self._warm = None                                     # what the previous window leaves a warm decision
         f = self.family                                       # the car's actuator, learned over windows
         self.learner = ActuatorLearner(f.spec.vehicle, self.settings.noise_std or f.spec.noise_std,
                                        described=f.described) if isinstance(f, CarFamily) else None
-        self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0, "reverted": 0}
+        self.counts = {"windows": 0, "rejected": 0, "published": 0, "applied": 0, "reverted": 0, "warm": 0}
         self.foreign = ForeignChanges()
 
     @property
@@ -144,6 +146,7 @@ class WindowTuner:
             raise ValueError(f"{', '.join(fixed)}: fixed at start-up")
         settings = replace(self.settings, **changed)
         self.settings, self.checks = settings, settings.checks(self.predictor.window, self.predictor.ts_s)
+        self._warm = None                                     # the next window is decided in full
 
     @property
     def actuator(self) -> Actuator:
@@ -163,7 +166,7 @@ class WindowTuner:
         completes a due window."""
         restarted, window = self.stream.add(stamp_ns, name, value, self.settings.hop)
         if restarted:                                    # a new drive: stamps of the old time base, no probation
-            self._last = None
+            self._last = self._warm = None
             self.probation.restart()
         return None if window is None else self.evaluate(*window)
 
@@ -200,7 +203,7 @@ class WindowTuner:
         cause = p.cause(v, change, self.checks.max_speed_change)
         if cause is None:
             return None
-        self._last = None
+        self._last = self._warm = None
         for k in ("reverted", "published", "applied"):
             self.counts[k] += 1
         bad = change.gains
@@ -212,9 +215,11 @@ class WindowTuner:
         return end + self.settings.apply_delay * round(self.checks.ts_s * 1e9)
 
     def judge(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray, speeds: np.ndarray | None = None,
-              actuator: Actuator | None = None) -> Verdict:
+              actuator: Actuator | None = None, warm=None) -> Verdict:
         """Every check of one window that needs no history, in order; `speeds` per sample (NaN: not measured),
-        else the speeds this tuner received; `actuator` the car's (default: this tuner's)."""
+        else the speeds this tuner received; `actuator` the car's (default: this tuner's). `warm`: the previous
+        window's `WarmStart`, to decide from it in place of the network and the full refinement where it can
+        (`CarFamily.judge_warm`)."""
         s, checks = self.settings, self.checks
         if s.oscillation_limit > 0 and np.all(np.isfinite(u)) and len(u) == checks.window:
             share = oscillation_share(u, self.rule_crossover_hz, checks.ts_s)
@@ -228,18 +233,28 @@ class WindowTuner:
         speed, reason = window_speed(self.predictor, measured, checks, s.bound_tolerance)
         if reason is not None:
             return _refused(reason, "speed")
+        actuator = actuator or self.actuator
+        if warm is not None:
+            j = self.family.judge_warm(u, y, speed, warm, s, actuator)
+            if j is not None:
+                return Verdict(j.kp, j.ti, None, None, j.plant, 0.0, speed, j.warm)
         kp, ti, plant, network_s = network_estimate(self.predictor, u, y, speed, self.family.refines(s))
         reason = check_estimate(kp, ti, self.predictor.label_bounds, s.bound_tolerance)
         if reason is not None:
             return _refused(reason, "bounds", kp, ti, plant, network_s, speed)
-        j = self.family.judge(u, y, speed, kp, ti, plant, s, actuator or self.actuator)
-        return Verdict(j.kp, j.ti, j.reason, j.kind, j.plant, network_s, speed)
+        j = self.family.judge(u, y, speed, kp, ti, plant, s, actuator)
+        return Verdict(j.kp, j.ti, j.reason, j.kind, j.plant, network_s, speed, j.warm)
 
     def evaluate(self, stamps: np.ndarray, u: np.ndarray, y: np.ndarray) -> WindowResult:
         self.counts["windows"] += 1
         start, end, s = int(stamps[0]), int(stamps[-1]), self.settings
         source = source_reason(self.foreign, self.stream.pairer.conflicts, start, end)
-        v = _refused(source, "source") if source else self.judge(stamps, u, y)
+        # a warm decision only once the actuator's evidence is no longer wanted (it starts from the network's)
+        warm = self._warm if self.learner is None or not self.learner.wants(s) else None
+        v = _refused(source, "source") if source else self.judge(stamps, u, y, warm=warm)
+        self._warm = v.warm if v.reason is None else None
+        if v.plant and "warm" in v.plant:
+            self.counts["warm"] += 1
         if self.learner is not None:             # after the window's own decision: it counts from the next one
             self.learner.learn_from(u, y, v.speed, v.plant, s, v.kind)
         self.probation.recent.append((start, end, v))
