@@ -287,6 +287,58 @@ def decision_parts(e3, u, y, v, windows: int) -> dict:
     return {k: float(np.median(t)) for k, t in parts.items()}
 
 
+def steady_decisions(e3, cals, cars: int, windows: int) -> dict:
+    """The tuner's decision in steady driving, as the node makes it: `cars` cars of the family (μ, ΔM, speed
+    drawn, the actuator told: 20 ms, d = 1; every other car on Pacejka tyres, named), each a fresh tuner of the
+    default settings fed `windows` consecutive windows sample by sample (`WindowTuner.add`: speed, steer, yaw
+    rate), each decision timed as the call that completes its window; the extended gray-box (`car_graybox_fit`,
+    every latency) on the same window right after it. The first windows of a car are decided in full (the told
+    actuator is confirmed over `learn_min_windows`), then warm (`warm_windows`), then in full again."""
+    from yaw_retuner.core.car import Plants
+    from yaw_retuner.core.e3 import E3Spec, generate_e3
+    from yaw_retuner.core.rule import tune_plants
+    from yaw_retuner.identification.graybox import car_graybox_fit
+    from yaw_retuner.retuner import TunerSettings, WindowTuner
+    rng = np.random.default_rng(5)
+    rows = []
+    for car in range(cars):
+        mu, dm, v = float(rng.uniform(0.4, 1.0)), float(rng.uniform(0, 300)), float(rng.uniform(12, 30))
+        pacejka = car % 2 == 1
+        w = generate_e3(windows, seed=300 + car, spec=E3Spec(
+            mu_range=(mu, mu), mass_delta_range=(dm, dm), speed_range=(v, v), actuator_lag_range=(0.02, 0.02),
+            sensor_delays=(1,), pacejka_fraction=float(pacejka)))
+        truth = tune_plants(Plants.make(mu, dm, v, 0.02, 1))
+        tuner = WindowTuner(e3, TunerSettings(apply_mode="log_only", actuator_lag=0.02, sensor_delay=1,
+                                              tyres="pacejka" if pacejka else "linear"), cals)
+        n = w["u"].shape[1]
+        for i in range(windows):
+            for k in range(n):
+                t = (i * n + k) * 20_000_000
+                tuner.add(t, "v", v)
+                tuner.add(t, "u", float(w["u"][i, k]))
+                if k < n - 1:
+                    tuner.add(t, "y", float(w["y"][i, k]))
+            t0 = time.perf_counter()
+            r = tuner.add(t, "y", float(w["y"][i, -1]))
+            decision = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            car_graybox_fit(w["u"][i], w["y"][i], v)
+            fit = time.perf_counter() - t0
+            warm = bool(r.plant and "warm" in r.plant)
+            rows.append((decision, fit, warm, r.reason is None, r.kp / truth.kp[0] - 1, r.ti / truth.ti[0] - 1))
+    dec, fit, warm, ok = (np.array([row[j] for row in rows]) for j in range(4))
+    err = np.array([row[4:] for row in rows if row[3]])
+    warm = warm.astype(bool)
+    return {"windows": len(rows), "cars": cars, "warm_share": float(warm.mean()),
+            "accepted_share": float(ok.astype(bool).mean()),
+            "decision_ms_p50": float(1e3 * np.median(dec)), "graybox_ms_p50": float(1e3 * np.median(fit)),
+            "graybox_over_decision": float(np.median(fit) / np.median(dec)),
+            "warm_ms_p50": float(1e3 * np.median(dec[warm])) if warm.any() else None,
+            "full_ms_p50": float(1e3 * np.median(dec[~warm])) if (~warm).any() else None,
+            "kp_rms_pct": float(100 * np.sqrt(np.mean(err[:, 0] ** 2))),
+            "ti_rms_pct": float(100 * np.sqrt(np.mean(err[:, 1] ** 2)))}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=2.0, help="seconds of each ping-pong (one beside each loop)")
@@ -294,6 +346,8 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3, help="rounds of the loops, each beside its own ping-pong")
     ap.add_argument("--windows", type=int, default=60, help="windows for the network and the decision")
     ap.add_argument("--graybox-windows", type=int, default=20, help="of those, how many the gray-box fits")
+    ap.add_argument("--cars", type=int, default=4, help="steady cars for the decision in steady driving")
+    ap.add_argument("--car-windows", type=int, default=16, help="consecutive windows of each steady car")
     ap.add_argument("--domain", type=int, default=96, help="ROS_DOMAIN_ID of the graphs (default 96)")
     ap.add_argument("--json", help="also write the result to this file")
     a = ap.parse_args()
@@ -399,7 +453,8 @@ def main() -> int:
                        "judge_tyres_unnamed_ms_p50": float(np.median(unnamed[same])),
                        "graybox_over_judge_tyres_unnamed": float(np.median(fits) / np.median(unnamed[same])),
                        "judge_ms_p50_all_windows": float(np.median(decide)), "windows": a.windows,
-                       "graybox_windows": len(fits), "parts": decision_parts(e3, u, y, v, a.windows)}
+                       "graybox_windows": len(fits), "parts": decision_parts(e3, u, y, v, a.windows),
+                       "steady": steady_decisions(e3, cals, a.cars, a.car_windows)}
     out["seconds"] = time.perf_counter() - t_start
 
     print(f"{out['date']}, {out['machine']}; one run, {out['seconds']:.0f} s")
@@ -422,6 +477,13 @@ def main() -> int:
           f"the decision ({d['graybox_over_judge_tyres_unnamed']:.0f}x before the tyres are named), on the same "
           f"{d['graybox_windows']} windows, taken in turn (the decision on all {d['windows']}: "
           f"{d['judge_ms_p50_all_windows']:.1f} ms)")
+    st = d["steady"]
+    print(f"E3 decision in steady driving (the node's path, {st['cars']} cars x {a.car_windows} windows, "
+          f"{100 * st['warm_share']:.0f} % of them warm): p50 {st['decision_ms_p50']:.2f} ms (warm "
+          f"{st['warm_ms_p50']:.2f}, full {st['full_ms_p50']:.2f}); the gray-box on the same windows in turn p50 "
+          f"{st['graybox_ms_p50']:.0f} ms = {st['graybox_over_decision']:.0f}x the decision; kp {st['kp_rms_pct']:.2f} "
+          f"%, Ti {st['ti_rms_pct']:.2f} % rms against R of the true cars ({100 * st['accepted_share']:.0f} % "
+          "accepted)")
     sim = d["parts"]["one_simulation_ms"]
     names = ", ".join(f"{k[:-3].replace('_', ' ')} {t:.2f} ms" for k, t in d["parts"].items())
     print(f"the decision's parts, p50: {names}"

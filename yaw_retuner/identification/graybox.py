@@ -7,7 +7,7 @@ N(z)/D(z) of `discrete_matrices` (`twin_polynomials`: the structure is exactly t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -169,24 +169,30 @@ def _sampled_cars(th: np.ndarray, speed: float, d: int, params: VehicleParams):
     return transfer_functions(Plants.make(th[:, 0], th[:, 1], speed, th[:, 2], d), params)
 
 
-def _residuals_of(u, y, tf, d: int) -> np.ndarray:
-    """`car_residuals` of sampled cars `tf` (their transfer functions) with latency d."""
+def _residuals_of(u, y, tf, d: int, bases=None) -> np.ndarray:
+    """`car_residuals` of sampled cars `tf` (their transfer functions) with latency d; `bases` the cars' free
+    responses' orthonormal bases for this window length (`_free_bases`), computed here where not given."""
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
-    n, order = len(y), 3 + d
-    stacked = np.zeros((order + 1, n))
-    stacked[0] = u
-    zi = np.vstack([np.zeros(order), np.eye(order)])
-    out = np.empty((len(tf.num), n))
+    q = _free_bases(tf, d, len(y)) if bases is None else bases
+    out = np.empty((len(tf.num), len(y)))
+    for k in range(len(tf.num)):
+        out[k] = y - lfilter(np.concatenate([np.zeros(d), tf.num[k]]), np.concatenate([tf.den[k], np.zeros(d)]), u)
+    return out - np.einsum("knj,kj->kn", q, np.einsum("knj,kn->kj", q, out))     # the initial state projected out
+
+
+def _free_bases(tf, d: int, n: int) -> np.ndarray:
+    """(K, N, 3 + d): orthonormal bases of each car's responses to its initial states over N samples (the
+    free responses of the filter z^−d N/D, which depend on the car alone, not on the window)."""
+    order = 3 + d
+    impulses = np.zeros((order, n))
+    zi = np.eye(order)
+    free = np.empty((len(tf.num), n, order))
     for k in range(len(tf.num)):
         b = np.concatenate([np.zeros(d), tf.num[k]])
         a = np.concatenate([tf.den[k], np.zeros(d)])
-        resp = lfilter(b, a, stacked, axis=1, zi=zi)[0]            # forced response, then the free ones
-        r = y - resp[0]
-        free = resp[1:].T
-        coef, *_ = np.linalg.lstsq(free, r, rcond=None)
-        out[k] = r - free @ coef
-    return out
+        free[k] = lfilter(b, a, impulses, axis=1, zi=zi)[0].T
+    return np.linalg.qr(free)[0]
 
 
 @dataclass(frozen=True)
@@ -201,6 +207,12 @@ class CarPoint:
     free: list
     scale: np.ndarray
     cars: object                  # the transfer functions of Θ and its neighbours (core.car.TransferFunctions)
+    bases: dict = field(default_factory=dict, compare=False)   # window length → the cars' `_free_bases`
+
+    def bases_for(self, n: int) -> np.ndarray:
+        if n not in self.bases:
+            self.bases[n] = _free_bases(self.cars, self.sensor_delay, n)
+        return self.bases[n]
 
 
 def car_point(theta, speed: float, sensor_delay: int, lag: float | None = None,
@@ -225,7 +237,8 @@ def _evaluate(u, y, point: CarPoint, lag_prior) -> tuple[np.ndarray, np.ndarray]
     pts = np.repeat(point.theta[None], len(point.free) + 1, axis=0)
     for k, j in enumerate(point.free):
         pts[k + 1, j] += CAR_STEPS[j]
-    res = np.hstack([_residuals_of(u, y, point.cars, point.sensor_delay), _lag_prior_row(pts, lag_prior)])
+    res = np.hstack([_residuals_of(u, y, point.cars, point.sensor_delay, point.bases_for(len(y))),
+                     _lag_prior_row(pts, lag_prior)])
     jac = (res[1:] - res[0]).T / CAR_STEPS[point.free] * point.scale      # (N, free), scaled parameters
     return res[0], jac
 
