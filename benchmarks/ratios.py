@@ -325,16 +325,19 @@ def steady_decisions(e3, cals, cars: int, windows: int) -> dict:
             car_graybox_fit(w["u"][i], w["y"][i], v)
             fit = time.perf_counter() - t0
             warm = bool(r.plant and "warm" in r.plant)
-            rows.append((decision, fit, warm, r.reason is None, r.kp / truth.kp[0] - 1, r.ti / truth.ti[0] - 1))
-    dec, fit, warm, ok = (np.array([row[j] for row in rows]) for j in range(4))
-    err = np.array([row[4:] for row in rows if row[3]])
-    warm = warm.astype(bool)
+            rows.append((decision, fit, warm, r.reason is None, pacejka, r.kp / truth.kp[0] - 1,
+                         r.ti / truth.ti[0] - 1))
+    dec, fit, warm, ok, pac = (np.array([row[j] for row in rows]) for j in range(5))
+    err = np.array([row[5:] for row in rows if row[3]])
+    warm, pac = warm.astype(bool), pac.astype(bool)
     return {"windows": len(rows), "cars": cars, "warm_share": float(warm.mean()),
             "accepted_share": float(ok.astype(bool).mean()),
             "decision_ms_p50": float(1e3 * np.median(dec)), "graybox_ms_p50": float(1e3 * np.median(fit)),
             "graybox_over_decision": float(np.median(fit) / np.median(dec)),
             "warm_ms_p50": float(1e3 * np.median(dec[warm])) if warm.any() else None,
             "full_ms_p50": float(1e3 * np.median(dec[~warm])) if (~warm).any() else None,
+            "warm_linear_ms_p50": float(1e3 * np.median(dec[warm & ~pac])) if (warm & ~pac).any() else None,
+            "warm_pacejka_ms_p50": float(1e3 * np.median(dec[warm & pac])) if (warm & pac).any() else None,
             "kp_rms_pct": float(100 * np.sqrt(np.mean(err[:, 0] ** 2))),
             "ti_rms_pct": float(100 * np.sqrt(np.mean(err[:, 1] ** 2)))}
 

@@ -221,8 +221,12 @@ def check_speed(speed: np.ndarray, checks: WindowChecks, trained: tuple[float, f
 
 def steer_frequency_hz(u: np.ndarray, ts_s: float) -> float:
     """rms frequency of a steer window: rms(Δu) / (2π Ts rms(u)), ≈ f for a sine of f Hz (0 for u ≡ 0)."""
-    r = float(np.sqrt(np.mean(u * u)))
-    return 0.0 if r == 0.0 else float(np.sqrt(np.mean(np.diff(u) ** 2))) / (2 * math.pi * ts_s * r)
+    u = np.asarray(u, dtype=float)
+    if len(u) < 2:
+        return 0.0
+    r = math.sqrt(float(u @ u) / len(u))
+    du = u[1:] - u[:-1]
+    return 0.0 if r == 0.0 else math.sqrt(float(du @ du) / len(du)) / (2 * math.pi * ts_s * r)
 
 
 def check_window(stamps_ns: np.ndarray, u: np.ndarray, y: np.ndarray, checks: WindowChecks) -> str | None:
@@ -232,13 +236,15 @@ def check_window(stamps_ns: np.ndarray, u: np.ndarray, y: np.ndarray, checks: Wi
     bad_y, bad_u = int(np.count_nonzero(~np.isfinite(y))), int(np.count_nonzero(~np.isfinite(u)))
     if bad_y or bad_u:
         return f"non-finite samples: {bad_y} yaw rate, {bad_u} steer"
-    steps = np.diff(stamps_ns) * 1e-9
+    steps = (stamps_ns[1:] - stamps_ns[:-1]) * 1e-9
     off = np.abs(steps - checks.ts_s) > checks.gap_tolerance * checks.ts_s
-    if np.any(off):
+    if off.any():
         k = int(np.argmax(off))
         return (f"stamp gap: {np.count_nonzero(off)} step(s) off Ts = {checks.ts_s:g} s, first {steps[k]:.4g} s "
                 f"after sample {k}")
-    rms = float(np.std(u))
+    n = len(u)
+    centred = u - u.sum() / n
+    rms = math.sqrt(float(centred @ centred) / n)      # the steer's standard deviation
     if rms < checks.min_steer_rms_rad:
         return (f"too little excitation: steer rms {math.degrees(rms):.3g} deg < "
                 f"{math.degrees(checks.min_steer_rms_rad):.3g} deg")
@@ -246,7 +252,7 @@ def check_window(stamps_ns: np.ndarray, u: np.ndarray, y: np.ndarray, checks: Wi
     if f < checks.min_steer_frequency_hz:
         return (f"too little excitation near the crossover: steer rms frequency {f:.3g} Hz < "
                 f"{checks.min_steer_frequency_hz:.3g} Hz")
-    sat = float(np.mean(np.abs(u) >= checks.steer_limit_rad * (1 - 1e-9)))
+    sat = np.count_nonzero(np.abs(u) >= checks.steer_limit_rad * (1 - 1e-9)) / n
     if sat > checks.max_saturated_fraction:
         return (f"steer saturated in {sat * 100:.1f} % of the window "
                 f"(limit {math.degrees(checks.steer_limit_rad):.3g} deg)")

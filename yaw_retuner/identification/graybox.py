@@ -14,7 +14,7 @@ from scipy.optimize import least_squares
 from scipy.signal import lfilter
 
 from ..core.vehicle import NOMINAL, VehicleParams, discrete_matrices, twin_polynomials
-from .pacejka import pacejka_residual
+from .pacejka import PacejkaCar, pacejka_residual
 
 __all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "output_errors", "graybox_fit",
            "CarGrayBoxFit", "CAR_THETA0", "CAR_BOUNDS", "CAR_STEPS", "car_residuals", "car_residual", "car_refine",
@@ -183,7 +183,8 @@ def _residuals_of(u, y, tf, d: int, bases=None) -> np.ndarray:
 
 def _free_bases(tf, d: int, n: int) -> np.ndarray:
     """(K, N, 3 + d): orthonormal bases of each car's responses to its initial states over N samples (the
-    free responses of the filter z^−d N/D, which depend on the car alone, not on the window)."""
+    free responses of the filter z^−d N/D, which depend on the car alone, not on the window); a direction
+    they do not span (singular value below lstsq's cut-off) is a zero column."""
     order = 3 + d
     impulses = np.zeros((order, n))
     zi = np.eye(order)
@@ -192,7 +193,8 @@ def _free_bases(tf, d: int, n: int) -> np.ndarray:
         b = np.concatenate([np.zeros(d), tf.num[k]])
         a = np.concatenate([tf.den[k], np.zeros(d)])
         free[k] = lfilter(b, a, impulses, axis=1, zi=zi)[0].T
-    return np.linalg.qr(free)[0]
+    q, sv, _ = np.linalg.svd(free, full_matrices=False)
+    return q * (sv > sv[:, :1] * (np.finfo(float).eps * max(n, order)))[:, None, :]
 
 
 @dataclass(frozen=True)
@@ -207,12 +209,20 @@ class CarPoint:
     free: list
     scale: np.ndarray
     cars: object                  # the transfer functions of Θ and its neighbours (core.car.TransferFunctions)
-    bases: dict = field(default_factory=dict, compare=False)   # window length → the cars' `_free_bases`
+    params: VehicleParams = NOMINAL
+    kept: dict = field(default_factory=dict, compare=False)    # what serves every window of a length
 
     def bases_for(self, n: int) -> np.ndarray:
-        if n not in self.bases:
-            self.bases[n] = _free_bases(self.cars, self.sensor_delay, n)
-        return self.bases[n]
+        """The cars' `_free_bases` for windows of n samples."""
+        if ("bases", n) not in self.kept:
+            self.kept["bases", n] = _free_bases(self.cars, self.sensor_delay, n)
+        return self.kept["bases", n]
+
+    def pacejka_for(self, n: int) -> PacejkaCar:
+        """The Pacejka car at Θ for windows of n samples."""
+        if ("pacejka", n) not in self.kept:
+            self.kept["pacejka", n] = PacejkaCar(self.speed, self.sensor_delay, self.theta, n, self.params)
+        return self.kept["pacejka", n]
 
 
 def car_point(theta, speed: float, sensor_delay: int, lag: float | None = None,
@@ -229,7 +239,7 @@ def car_point(theta, speed: float, sensor_delay: int, lag: float | None = None,
     for k, j in enumerate(free):
         pts[k + 1, j] += CAR_STEPS[j]
     return CarPoint(theta, float(speed), int(sensor_delay), free, _CAR_SCALE[free],
-                    _sampled_cars(pts, speed, int(sensor_delay), params))
+                    _sampled_cars(pts, speed, int(sensor_delay), params), params)
 
 
 def _evaluate(u, y, point: CarPoint, lag_prior) -> tuple[np.ndarray, np.ndarray]:
@@ -264,6 +274,10 @@ def _bounded_step(h: np.ndarray, g: np.ndarray, lam: float, x: np.ndarray, lo: n
     at a corner of the family (no actuator lag, no load) that stopped μ 4 % short of the fit."""
     n = len(g)
     held = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
+    if not held.any():                                 # the usual case, inside the box: one solve
+        step = np.linalg.solve(h + lam * np.diag(np.diag(h)) + 1e-12 * np.eye(n), -g)
+        if not (((x <= lo) & (step < 0)) | ((x >= hi) & (step > 0))).any():
+            return step
     step = np.zeros(n)
     while not held.all():
         f = ~held
@@ -403,23 +417,22 @@ def car_refine(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, th
     return _car_fit(theta, r, jac, free, scale, n, int(sensor_delay), evaluations, moved, tyre, log_ratio, lag_prior)
 
 
-def car_step(u: np.ndarray, y: np.ndarray, point: CarPoint, tyre: str = "linear", lag_prior=None,
-             params: VehicleParams = NOMINAL) -> CarGrayBoxFit:
+def car_step(u: np.ndarray, y: np.ndarray, point: CarPoint, tyre: str = "linear", lag_prior=None) -> CarGrayBoxFit:
     """One Gauss-Newton step of `car_refine`'s output error from the point's Θ (a car refined on an earlier
     window of the same car, at this window's speed): one evaluation of the point's cars on the window, no line
     search, no tyre choice. Near the window's own fit one step reaches what `car_refine`'s steps from a
     network's start do (docs/results.md, the warm decision). The residual and the covariance are those at Θ,
     the car evaluated: what that car leaves of this window, which the step lowers by the linearised model.
     `tyre` "pacejka": the residual is the Pacejka car's at Θ, the Jacobian the linear car's (as
-    `fixed_jacobian_steps`). `lag_prior` as `car_refine`'s (for a point whose τ is free)."""
+    `fixed_jacobian_steps`). `lag_prior` as `car_refine`'s (for a point whose τ is free). The point keeps what
+    serves every window (the free responses' bases, the Pacejka car)."""
     if tyre not in ("linear", "pacejka"):
         raise ValueError(f"tyre must be linear or pacejka, got {tyre!r}")
     theta, free, scale, d = point.theta, point.free, point.scale, point.sensor_delay
     r, jac = _evaluate(u, y, point, lag_prior)
     evaluations = len(free) + 1
     if tyre == "pacejka":
-        r = np.concatenate([pacejka_residual(u, y, point.speed, d, theta, params),
-                            _lag_prior_row(theta[None], lag_prior)[0]])
+        r = np.concatenate([point.pacejka_for(len(y)).residual(u, y), _lag_prior_row(theta[None], lag_prior)[0]])
         evaluations += 1
     lo, hi = CAR_BOUNDS
     step = _bounded_step(jac.T @ jac, jac.T @ r, 0.0, theta[free], lo[free], hi[free]) * scale
@@ -439,12 +452,11 @@ def _car_fit(theta, r, jac, free, scale, n: int, sensor_delay: int, evaluations:
     # quarter of the family) would otherwise get the prior's or the window's spread on both sides of zero.
     # ΔM keeps its spread at its bound (an interval [0, 0] would not cover a light load).
     lo, _ = CAR_BOUNDS
-    g = jac.T @ r
-    moving = np.array([not (j == 2 and theta[2] <= lo[2] and g[k] > 0) for k, j in enumerate(free)])
-    keep = [j for j, m in zip(free, moving) if m]
+    k = len(free)                                      # free is (μ, ΔM) or (μ, ΔM, τ)
+    if k == 3 and theta[2] <= lo[2] and float(jac[:, 2] @ r) > 0:
+        k = 2
     cov = np.zeros((3, 3))
-    cov[np.ix_(keep, keep)] = sigma2 * np.linalg.pinv((jac.T @ jac)[np.ix_(moving, moving)]) * \
-        np.outer(scale[moving], scale[moving])
+    cov[:k, :k] = sigma2 * _inverse((jac[:, :k].T @ jac[:, :k])) * np.outer(scale[:k], scale[:k])
     if lag_prior is not None and cov[2, 2] > 0:        # a learned lag: its posterior is never negative
         shrink = math.sqrt(_truncated_variance_ratio(float(theta[2]), math.sqrt(cov[2, 2])))
         cov[2, :] *= shrink
@@ -454,6 +466,15 @@ def _car_fit(theta, r, jac, free, scale, n: int, sensor_delay: int, evaluations:
                          sensor_delay=sensor_delay, rms_residual=float(np.sqrt(sigma2)),
                          evaluations=evaluations, converged=moved < 1e-3, cov=cov, tyre=tyre,
                          tyre_log_ratio=log_ratio)
+
+
+def _inverse(h: np.ndarray) -> np.ndarray:
+    """The inverse of a Gauss-Newton matrix; its pseudo-inverse where it is singular."""
+    try:
+        inv = np.linalg.inv(h)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(h)
+    return inv if np.all(np.isfinite(inv)) else np.linalg.pinv(h)
 
 
 def _truncated_variance_ratio(mean: float, std: float) -> float:

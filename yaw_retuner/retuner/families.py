@@ -314,7 +314,7 @@ class CarFamily(BareFamily):
         point = warm.point
         if speed != point.speed:                       # the same car sampled at this window's speed
             point = car_point(point.theta, speed, actuator.delay, lag, self.spec.vehicle)
-        f = car_step(u, y, point, tyre, prior, self.spec.vehicle)
+        f = car_step(u, y, point, tyre, prior)
         ratio = f.rms_residual / sigma
         if settings.consistency_limit > 0 and ratio > settings.consistency_limit:
             return None

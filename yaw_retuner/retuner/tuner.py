@@ -13,6 +13,7 @@ own estimate within that relative tolerance publishes the geometric mean of the 
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, replace
@@ -69,8 +70,13 @@ def oscillation_share(u: np.ndarray, crossover_hz: float, ts_s: float) -> float:
     total = power.sum()
     if not total > 0:
         return 0.0
-    f = np.fft.rfftfreq(len(u), ts_s)
-    return float(power[f >= 0.5 * crossover_hz].sum() / total)
+    return float(power[_first_bin(len(u), ts_s, 0.5 * crossover_hz):].sum() / total)
+
+
+@functools.lru_cache(maxsize=16)
+def _first_bin(n: int, ts_s: float, hz: float) -> int:
+    """The first bin of an n-point real FFT at or above `hz` (the bins' frequencies increase)."""
+    return int(np.searchsorted(np.fft.rfftfreq(n, ts_s), hz, side="left"))
 
 
 def window_speed(predictor, measured: np.ndarray, checks, tolerance: float) -> tuple[float | None, str | None]:
