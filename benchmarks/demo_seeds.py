@@ -63,7 +63,7 @@ def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, late
     return {"seed": seed, "first_window_max_error_pct": firsts, "first_window_phase_margin_deg": margins,
             "steady_within": s["windows_theta_constant_within_tolerance"], "steady": s["windows_theta_constant"],
             "rejected": s["tuner"].get("rejected", 0), "windows": s["tuner"].get("windows", 0),
-            "reverted": s["tuner"].get("reverted", 0), "covered": covered, "widths_and_errors_pct": widths,
+            "reverted": s["tuner"].get("reverted", 0), "warm": s["tuner"].get("warm", 0), "covered": covered, "widths_and_errors_pct": widths,
             "peak_lateral_accel_mu_g": s["peak_lateral_accel_mu_g_max"]}
 
 
@@ -73,6 +73,8 @@ def _setting(name: str, value: str):
     default = getattr(TunerSettings(), name, 0.0)
     if isinstance(default, bool):
         return value.lower() in ("1", "true", "yes")
+    if isinstance(default, str):
+        return value
     return int(value) if isinstance(default, int) else float(value)
 
 
@@ -126,6 +128,7 @@ def main() -> None:
             "steady_windows_within_2pct": f"{sum(r['steady_within'] for r in runs)}/{sum(r['steady'] for r in runs)}",
             "windows_rejected_by_the_tuner": f"{sum(r['rejected'] for r in runs)}/{sum(r['windows'] for r in runs)}",
             "reverts": sum(r["reverted"] for r in runs),
+            "windows_decided_warm": f"{sum(r['warm'] for r in runs)}/{sum(r['windows'] for r in runs)}",
             "steady_windows_rule_inside_interval": {
                 k: f"{sum(r['covered'][k] for r in runs)}/{sum(r['covered']['of'] for r in runs)}"
                 for k in ("kp", "ti")},

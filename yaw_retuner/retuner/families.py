@@ -311,6 +311,12 @@ class CarFamily(BareFamily):
         sigma, lag, prior, tyre = self._fitted(settings, actuator, actuator.delay)
         if (actuator.delay, lag, prior, tyre) != warm.key or tyre == "either":
             return None
+        speed_grad, by_speed = warm.speed_grad, np.zeros(2)
+        if speed != warm.base_speed:
+            speed_grad = self._speed_gradient(warm) if speed_grad is None else speed_grad
+            by_speed = speed_grad * (speed - warm.base_speed)
+            if not float(np.max(np.abs(by_speed))) <= settings.warm_step:
+                return None                            # the speed alone moved the gains too far
         point = warm.point
         if speed != point.speed:                       # the same car sampled at this window's speed
             point = car_point(point.theta, speed, actuator.delay, lag, self.spec.vehicle)
@@ -319,10 +325,7 @@ class CarFamily(BareFamily):
         if settings.consistency_limit > 0 and ratio > settings.consistency_limit:
             return None
         theta = np.array([f.mu, f.mass_delta, f.actuator_lag])
-        speed_grad, moved = warm.speed_grad, warm.grad @ (theta - point.theta)
-        if speed != warm.base_speed:
-            speed_grad = self._speed_gradient(warm) if speed_grad is None else speed_grad
-            moved = moved + speed_grad * (speed - warm.base_speed)
+        moved = warm.grad @ (theta - point.theta) + by_speed
         if not float(np.max(np.abs(moved))) <= settings.warm_step:
             return None
         log_kp, log_ki = warm.log_gains + moved
