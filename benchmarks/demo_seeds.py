@@ -63,7 +63,8 @@ def one(seed: int, bandwidth: float, model: str, tuner: dict | None = None, late
     return {"seed": seed, "first_window_max_error_pct": firsts, "first_window_phase_margin_deg": margins,
             "steady_within": s["windows_theta_constant_within_tolerance"], "steady": s["windows_theta_constant"],
             "rejected": s["tuner"].get("rejected", 0), "windows": s["tuner"].get("windows", 0),
-            "reverted": s["tuner"].get("reverted", 0), "warm": s["tuner"].get("warm", 0), "covered": covered, "widths_and_errors_pct": widths,
+            "reverted": s["tuner"].get("reverted", 0), "warm": s["tuner"].get("warm", 0), "covered": covered,
+            "widths_and_errors_pct": widths,
             "peak_lateral_accel_mu_g": s["peak_lateral_accel_mu_g_max"]}
 
 
