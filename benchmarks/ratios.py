@@ -350,7 +350,7 @@ def main() -> int:
     ap.add_argument("--windows", type=int, default=60, help="windows for the network and the decision")
     ap.add_argument("--graybox-windows", type=int, default=20, help="of those, how many the gray-box fits")
     ap.add_argument("--cars", type=int, default=4, help="steady cars for the decision in steady driving")
-    ap.add_argument("--car-windows", type=int, default=16, help="consecutive windows of each steady car")
+    ap.add_argument("--car-windows", type=int, default=32, help="consecutive windows of each steady car")
     ap.add_argument("--domain", type=int, default=96, help="ROS_DOMAIN_ID of the graphs (default 96)")
     ap.add_argument("--json", help="also write the result to this file")
     a = ap.parse_args()

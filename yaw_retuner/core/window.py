@@ -152,9 +152,9 @@ class SampleBuffer:
 
     def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(stamps_ns, u, y) of the last `size` samples in time order (copies); restarts the hop count."""
-        order = np.roll(np.arange(self.size), -self._next)
+        k = self._next
         self.since_window = 0
-        return self._stamps[order].copy(), self._u[order].copy(), self._y[order].copy()
+        return tuple(np.concatenate([a[k:], a[:k]]) for a in (self._stamps, self._u, self._y))
 
     def clear(self) -> None:
         self.count = self.since_window = self._next = 0

@@ -178,7 +178,8 @@ def _residuals_of(u, y, tf, d: int, bases=None) -> np.ndarray:
     out = np.empty((len(tf.num), len(y)))
     for k in range(len(tf.num)):
         out[k] = y - lfilter(np.concatenate([np.zeros(d), tf.num[k]]), np.concatenate([tf.den[k], np.zeros(d)]), u)
-    return out - np.einsum("knj,kj->kn", q, np.einsum("knj,kn->kj", q, out))     # the initial state projected out
+    coef = np.matmul(out[:, None, :], q)                                           # (K, 1, 3 + d)
+    return out - np.matmul(coef, q.transpose(0, 2, 1))[:, 0, :]     # the initial state projected out
 
 
 def _free_bases(tf, d: int, n: int) -> np.ndarray:
