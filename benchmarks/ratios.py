@@ -1,7 +1,8 @@
 """Benchmark: the project's speed figures as ratios to references measured in the same run. Not a test.
 
     .venv/bin/python benchmarks/ratios.py [--seconds 2] [--sim-seconds 32] [--rounds 3] [--windows 60]
-                                          [--graybox-windows 20] [--json results/benchmarks/ratios.json]
+                                          [--graybox-windows 20] [--cars 4] [--car-windows 32]
+                                          [--json results/benchmarks/ratios.json]
 
 Machines differ about 4x from day to day, and this one drifted 2x within minutes: only figures taken side by
 side compare. In one run, one torch thread, graphs on their own ROS_DOMAIN_ID (--domain):
@@ -18,11 +19,15 @@ side compare. In one run, one torch thread, graphs on their own ROS_DOMAIN_ID (-
   as the tuner calls it (one pass: its estimate only starts the refinement) on its fast path and on its
   PyTorch path; the E3 network alone as `predict` runs it (the window and its mirror image, a batch of two);
   the matrix-product floor of each (the E3 WaveNet's matmuls alone, same shapes, batch of one and of two);
-- the E3 tuner's whole decision (`WindowTuner.judge`, the actuator told; the tyres named, each window's own,
-  and before they are named, both fitted), p50, against
-  the extended gray-box (`car_graybox_fit`, every latency) on the same windows, p50; the decision's parts
-  (network, refinement on the linear car and on both tyre models, the rule with its gradient) and its unit,
-  one simulation of the car over a window: both, counted in that unit.
+- the E3 tuner's whole decision in steady driving, as the node makes it (`steady_decisions`: `--cars` steady
+  cars of the family, the actuator told, the tyres named, each car's `--car-windows` consecutive windows fed
+  sample by sample; the first windows and every 11th decided in full, the others warm), p50, against the
+  extended gray-box (`car_graybox_fit`, every latency) on the same windows in turn, p50; with the kp and Ti
+  errors against R of the true cars;
+- the full decision of a window alone (`WindowTuner.judge`, no history: the network, the refinement, R; the
+  tyres named, each window's own, and before they are named, both fitted), p50, against the gray-box on the
+  same windows; the decision's parts (network, refinement on the linear car and on both tyre models, the rule
+  with its gradient) and its unit, one simulation of the car over a window: both, counted in that unit.
 Targets (the issue of the fast tuner): decision >= 100x faster than the gray-box; E3 fast path <= 1.5x the E1
 fast path and <= 4x its floor; lock-step with the tuner on the car >= 0.6x the ping-pong; the car's graph
 <= 1.2x the twin's wall time.

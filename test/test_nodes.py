@@ -297,7 +297,8 @@ def test_tuner_estimates_a_clean_window_and_rejects_nan_and_gaps(context):
         list(zip(stamps_gap[500:], u, y))
     got = _feed(tuner, context, samples)
     try:
-        assert tuner.counts == {"windows": 3, "rejected": 2, "published": 1, "applied": 1, "reverted": 0}
+        assert tuner.counts == {"windows": 3, "rejected": 2, "published": 1, "applied": 1, "reverted": 0,
+                                "warm": 0}
         assert len(got) == 1
         g = dict(zip(got[0].name, got[0].position))
         assert got[0].header.stamp.sec * 10**9 + got[0].header.stamp.nanosec == 249 * TS_NS

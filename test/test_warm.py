@@ -143,3 +143,30 @@ def test_a_settings_change_or_a_restart_decides_the_next_window_in_full(e3):
     tuner.update(hysteresis=0.02)
     assert not is_warm(decide(tuner, {k: v[2:] for k, v in w.items()})[0])
     assert tuner.counts["warm"] == 2
+
+
+def test_the_tuner_node_decides_steady_windows_warm_and_the_replay_makes_the_same_decisions(tmp_path):
+    """The car in a lock-step graph, the tuner told its actuator and tyres: after the windows that confirm the
+    told actuator, steady windows are decided warm; the recorded bag's replay decides every window the same,
+    warm ones included, bit for bit."""
+    from yaw_retuner.bags.reader import read_bag
+    from yaw_retuner.core.scenario import CAR
+    from yaw_retuner.nodes.graph import Graph, GraphConfig
+    from yaw_retuner.replay import replay_bag
+    bag = tmp_path / "bag"
+    cfg = GraphConfig(duration_s=44.0, log_level="error", record=str(bag),
+                      reference={"profile": "random", "seed": 3, "frequency_hz": 1.0, "max_lateral_accel": 0.4},
+                      **CAR.graph(plant={"seed": 3},
+                                  tuner={"actuator_lag": 0.02, "sensor_delay": 1, "tyres": "pacejka", "hop": 125,
+                                         "apply_mode": "log_only"}))
+    with Graph(cfg) as g:
+        g.run(wall_timeout_s=180)
+        counts = dict(g.nodes["tuner"].counts)
+    assert counts["windows"] >= 12 and counts["warm"] >= 6 and counts["rejected"] <= 2
+    r = replay_bag(bag, lambda path: Predictor(path or str(shipped_model("e3_wavenet.pt")), threads=1))
+    assert r["summary"]["identical_to_online"] and r["summary"]["matched_online"] == counts["published"]
+    warm = [w for w in r["windows"] if w["rejected"] is None and "warm" in w["plant_estimate"]]
+    assert len(warm) == counts["warm"]
+    online = read_bag(bag).topics["/tuner/plant"].arrays()
+    assert [w["plant_estimate"]["mu"] for w in r["windows"] if w["rejected"] is None] == \
+        online["position.mu"].tolist()
