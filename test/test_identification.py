@@ -169,3 +169,22 @@ def test_vrft_agrees_with_pyvrft_with_the_same_reference_model_and_basis():
         theirs = vrft.design(u[:, None], y[:, None], y[:, None], td, basis, lf).ravel()
         ours = vrft_pi(u, y, ts)
         np.testing.assert_allclose([ours.kp, ours.ki], theirs, rtol=1e-8)
+
+
+def test_the_fits_of_several_latencies_at_once_are_each_latencys_own_fit_bit_for_bit():
+    """`car_lm_latencies` samples the cars of all latencies in one call per iteration; each fit is the one
+    `car_lm` makes alone: the same steps, accepted or refused, the same numbers."""
+    from yaw_retuner.core.e3 import generate_e3
+    from yaw_retuner.identification.graybox import car_lm, car_lm_latencies
+    w = generate_e3(4, seed=23)
+    for i in range(4):
+        u, y, v = w["u"][i], w["y"][i], float(w["speed"][i])
+        starts = [(0.6, 50.0, 0.03), (0.9, 200.0, 0.01), (0.75, 0.0, 0.0)]
+        for lag in (None, 0.02):
+            together = car_lm_latencies(u, y, v, [0, 1, 2], starts, lag, 3)
+            for d, start, fit in zip((0, 1, 2), starts, together):
+                alone = car_lm(u, y, v, d, start, lag, 3)
+                for a, b in zip(fit, alone):
+                    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="iterations"):
+        car_lm_latencies(u, y, v, [1], [starts[0]], None, -1)

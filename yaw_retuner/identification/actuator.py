@@ -31,7 +31,7 @@ import numpy as np
 
 from ..core.car import SENSOR_DELAYS
 from ..core.vehicle import NOMINAL, VehicleParams
-from .graybox import CAR_BOUNDS, car_lm, choose_tyres
+from .graybox import CAR_BOUNDS, car_lm_latencies, choose_tyres
 
 __all__ = ["LagProfile", "lag_profiles", "PooledActuator", "PooledEstimate", "Z95"]
 
@@ -62,11 +62,10 @@ def lag_profiles(u: np.ndarray, y: np.ndarray, speed: float, theta0, delay0: flo
     0.20 ms rms, at two more simulations per latency and window."""
     ts = params.ts_s
     lo, hi = CAR_BOUNDS
+    starts = [np.clip(np.array([theta0[0], theta0[1], theta0[2] + (delay0 - d) * ts], float), lo, hi) for d in delays]
+    fits = car_lm_latencies(u, y, speed, [int(d) for d in delays], starts, None, iterations, params)
     out = []
-    for d in delays:
-        start = np.array([theta0[0], theta0[1], theta0[2] + (delay0 - d) * ts], float)
-        theta, r, jac, cost, _, _, free, scale = car_lm(u, y, speed, int(d), np.clip(start, lo, hi), None,
-                                                        iterations, params)
+    for d, (theta, r, jac, cost, _, _, free, scale) in zip(delays, fits):
         theta, r, cost, *_ = choose_tyres(u, y, speed, int(d), theta, r, cost, jac, free, scale, tyres,
                                           params=params)
         a, b = jac[:, :2], jac[:, 2] / scale[2]                  # b: dr/dτ [per s]

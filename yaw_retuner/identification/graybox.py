@@ -18,8 +18,8 @@ from .pacejka import PacejkaCar, pacejka_residual
 
 __all__ = ["THETA0", "GrayBoxFit", "twin_transfer_function", "output_error", "output_errors", "graybox_fit",
            "CarGrayBoxFit", "CAR_THETA0", "CAR_BOUNDS", "CAR_STEPS", "car_residuals", "car_residual", "car_refine",
-           "CarPoint", "car_point", "car_step", "CAR_TYRES", "PACEJKA_STEPS", "fixed_jacobian_steps", "choose_tyres",
-           "car_graybox_fit"]
+           "CarPoint", "car_point", "car_points", "car_step", "car_lm", "car_lm_latencies", "CAR_TYRES",
+           "PACEJKA_STEPS", "fixed_jacobian_steps", "choose_tyres", "car_graybox_fit"]
 
 THETA0 = (0.7, 150.0)
 _SCALE = np.array([0.1, 100.0])          # typical sizes of mu and mass_delta, for the optimiser
@@ -164,7 +164,7 @@ def car_residuals(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int,
     return _residuals_of(u, y, _sampled_cars(th, speed, int(sensor_delay), params), int(sensor_delay))
 
 
-def _sampled_cars(th: np.ndarray, speed: float, d: int, params: VehicleParams):
+def _sampled_cars(th: np.ndarray, speed: float, d, params: VehicleParams):
     from ..core.car import Plants, transfer_functions
     return transfer_functions(Plants.make(th[:, 0], th[:, 1], speed, th[:, 2], d), params)
 
@@ -229,18 +229,31 @@ class CarPoint:
 def car_point(theta, speed: float, sensor_delay: int, lag: float | None = None,
               params: VehicleParams = NOMINAL) -> CarPoint:
     """The `CarPoint` of Θ (clipped to CAR_BOUNDS; `lag` in place of its τ, held)."""
+    return car_points([theta], speed, [sensor_delay], lag, params)[0]
+
+
+def car_points(thetas, speed: float, sensor_delays, lag: float | None = None,
+               params: VehicleParams = NOMINAL) -> list[CarPoint]:
+    """The `CarPoint`s of several Θ, each at its latency, at one speed: their cars sampled in one call."""
     lo, hi = CAR_BOUNDS
-    theta = np.clip(np.asarray(theta, dtype=float), lo, hi)
-    if lag is not None:
-        if not (np.isfinite(lag) and lo[2] <= lag <= hi[2]):
-            raise ValueError(f"lag must be in [{lo[2]:g}, {hi[2]:g}] s, got {lag!r}")
-        theta[2] = lag
+    if lag is not None and not (np.isfinite(lag) and lo[2] <= lag <= hi[2]):
+        raise ValueError(f"lag must be in [{lo[2]:g}, {hi[2]:g}] s, got {lag!r}")
     free = [0, 1] if lag is not None else [0, 1, 2]
-    pts = np.repeat(theta[None], len(free) + 1, axis=0)
-    for k, j in enumerate(free):
-        pts[k + 1, j] += CAR_STEPS[j]
-    return CarPoint(theta, float(speed), int(sensor_delay), free, _CAR_SCALE[free],
-                    _sampled_cars(pts, speed, int(sensor_delay), params), params)
+    k = len(free) + 1
+    centres, pts = [], []
+    for theta in thetas:
+        theta = np.clip(np.asarray(theta, dtype=float), lo, hi)
+        if lag is not None:
+            theta[2] = lag
+        cars = np.repeat(theta[None], k, axis=0)
+        for i, j in enumerate(free):
+            cars[i + 1, j] += CAR_STEPS[j]
+        centres.append(theta)
+        pts.append(cars)
+    delays = [int(d) for d in sensor_delays]
+    tf = _sampled_cars(np.vstack(pts), speed, np.repeat(delays, k), params)
+    return [CarPoint(theta, float(speed), d, free, _CAR_SCALE[free], tf.subset(slice(i * k, (i + 1) * k)), params)
+            for i, (theta, d) in enumerate(zip(centres, delays))]
 
 
 def _evaluate(u, y, point: CarPoint, lag_prior) -> tuple[np.ndarray, np.ndarray]:
@@ -305,33 +318,44 @@ def car_lm(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta0
     """`car_refine`'s Levenberg-Marquardt iterations: (Θ, residual r, Jacobian of r in the scaled free
     parameters, cost rᵀr, evaluations, the last accepted step's largest scaled move, the free indices, their
     scales). `lag_prior` (τ̂, σ_τ, σ): τ free with a Gaussian prior, a last row of r (and of the Jacobian)."""
-    if not (isinstance(iterations, int) and iterations >= 0):
-        raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
-    lo, hi = CAR_BOUNDS
     if lag is not None and lag_prior is not None:
         raise ValueError("lag fixes τ and lag_prior frees it: give one")
     if lag_prior is not None and not (np.isfinite(lag_prior).all() and lag_prior[1] > 0 and lag_prior[2] > 0):
         raise ValueError(f"lag_prior must be (mean, std > 0, noise std > 0), got {lag_prior!r}")
-    point = car_point(theta0, speed, sensor_delay, lag, params)
-    theta, free, scale = point.theta, point.free, point.scale
+    return car_lm_latencies(u, y, speed, [sensor_delay], [theta0], lag, iterations, params, lag_prior)[0]
 
-    def evaluate(th):
-        return _evaluate(u, y, car_point(th, speed, sensor_delay, lag, params), lag_prior)
 
-    r, jac = _evaluate(u, y, point, lag_prior)
-    cost, lam, evaluations, moved = float(r @ r), 1e-3, len(free) + 1, np.inf
+def car_lm_latencies(u: np.ndarray, y: np.ndarray, speed: float, sensor_delays, thetas0, lag: float | None = None,
+                     iterations: int = 3, params: VehicleParams = NOMINAL, lag_prior=None) -> list[tuple]:
+    """`car_lm` of one window at several latencies, each from its own start Θ0: each fit's iterations are
+    `car_lm`'s (its own damping, its own accepted steps), the cars of all of them sampled in one call per
+    iteration. A list of `car_lm`'s returns, one per latency."""
+    if not (isinstance(iterations, int) and iterations >= 0):
+        raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
+    lo, hi = CAR_BOUNDS
+    points = car_points(thetas0, speed, sensor_delays, lag, params)
+    free, scale = points[0].free, points[0].scale
+    fits = []
+    for p in points:
+        r, jac = _evaluate(u, y, p, lag_prior)
+        fits.append([p.theta, r, jac, float(r @ r), 1e-3, len(free) + 1, np.inf])
     for _ in range(iterations):
-        step = _bounded_step(jac.T @ jac, jac.T @ r, lam, theta[free], lo[free], hi[free]) * scale
-        cand = theta.copy()
-        cand[free] = np.clip(theta[free] + step, lo[free], hi[free])
-        rc, jc = evaluate(cand)
-        evaluations += len(free) + 1
-        if float(rc @ rc) <= cost:
-            moved = float(np.max(np.abs(cand[free] - theta[free]) / scale))
-            theta, r, jac, cost, lam = cand, rc, jc, float(rc @ rc), lam * 0.1
-        else:
-            lam *= 10.0
-    return theta, r, jac, cost, evaluations, moved, free, scale
+        cands = []
+        for theta, r, jac, _, lam, _, _ in fits:
+            step = _bounded_step(jac.T @ jac, jac.T @ r, lam, theta[free], lo[free], hi[free]) * scale
+            cand = theta.copy()
+            cand[free] = np.clip(theta[free] + step, lo[free], hi[free])
+            cands.append(cand)
+        for f, cand, p in zip(fits, cands, car_points(cands, speed, sensor_delays, lag, params)):
+            rc, jc = _evaluate(u, y, p, lag_prior)
+            f[5] += len(free) + 1
+            if float(rc @ rc) <= f[3]:
+                f[6] = float(np.max(np.abs(cand[free] - f[0][free]) / scale))
+                f[0], f[1], f[2], f[3], f[4] = cand, rc, jc, float(rc @ rc), f[4] * 0.1
+            else:
+                f[4] *= 10.0
+    return [(theta, r, jac, cost, evaluations, moved, free, scale)
+            for theta, r, jac, cost, _, evaluations, moved in fits]
 
 
 def fixed_jacobian_steps(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta, jac: np.ndarray,
