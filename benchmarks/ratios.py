@@ -296,13 +296,16 @@ def steady_decisions(e3, cals, cars: int, windows: int) -> dict:
     """The tuner's decision in steady driving, as the node makes it: `cars` cars of the family (μ, ΔM, speed
     drawn, the actuator told: 20 ms, d = 1; every other car on Pacejka tyres, named), each a fresh tuner of the
     default settings fed `windows` consecutive windows sample by sample (`WindowTuner.add`: speed, steer, yaw
-    rate), each decision timed as the call that completes its window; the extended gray-box (`car_graybox_fit`,
-    every latency) on the same window right after it. The first windows of a car are decided in full (the told
+    rate), each decision timed as the call that completes its window; beside it the same tuner deciding every
+    window in full (`warm_windows` 0), and the extended gray-box (`car_graybox_fit`, every latency) on the same
+    window right after them. The first windows of a car are decided in full (the told
     actuator is confirmed over `learn_min_windows`), then warm (`warm_windows`), then in full again."""
     from yaw_retuner.core.car import Plants
     from yaw_retuner.core.e3 import E3Spec, generate_e3
     from yaw_retuner.core.rule import tune_plants
     from yaw_retuner.identification.graybox import car_graybox_fit
+    from dataclasses import replace
+
     from yaw_retuner.retuner import TunerSettings, WindowTuner
     rng = np.random.default_rng(5)
     rows = []
@@ -313,27 +316,33 @@ def steady_decisions(e3, cals, cars: int, windows: int) -> dict:
             mu_range=(mu, mu), mass_delta_range=(dm, dm), speed_range=(v, v), actuator_lag_range=(0.02, 0.02),
             sensor_delays=(1,), pacejka_fraction=float(pacejka)))
         truth = tune_plants(Plants.make(mu, dm, v, 0.02, 1))
-        tuner = WindowTuner(e3, TunerSettings(apply_mode="log_only", actuator_lag=0.02, sensor_delay=1,
-                                              tyres="pacejka" if pacejka else "linear"), cals)
+        settings = TunerSettings(apply_mode="log_only", actuator_lag=0.02, sensor_delay=1,
+                                 tyres="pacejka" if pacejka else "linear")
+        tuners = [WindowTuner(e3, settings, cals), WindowTuner(e3, replace(settings, warm_windows=0), cals)]
         n = w["u"].shape[1]
         for i in range(windows):
             for k in range(n):
                 t = (i * n + k) * 20_000_000
-                tuner.add(t, "v", v)
-                tuner.add(t, "u", float(w["u"][i, k]))
-                if k < n - 1:
-                    tuner.add(t, "y", float(w["y"][i, k]))
-            t0 = time.perf_counter()
-            r = tuner.add(t, "y", float(w["y"][i, -1]))
-            decision = time.perf_counter() - t0
+                for tuner in tuners:
+                    tuner.add(t, "v", v)
+                    tuner.add(t, "u", float(w["u"][i, k]))
+                    if k < n - 1:
+                        tuner.add(t, "y", float(w["y"][i, k]))
+            row = []
+            for tuner in tuners:                     # the tuner, the same tuner deciding every window in full
+                t0 = time.perf_counter()
+                r = tuner.add(t, "y", float(w["y"][i, -1]))
+                row += [time.perf_counter() - t0, r]
             t0 = time.perf_counter()
             car_graybox_fit(w["u"][i], w["y"][i], v)
             fit = time.perf_counter() - t0
-            warm = bool(r.plant and "warm" in r.plant)
-            rows.append((decision, fit, warm, r.reason is None, pacejka, r.kp / truth.kp[0] - 1,
-                         r.ti / truth.ti[0] - 1))
-    dec, fit, warm, ok, pac = (np.array([row[j] for row in rows]) for j in range(5))
-    err = np.array([row[5:] for row in rows if row[3]])
+            r, full = row[1], row[3]
+            rows.append((row[0], fit, bool(r.plant and "warm" in r.plant), r.reason is None, pacejka,
+                         r.kp / truth.kp[0] - 1, r.ti / truth.ti[0] - 1, row[2], full.reason is None,
+                         full.kp / truth.kp[0] - 1, full.ti / truth.ti[0] - 1))
+    dec, fit, warm, ok, pac, _, _, dec_full, ok_full = (np.array([row[j] for row in rows]) for j in range(9))
+    err = np.array([row[5:7] for row in rows if row[3]])
+    err_full = np.array([row[9:] for row in rows if row[8]])
     warm, pac = warm.astype(bool), pac.astype(bool)
     return {"windows": len(rows), "cars": cars, "warm_share": float(warm.mean()),
             "accepted_share": float(ok.astype(bool).mean()),
@@ -344,7 +353,12 @@ def steady_decisions(e3, cals, cars: int, windows: int) -> dict:
             "warm_linear_ms_p50": float(1e3 * np.median(dec[warm & ~pac])) if (warm & ~pac).any() else None,
             "warm_pacejka_ms_p50": float(1e3 * np.median(dec[warm & pac])) if (warm & pac).any() else None,
             "kp_rms_pct": float(100 * np.sqrt(np.mean(err[:, 0] ** 2))),
-            "ti_rms_pct": float(100 * np.sqrt(np.mean(err[:, 1] ** 2)))}
+            "ti_rms_pct": float(100 * np.sqrt(np.mean(err[:, 1] ** 2))),
+            "every_window_in_full": {
+                "decision_ms_p50": float(1e3 * np.median(dec_full)),
+                "accepted_share": float(ok_full.astype(bool).mean()),
+                "kp_rms_pct": float(100 * np.sqrt(np.mean(err_full[:, 0] ** 2))),
+                "ti_rms_pct": float(100 * np.sqrt(np.mean(err_full[:, 1] ** 2)))}}
 
 
 def main() -> int:
@@ -492,6 +506,10 @@ def main() -> int:
           f"{st['graybox_ms_p50']:.0f} ms = {st['graybox_over_decision']:.0f}x the decision; kp {st['kp_rms_pct']:.2f} "
           f"%, Ti {st['ti_rms_pct']:.2f} % rms against R of the true cars ({100 * st['accepted_share']:.0f} % "
           "accepted)")
+    f = st["every_window_in_full"]
+    print(f"the same tuner deciding every window in full (warm_windows 0) on the same windows: p50 "
+          f"{f['decision_ms_p50']:.2f} ms; kp {f['kp_rms_pct']:.2f} %, Ti {f['ti_rms_pct']:.2f} % rms "
+          f"({100 * f['accepted_share']:.0f} % accepted)")
     sim = d["parts"]["one_simulation_ms"]
     names = ", ".join(f"{k[:-3].replace('_', ' ')} {t:.2f} ms" for k, t in d["parts"].items())
     print(f"the decision's parts, p50: {names}"
