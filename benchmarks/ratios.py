@@ -41,6 +41,7 @@ import os
 import platform
 import struct
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -296,16 +297,15 @@ def steady_decisions(e3, cals, cars: int, windows: int) -> dict:
     """The tuner's decision in steady driving, as the node makes it: `cars` cars of the family (μ, ΔM, speed
     drawn, the actuator told: 20 ms, d = 1; every other car on Pacejka tyres, named), each a fresh tuner of the
     default settings fed `windows` consecutive windows sample by sample (`WindowTuner.add`: speed, steer, yaw
-    rate), each decision timed as the call that completes its window; beside it the same tuner deciding every
-    window in full (`warm_windows` 0), and the extended gray-box (`car_graybox_fit`, every latency) on the same
-    window right after them. The first windows of a car are decided in full (the told
-    actuator is confirmed over `learn_min_windows`), then warm (`warm_windows`), then in full again."""
+    rate), each decision timed as the call that completes its window, and the extended gray-box
+    (`car_graybox_fit`, every latency) on the same window right after it; before that, the same tuner
+    deciding every window in full (`warm_windows` 0) on the same windows. The first windows of a car are
+    decided in full (the told actuator is confirmed over `learn_min_windows`), then warm (`warm_windows`),
+    then in full again."""
     from yaw_retuner.core.car import Plants
     from yaw_retuner.core.e3 import E3Spec, generate_e3
     from yaw_retuner.core.rule import tune_plants
     from yaw_retuner.identification.graybox import car_graybox_fit
-    from dataclasses import replace
-
     from yaw_retuner.retuner import TunerSettings, WindowTuner
     rng = np.random.default_rng(5)
     rows = []
@@ -318,27 +318,29 @@ def steady_decisions(e3, cals, cars: int, windows: int) -> dict:
         truth = tune_plants(Plants.make(mu, dm, v, 0.02, 1))
         settings = TunerSettings(apply_mode="log_only", actuator_lag=0.02, sensor_delay=1,
                                  tyres="pacejka" if pacejka else "linear")
-        tuners = [WindowTuner(e3, settings, cals), WindowTuner(e3, replace(settings, warm_windows=0), cals)]
         n = w["u"].shape[1]
-        for i in range(windows):
-            for k in range(n):
-                t = (i * n + k) * 20_000_000
-                for tuner in tuners:
+
+        def drive(tuner):
+            """Each window's decision (seconds, result) as the tuner's add completes it."""
+            for i in range(windows):
+                for k in range(n):
+                    t = (i * n + k) * 20_000_000
                     tuner.add(t, "v", v)
                     tuner.add(t, "u", float(w["u"][i, k]))
                     if k < n - 1:
                         tuner.add(t, "y", float(w["y"][i, k]))
-            row = []
-            for tuner in tuners:                     # the tuner, the same tuner deciding every window in full
                 t0 = time.perf_counter()
                 r = tuner.add(t, "y", float(w["y"][i, -1]))
-                row += [time.perf_counter() - t0, r]
+                yield i, time.perf_counter() - t0, r
+
+        # the same tuner deciding every window in full; then the tuner, the gray-box on each window in turn
+        fulls = list(drive(WindowTuner(e3, replace(settings, warm_windows=0), cals)))
+        for (i, decision, r), (_, in_full, full) in zip(drive(WindowTuner(e3, settings, cals)), fulls):
             t0 = time.perf_counter()
             car_graybox_fit(w["u"][i], w["y"][i], v)
             fit = time.perf_counter() - t0
-            r, full = row[1], row[3]
-            rows.append((row[0], fit, bool(r.plant and "warm" in r.plant), r.reason is None, pacejka,
-                         r.kp / truth.kp[0] - 1, r.ti / truth.ti[0] - 1, row[2], full.reason is None,
+            rows.append((decision, fit, bool(r.plant and "warm" in r.plant), r.reason is None, pacejka,
+                         r.kp / truth.kp[0] - 1, r.ti / truth.ti[0] - 1, in_full, full.reason is None,
                          full.kp / truth.kp[0] - 1, full.ti / truth.ti[0] - 1))
     dec, fit, warm, ok, pac, _, _, dec_full, ok_full = (np.array([row[j] for row in rows]) for j in range(9))
     err = np.array([row[5:7] for row in rows if row[3]])

@@ -287,11 +287,9 @@ def _bounded_step(h: np.ndarray, g: np.ndarray, lam: float, x: np.ndarray, lo: n
     Clipping the joint step instead moves the free ones by what was computed for a move of the held ones too:
     at a corner of the family (no actuator lag, no load) that stopped μ 4 % short of the fit."""
     n = len(g)
+    if ((x > lo) & (x < hi)).all():                    # the usual case, inside the box: nothing held, one solve
+        return np.linalg.solve(h + lam * np.diag(np.diag(h)) + 1e-12 * np.eye(n), -g)
     held = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
-    if not held.any():                                 # the usual case, inside the box: one solve
-        step = np.linalg.solve(h + lam * np.diag(np.diag(h)) + 1e-12 * np.eye(n), -g)
-        if not (((x <= lo) & (step < 0)) | ((x >= hi) & (step > 0))).any():
-            return step
     step = np.zeros(n)
     while not held.all():
         f = ~held
