@@ -210,6 +210,7 @@ class CarPoint:
     free: list
     scale: np.ndarray
     cars: object                  # the transfer functions of Θ and its neighbours (core.car.TransferFunctions)
+    thetas: np.ndarray            # (len(free) + 1, 3): Θ, then each neighbour
     params: VehicleParams = NOMINAL
     kept: dict = field(default_factory=dict, compare=False)    # what serves every window of a length
 
@@ -252,17 +253,14 @@ def car_points(thetas, speed: float, sensor_delays, lag: float | None = None,
         pts.append(cars)
     delays = [int(d) for d in sensor_delays]
     tf = _sampled_cars(np.vstack(pts), speed, np.repeat(delays, k), params)
-    return [CarPoint(theta, float(speed), d, free, _CAR_SCALE[free], tf.subset(slice(i * k, (i + 1) * k)), params)
-            for i, (theta, d) in enumerate(zip(centres, delays))]
+    return [CarPoint(theta, float(speed), d, free, _CAR_SCALE[free], tf.subset(slice(i * k, (i + 1) * k)),
+                     pts[i], params) for i, (theta, d) in enumerate(zip(centres, delays))]
 
 
 def _evaluate(u, y, point: CarPoint, lag_prior) -> tuple[np.ndarray, np.ndarray]:
     """(r, Jacobian of r in the scaled free parameters) at the point's Θ on the window, the prior's row last."""
-    pts = np.repeat(point.theta[None], len(point.free) + 1, axis=0)
-    for k, j in enumerate(point.free):
-        pts[k + 1, j] += CAR_STEPS[j]
     res = np.hstack([_residuals_of(u, y, point.cars, point.sensor_delay, point.bases_for(len(y))),
-                     _lag_prior_row(pts, lag_prior)])
+                     _lag_prior_row(point.thetas, lag_prior)])
     jac = (res[1:] - res[0]).T / CAR_STEPS[point.free] * point.scale      # (N, free), scaled parameters
     return res[0], jac
 

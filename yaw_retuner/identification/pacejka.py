@@ -145,6 +145,7 @@ class PacejkaCar:
         return np.concatenate([np.zeros(d), r_states[: n - d]]) if d else r_states[:n]
 
     def residual(self, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """y minus this car's response to the window's u, its initial state projected out (N,)."""
         u = np.asarray(u, dtype=float)
         y = np.asarray(y, dtype=float)
         if u.shape != (self.n,) or y.shape != (self.n,):

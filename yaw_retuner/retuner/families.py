@@ -17,10 +17,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..core.analysis import twin_loop_margin
-from ..core.car import GRAVITY, SENSOR_DELAYS
+from ..core.car import GRAVITY, SENSOR_DELAYS, Plants
 from ..core.envelope import compute_envelope
 from ..core.experiments import spec_from_dict
-from ..core.car import Plants
 from ..core.rule import DEFAULT_SPEC, tune, tune_plants
 from ..core.vehicle_file import Vehicle
 from ..core.window import check_estimate

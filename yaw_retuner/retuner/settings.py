@@ -90,8 +90,8 @@ class TunerSettings:
                                     "output error from the network's plant estimate, gains of the refined car "
                                     "(0: the network's gains)", 0, 10, "steps", off=0)
     warm_windows: int = setting(10, "models of the real-car family: consecutive windows decided warm (one "
-                                "Gauss-Newton step from the previous window's refined car, R's gains to first order "
-                                "from the last full decision's) before a full decision; a warm window that any check "
+                                "Gauss-Newton step from the last full decision's refined car, R's gains to first "
+                                "order from that decision's) before a full decision; a warm window that any check "
                                 "would refuse, or whose gains moved too far, is decided in full (0: every window in "
                                 "full)", 0, 1000, "windows", off=0)
     warm_step: float = setting(0.02, "a warm decision stands only while its gains are within this of the last full "

@@ -8,6 +8,10 @@ merging and hysteresis. `yaw-retuner predict --checks` calls `judge`; the tuner 
 `add` and `controller_changed` with the same halves in the same order, so a replay with the online model
 reproduces the online gains exactly.
 
+In steady driving `evaluate` hands `judge` what the last accepted window left (`families.WarmStart`): a model
+of the real-car family then decides the window warm where it can (`CarFamily.judge_warm`: one Gauss-Newton step
+from the last full decision's car, R's gains to first order, every check), else in full.
+
 With `merge_tolerance` > 0, an accepted window whose kp and Ti both agree with the previous accepted window's
 own estimate within that relative tolerance publishes the geometric mean of the two (off by default).
 """
