@@ -36,13 +36,15 @@ def told(e3, **kw):
 
 
 def decide(tuner, w, speeds=None):
-    """Each window through the tuner's evaluate, as the node's stream delivers it: (results, warm flags)."""
+    """Each window through the tuner's evaluate, its measured speed in the tuner's speed track first: the
+    tuner's results, one per window."""
     n = w["u"].shape[1]
     out = []
     for i in range(len(w["u"])):
         stamps = (np.arange(n, dtype=np.int64) + i * 10 * n) * TS_NS
         speed = float(w["speed"][i]) if speeds is None else speeds[i]
-        tuner.stream.speeds_at = (lambda s, v=speed: np.full(len(s), v))     # the window's measured speed
+        for s in stamps:
+            tuner.stream.speeds.add(int(s), speed)
         out.append(tuner.evaluate(stamps, w["u"][i], w["y"][i]))
     return out
 
@@ -59,10 +61,12 @@ def test_a_point_evaluates_what_car_residuals_does_and_one_step_reaches_the_refi
     pts = np.array([theta, theta + [1e-4, 0, 0], theta + [0, 0.05, 0]])
     np.testing.assert_array_equal(car_residuals(u, y, 22.0, 1, pts), np.vstack(
         [car_residuals(u, y, 22.0, 1, pts[k:k + 1]) for k in range(3)]))
-    _, r0, jac0, *_ = car_lm(u, y, 22.0, 1, theta, lag=0.02, iterations=0)
+    _, r0, *_ = car_lm(u, y, 22.0, 1, theta, lag=0.02, iterations=0)
     full = car_refine(u, y, 22.0, 1, theta, lag=0.02, iterations=6)
     f = car_step(u, y, p)
-    assert f.rms_residual == pytest.approx(np.sqrt(np.mean(r0 ** 2)), rel=1e-12)   # the residual at the point
+    direct = car_residuals(u, y, 22.0, 1, theta[None])[0]        # its own sampling and bases, nothing kept
+    assert f.rms_residual == pytest.approx(np.sqrt(np.mean(direct ** 2)), rel=1e-12)   # the residual at the point
+    np.testing.assert_allclose(r0, direct, rtol=0, atol=1e-14)
     assert f.mu == pytest.approx(full.mu, rel=2e-3) and f.mass_delta == pytest.approx(full.mass_delta, abs=5.0)
     assert f.evaluations == 3 and f.cov.shape == (3, 3) and f.cov[2, 2] == 0.0
     with pytest.raises(ValueError, match="tyre"):
