@@ -375,6 +375,8 @@ def main() -> int:
     ap.add_argument("--domain", type=int, default=96, help="ROS_DOMAIN_ID of the graphs (default 96)")
     ap.add_argument("--json", help="also write the result to this file")
     a = ap.parse_args()
+    if a.cars < 1 or a.car_windows < 1:
+        ap.error("--cars and --car-windows must be at least 1")
     os.environ["ROS_DOMAIN_ID"] = str(a.domain)
     import torch
     torch.set_num_threads(1)
@@ -502,9 +504,12 @@ def main() -> int:
           f"{d['graybox_windows']} windows, taken in turn (the decision on all {d['windows']}: "
           f"{d['judge_ms_p50_all_windows']:.1f} ms)")
     st = d["steady"]
+
+    def ms(x):
+        return "-" if x is None else f"{x:.2f}"
     print(f"E3 decision in steady driving (the node's path, {st['cars']} cars x {a.car_windows} windows, "
           f"{100 * st['warm_share']:.0f} % of them warm): p50 {st['decision_ms_p50']:.2f} ms (warm "
-          f"{st['warm_ms_p50']:.2f}, full {st['full_ms_p50']:.2f}); the gray-box on the same windows in turn p50 "
+          f"{ms(st['warm_ms_p50'])}, full {ms(st['full_ms_p50'])}); the gray-box on the same windows in turn p50 "
           f"{st['graybox_ms_p50']:.0f} ms = {st['graybox_over_decision']:.0f}x the decision; kp {st['kp_rms_pct']:.2f} "
           f"%, Ti {st['ti_rms_pct']:.2f} % rms against R of the true cars ({100 * st['accepted_share']:.0f} % "
           "accepted)")
