@@ -61,6 +61,8 @@ def nominal_yaw_gain(params: VehicleParams = NOMINAL, speed=None):
 def lateral_yaw_rate_limit(mu, speed_mps, fraction):
     """The yaw rate [rad/s] at which vx·r reaches `fraction` of the road's friction limit μ g."""
     from .car import GRAVITY
+    if all(isinstance(v, float) for v in (mu, speed_mps, fraction)):       # one driver (the node): floats
+        return fraction * mu * GRAVITY / speed_mps
     return np.asarray(fraction, float) * np.asarray(mu, float) * GRAVITY / np.asarray(speed_mps, float)
 
 
@@ -74,11 +76,9 @@ def plausible_steer_rms(mu, speed_mps, fraction, params: VehicleParams = NOMINAL
 
 def plausible_request(request, mu, speed_mps, fraction):
     """The yaw-rate request [rad/s] held within ± the lateral limit: the driver's hands stop at the grip."""
-    if all(isinstance(v, float) for v in (request, mu, speed_mps, fraction)):    # one driver (the node): floats
-        from .car import GRAVITY
-        limit = fraction * mu * GRAVITY / speed_mps
-        return max(min(request, limit), -limit)
     limit = lateral_yaw_rate_limit(mu, speed_mps, fraction)
+    if isinstance(request, float) and isinstance(limit, float):             # one driver (the node): floats
+        return max(min(request, limit), -limit)
     return np.clip(request, -limit, limit)
 
 

@@ -144,6 +144,18 @@ def lag_held(cov: np.ndarray) -> np.ndarray:
     return c
 
 
+def _deviations(grad: np.ndarray, f, prior) -> tuple:
+    """A refined car's deviations: its covariance of Θ through R's gradient `grad` (2, 3) of (log kp, log ki)
+    (log Ti = log kp − log ki). Returns s_kp, s_ti, `own` (those with a learned lag held; None without a lag
+    prior) and the plant estimate's entries of them."""
+    g = np.vstack([grad[0], grad[0] - grad[1]])
+    s_kp, s_ti = _log_gain_stds(g, f.cov)
+    own = None if prior is None else _log_gain_stds(g, lag_held(f.cov))
+    return s_kp, s_ti, own, {"log_kp_std": float(s_kp), "log_ti_std": float(s_ti),
+                             "mu_std": math.sqrt(max(f.cov[0, 0], 0.0)),
+                             "mass_delta_std": math.sqrt(max(f.cov[1, 1], 0.0))}
+
+
 def interval_reason(cal, settings: TunerSettings, plant: dict, kp: float, ti: float, s_kp: float, s_ti: float,
                     s_mu: float, s_dm: float, own=None) -> str | None:
     """The calibrated 95 % intervals of the gains and the plant, into `plant`; why to refuse, if too wide.
@@ -329,24 +341,27 @@ class CarFamily(BareFamily):
             return None
         log_kp, log_ki = warm.log_gains + moved
         kp, ti = math.exp(log_kp), math.exp(log_kp - log_ki)
-        g = np.vstack([warm.grad[0], warm.grad[0] - warm.grad[1]])
-        s_kp, s_ti = _log_gain_stds(g, f.cov)
+        s_kp, s_ti, own, deviations = _deviations(warm.grad, f, prior)
         plant = {"mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
                  "sensor_delay": float(actuator.delay), "pacejka": float(tyre == "pacejka"), "residual_ratio": ratio,
-                 "log_kp_std": float(s_kp), "log_ti_std": float(s_ti), "mu_std": math.sqrt(max(f.cov[0, 0], 0.0)),
-                 "mass_delta_std": math.sqrt(max(f.cov[1, 1], 0.0)), "warm": float(warm.windows + 1)}
-        if check_estimate(kp, ti, self.label_bounds, settings.bound_tolerance) is not None:
+                 **deviations, "warm": float(warm.windows + 1)}
+        if check_estimate(kp, ti, self.label_bounds, settings.bound_tolerance) is not None or \
+                self._interval(settings, actuator, tyre, plant, kp, ti, s_kp, s_ti, own) is not None:
             return None
-        cal = self.calibrations.get(actuator.mode)
-        if cal is not None:
-            own = None if prior is None else _log_gain_stds(g, lag_held(f.cov))
-            if interval_reason(cal.for_tyre(tyre), settings, plant, kp, ti, s_kp, s_ti, plant["mu_std"],
-                               plant["mass_delta_std"], own) is not None:
-                return None
         j = friction(y, speed, kp, ti, plant, settings)
         if j.reason is not None:
             return None
         return replace(j, warm=replace(warm, point=point, windows=warm.windows + 1, speed_grad=speed_grad))
+
+    def _interval(self, settings: TunerSettings, actuator: Actuator, tyre: str, plant: dict, kp: float, ti: float,
+                  s_kp: float, s_ti: float, own) -> str | None:
+        """`interval_reason` with the calibration of the actuator setting, of windows whose fit had this tyre
+        model (no calibration: no intervals, no refusal)."""
+        cal = self.calibrations.get(actuator.mode)
+        if cal is None:
+            return None
+        return interval_reason(cal.for_tyre(tyre), settings, plant, kp, ti, s_kp, s_ti, plant["mu_std"],
+                               plant["mass_delta_std"], own)
 
     def _speed_gradient(self, warm: WarmStart) -> np.ndarray:
         """∂(log kp, log ki)/∂v of R at the base car, by a forward difference of 0.1 % of the speed."""
@@ -373,16 +388,11 @@ class CarFamily(BareFamily):
                        iterations=settings.car_refine_steps, params=spec.vehicle, lag_prior=prior, tyres=tyres)
         g_kp, g_ti, feasible, grad = rule_with_gradient(f.mu, f.mass_delta, speed, f.actuator_lag, delay,
                                                         spec.vehicle, spec.rule)
-        # the refined estimate's deviations: Θ's covariance through the rule's gradient (log Ti = log kp − log ki)
-        g = np.vstack([grad[0, 0], grad[0, 0] - grad[0, 1]])
-        s_kp, s_ti = _log_gain_stds(g, f.cov)
-        own = None if prior is None else _log_gain_stds(g, lag_held(f.cov))
+        s_kp, s_ti, own, deviations = _deviations(grad[0], f, prior)
         network = {f"{k}_network": plant[k] for k in ("mu", "mass_delta", "actuator_lag", "sensor_delay")}
         plant = {**plant, **network, "mu": f.mu, "mass_delta": f.mass_delta, "actuator_lag": f.actuator_lag,
                  "sensor_delay": float(delay), "pacejka": float(f.tyre == "pacejka"),
-                 "residual_ratio": f.rms_residual / sigma, "kp_network": kp,
-                 "ti_network": ti, "log_kp_std": float(s_kp), "log_ti_std": float(s_ti),
-                 "mu_std": math.sqrt(max(f.cov[0, 0], 0.0)), "mass_delta_std": math.sqrt(max(f.cov[1, 1], 0.0))}
+                 "residual_ratio": f.rms_residual / sigma, "kp_network": kp, "ti_network": ti, **deviations}
         if f.tyre_log_ratio is not None:
             plant["tyre_log_ratio"] = f.tyre_log_ratio
         ratio = plant["residual_ratio"]
@@ -398,12 +408,9 @@ class CarFamily(BareFamily):
         reason = check_estimate(kp, ti, self.label_bounds, settings.bound_tolerance)
         if reason is not None:
             return Judged(kp, ti, plant, "bounds", reason)
-        cal = self.calibrations.get(actuator.mode)
-        if cal is not None:                             # the calibration of windows whose fit had this tyre model
-            reason = interval_reason(cal.for_tyre(f.tyre), settings, plant, kp, ti, s_kp, s_ti, plant["mu_std"],
-                                     plant["mass_delta_std"], own)
-            if reason is not None:
-                return Judged(kp, ti, plant, "interval", reason)
+        reason = self._interval(settings, actuator, f.tyre, plant, kp, ti, s_kp, s_ti, own)
+        if reason is not None:
+            return Judged(kp, ti, plant, "interval", reason)
         if settings.warm_windows == 0 or tyres == "either":
             return Judged(kp, ti, plant)
         warm = WarmStart(car_point((f.mu, f.mass_delta, f.actuator_lag), speed, delay, lag, spec.vehicle),
