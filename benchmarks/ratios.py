@@ -120,12 +120,16 @@ def ping_pong(seconds: float) -> float:
         rclpy.try_shutdown(context=ctx)
 
 
-def message_pattern(samples: int, tuner: bool = True) -> float:
+def message_pattern(samples: int, tuner: bool = True, fewest: bool = False) -> float:
     """Steps/s of the lock-step graph's messages alone: the plant's, the reference's, the controller's and the
     tuner's topics, types, QoS and raw subscriptions, each sample's messages as the car's graph sends them (the
     yaw rate and the speed, /clock every 5 samples, the reference 10 samples ahead of /clock, the steer once the
     sample and its request are in; the tuner listening to the yaw rate, the speed and the steer), and nothing
-    else: no model, no PI, no tuner, no driver. The loop's own ceiling on this middleware."""
+    else: no model, no PI, no tuner, no driver. The loop's own ceiling on this middleware.
+
+    `fewest`: the fewest messages a lock-step loop of these nodes can do with, whatever their interfaces: the yaw
+    rate heard by the controller, the steer answering it heard by the plant (a round trip of the ping-pong), and,
+    with the tuner, both heard by the tuner too (it pairs them); no speed, no reference, no /clock."""
     import rclpy
     from geometry_msgs.msg import TwistStamped
     from rclpy.clock import Clock, ClockType
@@ -159,10 +163,11 @@ def message_pattern(samples: int, tuner: bool = True) -> float:
 
         def sample():
             k = state["k"]
-            if k % every == 0:
+            if not fewest and k % every == 0:
                 pub_c.publish(c_bytes(k * ts_ns))
             pub_y.publish(y_bytes(k * ts_ns, 0.0, 1e-6))
-            pub_v.publish(v_bytes(k * ts_ns, 20.0))
+            if not fewest:
+                pub_v.publish(v_bytes(k * ts_ns, 20.0))
 
         def on_steer(raw):
             sec, nsec = stamp_of(raw, 4)
@@ -187,7 +192,9 @@ def message_pattern(samples: int, tuner: bool = True) -> float:
         def on_yaw(raw):
             sec, nsec = stamp_of(raw, 4)
             stamp = sec * 1_000_000_000 + nsec
-            if stamp in state["requests"]:
+            if fewest:
+                pub_u.publish(u_bytes(stamp, 0.0))
+            elif stamp in state["requests"]:
                 state["requests"].discard(stamp)
                 pub_u.publish(u_bytes(stamp, 0.0))
 
@@ -195,14 +202,15 @@ def message_pattern(samples: int, tuner: bool = True) -> float:
             stamp_of(raw, 4)
 
         plant.create_subscription(JointState, TOPICS["steer"], on_steer, QOS_COMMAND, raw=True)
-        ref.create_subscription(ClockMsg, TOPICS["clock"], on_clock, QOS_CLOCK, raw=True)
-        ctl.create_subscription(TwistStamped, TOPICS["reference"], on_request, QOS_COMMAND, raw=True)
         ctl.create_subscription(Imu, TOPICS["yaw_rate"], on_yaw, deep(QOS_SENSOR, 50), raw=True)
-        ctl.create_subscription(TwistStamped, TOPICS["speed"], heard, QOS_SENSOR, raw=True)
+        if not fewest:
+            ref.create_subscription(ClockMsg, TOPICS["clock"], on_clock, QOS_CLOCK, raw=True)
+            ctl.create_subscription(TwistStamped, TOPICS["reference"], on_request, QOS_COMMAND, raw=True)
+            ctl.create_subscription(TwistStamped, TOPICS["speed"], heard, QOS_SENSOR, raw=True)
         if tuner:
             tun = nodes["tuner"]
             for t, topic, qos in ((Imu, "yaw_rate", QOS_SENSOR), (JointState, "steer", QOS_COMMAND),
-                                  (TwistStamped, "speed", QOS_SENSOR)):
+                                  (TwistStamped, "speed", QOS_SENSOR))[:2 if fewest else 3]:
                 tun.create_subscription(t, TOPICS[topic], heard, deep(qos), raw=True)
         ex = EventsExecutor(context=ctx)
         for n in nodes.values():
@@ -210,13 +218,14 @@ def message_pattern(samples: int, tuner: bool = True) -> float:
         listeners = 2 if tuner else 1
         t0 = time.perf_counter()
         while (pub_y.get_subscription_count() < listeners or pub_u.get_subscription_count() < listeners
-               or pub_r.get_subscription_count() < 1 or pub_c.get_subscription_count() < 1):
+               or not fewest and (pub_r.get_subscription_count() < 1 or pub_c.get_subscription_count() < 1)):
             ex.spin_once(timeout_sec=0.01)
             if time.perf_counter() - t0 > 10:
                 raise TimeoutError("the pattern's nodes did not see each other")
-        pub_c.publish(c_bytes(0))                       # the first requests, then the loop
-        for _ in range(20):
-            ex.spin_once(timeout_sec=0.01)
+        if not fewest:
+            pub_c.publish(c_bytes(0))                   # the first requests, then the loop
+            for _ in range(20):
+                ex.spin_once(timeout_sec=0.01)
         chunk = [Future()]
         timer = plant.create_timer(0.05, lambda: None if chunk[0].done() else chunk[0].set_result(None),
                                    clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -398,9 +407,9 @@ def main() -> int:
     sim, samples = a.sim_seconds, int(a.sim_seconds / 0.02)
     configs = [(f"{sc.name}, {'with' if t else 'without'} tuner", lambda sc=sc, t=t: lockstep(sc, sim, t))
                for sc in (PAPER_TWIN, CAR) for t in (False, True)]
-    configs += [(f"car's messages alone, {'with' if t else 'without'} tuner",
-                 lambda t=t: (lambda steps: (steps, samples / steps))(message_pattern(samples, t)))
-                for t in (False, True)]
+    configs += [(f"{what}, {'with' if t else 'without'} tuner",
+                 lambda t=t, f=f: (lambda steps: (steps, samples / steps))(message_pattern(samples, t, f)))
+                for what, f in (("car's messages alone", False), ("fewest messages", True)) for t in (False, True)]
     rounds = []
     for _ in range(a.rounds):
         row = {}

@@ -149,6 +149,11 @@ def test_the_pair_check_refuses_pairs_r_never_gives_and_admits_every_pair_it_giv
     verdicts = [check.problem(float(k), float(t), 20.0) for k, t in moved]
     assert verdicts == [PairCheck().problem(float(k), float(t), 20.0) for k, t in moved]
     assert 0 < sum(v is not None for v in verdicts) < len(verdicts)
+    # ... and at a new speed each time, where the remembered plant is sampled alone, not its grid
+    speeds = rng.uniform(12.0, 32.0, len(moved))
+    verdicts = [check.problem(float(k), float(t), float(v)) for (k, t), v in zip(moved, speeds)]
+    assert verdicts == [PairCheck().problem(float(k), float(t), float(v)) for (k, t), v in zip(moved, speeds)]
+    assert 0 < sum(v is not None for v in verdicts) < len(verdicts)
     # the step limit holds over a window of time, however many swaps come in it
     budget = StepBudget(4.0, 5_000_000_000)
     first = budget.limit(0, (0.2, 0.1), (1.0, 0.01))

@@ -187,6 +187,16 @@ class PairCheck:
                 if self.params == NOMINAL else (car,)
         return self._tf[key]
 
+    def _plant(self, speed: float, grid: int, row: int):
+        """One plant of a grid at `speed` (its transfer function): the kept grid's where it is kept, else that
+        plant alone, sampled without the rest of its grid."""
+        key = round(speed, 1)
+        if key in self._tf:
+            return self._tf[key][grid].subset([row])
+        if grid == 0:
+            return transfer_functions(_grid("car", key, self.points, lags=3).subset([row]), self.params)
+        return transfer_functions(_grid("paper", key, self.points).subset([row]))
+
     def _margins(self, kp: float, ti: float, tf) -> np.ndarray:
         """The pair's phase margin [deg] on each plant of `tf`, −inf where the loop is unstable or has none."""
         lm = loop_margins_tf(kp, ti, tf, grid_points=self.grid_points)
@@ -205,15 +215,16 @@ class PairCheck:
 
     def problem(self, kp: float, ti: float, speed: float | None) -> str | None:
         """None where the pair is admitted, else why not. The plant of the grid that gave the last judged pair its
-        best margin is tried first: a tuner's next pair is admitted on it nearly always (one plant instead of the
-        grid's 150); only a pair it does not admit is judged on the whole grid, so the verdict is the grid's."""
+        best margin is tried first, at this speed (the same μ, ΔM, lag and latency; at another speed sampled
+        alone): a tuner's next pair is admitted on it nearly always (one plant instead of the grid's 150, and at
+        a new speed without sampling the grid there: 20 against 4 ms, 2026-12-25); only a pair it does not admit
+        is judged on the whole grid, so the verdict is the grid's."""
         if speed is None or not math.isfinite(speed) or speed <= 0:
             return "no measured speed to judge the gains at: the gains in force are held"
         last = self._last
-        if last is not None and last[0] == round(speed, 1):
-            tf = self._plants(speed)[last[1]]
-            if self._margins(kp, ti, tf.subset([last[2]]))[0] >= self.min_margin_deg:
-                return None
+        if last is not None and self._margins(kp, ti, self._plant(speed, last[1], last[2]))[0] >= self.min_margin_deg:
+            self._last = (round(speed, 1), last[1], last[2])
+            return None
         best = self.best_margin(kp, ti, speed)
         if best < self.min_margin_deg:
             what = "no plant of the family gives a stable loop" if best == -math.inf else \
