@@ -1,7 +1,7 @@
 """Benchmark: the project's speed figures as ratios to references measured in the same run. Not a test.
 
-    .venv/bin/python benchmarks/ratios.py [--seconds 2] [--sim-seconds 32] [--rounds 3] [--windows 60]
-                                          [--graybox-windows 20] [--cars 4] [--car-windows 32]
+    .venv/bin/python benchmarks/ratios.py [--seconds 2] [--sim-seconds 32] [--rounds 5] [--wall-pairs 8]
+                                          [--windows 60] [--graybox-windows 20] [--cars 4] [--car-windows 32]
                                           [--json results/benchmarks/ratios.json]
 
 Machines differ about 4x from day to day, and this one drifted 2x within minutes: only figures taken side by
@@ -10,10 +10,15 @@ side compare. In one run, one torch thread, graphs on their own ROS_DOMAIN_ID (-
   lock-step graphs), a message and its answer (round trips/s): the middleware's own limit, the reference of the
   lock-step loops;
 - lock-step steps/s of the paper's twin and of the demo's car (core.scenario), each with and without the
-  tuner, against the ping-pong, and the car's wall time against the twin's;
+  tuner, against the ping-pong; and the car's wall time against the twin's, both with the tuner, in `--wall-pairs`
+  pairs run one right after the other (the median of the pairs' ratios);
 - the car's graph's messages alone (`message_pattern`: its topics, types, QoS and raw subscriptions, each sample's
   messages as the graph sends them, no computation), with and without the tuner listening: the loop's own
-  ceiling on this middleware, and the share of it the graph reaches;
+  ceiling on this middleware, and the share of it the graph reaches; and the fewest messages any lock-step loop
+  of these nodes needs (the yaw rate to the controller, the steer back, both heard by the tuner);
+- the lock-step target's budget: the time a sample may take at 0.6x the ping-pong, what the fewest messages with
+  the tuner leave of it, and the work no loop can do without (`sample_work_us`: the car's step on floats, the PI,
+  the tuner buffering the sample), and the ratio the fewest messages reach with that work added;
   each loop beside its own ping-pong (`--seconds`), in `--rounds` rounds: the median of the pairs' ratios;
 - the networks, one window at a time, p50: the E1 WaveNet's NumPy fast path (the reference); the E3 WaveNet
   as the tuner calls it (one pass: its estimate only starts the refinement) on its fast path and on its
@@ -247,6 +252,43 @@ def message_pattern(samples: int, tuner: bool = True, fewest: bool = False) -> f
         rclpy.try_shutdown(context=ctx)
 
 
+def sample_work_us(scenario, predictor, repeat: int = 4800) -> dict:
+    """µs per sample of the work no lock-step loop of the scenario can do without, p50 of 20 batches: the plant
+    node's car stepped on floats (`core.car.Cars`, as the node steps it, with its reading), the PI step, and the
+    tuner buffering the sample's speed, steer and yaw rate (`WindowTuner.add`, samples that complete no window)."""
+    from yaw_retuner.core.car import Cars
+    from yaw_retuner.core.pi import PIController
+    from yaw_retuner.retuner import TunerSettings, WindowTuner
+    cars = Cars(scenario.plant.plants(), scenario.plant.params())
+    pi = PIController(0.1, 0.3, scenario.plant.ts_s)
+    n = repeat // 20
+    u = (0.01 * np.sin(0.05 * np.arange(n))).tolist()
+
+    def batch(f, fresh=lambda: None):
+        t = []
+        for _ in range(20):
+            state = fresh()
+            t0 = time.perf_counter()
+            for k in range(n):
+                f(k, state)
+            t.append((time.perf_counter() - t0) / n)
+        return 1e6 * float(np.median(t))
+
+    def car(k, _):
+        cars.measured()
+        cars.step(u[k])
+
+    def buffered(k, tuner):
+        t = k * 20_000_000
+        tuner.add(t, "v", 20.0)
+        tuner.add(t, "u", u[k])
+        tuner.add(t, "y", u[k])
+
+    assert n < predictor.window                    # no batch completes a window
+    return {"car_step_us": batch(car), "pi_step_us": batch(lambda k, _: pi.step(u[k])),
+            "tuner_buffer_us": batch(buffered, lambda: WindowTuner(predictor, TunerSettings(apply_mode="log_only")))}
+
+
 def lockstep(scenario, seconds: float, tuner: bool) -> tuple[float, float]:
     """(steps/s, wall s) of the scenario's graph in lock-step for `seconds` of sim time, no monitor."""
     from yaw_retuner.nodes.graph import Graph, GraphConfig
@@ -376,7 +418,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=2.0, help="seconds of each ping-pong (one beside each loop)")
     ap.add_argument("--sim-seconds", type=float, default=32.0, help="sim time of each lock-step run")
-    ap.add_argument("--rounds", type=int, default=3, help="rounds of the loops, each beside its own ping-pong")
+    ap.add_argument("--rounds", type=int, default=5, help="rounds of the loops, each beside its own ping-pong")
+    ap.add_argument("--wall-pairs", type=int, default=8, help="the twin's and the car's graphs run one right after "
+                    "the other, for their wall times")
     ap.add_argument("--windows", type=int, default=60, help="windows for the network and the decision")
     ap.add_argument("--graybox-windows", type=int, default=20, help="of those, how many the gray-box fits")
     ap.add_argument("--cars", type=int, default=4, help="steady cars for the decision in steady driving")
@@ -384,8 +428,8 @@ def main() -> int:
     ap.add_argument("--domain", type=int, default=96, help="ROS_DOMAIN_ID of the graphs (default 96)")
     ap.add_argument("--json", help="also write the result to this file")
     a = ap.parse_args()
-    if a.cars < 1 or a.car_windows < 1:
-        ap.error("--cars and --car-windows must be at least 1")
+    if min(a.cars, a.car_windows, a.rounds, a.wall_pairs) < 1:
+        ap.error("--cars, --car-windows, --rounds and --wall-pairs must be at least 1")
     os.environ["ROS_DOMAIN_ID"] = str(a.domain)
     import torch
     torch.set_num_threads(1)
@@ -434,6 +478,22 @@ def main() -> int:
     out["lockstep"] = loops
     out["car_wall_over_twin_wall_with_tuner"] = float(np.median(
         [r["car, with tuner"]["wall_s"] / r["paper, with tuner"]["wall_s"] for r in rounds]))
+    # The wall times side by side: the twin's and the car's graphs with the tuner run one right after the other,
+    # in turn first (this machine's speed drifts within seconds), the median of the pairs' ratios.
+    pairs = []
+    for i in range(a.wall_pairs):
+        order = (PAPER_TWIN, CAR) if i % 2 == 0 else (CAR, PAPER_TWIN)
+        walls = {sc.name: lockstep(sc, sim, True)[1] for sc in order}
+        pairs.append(walls["car"] / walls["paper"])
+    out["car_over_twin_wall_pairs"] = {"median": float(np.median(pairs)), "pairs": pairs}
+    # The target's budget, in the round trips of the ping-pong beside the fewest messages with the tuner (medians
+    # over the rounds): at 0.6x a sample may take 1 / 0.6 round trips, the fewest messages take 1 / r of them (r
+    # their ratio), and what is left must hold every computation.
+    fewest = "fewest messages, with tuner"
+    trip_us = 1e6 / float(np.median([r[fewest]["ping_pong"] for r in rounds]))
+    r_fewest = loops[fewest]["ratio_to_ping_pong"]
+    budget = {"target_ratio": 0.6, "round_trip_us": trip_us, "sample_budget_us": trip_us / 0.6,
+              "fewest_messages_us": trip_us / r_fewest, "left_us": trip_us / 0.6 - trip_us / r_fewest}
     out["rounds"] = rounds
 
     w = generate_e3(a.windows, seed=17, spec=E3Spec(actuator_lag_range=(0.02, 0.02), sensor_delays=(1,)))
@@ -460,6 +520,12 @@ def main() -> int:
     net["e3_torch_over_fast"] = net["e3_torch_ms"] / net["e3_fast_ms"]
     net["e3_alone_mirror_over_its_floor"] = net["e3_alone_mirror_fast_ms"] / net["e3_alone_mirror_floor_ms"]
     out["network"] = net
+    budget.update(sample_work_us(CAR, e3))
+    work = budget["car_step_us"] + budget["pi_step_us"] + budget["tuner_buffer_us"]
+    budget["work_us"] = work
+    budget["work_over_left"] = work / budget["left_us"] if budget["left_us"] > 0 else None
+    budget["fewest_with_work_ratio"] = trip_us / (budget["fewest_messages_us"] + work)   # the ratio they would reach
+    out["lockstep_budget"] = budget
 
     cals, _ = calibrations_for(str(shipped_model("e3_wavenet.pt")), "", ("known", "estimated"))
 
@@ -500,7 +566,17 @@ def main() -> int:
             if "graph_over_messages_alone" in r else ""
         print(f"lock-step {name}: {r['steps_per_s']:,.0f} steps/s = {r['ratio_to_ping_pong']:.2f}x the ping-pong "
               f"beside it ({lo:.2f}-{hi:.2f} over {a.rounds} rounds){close}")
-    print(f"the car's graph with the tuner: {out['car_wall_over_twin_wall_with_tuner']:.2f}x the twin's wall time")
+    w = out["car_over_twin_wall_pairs"]
+    print(f"the car's graph with the tuner: {w['median']:.2f}x the twin's wall time (median of {a.wall_pairs} pairs "
+          f"run one after the other, {min(w['pairs']):.2f}-{max(w['pairs']):.2f}; over the rounds above "
+          f"{out['car_wall_over_twin_wall_with_tuner']:.2f}x)")
+    b = out["lockstep_budget"]
+    print(f"lock-step at 0.6x the ping-pong ({b['round_trip_us']:.0f} us a round trip): {b['sample_budget_us']:.0f} "
+          f"us a sample; the fewest messages with the "
+          f"tuner take {b['fewest_messages_us']:.0f} us, leaving {b['left_us']:.0f} us for all computation; the work "
+          f"no loop does without takes {b['work_us']:.0f} us (the car's step {b['car_step_us']:.1f}, the PI's "
+          f"{b['pi_step_us']:.1f}, the tuner's buffering {b['tuner_buffer_us']:.1f} us): the fewest messages with it "
+          f"{b['fewest_with_work_ratio']:.2f}x the ping-pong")
     print(f"network, one window p50: E1 fast {net['e1_fast_ms']:.3f} ms (reference); E3 fast {net['e3_fast_ms']:.3f} "
           f"ms = {net['e3_fast_over_e1_fast']:.2f}x E1, {net['e3_fast_over_floor']:.2f}x its matmul floor "
           f"({net['e3_matmul_floor_ms']:.3f} ms); E3 PyTorch {net['e3_torch_ms']:.3f} ms = "
