@@ -16,10 +16,10 @@ side compare. In one run, one torch thread, graphs on their own ROS_DOMAIN_ID (-
   messages as the graph sends them, no computation), with and without the tuner listening: the loop's own
   ceiling on this middleware, and the share of it the graph reaches; and the fewest messages any lock-step loop
   of these nodes needs (the yaw rate to the controller, the steer back, both heard by the tuner);
+  each loop beside its own ping-pong (`--seconds`), in `--rounds` rounds: the median of the pairs' ratios;
 - the lock-step target's budget: the time a sample may take at 0.6x the ping-pong, what the fewest messages with
   the tuner leave of it, and the work no loop can do without (`sample_work_us`: the car's step on floats, the PI,
   the tuner buffering the sample), and the ratio the fewest messages reach with that work added;
-  each loop beside its own ping-pong (`--seconds`), in `--rounds` rounds: the median of the pairs' ratios;
 - the networks, one window at a time, p50: the E1 WaveNet's NumPy fast path (the reference); the E3 WaveNet
   as the tuner calls it (one pass: its estimate only starts the refinement) on its fast path and on its
   PyTorch path; the E3 network alone as `predict` runs it (the window and its mirror image, a batch of two);
@@ -430,6 +430,8 @@ def main() -> int:
     a = ap.parse_args()
     if min(a.cars, a.car_windows, a.rounds, a.wall_pairs) < 1:
         ap.error("--cars, --car-windows, --rounds and --wall-pairs must be at least 1")
+    if a.json and not os.access(os.path.dirname(os.path.abspath(a.json)), os.W_OK):
+        ap.error(f"--json: cannot write into the directory of {a.json}")   # said before the run, not after it
     os.environ["ROS_DOMAIN_ID"] = str(a.domain)
     import torch
     torch.set_num_threads(1)
