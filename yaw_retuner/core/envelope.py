@@ -177,14 +177,20 @@ class PairCheck:
         self._tf: dict[float, object] = {}
         self._last: tuple[float, int, int] | None = None     # (speed key, grid, row) of the last best margin
 
+    def _grids(self, key: float) -> list:
+        """The grids at a speed key, each with the vehicle it is sampled for: the car's family, and for the paper's
+        car also the twin's."""
+        grids = [(_grid("car", key, self.points, lags=3), self.params)]
+        if self.params == NOMINAL:
+            grids.append((_grid("paper", key, self.points), NOMINAL))
+        return grids
+
     def _plants(self, speed: float):
         key = round(speed, 1)
         if key not in self._tf:
             if len(self._tf) > 64:
                 self._tf.clear()
-            car = transfer_functions(_grid("car", key, self.points, lags=3), self.params)
-            self._tf[key] = (car, transfer_functions(_grid("paper", key, self.points))) \
-                if self.params == NOMINAL else (car,)
+            self._tf[key] = tuple(transfer_functions(plants, params) for plants, params in self._grids(key))
         return self._tf[key]
 
     def _plant(self, speed: float, grid: int, row: int):
@@ -193,9 +199,8 @@ class PairCheck:
         key = round(speed, 1)
         if key in self._tf:
             return self._tf[key][grid].subset([row])
-        if grid == 0:
-            return transfer_functions(_grid("car", key, self.points, lags=3).subset([row]), self.params)
-        return transfer_functions(_grid("paper", key, self.points).subset([row]))
+        plants, params = self._grids(key)[grid]
+        return transfer_functions(plants.subset([row]), params)
 
     def _margins(self, kp: float, ti: float, tf) -> np.ndarray:
         """The pair's phase margin [deg] on each plant of `tf`, −inf where the loop is unstable or has none."""

@@ -334,24 +334,37 @@ def car_lm_latencies(u: np.ndarray, y: np.ndarray, speed: float, sensor_delays, 
     fits = []
     for p in points:
         r, jac = _evaluate(u, y, p, lag_prior)
-        fits.append([p.theta, r, jac, float(r @ r), 1e-3, len(free) + 1, np.inf])
+        fits.append(_LMFit(p.theta, r, jac, float(r @ r), 1e-3, len(free) + 1, np.inf))
     for _ in range(iterations):
         cands = []
-        for theta, r, jac, _, lam, _, _ in fits:
-            step = _bounded_step(jac.T @ jac, jac.T @ r, lam, theta[free], lo[free], hi[free]) * scale
-            cand = theta.copy()
-            cand[free] = np.clip(theta[free] + step, lo[free], hi[free])
+        for f in fits:
+            step = _bounded_step(f.jac.T @ f.jac, f.jac.T @ f.r, f.lam, f.theta[free], lo[free], hi[free]) * scale
+            cand = f.theta.copy()
+            cand[free] = np.clip(f.theta[free] + step, lo[free], hi[free])
             cands.append(cand)
         for f, cand, p in zip(fits, cands, car_points(cands, speed, sensor_delays, lag, params)):
             rc, jc = _evaluate(u, y, p, lag_prior)
-            f[5] += len(free) + 1
-            if float(rc @ rc) <= f[3]:
-                f[6] = float(np.max(np.abs(cand[free] - f[0][free]) / scale))
-                f[0], f[1], f[2], f[3], f[4] = cand, rc, jc, float(rc @ rc), f[4] * 0.1
+            f.evaluations += len(free) + 1
+            if float(rc @ rc) <= f.cost:
+                f.moved = float(np.max(np.abs(cand[free] - f.theta[free]) / scale))
+                f.theta, f.r, f.jac, f.cost, f.lam = cand, rc, jc, float(rc @ rc), f.lam * 0.1
             else:
-                f[4] *= 10.0
-    return [(theta, r, jac, cost, evaluations, moved, free, scale)
-            for theta, r, jac, cost, _, evaluations, moved in fits]
+                f.lam *= 10.0
+    return [(f.theta, f.r, f.jac, f.cost, f.evaluations, f.moved, free, scale) for f in fits]
+
+
+@dataclass
+class _LMFit:
+    """One fit's state in `car_lm_latencies`: Θ, its residual, Jacobian and cost, the damping, the evaluations
+    so far, the last accepted step's largest scaled move."""
+
+    theta: np.ndarray
+    r: np.ndarray
+    jac: np.ndarray
+    cost: float
+    lam: float
+    evaluations: int
+    moved: float
 
 
 def fixed_jacobian_steps(u: np.ndarray, y: np.ndarray, speed: float, sensor_delay: int, theta, jac: np.ndarray,
